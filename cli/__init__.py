@@ -1,0 +1,1 @@
+"""The ``freqcache`` command-line interface."""

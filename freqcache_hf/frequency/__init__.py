@@ -1,0 +1,56 @@
+"""Pure frequency-domain math of FreqCache (paper Sections 3–4, Alg. 1).
+
+Torch only, no Transformers: batched over frames, any device, float32 inside.
+The one entry point is :func:`analyze`; the building blocks are public for tests and research.
+"""
+
+from freqcache_hf.frequency.analyze import FrequencyPlan, analyze
+from freqcache_hf.frequency.budget import k_reuse, reuse_budget, spectral_entropy
+from freqcache_hf.frequency.config import FrequencyConfig
+from freqcache_hf.frequency.edges import (
+    block_dct,
+    block_dct_energy,
+    dct_matrix,
+    high_pass_filter,
+    refresh_mask,
+    to_blocks,
+)
+from freqcache_hf.frequency.fusion import select_reused
+from freqcache_hf.frequency.migration import align_mask, phase_correlation, source_index, token_change, token_shift
+from freqcache_hf.frequency.spectra import (
+    amplitude_phase,
+    downsample,
+    prepare,
+    sim_freq,
+    spectrum,
+    to_luminance,
+    window_2d,
+)
+
+__all__ = [
+    "FrequencyConfig",
+    "FrequencyPlan",
+    "align_mask",
+    "amplitude_phase",
+    "analyze",
+    "block_dct",
+    "block_dct_energy",
+    "dct_matrix",
+    "downsample",
+    "high_pass_filter",
+    "k_reuse",
+    "phase_correlation",
+    "prepare",
+    "refresh_mask",
+    "reuse_budget",
+    "select_reused",
+    "sim_freq",
+    "source_index",
+    "spectral_entropy",
+    "spectrum",
+    "to_blocks",
+    "to_luminance",
+    "token_change",
+    "token_shift",
+    "window_2d",
+]

@@ -1,0 +1,135 @@
+"""Hyperparameters of the frequency analysis, with the paper's and the measured default presets.
+
+Every number that changes a reuse decision lives here. ``FrequencyConfig.paper()`` applies the
+paper's formulas and values literally; ``FrequencyConfig.default()`` holds the choices measured
+on the HoloLens office walk (see ``docs/default-preset.md`` for the measurements).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+from freqcache_hf.frequency.spectra import WindowKind
+
+EntropyNorm = Literal["raw", "log_n", "calibrated"]
+
+
+@dataclass(frozen=True)
+class FrequencyConfig:
+    """All hyperparameters of Modules I–III and the fusion (paper Sections 3–4, Alg. 1).
+
+    Attributes:
+        block_size: pixels per visual token side (P); 28 for Qwen2.5-VL (patch 14 × merge 2).
+        spectrum_scale: average-pool factor applied before the global FFTs (Sim_freq, phase
+            correlation, entropy) and the token gate; shifts are reported in full-resolution
+            pixels. Module II's block DCT always runs at full resolution.
+        window: ``none``, ``hann`` or ``tukey``: subtract the frame mean and apply this 2-D window
+            before every global FFT. Without one the image border dominates the spectrum.
+        window_taper: share of each axis the ``tukey`` window tapers (half on each side).
+        include_dc: keep the DC term in the amplitude cosine of Eq. 3-3 and in the entropy of
+            Eq. 3-6 (with ``window`` the mean is removed first, so DC is near zero anyway).
+        tau_mig: flush when Sim_freq < tau_mig (Module I).
+        min_confidence: flush when the phase-correlation peak is below this: no reliable shift,
+            the frames are unrelated or moved too far to align.
+        pc_lowpass_sigma: Gaussian weight (cycles per analysed pixel) on the phase-correlation cross-power
+            spectrum; ``None`` for the paper's plain Eq. 4-1.
+        subpixel: refine the correlation peak with a parabola along each axis.
+        token_gate: per-token check of the aligned source block (not in the paper): a token is a
+            candidate only if its block differs from its source block by at most
+            ``token_change_max`` (mean absolute luminance difference, after matching the frame
+            means). It also absorbs the residual of a shift that is not a whole block.
+        token_change_max: threshold of the per-token gate, luminance units in [0, 1].
+        min_match_share: flush when fewer than this share of the aligned tokens pass the gate
+            (a scene cut seen per token; only with ``token_gate``).
+        dct_cutoff: the low-frequency quadrant that H(u, v) zeroes (Eq. 3-4); ``None`` means the
+            paper's max(1, floor(P / 4)).
+        edge_lambda: lambda of the refresh mask E > mu_E + lambda * sigma_E (Eq. 4-3).
+        entropy_norm: how the spectral entropy Psi (Eq. 3-6) enters Eq. 4-4. ``raw``: literally,
+            in nats. ``log_n``: divided by log of the number of frequencies, in [0, 1].
+            ``calibrated``: the ``log_n`` value mapped through (psi - entropy_ref) /
+            entropy_temperature and clamped at 0, so that alpha spans its bounds on real scenes.
+        entropy_ref: normalised entropy that maps to alpha_max (``calibrated`` only).
+        entropy_temperature: normalised-entropy scale of the exponential (``calibrated`` only).
+        alpha_min, alpha_max: bounds of the reuse budget alpha_t (Eq. 4-4).
+    """
+
+    block_size: int = 28
+    spectrum_scale: int = 2
+    window: WindowKind = "tukey"
+    window_taper: float = 0.5
+    include_dc: bool = False
+    tau_mig: float = 0.6
+    min_confidence: float = 0.12
+    pc_lowpass_sigma: float | None = 0.05
+    subpixel: bool = True
+    token_gate: bool = True
+    token_change_max: float = 0.08
+    min_match_share: float = 0.1
+    dct_cutoff: int | None = None
+    edge_lambda: float = 0.25
+    entropy_norm: EntropyNorm = "calibrated"
+    entropy_ref: float = 0.40
+    entropy_temperature: float = 0.06
+    alpha_min: float = 0.08
+    alpha_max: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.block_size < 2:
+            raise ValueError(f"block_size must be at least 2, got {self.block_size}")
+        if not 0.0 <= self.alpha_min <= self.alpha_max <= 1.0:
+            raise ValueError(f"need 0 <= alpha_min <= alpha_max <= 1, got {self.alpha_min}, {self.alpha_max}")
+        if self.entropy_norm not in ("raw", "log_n", "calibrated"):
+            raise ValueError(f"entropy_norm must be raw, log_n or calibrated, got {self.entropy_norm!r}")
+        if self.spectrum_scale < 1 or self.block_size % self.spectrum_scale:
+            raise ValueError(f"spectrum_scale must be a divisor of block_size, got {self.spectrum_scale}")
+        if self.window not in ("none", "hann", "tukey"):
+            raise ValueError(f"window must be none, hann or tukey, got {self.window!r}")
+        if self.entropy_temperature <= 0:
+            raise ValueError(f"entropy_temperature must be positive, got {self.entropy_temperature}")
+        if self.dct_cutoff is not None and not 1 <= self.dct_cutoff <= self.block_size:
+            raise ValueError(f"dct_cutoff must lie in [1, block_size], got {self.dct_cutoff}")
+
+    @classmethod
+    def paper(cls, **overrides: object) -> FrequencyConfig:
+        """The paper's literal method: raw spectra with DC, Eq. 4-4 on raw entropy, no gate."""
+        values: dict[str, object] = dict(
+            spectrum_scale=1,
+            window="none",
+            include_dc=True,
+            tau_mig=0.12,
+            min_confidence=0.0,
+            pc_lowpass_sigma=None,
+            subpixel=False,
+            token_gate=False,
+            min_match_share=0.0,
+            edge_lambda=0.25,
+            entropy_norm="raw",
+            alpha_min=0.08,
+            alpha_max=0.5,
+        )
+        values.update(overrides)
+        return cls(**values)  # type: ignore[arg-type]
+
+    @classmethod
+    def default(cls, **overrides: object) -> FrequencyConfig:
+        """The measured default (the field defaults of this class)."""
+        return cls(**overrides)  # type: ignore[arg-type]
+
+    @classmethod
+    def preset(cls, name: str, **overrides: object) -> FrequencyConfig:
+        """Look a preset up by name (``default`` or ``paper``)."""
+        presets = {"default": cls.default, "paper": cls.paper}
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of: {', '.join(presets)}")
+        return presets[name](**overrides)
+
+    def replace(self, **changes: object) -> FrequencyConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+    @property
+    def effective_dct_cutoff(self) -> int:
+        """The cutoff of Eq. 3-4: max(1, floor(P / 4)) unless set explicitly."""
+        return self.dct_cutoff if self.dct_cutoff is not None else max(1, self.block_size // 4)

@@ -1,0 +1,128 @@
+"""Module I geometry: phase correlation (Eq. 4-1), token shift, alignment mask (Eq. 4-2).
+
+Sign convention used throughout: a shift (dy, dx) means that content at (y, x) in the previous
+frame appears at (y + dy, x + dx) in the current one. A camera turning right moves the content
+left, dx < 0. The source of current token (i, j) is previous token (i - di, j - dj).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+
+from freqcache_hf.frequency.spectra import rfft_weights
+
+
+def phase_correlation(
+    spec_prev: torch.Tensor,
+    spec_cur: torch.Tensor,
+    width: int,
+    subpixel: bool = True,
+    lowpass_sigma: float | None = None,
+    amplitudes: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 4-1 on ``rfft2`` spectra of conditioned frames (mean removed, windowed).
+
+    The cross-power spectrum is normalised to unit magnitude, so the inverse transform is a
+    correlation surface whose peak is 1 for a pure circular shift and near 0 for unrelated frames.
+    The paper writes F(prev) * conj(F(cur)), whose peak sits at minus the shift; we conjugate
+    the previous frame instead so the peak sits at the shift itself.
+
+    ``lowpass_sigma`` (cycles per pixel) weights the unit cross-power spectrum with a Gaussian:
+    motion blur and parallax decorrelate the high frequencies of real frames, whose unit-magnitude
+    noise otherwise buries the peak. The surface is rescaled so a pure shift still peaks at 1.
+    ``amplitudes``, |F(prev)| and |F(cur)| when the caller has them, save a complex abs.
+
+    Returns:
+        ``shift_px`` ``(B, 2)`` as (dy, dx) in pixels, and ``confidence`` ``(B,)``, the peak height.
+    """
+    amp_prev, amp_cur = amplitudes if amplitudes is not None else (spec_prev.abs(), spec_cur.abs())
+    # |F(cur) F(prev)*| = |F(cur)| |F(prev)|, so no abs of the product is needed.
+    scale = 1.0 / (amp_prev * amp_cur).clamp_min(1e-12)
+    if lowpass_sigma:
+        scale = scale * _gaussian_gain(spec_prev.shape[-2], width, lowpass_sigma, str(scale.device))
+    cross = spec_cur * spec_prev.conj() * scale
+    surface = torch.fft.irfft2(cross, s=(spec_prev.shape[-2], width))
+    batch, height, _ = surface.shape
+
+    flat_peak = surface.reshape(batch, -1).argmax(dim=1)
+    peak_y, peak_x = flat_peak // width, flat_peak % width
+    rows = torch.arange(batch, device=surface.device)
+    confidence = surface[rows, peak_y, peak_x]
+
+    dy = peak_y.to(torch.float32)
+    dx = peak_x.to(torch.float32)
+    if subpixel:
+        dy = dy + _parabola_offset(
+            surface[rows, (peak_y - 1) % height, peak_x], confidence, surface[rows, (peak_y + 1) % height, peak_x]
+        )
+        dx = dx + _parabola_offset(
+            surface[rows, peak_y, (peak_x - 1) % width], confidence, surface[rows, peak_y, (peak_x + 1) % width]
+        )
+    # Peaks past the half-way point are negative shifts (the surface is circular).
+    dy = torch.where(dy > height / 2, dy - height, dy)
+    dx = torch.where(dx > width / 2, dx - width, dx)
+    return torch.stack([dy, dx], dim=1), confidence
+
+
+@functools.lru_cache(maxsize=16)
+def _gaussian_gain(height: int, width: int, sigma: float, device: str) -> torch.Tensor:
+    """exp(-|f|^2 / (2 sigma^2)) on the ``rfft2`` frequency grid, f in cycles per pixel, divided
+    by its full-spectrum mean so that a pure shift still peaks at 1. Cached, read-only."""
+    fy = torch.fft.fftfreq(height, device=device)[:, None]
+    fx = torch.fft.rfftfreq(width, device=device)[None, :]
+    gain = torch.exp(-(fy.square() + fx.square()) / (2.0 * sigma**2))
+    return gain / ((rfft_weights(height, gain.shape[1], width, device) * gain).sum() / (height * width))
+
+
+def _parabola_offset(left: torch.Tensor, centre: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """Vertex of the parabola through three samples, relative to the centre, in [-0.5, 0.5]."""
+    curvature = left - 2.0 * centre + right
+    offset = 0.5 * (left - right) / torch.where(curvature.abs() > 1e-12, curvature, torch.ones_like(curvature))
+    return torch.where(curvature < -1e-12, offset.clamp(-0.5, 0.5), torch.zeros_like(offset))
+
+
+def token_shift(shift_px: torch.Tensor, block_size: int) -> torch.Tensor:
+    """The nearest whole-token shift ``(B, 2)`` (long) of a pixel shift."""
+    return torch.round(shift_px / block_size).to(torch.long)
+
+
+def source_index(shift: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """Flat row-major index ``(B, h, w)`` of each token's source in the previous grid, -1 if none."""
+    h, w = grid
+    i = torch.arange(h, device=shift.device).view(1, h, 1)
+    j = torch.arange(w, device=shift.device).view(1, 1, w)
+    src_i = i - shift[:, 0].view(-1, 1, 1)
+    src_j = j - shift[:, 1].view(-1, 1, 1)
+    inside = (src_i >= 0) & (src_i < h) & (src_j >= 0) & (src_j < w)
+    return torch.where(inside, src_i * w + src_j, torch.full_like(src_i * w + src_j, -1))
+
+
+def align_mask(shift: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """Eq. 4-2: ``(B, h, w)`` true where the source token (i - di, j - dj) lies inside the grid."""
+    return source_index(shift, grid) >= 0
+
+
+def token_change(blocks_prev: torch.Tensor, blocks_cur: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+    """Per-token change against its aligned source block (the optional gate the paper lacks).
+
+    Args:
+        blocks_prev, blocks_cur: ``(B, N, p, p)`` luminance blocks in row-major token order.
+        source: ``(B, h, w)`` flat source indices, -1 where a token has no source.
+
+    Returns:
+        ``(B, h, w)`` mean absolute luminance difference between each block and its source block,
+        after removing the mean brightness change over the aligned pairs (auto-exposure changes
+        are global); +inf where there is no source.
+    """
+    batch = blocks_cur.shape[0]
+    has_source = source.reshape(batch, -1) >= 0
+    gather = source.reshape(batch, -1).clamp_min(0)
+    src_blocks = blocks_prev[torch.arange(batch, device=source.device)[:, None], gather]
+    difference = blocks_cur - src_blocks
+    block_offset = difference.mean(dim=(-2, -1))
+    offset = (block_offset * has_source).sum(1) / has_source.sum(1).clamp_min(1)
+    change = (difference - offset.view(-1, 1, 1, 1)).abs().mean(dim=(-2, -1))
+    change = torch.where(has_source, change, torch.full_like(change, float("inf")))
+    return change.view(source.shape)
