@@ -1,0 +1,139 @@
+"""Partial prefill over the stock decoder submodules: only the recomputed positions go through
+the language model; reused positions bring their K/V from the previous step.
+
+One step, for prompt positions 0 .. L-2 (the last prompt token is left to the stock ``generate``,
+which computes its logits and decodes as usual from the cache this engine fills):
+
+1. ``gather_history``: every reused position takes its K/V from its source position in the
+   previous step's prompt, keys re-rotated by the change of M-RoPE position.
+2. ``partial_prefill``: the recomputed positions run through every decoder layer — layer norm,
+   Q/K/V projections, RoPE, attention rows over the whole buffer under an explicit causal mask,
+   o_proj and the MLP — and scatter their fresh K/V into the buffer. Reused positions cost
+   nothing here. In the last layer only K/V are needed (nothing reads that layer's output for
+   these positions), so its attention and MLP are skipped, for full and partial prefill alike.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
+from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb, eager_attention_forward
+
+from freqcache_hf.kv.rope import rotate, rotation_for
+
+# Attention implementations that take an explicit 4-D mask (FlashAttention-2's causal kernel does not).
+SUPPORTED_ATTENTION = ("sdpa", "eager")
+
+KV = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+def gather_history(
+    history: KV,
+    history_positions: torch.Tensor,
+    positions: torch.Tensor,
+    source: torch.Tensor,
+    rotary_emb: torch.nn.Module,
+) -> KV:
+    """Fresh K/V buffers for this step's prefill positions, filled where ``source >= 0``.
+
+    Args:
+        history: per layer, (keys, values) ``(1, kv_heads, L_prev, head_dim)`` of the last prompt.
+        history_positions: ``(3, L_prev)`` M-RoPE positions of the last prompt.
+        positions: ``(3, L)`` M-RoPE positions of this step's prefill positions.
+        source: ``(L,)`` index of each position's source in the last prompt, -1 to recompute.
+        rotary_emb: the text model's rotary embedding (used to build rotations).
+
+    Returns:
+        Per layer, new (keys, values) ``(1, kv_heads, L, head_dim)``; entries at recomputed
+        positions are left uninitialised for ``partial_prefill`` to fill.
+    """
+    reused = torch.nonzero(source >= 0).flatten()
+    src = source[reused]
+    delta = positions[:, reused] - history_positions[:, src].to(positions.device)
+    moved = (delta != 0).any(dim=0)
+    moved_dst, moved_src = reused[moved], src[moved]
+    kept_dst, kept_src = reused[~moved], src[~moved]
+    length = source.shape[0]
+
+    buffers: KV = []
+    cos = sin = None
+    for keys_prev, values_prev in history:
+        batch, heads, _, head_dim = keys_prev.shape
+        keys = keys_prev.new_empty(batch, heads, length, head_dim)
+        values = values_prev.new_empty(batch, heads, length, head_dim)
+        keys[:, :, kept_dst] = keys_prev[:, :, kept_src]
+        values[:, :, reused] = values_prev[:, :, src]  # values carry no position
+        if moved_dst.numel():
+            if cos is None:
+                cos, sin = rotation_for(rotary_emb, delta[:, moved], keys_prev)
+            keys[:, :, moved_dst] = rotate(keys_prev[:, :, moved_src], cos, sin)
+        buffers.append((keys, values))
+    return buffers
+
+
+def empty_buffers(text_model: torch.nn.Module, length: int, like: torch.Tensor) -> KV:
+    """Uninitialised K/V buffers for a full prefill of ``length`` positions."""
+    attn = text_model.layers[0].self_attn
+    shape = (1, attn.config.num_key_value_heads, length, attn.head_dim)
+    return [(like.new_empty(shape), like.new_empty(shape)) for _ in text_model.layers]
+
+
+def causal_mask(recompute: torch.Tensor, length: int, attn_implementation: str, dtype: torch.dtype) -> torch.Tensor:
+    """``(1, 1, R, L)`` mask letting the query at prompt index q see every index <= q: boolean
+    for SDPA, additive for eager attention."""
+    allowed = torch.arange(length, device=recompute.device)[None, :] <= recompute[:, None]
+    if attn_implementation == "sdpa":
+        return allowed[None, None]
+    additive = torch.zeros(allowed.shape, dtype=dtype, device=recompute.device)
+    return additive.masked_fill(~allowed, torch.finfo(dtype).min)[None, None]
+
+
+def partial_prefill(
+    text_model: torch.nn.Module,
+    inputs_embeds: torch.Tensor,
+    positions: torch.Tensor,
+    recompute: torch.Tensor,
+    buffers: KV,
+    attn_implementation: str,
+) -> None:
+    """Run the recomputed positions through the decoder and write their K/V into ``buffers``.
+
+    Args:
+        text_model: the stock ``Qwen2_5_VLTextModel`` (its layers and rotary embedding are used).
+        inputs_embeds: ``(1, L, hidden)`` input embeddings of the prefill positions (text
+            embeddings with the image features scattered in); only rows ``recompute`` are read.
+        positions: ``(3, L)`` M-RoPE positions.
+        recompute: ``(R,)`` sorted prompt indices to compute.
+        buffers: per layer (keys, values) ``(1, kv_heads, L, head_dim)``, filled at every
+            index not in ``recompute``.
+        attn_implementation: ``sdpa`` or ``eager``.
+    """
+    if recompute.numel() == 0:
+        return
+    length = inputs_embeds.shape[1]
+    hidden = inputs_embeds[:, recompute]
+    cos, sin = text_model.rotary_emb(hidden, positions[:, recompute].view(3, 1, -1))
+    mask = causal_mask(recompute, length, attn_implementation, hidden.dtype)
+    attention: Callable = ALL_ATTENTION_FUNCTIONS.get_interface(attn_implementation, eager_attention_forward)
+    last = len(text_model.layers) - 1
+
+    for index, layer in enumerate(text_model.layers):
+        attn = layer.self_attn
+        keys, values = buffers[index]
+        normed = layer.input_layernorm(hidden)
+        shape = (1, recompute.numel(), -1, attn.head_dim)
+        key_states = attn.k_proj(normed).view(shape).transpose(1, 2)
+        values[:, :, recompute] = attn.v_proj(normed).view(shape).transpose(1, 2)
+        if index == last:
+            # Only this layer's K/V are read later (by the last prompt token and the decode).
+            keys[:, :, recompute] = rotate(key_states, cos, sin)
+            break
+        query_states = attn.q_proj(normed).view(shape).transpose(1, 2)
+        query_states, key_states = apply_rotary_pos_emb(query_states, key_states, cos, sin)
+        keys[:, :, recompute] = key_states
+
+        attn_output, _ = attention(attn, query_states, keys, values, mask, dropout=0.0, scaling=attn.scaling)
+        hidden = hidden + attn.o_proj(attn_output.reshape(1, recompute.numel(), -1))
+        hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))

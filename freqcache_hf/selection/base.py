@@ -1,0 +1,55 @@
+"""The strategy interface: given the previous and the current frame, which tokens to reuse.
+
+A strategy only decides; the KV engine (``freqcache_hf.kv``) consumes the decision. Strategies
+are registered by name in :mod:`freqcache_hf.selection.registry`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import torch
+
+from freqcache_hf.frequency import FrequencyPlan
+
+
+@dataclass
+class TokenPlan:
+    """A strategy's decision for one image against its predecessor.
+
+    Attributes:
+        reuse_mask: ``(h, w)`` bool, tokens whose K/V are taken from the previous step.
+        source_index: ``(h, w)`` long, flat index of each token's source token in the previous
+            image's grid (-1 where it has none); must be >= 0 wherever ``reuse_mask`` is set.
+        flushed: the strategy saw a scene cut and reuses nothing.
+        details: the frequency analysis behind the decision, when there is one.
+    """
+
+    reuse_mask: torch.Tensor
+    source_index: torch.Tensor
+    flushed: bool
+    details: FrequencyPlan | None = None
+    stats: dict[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.reuse_mask.shape != self.source_index.shape:
+            raise ValueError("reuse_mask and source_index must have the same grid shape")
+        if bool((self.reuse_mask & (self.source_index < 0)).any()):
+            raise ValueError("a reused token has no source (source_index -1)")
+
+    @property
+    def n_reused(self) -> int:
+        return int(self.reuse_mask.sum())
+
+
+class ReuseStrategy(ABC):
+    """Decides per image which visual tokens reuse the previous step's K/V."""
+
+    name: ClassVar[str]
+
+    @abstractmethod
+    def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
+        """Plan ``cur_frame`` against ``prev_frame``, both ``(3, H, W)`` in [0, 1] as the model saw
+        them (H, W multiples of 28)."""

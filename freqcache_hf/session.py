@@ -1,0 +1,91 @@
+"""Per-session state (one robot or episode) and the record of each step."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+from freqcache_hf.kv.layout import PromptLayout
+
+
+@dataclass
+class ImageRecord:
+    """What happened to one image of the prompt."""
+
+    n_tokens: int
+    n_reused: int
+    flushed: bool
+    shift: tuple[int, int] | None = None
+    sim_freq: float | None = None
+    entropy: float | None = None
+    alpha: float | None = None
+    n_candidates: int | None = None
+
+
+@dataclass
+class StepRecord:
+    """One ``generate`` call under FreqCache. Field names are the CLI's JSON record names.
+
+    Attributes:
+        step: index of the step within its session (0 for the first).
+        session: the session's name.
+        strategy: the cache strategy.
+        n_tokens: visual tokens in the prompt.
+        n_reused: visual tokens whose K/V came from the previous step.
+        n_recomputed: prompt positions that went through the decoder layers in the prefill
+            (the last prompt token, computed with the decode, not included).
+        n_prefix_reused: text positions before the first image reused exactly.
+        n_prompt: prompt length.
+        full_recompute: why everything was recomputed (``first step``, ``layout changed``), or None.
+        flushed: the strategy saw a scene cut (for the current frame).
+        shift, sim_freq, entropy, alpha, n_candidates: the current frame's analysis (last image).
+        images: one record per image.
+        latency_ms: ``analysis``, ``vision``, ``prefill``, ``decode``, ``total``.
+    """
+
+    step: int
+    session: str
+    strategy: str
+    n_tokens: int
+    n_reused: int
+    n_recomputed: int
+    n_prefix_reused: int
+    n_prompt: int
+    full_recompute: str | None
+    flushed: bool
+    shift: tuple[int, int] | None
+    sim_freq: float | None
+    entropy: float | None
+    alpha: float | None
+    n_candidates: int | None
+    images: list[ImageRecord]
+    latency_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def reuse_ratio(self) -> float:
+        return self.n_reused / self.n_tokens if self.n_tokens else 0.0
+
+    def to_dict(self) -> dict:
+        record = asdict(self)
+        record["reuse_ratio"] = self.reuse_ratio
+        return record
+
+
+@dataclass
+class Session:
+    """What one session keeps between steps: the last prompt's layout, its prompt K/V per layer,
+    and the frames (as the model saw them) of its images."""
+
+    name: str
+    steps: int = 0
+    layout: PromptLayout | None = None
+    kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None
+    frames: list[torch.Tensor] | None = None
+    last_step: StepRecord | None = None
+
+    def reset(self) -> None:
+        """Forget the history: the next step recomputes everything."""
+        self.layout = self.kv = self.frames = None
+        self.last_step = None
+        self.steps = 0

@@ -1,0 +1,314 @@
+"""Write small, random-weight Qwen2.5-VL checkpoints that load offline with the stock Transformers classes.
+
+The folder mirrors how the real ``Qwen/Qwen2.5-VL-*-Instruct`` checkpoints are organised (``config.json``,
+``generation_config.json``, ``model.safetensors``, ``tokenizer.json`` + ``tokenizer_config.json``,
+``processor_config.json`` and ``chat_template.jinja``), so code under test goes through exactly the same
+``from_pretrained`` paths as with a real model, just without a network and in seconds on a CPU.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from tokenizers import Regex, Tokenizer, models, normalizers, pre_tokenizers, trainers
+from transformers import (
+    GenerationConfig,
+    Qwen2_5_VLConfig,
+    Qwen2_5_VLForConditionalGeneration,
+    Qwen2_5_VLProcessor,
+    Qwen2Tokenizer,
+    Qwen2VLImageProcessor,
+    Qwen2VLVideoProcessor,
+)
+from transformers.models.qwen2.tokenization_qwen2 import PRETOKENIZE_REGEX
+
+__all__ = ["QWEN25VL_CHAT_TEMPLATE", "SIZES", "SPECIAL_TOKENS", "save_tiny_model"]
+
+# Qwen2.5-VL's special tokens, in the order (and hence relative id order) of the real tokenizer (151643...).
+SPECIAL_TOKENS: tuple[str, ...] = (
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|object_ref_start|>",
+    "<|object_ref_end|>",
+    "<|box_start|>",
+    "<|box_end|>",
+    "<|quad_start|>",
+    "<|quad_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|vision_pad|>",
+    "<|image_pad|>",
+    "<|video_pad|>",
+)
+
+# The processor chat template shipped with Qwen/Qwen2.5-VL-*-Instruct (chat_template.json), verbatim.
+QWEN25VL_CHAT_TEMPLATE = (
+    "{% set image_count = namespace(value=0) %}{% set video_count = namespace(value=0) %}"
+    "{% for message in messages %}{% if loop.first and message['role'] != 'system' %}<|im_start|>system\n"
+    "You are a helpful assistant.<|im_end|>\n{% endif %}<|im_start|>{{ message['role'] }}\n"
+    "{% if message['content'] is string %}{{ message['content'] }}<|im_end|>\n"
+    "{% else %}{% for content in message['content'] %}"
+    "{% if content['type'] == 'image' or 'image' in content or 'image_url' in content %}"
+    "{% set image_count.value = image_count.value + 1 %}"
+    "{% if add_vision_id %}Picture {{ image_count.value }}: {% endif %}"
+    "<|vision_start|><|image_pad|><|vision_end|>"
+    "{% elif content['type'] == 'video' or 'video' in content %}"
+    "{% set video_count.value = video_count.value + 1 %}"
+    "{% if add_vision_id %}Video {{ video_count.value }}: {% endif %}"
+    "<|vision_start|><|video_pad|><|vision_end|>"
+    "{% elif 'text' in content %}{{ content['text'] }}{% endif %}{% endfor %}<|im_end|>\n"
+    "{% endif %}{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+
+_BPE_VOCAB_SIZE = 1000
+
+# A small navigation-instruction corpus so the BPE learns word-level merges for the text the tests use.
+_SENTENCES: tuple[str, ...] = (
+    "Walk to the door.",
+    "Walk forward to the door and stop.",
+    "Turn left at the hallway and walk past the kitchen.",
+    "Turn right at the end of the corridor, then go straight.",
+    "Go up the stairs and wait at the top.",
+    "Go down the stairs and turn left into the living room.",
+    "Exit the bedroom, walk along the hallway and stop near the bathroom.",
+    "Move forward 25 centimeters. Turn left 15 degrees. Turn right 30 degrees.",
+    "Walk through the doorway on your right and stop by the window.",
+    "Leave the room, go straight down the hall and enter the second door on the left.",
+    "You are a navigation agent. Your task is to follow the instruction.",
+    "You are a helpful assistant.",
+    "What is the next action? Answer with one of: ↑ ← → ↓ STOP.",
+    "↑ ↑ ← ↑ → ↑ ↓ STOP",
+    "Picture 1: Video 1: the current observation and the history of frames.",
+    "0 1 2 3 4 5 6 7 8 9 10 12 15 20 25 30 45 50 60 75 90 100",
+    "Walk out of the bathroom and take a left. Walk down the hallway until you get to the dining table.",
+    "Exit the kitchen and walk into the living room. Pass the couch and wait by the big windows.",
+    "Climb the steps, make a sharp right and walk between the two pillars towards the painting.",
+    "Go through the double doors, keep walking straight across the lobby and stop beside the reception desk.",
+    "Leave the laundry room, veer slightly left, and walk along the rug until you face the fireplace.",
+    "Proceed downstairs, circle around the kitchen island and halt just before the sliding glass door.",
+    "Take two steps backward, rotate to face the hallway and follow it to the very end.",
+    "Cross the patio, head inside, and pause at the bottom of the spiral staircase near the bicycle.",
+)
+
+
+def _split(words: str) -> list[str]:
+    """Comma-separated word lists keep the corpus compact (and free of one-item-per-line formatting)."""
+    return words.split(",")
+
+
+# _corpus() sweeps combinations of these.
+_VERBS = _split(
+    "Walk to,Go to,Head towards,Move past,Stop at,Wait near,Turn around at,Find,Approach,Continue past,Go around,"
+    "Exit through,Enter"
+)
+_MODIFIERS = _split(
+    ",white,black,red,blue,green,brown,grey,yellow,wooden,glass,metal,small,large,open,closed,round,tall,nearest,"
+    "second,third,first,last,old,modern"
+)
+_PLACES = _split(
+    "door,kitchen,bedroom,bathroom,hallway,corridor,staircase,stairs,sofa,couch,table,desk,chair,window,bookshelf,"
+    "refrigerator,fridge,cabinet,entrance,plant,television,fireplace,counter,sink,mirror,lamp,painting,picture,carpet,"
+    "rug,closet,balcony,garage,laundry room,dining room,living room,office,elevator,printer,whiteboard,microwave,oven,"
+    "shower,toilet,wardrobe,armchair,piano,bed,pillow,curtain,shelf,column,pillar,railing,archway,doorway,corner,wall,"
+    "floor,ceiling,vase,clock,computer,monitor,keyboard,bin,trash can,towel,bathtub,stove,dishwasher,washer"
+)
+_ENDINGS = _split(
+    "and stop.,then turn left.,then turn right.,and wait there.,on your left.,on your right.,in front of you.,"
+    "behind the wall.,next to the glass door.,at the far end of the room.,and go straight ahead.,"
+    "then move forward slowly.,until you reach the end.,beside the window."
+)
+
+
+def _corpus() -> list[str]:
+    """Deterministic training text: fixed sentences plus a sweep over verb/modifier/place/ending combinations."""
+    lines = list(_SENTENCES) * 4
+    for i, place in enumerate(_PLACES):
+        for j, verb in enumerate(_VERBS):
+            modifier = _MODIFIERS[(i * 7 + j) % len(_MODIFIERS)]
+            obj = f"the {modifier} {place}" if modifier else f"the {place}"
+            lines.append(f"{verb} {obj} {_ENDINGS[(i + j) % len(_ENDINGS)]}")
+    return lines
+
+
+_VISION_COMMON: dict[str, Any] = {
+    "hidden_act": "silu",
+    "in_channels": 3,
+    "patch_size": 14,
+    "spatial_merge_size": 2,
+    "temporal_patch_size": 2,
+    "tokens_per_second": 2,
+    "window_size": 112,
+}
+
+# Text hidden size is mirrored into vision_config.out_hidden_size by _build_config.
+SIZES: dict[str, dict[str, dict[str, Any]]] = {
+    # Fast enough for unit tests on a 2-core CPU.
+    "tiny": {
+        "text": {
+            "hidden_size": 64,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+            "num_key_value_heads": 2,
+            "intermediate_size": 128,
+            "max_position_embeddings": 4096,
+            "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]},
+        },
+        "vision": {
+            "depth": 2,
+            "hidden_size": 32,
+            "num_heads": 2,
+            "intermediate_size": 64,
+            "fullatt_block_indexes": [1],
+        },
+    },
+    # Benchmark scale: the language model dominates a decode step, as in the 3B/7B checkpoints.
+    "mini": {
+        "text": {
+            "hidden_size": 512,
+            "num_hidden_layers": 12,
+            "num_attention_heads": 8,
+            "num_key_value_heads": 2,
+            "intermediate_size": 1536,
+            "max_position_embeddings": 32768,
+            "rope_parameters": {"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": [8, 12, 12]},
+        },
+        "vision": {
+            "depth": 4,
+            "hidden_size": 128,
+            "num_heads": 4,
+            "intermediate_size": 256,
+            "fullatt_block_indexes": [1, 3],
+        },
+    },
+}
+
+# 56*56 .. 28*28*1280 are the Qwen2-VL defaults; 392x392 and 448x448 are multiples of 28 inside that range,
+# so smart_resize leaves them untouched (392x392 -> 28x28 patches -> 196 merged tokens).
+_MIN_PIXELS = 56 * 56
+_MAX_PIXELS = 28 * 28 * 1280
+
+
+def _build_tokenizer() -> Qwen2Tokenizer:
+    """Train a ~1000-token byte-level BPE with Qwen2's normaliser/pre-tokeniser and add Qwen2.5-VL's specials."""
+    raw = Tokenizer(models.BPE())
+    raw.normalizer = normalizers.NFC()
+    raw.pre_tokenizer = pre_tokenizers.Sequence(
+        [
+            pre_tokenizers.Split(Regex(PRETOKENIZE_REGEX), behavior="isolated", invert=False),
+            pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+        ]
+    )
+    # The full 256-byte alphabet guarantees any text (arrows, accents) encodes without an unknown token.
+    trainer = trainers.BpeTrainer(
+        vocab_size=_BPE_VOCAB_SIZE,
+        min_frequency=1,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        show_progress=False,
+    )
+    raw.train_from_iterator(_corpus(), trainer=trainer)
+    state = json.loads(raw.to_str())["model"]
+    # Specials go right after the BPE vocab in Qwen's order (<|endoftext|> first, as at 151643) so their ids
+    # are stable and independent of which of them the tokenizer class registers first as eos/pad.
+    vocab: dict[str, int] = dict(state["vocab"])
+    for token in SPECIAL_TOKENS:
+        vocab[token] = len(vocab)
+    # Build through Qwen2's own tokenizer class so the saved tokenizer.json has exactly its pipeline.
+    tokenizer = Qwen2Tokenizer(
+        vocab=vocab,
+        merges=[tuple(m) if isinstance(m, list) else tuple(m.split(" ")) for m in state["merges"]],
+        unk_token=None,
+        bos_token=None,
+        eos_token="<|im_end|>",
+        pad_token="<|endoftext|>",
+        extra_special_tokens=list(SPECIAL_TOKENS[1:]),
+        errors="replace",
+        model_max_length=32768,
+        split_special_tokens=False,
+        clean_up_tokenization_spaces=False,
+    )
+    tokenizer.chat_template = QWEN25VL_CHAT_TEMPLATE
+    return tokenizer
+
+
+def _build_config(size: str, tokenizer: Qwen2Tokenizer) -> Qwen2_5_VLConfig:
+    """Qwen2.5-VL config of the given size whose token ids agree with ``tokenizer``."""
+    spec = SIZES[size]
+    ids = {tok: tokenizer.convert_tokens_to_ids(tok) for tok in SPECIAL_TOKENS}
+    text = {
+        **spec["text"],
+        "vocab_size": len(tokenizer),
+        "hidden_act": "silu",
+        "rms_norm_eps": 1e-6,
+        "initializer_range": 0.02,
+        "use_sliding_window": False,
+        "max_window_layers": spec["text"]["num_hidden_layers"],
+        "attention_dropout": 0.0,
+        "bos_token_id": ids["<|endoftext|>"],
+        "eos_token_id": ids["<|im_end|>"],
+        "pad_token_id": ids["<|endoftext|>"],
+    }
+    vision = {**_VISION_COMMON, **spec["vision"], "out_hidden_size": text["hidden_size"], "initializer_range": 0.02}
+    config = Qwen2_5_VLConfig(
+        text_config=text,
+        vision_config=vision,
+        image_token_id=ids["<|image_pad|>"],
+        video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"],
+        vision_end_token_id=ids["<|vision_end|>"],
+        tie_word_embeddings=False,
+        bos_token_id=ids["<|endoftext|>"],
+        eos_token_id=ids["<|im_end|>"],
+        pad_token_id=ids["<|endoftext|>"],
+    )
+    config.dtype = torch.float32
+    return config
+
+
+def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0) -> Path:
+    """Write a complete offline Qwen2.5-VL checkpoint folder with random weights.
+
+    Args:
+        path: Folder to write (created if missing). Existing files of the same names are overwritten.
+        size: ``"tiny"`` (unit tests, seconds on a CPU) or ``"mini"`` (benchmarks, ~12-layer language model).
+        seed: Seeds the weight initialisation; the same seed always gives the same weights.
+
+    Returns:
+        The folder as a :class:`Path`, loadable with ``Qwen2_5_VLForConditionalGeneration.from_pretrained``,
+        ``AutoModelForImageTextToText.from_pretrained`` and ``AutoProcessor.from_pretrained``.
+
+    Raises:
+        ValueError: If ``size`` is not one of :data:`SIZES`.
+    """
+    if size not in SIZES:
+        raise ValueError(f"Unknown tiny model size {size!r}; expected one of {sorted(SIZES)}.")
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+
+    tokenizer = _build_tokenizer()
+    config = _build_config(size, tokenizer)
+
+    # fork_rng: seed the init without clobbering the caller's global RNG state.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = Qwen2_5_VLForConditionalGeneration(config).to(torch.float32).eval()
+    # Greedy by default (real checkpoints ship sampling defaults, which would make tests nondeterministic).
+    model.generation_config = GenerationConfig(
+        bos_token_id=config.text_config.bos_token_id,
+        eos_token_id=[config.text_config.eos_token_id, config.text_config.pad_token_id],
+        pad_token_id=config.text_config.pad_token_id,
+        do_sample=False,
+    )
+    model.save_pretrained(out)
+
+    processor = Qwen2_5_VLProcessor(
+        image_processor=Qwen2VLImageProcessor(min_pixels=_MIN_PIXELS, max_pixels=_MAX_PIXELS),
+        tokenizer=tokenizer,
+        video_processor=Qwen2VLVideoProcessor(),
+        chat_template=QWEN25VL_CHAT_TEMPLATE,
+    )
+    processor.save_pretrained(out)
+    return out

@@ -1,0 +1,198 @@
+"""Invariants of the KV reuse engine against stock Transformers (fp32, tiny random model)."""
+
+from __future__ import annotations
+
+import gc
+import warnings
+
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+from transformers import Qwen2_5_VLForConditionalGeneration
+from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb
+
+import freqcache_hf  # noqa: F401  (installs cache_strategy)
+from freqcache_hf.kv import engine, rotate, rotation_for
+
+INSTRUCTION = "Walk down the corridor and stop at the second door."
+NOTHING_REUSED = {"alpha_min": 0.0, "alpha_max": 0.0}
+EVERYTHING_REUSED = {"alpha_min": 1.0, "alpha_max": 1.0, "edge_lambda": 1e9}
+GEN = {"max_new_tokens": 4, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
+
+
+def prompt(processor, image, instruction=INSTRUCTION):
+    messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": instruction}]}]
+    text = processor.apply_chat_template(messages, add_generation_prompt=True)
+    return processor(text=[text], images=[image], return_tensors="pt")
+
+
+def load(tiny_model_dir, config=None, strategy="freqcache"):
+    return Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, cache_strategy=strategy, freqcache_config=config
+    ).eval()
+
+
+def max_logit_difference(a, b) -> float:
+    return max((x - y).abs().max().item() for x, y in zip(a.logits, b.logits, strict=True))
+
+
+def test_nothing_reused_equals_stock_over_an_episode(office, processor, stock_model, tiny_model_dir):
+    model = load(tiny_model_dir, NOTHING_REUSED)
+    for step, index in enumerate(range(0, 24, 3)):
+        inputs = prompt(processor, office.image(index))
+        expected = stock_model.generate(**inputs, **GEN)
+        got = model.generate(**inputs, **GEN)
+        assert torch.equal(got.sequences, expected.sequences)
+        assert max_logit_difference(got, expected) < 1e-5
+        record = model.freqcache.last_step
+        assert record.step == step and record.n_reused == 0 and record.n_tokens == 196
+        assert record.full_recompute == ("first step" if step == 0 else None)
+
+
+def test_same_frame_with_every_token_reused_equals_stock(office, processor, stock_model, tiny_model_dir):
+    model = load(tiny_model_dir, EVERYTHING_REUSED)
+    inputs = prompt(processor, office.image(40))
+    expected = stock_model.generate(**inputs, **GEN)
+    for step in range(3):
+        got = model.generate(**inputs, **GEN)
+        record = model.freqcache.last_step
+        assert torch.equal(got.sequences, expected.sequences)
+        assert max_logit_difference(got, expected) < 1e-5
+        if step:
+            assert record.n_reused == record.n_tokens == 196
+            # Only the text after the image goes through the decoder.
+            assert record.n_recomputed == record.n_prompt - 1 - record.n_prefix_reused - 196
+
+
+def test_migrated_tokens_take_their_source(office, processor, tiny_model_dir):
+    # A crop moving right by one token: reused tokens come from the column to their left.
+    big = office.image(100, size=(672, 588))
+    model = load(tiny_model_dir, EVERYTHING_REUSED)
+    for dx in (0, 28):
+        model.generate(**prompt(processor, big.crop((140 - dx, 98, 532 - dx, 490))), **GEN)
+    record = model.freqcache.last_step
+    assert record.shift == (0, 1)
+    assert record.n_reused == 14 * 13  # the entering column has no source
+
+
+def test_rerotated_key_equals_key_computed_at_the_new_position(stock_model):
+    text_model = stock_model.model.language_model
+    attn = text_model.layers[0].self_attn
+    generator = torch.Generator().manual_seed(0)
+    n = 50
+    hidden = torch.randn(1, n, text_model.config.hidden_size, generator=generator)
+    keys = attn.k_proj(text_model.layers[0].input_layernorm(hidden)).view(1, n, -1, attn.head_dim).transpose(1, 2)
+    position = torch.randint(0, 500, (3, n), generator=generator)
+    delta = torch.randint(-40, 40, (3, n), generator=generator)
+
+    def rope(at):
+        cos, sin = text_model.rotary_emb(hidden, at.view(3, 1, n))
+        return apply_rotary_pos_emb(keys, keys, cos, sin)[1]
+
+    cos, sin = rotation_for(text_model.rotary_emb, delta, keys)
+    assert torch.allclose(rotate(rope(position), cos, sin), rope(position + delta), atol=1e-5)
+
+
+def count_prefill_flops(monkeypatch) -> list[int]:
+    counts: list[int] = []
+    original = engine.partial_prefill
+
+    def counted(*args, **kwargs):
+        with FlopCounterMode(display=False) as counter:
+            original(*args, **kwargs)
+        counts.append(counter.get_total_flops())
+
+    monkeypatch.setattr(engine, "partial_prefill", counted)
+    return counts
+
+
+def test_prefill_flops_fall_in_proportion_to_recomputed_tokens(office, processor, tiny_model_dir, monkeypatch):
+    counts = count_prefill_flops(monkeypatch)
+    model = load(tiny_model_dir, EVERYTHING_REUSED)
+    inputs = prompt(processor, office.image(40))
+    model.generate(**inputs, **GEN)
+    full = model.freqcache.last_step.n_recomputed
+    model.generate(**inputs, **GEN)
+    partial = model.freqcache.last_step.n_recomputed
+    assert partial < full / 5
+    assert counts[1] / counts[0] == pytest.approx(partial / full, rel=0.05)
+
+
+def test_interleaved_sessions_equal_each_alone(office, processor, tiny_model_dir):
+    config = {"alpha_max": 0.9}
+    episodes = {"a": [prompt(processor, office.image(i)) for i in (30, 33, 36, 39)],
+                "b": [prompt(processor, office.image(i)) for i in (150, 153, 156, 159)]}  # fmt: skip
+    shared = load(tiny_model_dir, config)
+    interleaved = {"a": [], "b": []}
+    for step in range(4):
+        for name in ("a", "b"):
+            with shared.freqcache.session(name):
+                interleaved[name].append(shared.generate(**episodes[name][step], **GEN))
+    for name in ("a", "b"):
+        alone = load(tiny_model_dir, config)
+        for step in range(4):
+            result = alone.generate(**episodes[name][step], **GEN)
+            assert torch.equal(result.sequences, interleaved[name][step].sequences)
+            assert max_logit_difference(result, interleaved[name][step]) == 0.0
+    assert shared.freqcache.sessions["a"].steps == 4
+
+
+def live_tensor_bytes() -> tuple[int, int]:
+    gc.collect()
+    with warnings.catch_warnings():  # isinstance on every object trips torch's deprecated-alias warnings
+        warnings.simplefilter("ignore")
+        tensors = [obj for obj in gc.get_objects() if isinstance(obj, torch.Tensor)]
+    return len(tensors), sum(t.untyped_storage().nbytes() for t in tensors)
+
+
+def test_a_long_episode_does_not_grow_memory(office, processor, tiny_model_dir):
+    model = load(tiny_model_dir, {"alpha_max": 0.9})
+    frames = [prompt(processor, office.image(i)) for i in range(0, 30, 3)]
+    gen = {"max_new_tokens": 1, "do_sample": False}
+    counts = {}
+    for step in range(300):
+        model.generate(**frames[step % len(frames)], **gen)
+        if step in (19, 299):
+            counts[step] = live_tensor_bytes()
+    assert counts[299][0] <= counts[19][0]
+    assert counts[299][1] <= counts[19][1] * 1.01
+
+
+@pytest.mark.parametrize("change", ["instruction", "image size"])
+def test_a_layout_change_triggers_full_recompute(office, processor, tiny_model_dir, stock_model, change):
+    model = load(tiny_model_dir, EVERYTHING_REUSED)
+    model.generate(**prompt(processor, office.image(40)), **GEN)
+    if change == "instruction":
+        inputs = prompt(processor, office.image(40), "Turn left and go to the kitchen.")
+    else:
+        inputs = prompt(processor, office.image(40, size=(448, 448)))
+    got = model.generate(**inputs, **GEN)
+    record = model.freqcache.last_step
+    assert record.full_recompute == "layout changed"
+    assert record.n_reused == 0 and record.n_prefix_reused == 0
+    assert record.n_recomputed == record.n_prompt - 1
+    expected = stock_model.generate(**inputs, **GEN)
+    assert max_logit_difference(got, expected) < 1e-5
+
+
+def test_reset_and_flush_recompute_the_image(office, processor, tiny_model_dir):
+    model = load(tiny_model_dir, {"alpha_max": 0.9})
+    model.generate(**prompt(processor, office.image(25)), **GEN)
+    model.generate(**prompt(processor, office.image(157)), **GEN)  # corridor -> kitchen: a scene cut
+    record = model.freqcache.last_step
+    assert record.flushed and record.n_reused == 0 and record.n_prefix_reused > 0
+    model.freqcache.reset()
+    model.generate(**prompt(processor, office.image(157)), **GEN)
+    assert model.freqcache.last_step.full_recompute == "first step"
+
+
+def test_step_record_fields(office, processor, tiny_model_dir):
+    model = load(tiny_model_dir)
+    for index in (30, 33):
+        model.generate(**prompt(processor, office.image(index)), **GEN)
+    record = model.freqcache.last_step.to_dict()
+    for name in ("n_tokens", "n_reused", "n_recomputed", "flushed", "shift", "sim_freq", "entropy", "alpha",
+                 "n_candidates", "latency_ms", "reuse_ratio"):  # fmt: skip
+        assert name in record
+    assert set(record["latency_ms"]) == {"analysis", "vision", "prefill", "decode", "total"}
+    assert record["latency_ms"]["total"] >= record["latency_ms"]["prefill"] > 0

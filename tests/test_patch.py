@@ -1,0 +1,114 @@
+"""The from_pretrained(cache_strategy=...) patch: what loads, what is stock, and clear errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import transformers
+from transformers import AutoModelForImageTextToText, LlamaConfig, LlamaForCausalLM, Qwen2_5_VLForConditionalGeneration
+
+import freqcache_hf
+from freqcache_hf import FreqCacheError, FrequencyConfig
+from freqcache_hf.models.qwen2_5_vl import FreqCacheController
+
+
+class NavigationModel(Qwen2_5_VLForConditionalGeneration):
+    """A subclass as InternVLA-N1 defines one."""
+
+
+@pytest.mark.parametrize("strategy", [None, "none"])
+def test_no_strategy_leaves_the_model_stock(tiny_model_dir, strategy):
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy=strategy)
+    assert not hasattr(model, "freqcache")
+    assert "generate" not in vars(model)
+
+
+@pytest.mark.parametrize("loader", [Qwen2_5_VLForConditionalGeneration, AutoModelForImageTextToText, NavigationModel])
+def test_freqcache_attaches_through_every_loader(tiny_model_dir, loader):
+    model = loader.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
+    assert isinstance(model, Qwen2_5_VLForConditionalGeneration)
+    assert isinstance(model.freqcache, FreqCacheController)
+    assert model.generate == model.freqcache.generate
+
+
+def test_config_is_passed_to_the_strategy(tiny_model_dir):
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config=FrequencyConfig.default(alpha_max=0.3)
+    )
+    assert model.freqcache.strategy.config.alpha_max == 0.3
+    paper = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, cache_strategy="freqcache-paper", freqcache_config={"edge_lambda": 0.5}
+    )
+    assert paper.freqcache.strategy.config == FrequencyConfig.paper(edge_lambda=0.5)
+
+
+def test_unknown_strategy_lists_the_valid_ones(tiny_model_dir):
+    with pytest.raises(FreqCacheError, match=r"unknown cache_strategy 'fast'; valid: none, freqcache, freqcache-paper"):
+        Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="fast")
+
+
+def test_a_model_outside_the_family_is_refused(tmp_path):
+    config = LlamaConfig(vocab_size=64, hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+                         num_attention_heads=2, num_key_value_heads=1)  # fmt: skip
+    LlamaForCausalLM(config).save_pretrained(tmp_path)
+    with pytest.raises(FreqCacheError, match=r"needs a Qwen2\.5-VL model.*LlamaForCausalLM is not one"):
+        LlamaForCausalLM.from_pretrained(tmp_path, cache_strategy="freqcache")
+    assert isinstance(LlamaForCausalLM.from_pretrained(tmp_path), LlamaForCausalLM)  # stock loading unaffected
+
+
+def test_flash_attention_is_refused(tiny_model_dir):
+    with pytest.raises(FreqCacheError, match="attn_implementation='flash_attention_2' is not supported"):
+        Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            tiny_model_dir, cache_strategy="freqcache", attn_implementation="flash_attention_2"
+        )
+
+
+def test_eager_attention_works(tiny_model_dir, processor, office, stock_model):
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, cache_strategy="freqcache", attn_implementation="eager",
+        freqcache_config={"alpha_min": 1.0, "alpha_max": 1.0, "edge_lambda": 1e9},
+    )  # fmt: skip
+    messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Go."}]}]
+    text = processor.apply_chat_template(messages, add_generation_prompt=True)
+    inputs = processor(text=[text], images=[office.image(40)], return_tensors="pt")
+    gen = {"max_new_tokens": 3, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
+    expected = stock_model.generate(**inputs, **gen)
+    for _ in range(2):
+        got = model.generate(**inputs, **gen)
+        assert max((a - b).abs().max().item() for a, b in zip(got.logits, expected.logits, strict=True)) < 1e-5
+    assert model.freqcache.last_step.n_reused == 196
+
+
+@pytest.mark.parametrize("version", ["4.51.3", "5.26.0", "5.28.0", "6.0.0"])
+def test_untested_transformers_version_is_refused(tiny_model_dir, monkeypatch, version):
+    monkeypatch.setattr(transformers, "__version__", version)
+    with pytest.raises(FreqCacheError, match=f"supports transformers >=5.27,<5.28; found {version}"):
+        Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
+
+
+def test_bad_generate_inputs_are_clear_errors(tiny_model_dir, processor, office):
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
+    messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Go."}]}]
+    text = processor.apply_chat_template(messages, add_generation_prompt=True)
+    batch = processor(text=[text, text], images=[office.image(1), office.image(2)], return_tensors="pt")
+    with pytest.raises(FreqCacheError, match="batch size 1"):
+        model.generate(**batch, max_new_tokens=2)
+    single = processor(text=[text], images=[office.image(1)], return_tensors="pt")
+    with pytest.raises(FreqCacheError, match="inputs_embeds"):
+        model.generate(inputs_embeds=torch.zeros(1, 4, 64), input_ids=single["input_ids"])
+
+
+def test_freqcache_config_without_strategy_is_an_error(tiny_model_dir):
+    with pytest.raises(FreqCacheError, match="without a cache_strategy"):
+        Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, freqcache_config={"alpha_max": 0.2})
+
+
+def test_disable_restores_stock_loading(tiny_model_dir):
+    freqcache_hf.disable()
+    try:
+        with pytest.raises(TypeError):
+            Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
+    finally:
+        freqcache_hf.enable()
+    assert hasattr(Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache"),
+                   "freqcache")  # fmt: skip
