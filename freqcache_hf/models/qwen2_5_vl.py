@@ -104,19 +104,19 @@ def frames_from_pixel_values(
     """
     frames = []
     offset = 0
+    mean_t = torch.tensor(mean, device=pixel_values.device).view(3, 1, 1)
+    std_t = torch.tensor(std, device=pixel_values.device).view(3, 1, 1)
     for t, h, w in image_grid_thw.tolist():
         count = t * h * w
-        patches = pixel_values[offset : offset + count].float()
+        patches = pixel_values[offset : offset + count]
         offset += count
         patches = patches.reshape(
             t, h // merge_size, w // merge_size, merge_size, merge_size, 3, temporal_patch_size, patch_size, patch_size
         )
-        image = patches.permute(0, 6, 5, 1, 3, 7, 2, 4, 8).reshape(
-            t * temporal_patch_size, 3, h * patch_size, w * patch_size
-        )[0]
-        mean_t = torch.tensor(mean, device=image.device).view(3, 1, 1)
-        std_t = torch.tensor(std, device=image.device).view(3, 1, 1)
-        frames.append((image * std_t + mean_t).clamp(0.0, 1.0))
+        # The first temporal copy of the first frame only: a still image repeats it.
+        patches = patches[0, :, :, :, :, :, 0].float()
+        image = patches.permute(4, 0, 2, 5, 1, 3, 6).reshape(3, h * patch_size, w * patch_size)
+        frames.append(torch.addcmul(mean_t, image, std_t).clamp_(0.0, 1.0))
     return frames
 
 
