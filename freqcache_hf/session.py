@@ -83,9 +83,10 @@ class Session:
     kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None
     frames: list[torch.Tensor] | None = None
     last_step: StepRecord | None = None
+    last_plan: object | None = None  # the strategy's TokenPlan for the last image, if one was made
 
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""
         self.layout = self.kv = self.frames = None
-        self.last_step = None
+        self.last_step = self.last_plan = None
         self.steps = 0

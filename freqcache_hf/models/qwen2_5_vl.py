@@ -34,7 +34,7 @@ from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.kv import engine
 from freqcache_hf.kv.layout import PromptLayout, find_images
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
-from freqcache_hf.selection import ReuseStrategy, make_strategy
+from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
 from freqcache_hf.session import ImageRecord, Session, StepRecord
 
 # Qwen2-VL's image processor normalises with OpenAI CLIP's statistics unless configured otherwise.
@@ -197,6 +197,12 @@ class FreqCacheController:
         """The record of the current session's latest step."""
         return self._session(self._current).last_step
 
+    @property
+    def last_plan(self) -> TokenPlan | None:
+        """The strategy's plan for the last image of the current session's latest step (None
+        after a full recompute)."""
+        return self._session(self._current).last_plan
+
     # --- generate -------------------------------------------------------------------------
 
     def stock_generate(self, *args: Any, **kwargs: Any) -> Any:
@@ -271,6 +277,7 @@ class FreqCacheController:
 
         image_records: list[ImageRecord] = []
         n_prefix = 0
+        plan = None
         if full_recompute is None:
             n_prefix = layout.prefix_length
             source[:n_prefix] = torch.arange(n_prefix, device=ids.device)
@@ -309,6 +316,7 @@ class FreqCacheController:
         session.kv = [(layer.keys[:, :, :length], layer.values[:, :, :length]) for layer in cache.layers]
         session.layout = layout
         session.frames = frames
+        session.last_plan = plan
         n_visual_reused = sum(record.n_reused for record in image_records)
         current = image_records[-1]
         session.last_step = StepRecord(
