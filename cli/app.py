@@ -49,17 +49,14 @@ def log(message: str) -> None:
 
 
 def parse_overrides(values: list[str]) -> dict[str, Any]:
-    """``--set key=value`` pairs, values read as JSON where they parse (numbers, true, null)."""
-    from freqcache_hf.frequency import FrequencyConfig
-
-    known = set(FrequencyConfig.__dataclass_fields__)
+    """``--set key=value`` pairs, values read as JSON where they parse (numbers, true, null).
+    The strategy validates the keys: FrequencyConfig fields for the FreqCache family, constructor
+    arguments (e.g. ``threshold``, ``top_k``) for the baselines."""
     overrides: dict[str, Any] = {}
     for item in values:
         key, sep, raw = item.partition("=")
-        if not sep:
+        if not sep or not key:
             fail(f"--set expects key=value, got {item!r}")
-        if key not in known:
-            fail(f"unknown FreqCache setting {key!r}; known: {', '.join(sorted(known))}")
         try:
             overrides[key] = json.loads(raw)
         except json.JSONDecodeError:
@@ -160,7 +157,7 @@ def run(
         fail(f"unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
 
     from cli.frames import FrameSourceError
-    from cli.runner import RunError, RunOptions, summarise
+    from cli.runner import RunError, RunOptions, prepare, summarise
     from cli.runner import run as run_steps
     from freqcache_hf import FreqCacheError
 
@@ -175,6 +172,10 @@ def run(
         prompt_template=prompt_template.value, compare=compare, save_masks=save_masks,
     )  # fmt: skip
 
+    try:
+        prepared = prepare(options, log)
+    except (RunError, FrameSourceError, FreqCacheError) as error:
+        fail(str(error))
     records: list[dict[str, Any]] = []
     sink = json_file.open("w") if json_file is not None else None
     table = make_table(compare)
@@ -182,7 +183,7 @@ def run(
     if live is not None:
         live.start()
     try:
-        for record in run_steps(options, log):
+        for record in run_steps(prepared, log):
             records.append(record)
             if sink is not None:
                 sink.write(json.dumps(record) + "\n")

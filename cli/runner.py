@@ -98,12 +98,19 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     strategy_kwargs: dict[str, Any] = {}
     if options.strategy != NO_STRATEGY:
         from freqcache_hf.frequency import FrequencyConfig
+        from freqcache_hf.selection import STRATEGIES, FreqCacheStrategy
 
-        try:
-            frequency = FrequencyConfig.preset(options.preset, **options.overrides)
-        except (TypeError, ValueError) as error:
-            raise RunError(f"bad FreqCache settings: {error}") from error
-        strategy_kwargs = {"cache_strategy": options.strategy, "freqcache_config": frequency}
+        settings: Any = options.overrides or None
+        if issubclass(STRATEGIES[options.strategy], FreqCacheStrategy):
+            known = set(FrequencyConfig.__dataclass_fields__)
+            for key in options.overrides:
+                if key not in known:
+                    raise RunError(f"unknown FreqCache setting {key!r}; known: {', '.join(sorted(known))}")
+            try:
+                settings = FrequencyConfig.preset(options.preset, **options.overrides)
+            except (TypeError, ValueError) as error:
+                raise RunError(f"bad FreqCache settings: {error}") from error
+        strategy_kwargs = {"cache_strategy": options.strategy, "freqcache_config": settings}
     try:
         model = AutoModelForImageTextToText.from_pretrained(path, dtype=DTYPES[options.dtype], **strategy_kwargs)
     except FreqCacheError as error:
@@ -133,17 +140,33 @@ def mask_overlay(image: Image.Image, record: Any, plan: Any, block: int = 28) ->
     return Image.alpha_composite(image.convert("RGBA"), overlay).convert("RGB")
 
 
-def run(options: RunOptions, log: Callable[[str], None]) -> Iterator[dict[str, Any]]:
-    """Yield one step record per frame (see README, "JSON records"), then nothing; the caller
-    builds the summary with :func:`summarise`."""
+@dataclass
+class Prepared:
+    """A run whose input and model are open: every error that can be found up front was."""
+
+    options: RunOptions
+    source: Any
+    model: Any
+    processor: Any
+
+
+def prepare(options: RunOptions, log: Callable[[str], None]) -> Prepared:
+    """Open the frame source and load the model, raising RunError / FrameSourceError early."""
     source = open_source(options.source, log)
     log(f"input: {source.description}")
+    if options.save_masks is not None and options.strategy == NO_STRATEGY:
+        raise RunError("--save-masks needs a cache strategy other than none")
     model, processor, _ = load_model(options, log)
-    controller = getattr(model, "freqcache", None)
     if options.save_masks is not None:
-        if controller is None:
-            raise RunError("--save-masks needs a cache strategy other than none")
         options.save_masks.mkdir(parents=True, exist_ok=True)
+    return Prepared(options, source, model, processor)
+
+
+def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, Any]]:
+    """Yield one step record per frame (see README, "JSON records"); the caller builds the
+    summary with :func:`summarise`."""
+    options, source, model, processor = prepared.options, prepared.source, prepared.model, prepared.processor
+    controller = getattr(model, "freqcache", None)
     text = processor.apply_chat_template(
         navigation_messages(options.instruction, options.prompt_template), add_generation_prompt=True
     )

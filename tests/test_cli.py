@@ -189,15 +189,20 @@ def test_checkpoint_that_is_not_qwen(runner, tmp_path):
 
 def test_bad_setting(runner, tiny_model_dir):
     one_line_error(
-        invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--set", "speed=11"), "unknown FreqCache setting"
+        invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--set", "speed=11"), "unknown FreqCache setting 'speed'"
     )
+    one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--strategy", "visual", "--set", "speed=1"),
+                   "bad settings for strategy 'visual'")  # fmt: skip
     one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--alpha-max", "3"), "alpha_max")
 
 
 def test_list_strategies(runner):
     result = runner.invoke(app, ["run", str(EXAMPLES), "--list-strategies"])
     assert result.exit_code == 0
-    assert result.stdout.split() == ["none", "freqcache", "freqcache-paper"]
+    assert result.stdout.split() == [
+        "none", "freqcache", "freqcache-paper", "freqcache-no-migration", "freqcache-no-edge",
+        "freqcache-fixed-budget", "naive-freq", "visual",
+    ]  # fmt: skip
 
 
 def test_tiny_model_command(runner, tmp_path):
