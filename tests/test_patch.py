@@ -43,7 +43,10 @@ def test_config_is_passed_to_the_strategy(tiny_model_dir):
 
 
 def test_unknown_strategy_lists_the_valid_ones(tiny_model_dir):
-    with pytest.raises(FreqCacheError, match=r"unknown cache_strategy 'fast'; valid: none, freqcache, freqcache-paper"):
+    with pytest.raises(
+        FreqCacheError,
+        match=r"unknown cache_strategy 'fast'; valid: none, freqcache, freqcache-paper, freqcache-no-migration",
+    ):
         Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="fast")
 
 

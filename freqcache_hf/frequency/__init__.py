@@ -17,6 +17,7 @@ from freqcache_hf.frequency.edges import (
 )
 from freqcache_hf.frequency.fusion import select_reused
 from freqcache_hf.frequency.migration import align_mask, phase_correlation, source_index, token_change, token_shift
+from freqcache_hf.frequency.patches import block_amplitude_similarity, block_pixel_similarity
 from freqcache_hf.frequency.spectra import (
     amplitude_phase,
     downsample,
@@ -33,8 +34,10 @@ __all__ = [
     "align_mask",
     "amplitude_phase",
     "analyze",
+    "block_amplitude_similarity",
     "block_dct",
     "block_dct_energy",
+    "block_pixel_similarity",
     "dct_matrix",
     "downsample",
     "high_pass_filter",

@@ -138,18 +138,24 @@ def analyze(prev: torch.Tensor, cur: torch.Tensor, config: FrequencyConfig | Non
     )
     shift_px = shift_px * scale
     shift = token_shift(shift_px, block)
+    if not config.migration:
+        shift = torch.zeros_like(shift)
     source = source_index(shift, grid)
     aligned = source >= 0
 
     # Module II: high-frequency block energy of the current frame.
     blocks_cur = to_blocks(cur_l, block)
     energy = block_dct_energy(blocks_cur, config.effective_dct_cutoff)
-    edges = refresh_mask(energy, config.edge_lambda)
+    edges = (
+        refresh_mask(energy, config.edge_lambda) if config.edge_refresh else torch.zeros_like(energy, dtype=torch.bool)
+    )
 
     # Module III: the budget from the current frame's spectral entropy.
     entropy = spectral_entropy(amp_cur, analysed_width, config.include_dc)
     n_frequencies = conditioned.shape[-2] * analysed_width - (0 if config.include_dc else 1)
     alpha = reuse_budget(entropy, n_frequencies, config)
+    if config.fixed_alpha is not None:
+        alpha = torch.full_like(alpha, config.fixed_alpha)
     budget = k_reuse(alpha, n_tokens)
 
     flushed = (sim < config.tau_mig) | (confidence < config.min_confidence)

@@ -53,6 +53,11 @@ class FrequencyConfig:
         entropy_ref: normalised entropy that maps to alpha_max (``calibrated`` only).
         entropy_temperature: normalised-entropy scale of the exponential (``calibrated`` only).
         alpha_min, alpha_max: bounds of the reuse budget alpha_t (Eq. 4-4).
+        migration: Module I's alignment; ``False`` (an ablation) keeps every token at its own
+            position, shift (0, 0), whatever phase correlation finds.
+        edge_refresh: Module II's refresh mask; ``False`` (an ablation) marks no token as an edge.
+        fixed_alpha: replace Module III by a fixed budget alpha_t (an ablation); ``None`` for the
+            entropy-driven budget.
     """
 
     block_size: int = 28
@@ -74,6 +79,9 @@ class FrequencyConfig:
     entropy_temperature: float = 0.06
     alpha_min: float = 0.08
     alpha_max: float = 0.5
+    migration: bool = True
+    edge_refresh: bool = True
+    fixed_alpha: float | None = None
 
     def __post_init__(self) -> None:
         if self.block_size < 2:
@@ -88,6 +96,8 @@ class FrequencyConfig:
             raise ValueError(f"window must be none, hann or tukey, got {self.window!r}")
         if self.entropy_temperature <= 0:
             raise ValueError(f"entropy_temperature must be positive, got {self.entropy_temperature}")
+        if self.fixed_alpha is not None and not 0.0 <= self.fixed_alpha <= 1.0:
+            raise ValueError(f"fixed_alpha must lie in [0, 1], got {self.fixed_alpha}")
         if self.dct_cutoff is not None and not 1 <= self.dct_cutoff <= self.block_size:
             raise ValueError(f"dct_cutoff must lie in [1, block_size], got {self.dct_cutoff}")
 

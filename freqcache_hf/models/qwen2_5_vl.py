@@ -50,6 +50,20 @@ def attach(
     checkpoint: str | Path | None = None,
 ) -> FreqCacheController:
     """Give ``model`` a FreqCache controller (``model.freqcache``) and a reusing ``generate``."""
+    controller = make_controller(model, strategy_name, config, checkpoint)
+    model.freqcache = controller
+    model.generate = controller.generate
+    return controller
+
+
+def make_controller(
+    model: Qwen2_5_VLForConditionalGeneration,
+    strategy_name: str,
+    config: FrequencyConfig | dict | None = None,
+    checkpoint: str | Path | None = None,
+) -> FreqCacheController:
+    """A controller for ``model`` without patching it: several can share one model (each with
+    its own sessions), as ``freqcache bench`` does to compare strategies on the same weights."""
     if not isinstance(model, Qwen2_5_VLForConditionalGeneration):
         raise FreqCacheError(f"FreqCache needs a Qwen2.5-VL model; got {type(model).__name__}")
     check_attention_implementation(model.config._attn_implementation)
@@ -59,10 +73,7 @@ def attach(
     except ValueError as error:
         raise FreqCacheError(str(error)) from error
     mean, std = _normalisation(checkpoint)
-    controller = FreqCacheController(model, strategy_name, strategy, mean, std)
-    model.freqcache = controller
-    model.generate = controller.generate
-    return controller
+    return FreqCacheController(model, strategy_name, strategy, mean, std)
 
 
 def check_attention_implementation(name: str) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 
 from freqcache_hf.frequency import FrequencyConfig, analyze
@@ -13,9 +15,12 @@ class FreqCacheStrategy(ReuseStrategy):
 
     name = "freqcache"
     preset = "default"
+    overrides: ClassVar[dict[str, object]] = {}  # what an ablation switches off
 
-    def __init__(self, config: FrequencyConfig | None = None) -> None:
-        self.config = config if config is not None else FrequencyConfig.preset(self.preset)
+    def __init__(self, config: FrequencyConfig | dict | None = None) -> None:
+        if config is None or isinstance(config, dict):
+            config = FrequencyConfig.preset(self.preset, **(config or {}))
+        self.config = config.replace(**self.overrides) if self.overrides else config
 
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
         analysis = analyze(prev_frame, cur_frame, self.config)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from freqcache_hf.frequency import FrequencyConfig
+from freqcache_hf.selection.ablations import FreqCacheFixedBudget, FreqCacheNoEdge, FreqCacheNoMigration
 from freqcache_hf.selection.base import ReuseStrategy
+from freqcache_hf.selection.baselines import NaiveFreqStrategy, VisualStrategy
 from freqcache_hf.selection.freqcache import FreqCachePaperStrategy, FreqCacheStrategy
 
 NO_STRATEGY = "none"
@@ -20,24 +22,33 @@ def register_strategy(cls: type[ReuseStrategy]) -> type[ReuseStrategy]:
 
 
 def strategy_names() -> list[str]:
-    """Every valid ``cache_strategy`` value, ``none`` first."""
-    return [NO_STRATEGY, *sorted(STRATEGIES)]
+    """Every valid ``cache_strategy`` value, ``none`` first, then in registration order."""
+    return [NO_STRATEGY, *STRATEGIES]
 
 
 def make_strategy(name: str, config: FrequencyConfig | dict | None = None) -> ReuseStrategy:
-    """Build a registered strategy; ``config`` (a FrequencyConfig or a dict of overrides) goes to
-    strategies that take one."""
+    """Build a registered strategy. ``config``: for the FreqCache family a ``FrequencyConfig`` or
+    a dict of its fields; for other strategies a dict of constructor arguments."""
     if name not in STRATEGIES:
         raise ValueError(f"unknown cache_strategy {name!r}; valid: {', '.join(strategy_names())}")
     cls = STRATEGIES[name]
     if issubclass(cls, FreqCacheStrategy):
-        if isinstance(config, dict):
-            config = FrequencyConfig.preset(cls.preset, **config)
         return cls(config)
-    if config is not None:
-        raise ValueError(f"strategy {name!r} takes no freqcache_config")
-    return cls()
+    if isinstance(config, FrequencyConfig):
+        raise ValueError(f"strategy {name!r} takes a dict of its own settings, not a FrequencyConfig")
+    try:
+        return cls(**(config or {}))
+    except TypeError as error:
+        raise ValueError(f"bad settings for strategy {name!r}: {error}") from error
 
 
-register_strategy(FreqCacheStrategy)
-register_strategy(FreqCachePaperStrategy)
+for _strategy in (
+    FreqCacheStrategy,
+    FreqCachePaperStrategy,
+    FreqCacheNoMigration,
+    FreqCacheNoEdge,
+    FreqCacheFixedBudget,
+    NaiveFreqStrategy,
+    VisualStrategy,
+):
+    register_strategy(_strategy)
