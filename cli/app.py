@@ -226,6 +226,62 @@ def print_summary(summary: dict[str, Any]) -> None:
     stdout.print(line, markup=False, highlight=False)
 
 
+@app.command()
+def bench(
+    path: Annotated[Path, typer.Argument(help="A folder of frames, a video file or a saved dataset.")],
+    strategies: Annotated[str, typer.Option(help="Comma-separated strategies (default: all registered).")] = "",
+    model: Annotated[Path | None, typer.Option(help="Checkpoint folder (default: the embedded tiny model).")] = None,
+    instruction: Annotated[str, typer.Option("--instruction", "-i", help="The navigation instruction.")] = (
+        "Walk along the corridor and stop at the second door on the left."
+    ),
+    stride: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
+    max_steps: Annotated[int | None, typer.Option(min=1, help="Stop after this many steps.")] = None,
+    repeat: Annotated[int, typer.Option(min=1, help="Run the episode N times; latency is the median.")] = 1,
+    max_new_tokens: Annotated[int, typer.Option(min=1, help="Tokens generated per step (fixed length).")] = 4,
+    flops_steps: Annotated[int, typer.Option(min=2, help="Steps replayed under the FLOP counter.")] = 10,
+    settings: Annotated[
+        list[str] | None, typer.Option("--set", help="FreqCache setting for the FreqCache family: key=value.")
+    ] = None,
+    resize: Annotated[str | None, typer.Option(help="Resize frames to WIDTHxHEIGHT first.")] = None,
+    prompt_template: Annotated[PromptTemplate, typer.Option(help="Prompt layout.")] = PromptTemplate.qwen,
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+    out: Annotated[Path, typer.Option(help="Folder for bench.json, bench.csv, steps.csv, bench.png.")] = Path(
+        "freqcache-bench"
+    ),
+) -> None:
+    """Compare strategies against full compute: reuse, latency, FLOPs and fidelity per strategy."""
+    from cli.bench import BenchOptions, run_bench
+    from cli.frames import FrameSourceError
+    from cli.runner import RunError
+    from freqcache_hf import FreqCacheError
+    from freqcache_hf.selection import STRATEGIES
+
+    names = [name.strip() for name in strategies.split(",") if name.strip()] or ["none", *STRATEGIES]
+    options = BenchOptions(
+        source=path, strategies=names, instruction=instruction, model=model, stride=stride, max_steps=max_steps,
+        repeat=repeat, max_new_tokens=max_new_tokens, flops_steps=flops_steps, resize=parse_size(resize),
+        prompt_template=prompt_template.value, device=device, out_dir=out,
+        settings=parse_overrides(settings or []) or None,
+    )  # fmt: skip
+    try:
+        results = run_bench(options, log)
+    except (RunError, FrameSourceError, FreqCacheError) as error:
+        fail(str(error))
+    table = Table(title=f"freqcache bench: {results['steps']} steps (means over steps 1..N)")
+    for column in ("strategy", "reuse", "latency ratio", "FLOPs ratio", "KL (mean)", "KL (max)", "agreement",
+                   "hidden cos", "analysis ms", "flushes"):  # fmt: skip
+        table.add_column(column, justify="left" if column == "strategy" else "right", no_wrap=True)
+    for name, values in results["strategies"].items():
+        table.add_row(
+            name, f"{values['mean_reuse']:.3f}", f"{values['latency_ratio']:.2f}x",
+            f"{values['prefill_flops_ratio']:.3f}", f"{values['kl_mean']:.2e}", f"{values['kl_max']:.2e}",
+            f"{values['token_agreement']:.3f}", f"{values['hidden_cosine']:.4f}", f"{values['analysis_ms']:.2f}",
+            str(values["flushes"]),
+        )  # fmt: skip
+    stdout.print(table)
+    log(f"wrote {out / 'bench.json'}, {out / 'bench.csv'}, {out / 'steps.csv'}, {out / 'bench.png'}")
+
+
 @app.command("tiny-model")
 def tiny_model(
     directory: Annotated[Path, typer.Argument(help="Where to write the checkpoint folder.")],

@@ -1,0 +1,229 @@
+"""``freqcache bench``: strategies side by side against full compute, on the same frames and weights.
+
+Each step computes the stock (full) reference once — it is also the ``none`` strategy's timed run
+— then every other strategy from its own session on the same model (one controller each, see
+``freqcache_hf.models.qwen2_5_vl.make_controller``), interleaved. Fidelity is measured against
+the reference: KL divergence of the first generated token's distribution, agreement of the
+generated tokens, cosine of the last prompt token's final hidden state. The prefill FLOPs of
+each strategy are counted (torch's FLOP counter) on a replay of the first ``flops_steps`` steps,
+outside the timed runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from PIL import Image
+from torch.utils.flop_counter import FlopCounterMode
+
+from cli.runner import RunError, RunOptions, load_model
+from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.kv import engine
+from freqcache_hf.models.qwen2_5_vl import make_controller
+from freqcache_hf.prompts import navigation_messages
+from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy
+
+
+@dataclass
+class BenchOptions:
+    source: Path
+    strategies: list[str]
+    instruction: str
+    model: Path | None = None
+    stride: int = 1
+    max_steps: int | None = None
+    repeat: int = 1
+    max_new_tokens: int = 4
+    flops_steps: int = 10
+    resize: tuple[int, int] | None = None
+    prompt_template: str = "qwen"
+    device: str = "auto"
+    out_dir: Path = Path("freqcache-bench")
+    settings: dict[str, Any] | None = None  # FrequencyConfig overrides for the FreqCache family
+
+
+def _timed(fn: Callable[[], Any], device: torch.device) -> tuple[Any, float]:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    result = fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return result, (time.perf_counter() - start) * 1e3
+
+
+def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float]:
+    """KL(reference || output) of the first generated token, token agreement, hidden cosine."""
+    log_p = torch.log_softmax(reference.logits[0][0].double(), dim=-1)
+    log_q = torch.log_softmax(output.logits[0][0].double(), dim=-1)
+    kl = float((log_p.exp() * (log_p - log_q)).sum())
+    ref_tokens = reference.sequences[0, prompt_length:]
+    out_tokens = output.sequences[0, prompt_length:]
+    n = min(len(ref_tokens), len(out_tokens))
+    agreement = float((ref_tokens[:n] == out_tokens[:n]).float().mean()) if n else 1.0
+    cosine = float(
+        torch.nn.functional.cosine_similarity(
+            reference.hidden_states[0][-1][0, -1].double(), output.hidden_states[0][-1][0, -1].double(), dim=0
+        )
+    )
+    return {"kl": max(kl, 0.0), "agreement": agreement, "hidden_cosine": cosine}
+
+
+def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, Any]:
+    """Run the benchmark and write JSON, CSV and PNG into ``options.out_dir``; return the results."""
+    from cli.frames import open_source
+
+    unknown = [name for name in options.strategies if name != NO_STRATEGY and name not in STRATEGIES]
+    if unknown:
+        raise RunError(f"unknown strategy {unknown[0]!r}; valid: {', '.join([NO_STRATEGY, *STRATEGIES])}")
+    names = [NO_STRATEGY] + [name for name in dict.fromkeys(options.strategies) if name != NO_STRATEGY]
+    source = open_source(options.source, log)
+    log(f"input: {source.description}")
+    run_options = RunOptions(source=options.source, instruction=options.instruction, model=options.model,
+                             strategy=NO_STRATEGY, device=options.device)  # fmt: skip
+    model, processor, checkpoint = load_model(run_options, log)
+    device = model.device
+
+    def settings_for(name: str) -> dict[str, Any] | None:
+        return options.settings if issubclass(STRATEGIES[name], FreqCacheStrategy) else None
+
+    try:
+        controllers = {name: make_controller(model, name, settings_for(name), checkpoint) for name in names[1:]}
+    except FreqCacheError as error:
+        raise RunError(str(error)) from error
+    text = processor.apply_chat_template(
+        navigation_messages(options.instruction, options.prompt_template), add_generation_prompt=True
+    )
+    gen = {"max_new_tokens": options.max_new_tokens, "min_new_tokens": options.max_new_tokens, "do_sample": False,
+           "output_logits": True, "output_hidden_states": True, "return_dict_in_generate": True}  # fmt: skip
+
+    frames = []
+    for index, (name, image) in enumerate(source.frames()):
+        if index % options.stride:
+            continue
+        if options.max_steps is not None and len(frames) >= options.max_steps:
+            break
+        if options.resize is not None:
+            image = image.resize(options.resize, Image.Resampling.BICUBIC)
+        frames.append((name, image))
+    if not frames:
+        raise RunError(f"no readable frame in {options.source}")
+    inputs_per_step = [processor(text=[text], images=[image], return_tensors="pt").to(device) for _, image in frames]
+
+    latency: dict[str, list[list[float]]] = {name: [[] for _ in frames] for name in names}
+    rows: list[dict[str, Any]] = []
+    for repeat in range(options.repeat):
+        for controller in controllers.values():
+            controller.reset()
+        for step, inputs in enumerate(inputs_per_step):
+            prompt_length = inputs["input_ids"].shape[1]
+            reference, ms = _timed(lambda inputs=inputs: model.generate(**inputs, **gen), device)
+            latency[NO_STRATEGY][step].append(ms)
+            for name, controller in controllers.items():
+                output, ms = _timed(lambda c=controller, inputs=inputs: c.generate(**inputs, **gen), device)
+                latency[name][step].append(ms)
+                if repeat == options.repeat - 1:
+                    record = controller.last_step
+                    rows.append({
+                        "strategy": name, "step": step, "frame": frames[step][0], "n_tokens": record.n_tokens,
+                        "n_reused": record.n_reused, "reuse_ratio": record.reuse_ratio,
+                        "n_recomputed": record.n_recomputed, "flushed": record.flushed,
+                        "analysis_ms": record.latency_ms["analysis"], **fidelity(reference, output, prompt_length),
+                    })  # fmt: skip
+            if repeat == options.repeat - 1:
+                n_tokens = int((inputs["input_ids"] == model.config.image_token_id).sum())
+                rows.append({"strategy": NO_STRATEGY, "step": step, "frame": frames[step][0], "n_tokens": n_tokens,
+                             "n_reused": 0, "reuse_ratio": 0.0, "n_recomputed": None, "flushed": False,
+                             "analysis_ms": 0.0, **fidelity(reference, reference, prompt_length)})  # fmt: skip
+            log(f"step {step} ({frames[step][0]}) done")
+
+    replay = {name: make_controller(model, name, settings_for(name), checkpoint) for name in names[1:]}
+    flops = count_prefill_flops(model, checkpoint, replay, inputs_per_step[: options.flops_steps], gen)
+    for row in rows:
+        row["latency_ms"] = statistics.median(latency[row["strategy"]][row["step"]])
+    results = summarise_bench(names, rows, flops)
+    write_outputs(options.out_dir, results, rows)
+    return results
+
+
+def count_prefill_flops(
+    model: Any, checkpoint: Path, replay: dict[str, Any], steps: list[Any], gen: dict
+) -> dict[str, float]:
+    """Mean over ``steps`` (the first, a full recompute, left out) of each strategy's prefill
+    FLOPs divided by a full prefill's; ``replay`` holds a fresh controller per strategy."""
+    counts: list[int] = []
+    original = engine.partial_prefill
+
+    def counted(*args: Any, **kwargs: Any) -> None:
+        with FlopCounterMode(display=False) as counter:
+            original(*args, **kwargs)
+        counts.append(counter.get_total_flops())
+
+    full = make_controller(model, "freqcache", None, checkpoint)
+    ratios: dict[str, list[float]] = {name: [] for name in replay}
+    engine.partial_prefill = counted
+    try:
+        for inputs in steps:
+            full.reset()
+            full.generate(**inputs, **gen)
+            full_flops = counts[-1]
+            for name, controller in replay.items():
+                controller.generate(**inputs, **gen)
+                ratios[name].append(counts[-1] / full_flops)
+    finally:
+        engine.partial_prefill = original
+    # The stock prefill is the full one (the engine's full prefill is the reference of the ratio).
+    return {NO_STRATEGY: 1.0, **{name: statistics.mean(values[1:] or values) for name, values in ratios.items()}}
+
+
+def summarise_bench(names: list[str], rows: list[dict[str, Any]], flops: dict[str, float]) -> dict[str, Any]:
+    """Per strategy: reuse, latency ratio against none, FLOPs ratio, fidelity and analysis cost.
+    Step 0 (a full recompute for every strategy) is left out of the means."""
+    by_step = {(row["strategy"], row["step"]): row for row in rows}
+    steps = sorted({row["step"] for row in rows})
+    measured = steps[1:] or steps
+    summary: dict[str, Any] = {"steps": len(steps), "strategies": {}}
+    for name in names:
+        mine = [by_step[(name, step)] for step in measured]
+        none = [by_step[(NO_STRATEGY, step)] for step in measured]
+        summary["strategies"][name] = {
+            "mean_reuse": statistics.mean(r["reuse_ratio"] for r in mine),
+            "latency_ratio": statistics.median(
+                n["latency_ms"] / r["latency_ms"] for n, r in zip(none, mine, strict=True)
+            ),
+            "median_latency_ms": statistics.median(r["latency_ms"] for r in mine),
+            "prefill_flops_ratio": flops[name],
+            "kl_mean": statistics.mean(r["kl"] for r in mine),
+            "kl_max": max(r["kl"] for r in mine),
+            "token_agreement": statistics.mean(r["agreement"] for r in mine),
+            "hidden_cosine": statistics.mean(r["hidden_cosine"] for r in mine),
+            "analysis_ms": statistics.median(r["analysis_ms"] for r in mine),
+            "flushes": sum(1 for r in mine if r["flushed"]),
+        }
+    return summary
+
+
+def write_outputs(out_dir: Path, results: dict[str, Any], rows: list[dict[str, Any]]) -> None:
+    from cli.plot import bench_figure
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "bench.json").write_text(json.dumps({"summary": results, "steps": rows}, indent=1))
+    with (out_dir / "bench.csv").open("w", newline="") as handle:
+        fields = ["strategy", *next(iter(results["strategies"].values())).keys()]
+        writer = csv.DictWriter(handle, fieldnames=fields)
+        writer.writeheader()
+        for name, values in results["strategies"].items():
+            writer.writerow({"strategy": name, **values})
+    with (out_dir / "steps.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0].keys()))
+        writer.writeheader()
+        writer.writerows(rows)
+    bench_figure(results, rows).save(out_dir / "bench.png")

@@ -1,0 +1,81 @@
+"""`freqcache bench`: outputs, and fidelity that is exact where the design promises it."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from cli.app import app
+from cli.bench import BenchOptions, run_bench
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "frames"
+
+
+def repeated_frame(tmp_path: Path, count: int = 3) -> Path:
+    folder = tmp_path / "same"
+    folder.mkdir()
+    with Image.open(EXAMPLES / "0003.jpg") as image:
+        frame = image.convert("RGB").resize((196, 140))
+    for index in range(count):
+        frame.save(folder / f"{index}.png")
+    return folder
+
+
+def quiet(_: str) -> None:
+    pass
+
+
+def test_bench_writes_its_outputs_for_every_strategy(tiny_model_dir, tmp_path):
+    runner = CliRunner()
+    args = ["bench", str(EXAMPLES), "--model", tiny_model_dir, "--max-steps", "3", "--max-new-tokens", "2",
+            "--flops-steps", "3", "--out", str(tmp_path / "out")]  # fmt: skip
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.stderr
+    assert "freqcache bench" in result.stdout
+    data = json.loads((tmp_path / "out" / "bench.json").read_text())
+    names = set(data["summary"]["strategies"])
+    assert {"none", "freqcache", "freqcache-paper", "visual", "naive-freq", "freqcache-no-edge"} <= names
+    for values in data["summary"]["strategies"].values():
+        assert 0.0 <= values["mean_reuse"] <= 1.0 and 0.0 < values["prefill_flops_ratio"] <= 1.0
+        assert values["kl_mean"] >= 0.0 and 0.0 <= values["token_agreement"] <= 1.0
+    with (tmp_path / "out" / "bench.csv").open() as handle:
+        assert {row["strategy"] for row in csv.DictReader(handle)} == names
+    assert Image.open(tmp_path / "out" / "bench.png").size == (1280, 420)
+
+
+def test_none_is_exact(tiny_model_dir, tmp_path):
+    options = BenchOptions(source=EXAMPLES, strategies=["none"], instruction="Go.", model=Path(tiny_model_dir),
+                           max_steps=3, max_new_tokens=2, flops_steps=2, out_dir=tmp_path / "out")  # fmt: skip
+    values = run_bench(options, quiet)["strategies"]["none"]
+    assert (
+        values["kl_max"] == 0.0 and values["token_agreement"] == 1.0 and values["hidden_cosine"] == pytest.approx(1.0)
+    )
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [{"alpha_min": 0.0, "alpha_max": 0.0}, {"alpha_min": 1.0, "alpha_max": 1.0, "edge_lambda": 1e9}],
+    ids=["nothing reused", "everything reused"],
+)
+def test_identical_frames_are_exact_for_the_freqcache_family(tiny_model_dir, tmp_path, settings):
+    # Identical frames: reusing nothing, or every token (their K/V were computed on the same
+    # frame in the same context), must give the full-compute answer.
+    strategies = ["freqcache", "freqcache-paper", "freqcache-no-migration", "freqcache-no-edge"]
+    options = BenchOptions(source=repeated_frame(tmp_path), strategies=strategies, instruction="Go.",
+                           model=Path(tiny_model_dir), max_new_tokens=3, flops_steps=2, out_dir=tmp_path / "out",
+                           settings=settings)  # fmt: skip
+    results = run_bench(options, quiet)["strategies"]
+    for name in strategies:
+        assert results[name]["kl_max"] < 1e-9, name
+        assert results[name]["token_agreement"] == 1.0, name
+        assert results[name]["mean_reuse"] == (0.0 if settings["alpha_max"] == 0.0 else 1.0), name
+
+
+def test_bench_rejects_an_unknown_strategy(tiny_model_dir, tmp_path):
+    result = CliRunner().invoke(app, ["bench", str(EXAMPLES), "--model", tiny_model_dir, "--strategies", "none,fast"])
+    assert result.exit_code == 2 and "unknown strategy 'fast'" in result.stderr
