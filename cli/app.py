@@ -238,7 +238,9 @@ def bench(
     max_steps: Annotated[int | None, typer.Option(min=1, help="Stop after this many steps.")] = None,
     repeat: Annotated[int, typer.Option(min=1, help="Run the episode N times; latency is the median.")] = 1,
     max_new_tokens: Annotated[int, typer.Option(min=1, help="Tokens generated per step (fixed length).")] = 4,
-    flops_steps: Annotated[int, typer.Option(min=2, help="Steps replayed under the FLOP counter.")] = 10,
+    flops_steps: Annotated[
+        int | None, typer.Option(min=2, help="Steps replayed under the FLOP counter (default: all).")
+    ] = None,
     settings: Annotated[
         list[str] | None, typer.Option("--set", help="FreqCache setting for the FreqCache family: key=value.")
     ] = None,

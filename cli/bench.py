@@ -5,8 +5,8 @@ Each step computes the stock (full) reference once — it is also the ``none`` s
 ``freqcache_hf.models.qwen2_5_vl.make_controller``), interleaved. Fidelity is measured against
 the reference: KL divergence of the first generated token's distribution, agreement of the
 generated tokens, cosine of the last prompt token's final hidden state. The prefill FLOPs of
-each strategy are counted (torch's FLOP counter) on a replay of the first ``flops_steps`` steps,
-outside the timed runs.
+each strategy are counted (torch's FLOP counter) on a replay of the first ``flops_steps`` steps
+(all by default), outside the timed runs.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ class BenchOptions:
     max_steps: int | None = None
     repeat: int = 1
     max_new_tokens: int = 4
-    flops_steps: int = 10
+    flops_steps: int | None = None  # steps replayed under the FLOP counter; None: all
     resize: tuple[int, int] | None = None
     prompt_template: str = "qwen"
     device: str = "auto"
