@@ -279,27 +279,19 @@ class FreqCacheController:
 
         length = layout.length
         n_prefill = length - 1  # the last prompt token goes with the decode
-        source = torch.full((n_prefill,), -1, dtype=torch.long, device=ids.device)
         full_recompute = None
         if session.kv is None:
             full_recompute = "first step"
         elif not layout.same_layout(session.layout):
             full_recompute = "layout changed"
-
-        image_records: list[ImageRecord] = []
-        n_prefix = 0
-        plan = None
         if full_recompute is None:
+            with clock.section("analysis"):
+                source, image_records, plan = self._plan_positions(session, layout, frames, n_prefill)
             n_prefix = layout.prefix_length
-            source[:n_prefix] = torch.arange(n_prefix, device=ids.device)
-            for slot, span in enumerate(layout.images):
-                with clock.section("analysis"):
-                    plan = self.strategy.plan(session.frames[slot], frames[slot])
-                    reused = torch.nonzero(plan.reuse_mask.flatten()).flatten().to(ids.device)
-                    source[span.start + reused] = span.start + plan.source_index.flatten().to(ids.device)[reused]
-                image_records.append(_image_record(plan, span.length))
         else:
+            source = torch.full((n_prefill,), -1, dtype=torch.long, device=ids.device)
             image_records = [ImageRecord(n_tokens=span.length, n_reused=0, flushed=False) for span in layout.images]
+            plan, n_prefix = None, 0
 
         with clock.section("prefill"):
             inputs_embeds = text_model.embed_tokens(input_ids[:, :n_prefill])
@@ -352,8 +344,29 @@ class FreqCacheController:
         session.steps += 1
         return output
 
+    def _plan_positions(
+        self, session: Session, layout: PromptLayout, frames: list[torch.Tensor], n_prefill: int
+    ) -> tuple[torch.Tensor, list[ImageRecord], TokenPlan | None]:
+        """For each prefill position, its source in the last prompt (-1: recompute), for a prompt
+        whose layout equals the last one: the text before the first image exactly, each image's
+        tokens as the strategy decides against the same image slot, the rest recomputed.
 
-def _image_record(plan: Any, n_tokens: int) -> ImageRecord:
+        Returns the sources, one record per image, and the last image's plan.
+        """
+        device = layout.input_ids.device
+        source = torch.full((n_prefill,), -1, dtype=torch.long, device=device)
+        source[: layout.prefix_length] = torch.arange(layout.prefix_length, device=device)
+        records, plan = [], None
+        for slot, span in enumerate(layout.images):
+            plan = self.strategy.plan(session.frames[slot], frames[slot])
+            reused = torch.nonzero(plan.reuse_mask.flatten()).flatten().to(device)
+            # Same layout: the image starts where it did last step.
+            source[span.start + reused] = span.start + plan.source_index.flatten().to(device)[reused]
+            records.append(_image_record(plan, span.length))
+        return source, records, plan
+
+
+def _image_record(plan: TokenPlan, n_tokens: int) -> ImageRecord:
     record = ImageRecord(n_tokens=n_tokens, n_reused=plan.n_reused, flushed=plan.flushed)
     details = plan.details
     if details is not None:
