@@ -133,6 +133,7 @@ def run(
     min_pixels: Annotated[int | None, typer.Option(help="Image processor's lower pixel bound.")] = None,
     max_pixels: Annotated[int | None, typer.Option(help="Image processor's upper pixel bound.")] = None,
     prompt_template: Annotated[PromptTemplate, typer.Option(help="Prompt layout.")] = PromptTemplate.qwen,
+    history: Annotated[int, typer.Option(min=0, help="History frames per prompt (internvla-n1; InternVLA-N1: 8).")] = 0,
     json_file: Annotated[Path | None, typer.Option("--json", help="Write JSON records here, one per line.")] = None,
     output_format: Annotated[
         OutputFormat, typer.Option("--format", help="table or json (stdout).")
@@ -169,7 +170,7 @@ def run(
         source=path, instruction=instruction, model=model, strategy=strategy, preset=preset, overrides=overrides,
         stride=stride, max_steps=max_steps, max_new_tokens=max_new_tokens, device=device, dtype=dtype,
         resize=parse_size(resize), min_pixels=min_pixels, max_pixels=max_pixels,
-        prompt_template=prompt_template.value, compare=compare, save_masks=save_masks,
+        prompt_template=prompt_template.value, history=history, compare=compare, save_masks=save_masks,
     )  # fmt: skip
 
     try:
@@ -246,6 +247,7 @@ def bench(
     ] = None,
     resize: Annotated[str | None, typer.Option(help="Resize frames to WIDTHxHEIGHT first.")] = None,
     prompt_template: Annotated[PromptTemplate, typer.Option(help="Prompt layout.")] = PromptTemplate.qwen,
+    history: Annotated[int, typer.Option(min=0, help="History frames per prompt (internvla-n1).")] = 0,
     device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
     out: Annotated[Path, typer.Option(help="Folder for bench.json, bench.csv, steps.csv, bench.png.")] = Path(
         "freqcache-bench"
@@ -262,7 +264,7 @@ def bench(
     options = BenchOptions(
         source=path, strategies=names, instruction=instruction, model=model, stride=stride, max_steps=max_steps,
         repeat=repeat, max_new_tokens=max_new_tokens, flops_steps=flops_steps, resize=parse_size(resize),
-        prompt_template=prompt_template.value, device=device, out_dir=out,
+        prompt_template=prompt_template.value, history=history, device=device, out_dir=out,
         settings=parse_overrides(settings or []) or None,
     )  # fmt: skip
     try:

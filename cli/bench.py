@@ -24,11 +24,11 @@ import torch
 from PIL import Image
 from torch.utils.flop_counter import FlopCounterMode
 
-from cli.runner import RunError, RunOptions, load_model
+from cli.runner import RunError, RunOptions, load_model, step_inputs
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.kv import engine
 from freqcache_hf.models.qwen2_5_vl import make_controller
-from freqcache_hf.prompts import navigation_messages
+from freqcache_hf.prompts import sample_history
 from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy
 
 
@@ -45,6 +45,7 @@ class BenchOptions:
     flops_steps: int | None = None  # steps replayed under the FLOP counter; None: all
     resize: tuple[int, int] | None = None
     prompt_template: str = "qwen"
+    history: int = 0
     device: str = "auto"
     out_dir: Path = Path("freqcache-bench")
     settings: dict[str, Any] | None = None  # FrequencyConfig overrides for the FreqCache family
@@ -99,9 +100,8 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
         controllers = {name: make_controller(model, name, settings_for(name), checkpoint) for name in names[1:]}
     except FreqCacheError as error:
         raise RunError(str(error)) from error
-    text = processor.apply_chat_template(
-        navigation_messages(options.instruction, options.prompt_template), add_generation_prompt=True
-    )
+    if options.history and options.prompt_template != "internvla-n1":
+        raise RunError("--history needs --prompt-template internvla-n1")
     gen = {"max_new_tokens": options.max_new_tokens, "min_new_tokens": options.max_new_tokens, "do_sample": False,
            "output_logits": True, "output_hidden_states": True, "return_dict_in_generate": True}  # fmt: skip
 
@@ -116,7 +116,12 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
         frames.append((name, image))
     if not frames:
         raise RunError(f"no readable frame in {options.source}")
-    inputs_per_step = [processor(text=[text], images=[image], return_tensors="pt").to(device) for _, image in frames]
+    images = [image for _, image in frames]
+    inputs_per_step = [
+        step_inputs(processor, options.instruction, options.prompt_template,
+                    [images[i] for i in sample_history(step, options.history)], image, {}).to(device)
+        for step, image in enumerate(images)
+    ]  # fmt: skip
 
     latency: dict[str, list[list[float]]] = {name: [[] for _ in frames] for name in names}
     rows: list[dict[str, Any]] = []
@@ -139,7 +144,7 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
                         "analysis_ms": record.latency_ms["analysis"], **fidelity(reference, output, prompt_length),
                     })  # fmt: skip
             if repeat == options.repeat - 1:
-                n_tokens = int((inputs["input_ids"] == model.config.image_token_id).sum())
+                n_tokens = int((inputs["input_ids"] == model.config.image_token_id).sum())  # every image
                 rows.append({"strategy": NO_STRATEGY, "step": step, "frame": frames[step][0], "n_tokens": n_tokens,
                              "n_reused": 0, "reuse_ratio": 0.0, "n_recomputed": None, "flushed": False,
                              "analysis_ms": 0.0, **fidelity(reference, reference, prompt_length)})  # fmt: skip

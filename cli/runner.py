@@ -19,7 +19,7 @@ from PIL import Image, ImageDraw
 
 from cli.frames import open_source
 from freqcache_hf import FreqCacheError
-from freqcache_hf.prompts import navigation_messages
+from freqcache_hf.prompts import navigation_messages, sample_history
 from freqcache_hf.selection import NO_STRATEGY
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -64,6 +64,7 @@ class RunOptions:
     min_pixels: int | None = None
     max_pixels: int | None = None
     prompt_template: str = "qwen"
+    history: int = 0
     compare: bool = False
     save_masks: Path | None = None
 
@@ -150,8 +151,19 @@ class Prepared:
     processor: Any
 
 
+def step_inputs(
+    processor: Any, instruction: str, template: str, history: list[Image.Image], image: Image.Image, size: dict
+) -> Any:
+    """Processor inputs for one step: the prompt with ``history`` frames, then the current one."""
+    messages = navigation_messages(instruction, template, n_history=len(history))
+    text = processor.apply_chat_template(messages, add_generation_prompt=True)
+    return processor(text=[text], images=[*history, image], return_tensors="pt", **size)
+
+
 def prepare(options: RunOptions, log: Callable[[str], None]) -> Prepared:
     """Open the frame source and load the model, raising RunError / FrameSourceError early."""
+    if options.history and options.prompt_template != "internvla-n1":
+        raise RunError("--history needs --prompt-template internvla-n1")
     source = open_source(options.source, log)
     log(f"input: {source.description}")
     if options.save_masks is not None and options.strategy == NO_STRATEGY:
@@ -167,9 +179,6 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
     summary with :func:`summarise`."""
     options, source, model, processor = prepared.options, prepared.source, prepared.model, prepared.processor
     controller = getattr(model, "freqcache", None)
-    text = processor.apply_chat_template(
-        navigation_messages(options.instruction, options.prompt_template), add_generation_prompt=True
-    )
     size = {}
     if options.min_pixels or options.max_pixels:
         size = {
@@ -183,6 +192,7 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
 
     step = 0
     produced = False
+    past: list[Image.Image] = []  # every step's frame, for history sampling
     for index, (name, image) in enumerate(source.frames()):
         if index % options.stride:
             continue
@@ -190,7 +200,10 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
             break
         if options.resize is not None:
             image = image.resize(options.resize, Image.Resampling.BICUBIC)
-        inputs = processor(text=[text], images=[image], return_tensors="pt", **size).to(device)
+        history = [past[i] for i in sample_history(step, options.history)]
+        inputs = step_inputs(processor, options.instruction, options.prompt_template, history, image, size).to(device)
+        if options.history:
+            past.append(image)
         prompt_length = inputs["input_ids"].shape[1]
         start = time.perf_counter()
         output = model.generate(**inputs, **gen)
@@ -231,6 +244,16 @@ def _model_view(inputs: Any, controller: Any) -> Image.Image:
     return Image.fromarray(array)
 
 
+def _images(controller: Any) -> list[dict[str, Any]] | None:
+    if controller is None:
+        return None
+    return [
+        {"role": image.role, "n_tokens": image.n_tokens, "n_reused": image.n_reused, "source": image.source,
+         "vision_cached": image.vision_cached}
+        for image in controller.last_step.images
+    ]  # fmt: skip
+
+
 def _step_record(
     step: int, frame: str, strategy: str, controller: Any, inputs: Any, model: Any, total_ms: float, answer: str
 ) -> dict[str, Any]:
@@ -241,7 +264,7 @@ def _step_record(
             "sim_freq": None, "entropy": None, "alpha": None, "n_tokens": n_tokens, "n_candidates": None,
             "n_reused": 0, "reuse_ratio": 0.0, "n_recomputed": None, "full_recompute": None,
             "latency_ms": {"analysis": None, "vision": None, "prefill": None, "decode": None, "total": total_ms},
-            "output": answer,
+            "output": answer, "images": None,
         }  # fmt: skip
     last = controller.last_step
     return {
@@ -250,6 +273,7 @@ def _step_record(
         "entropy": last.entropy, "alpha": last.alpha, "n_tokens": last.n_tokens, "n_candidates": last.n_candidates,
         "n_reused": last.n_reused, "reuse_ratio": last.reuse_ratio, "n_recomputed": last.n_recomputed,
         "full_recompute": last.full_recompute, "latency_ms": dict(last.latency_ms), "output": answer,
+        "images": _images(controller),
     }  # fmt: skip
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -11,11 +12,24 @@ from freqcache_hf.kv.layout import PromptLayout
 
 @dataclass
 class ImageRecord:
-    """What happened to one image of the prompt."""
+    """What happened to one image of the prompt.
+
+    Attributes:
+        role: ``"current"`` (the last image, planned by the strategy) or ``"history"``.
+        n_tokens, n_reused: its visual tokens, and how many took K/V from the last step.
+        source: ``"strategy"`` (current frame), ``"last prompt"`` (a history frame found in the
+            last prompt, all its K/V moved to the new position), or ``None`` (recomputed).
+        vision_cached: its vision features came from the session's cache (exact reuse).
+        flushed, shift, sim_freq, entropy, alpha, n_candidates: the strategy's analysis
+            (current frame only).
+    """
 
     n_tokens: int
     n_reused: int
     flushed: bool
+    role: str = "current"
+    source: str | None = None
+    vision_cached: bool = False
     shift: tuple[int, int] | None = None
     sim_freq: float | None = None
     entropy: float | None = None
@@ -74,19 +88,24 @@ class StepRecord:
 
 @dataclass
 class Session:
-    """What one session keeps between steps: the last prompt's layout, its prompt K/V per layer,
-    and the frames (as the model saw them) of its images."""
+    """What one session keeps between steps: the last prompt's layout and its prompt K/V per
+    layer, the identity of each of its images, the current frame as the model saw it, and (for
+    prompts with history frames) the vision features of the frames seen so far."""
 
     name: str
     steps: int = 0
     layout: PromptLayout | None = None
     kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None
-    frames: list[torch.Tensor] | None = None
+    image_keys: list[tuple] | None = None
+    current_frame: torch.Tensor | None = None
+    text_signature: torch.Tensor | None = None
+    vision: OrderedDict[tuple, torch.Tensor] = field(default_factory=OrderedDict)
     last_step: StepRecord | None = None
-    last_plan: object | None = None  # the strategy's TokenPlan for the last image, if one was made
+    last_plan: object | None = None  # the strategy's TokenPlan for the current frame, if one was made
 
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""
-        self.layout = self.kv = self.frames = None
+        self.layout = self.kv = self.image_keys = self.current_frame = self.text_signature = None
+        self.vision = OrderedDict()
         self.last_step = self.last_plan = None
         self.steps = 0

@@ -79,6 +79,20 @@ def test_stride_and_strategy_none(runner, tiny_model_dir, tmp_path):
     assert all(r["n_reused"] == 0 and r["latency_ms"]["total"] > 0 for r in steps)
 
 
+def test_history_frames_in_the_json_records(runner, tiny_model_dir, tmp_path):
+    result = invoke(runner, tiny_model_dir, frames_folder(tmp_path, 4), "-i", "Go.", "--format", "json",
+                    "--prompt-template", "internvla-n1", "--history", 8)  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    steps = [r for r in json_records(result.stdout) if r["type"] == "step"]
+    assert [len(r["images"]) for r in steps] == [1, 2, 3, 4]
+    for record in steps:
+        assert record["n_tokens"] == sum(image["n_tokens"] for image in record["images"])
+        assert record["n_reused"] == sum(image["n_reused"] for image in record["images"])
+        assert [image["role"] for image in record["images"]][-1] == "current"
+    assert steps[3]["images"][0]["source"] == "last prompt"
+    one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--history", 2), "needs --prompt-template")
+
+
 def test_video_input(runner, tiny_model_dir, tmp_path):
     import av
 

@@ -20,6 +20,7 @@ sizes or count), recompute everything.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import time
 from collections.abc import Iterator
@@ -179,6 +180,10 @@ class FreqCacheController:
         self.sessions: dict[str, Session] = {}
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
+        # Move history frames' K/V to their new position (off: only the current frame is reused).
+        self.reuse_history = True
+        # Vision features kept per session (a 7B model's 196-token frame is about 1.4 MB in bf16).
+        self.max_vision_frames = 256
 
     # --- sessions -------------------------------------------------------------------------
 
@@ -251,19 +256,22 @@ class FreqCacheController:
         clock = _Clock(input_ids.device)
         qwen = self.model.model
         config = self.model.config
+        vision = config.vision_config
         text_model = qwen.language_model
         ids = input_ids[0]
         if int(ids[-1]) == config.image_token_id:
             raise FreqCacheError("the prompt must end with text (use add_generation_prompt=True)")
 
+        slices = _image_slices(pixel_values, image_grid_thw)
+        keys = [image_key(pixels, grid) for pixels, grid in slices]
         with clock.section("vision"):
-            image_embeds = torch.cat(qwen.get_image_features(pixel_values, image_grid_thw).pooler_output)
-        vision = config.vision_config
+            image_embeds, vision_cached = self._vision_features(session, slices, keys)
         with clock.section("analysis"):
-            frames = frames_from_pixel_values(
-                pixel_values, image_grid_thw, vision.patch_size, vision.spatial_merge_size,
+            current_pixels, current_grid = slices[-1]
+            current_frame = frames_from_pixel_values(
+                current_pixels, current_grid[None], vision.patch_size, vision.spatial_merge_size,
                 vision.temporal_patch_size, self.image_mean, self.image_std,
-            )  # fmt: skip
+            )[0]  # fmt: skip
 
         if mm_token_type_ids is None:
             mm_token_type_ids = (input_ids == config.image_token_id).to(torch.int32)
@@ -276,22 +284,34 @@ class FreqCacheController:
             layout = PromptLayout(ids, positions[:, 0], find_images(ids, config.image_token_id, grids))
         except ValueError as error:
             raise FreqCacheError(str(error)) from error
+        vision_markers = torch.tensor(
+            [config.image_token_id, config.vision_start_token_id, config.vision_end_token_id], device=ids.device
+        )
+        text_signature = ids[~torch.isin(ids, vision_markers)]
 
         length = layout.length
         n_prefill = length - 1  # the last prompt token goes with the decode
         full_recompute = None
         if session.kv is None:
             full_recompute = "first step"
-        elif not layout.same_layout(session.layout):
-            full_recompute = "layout changed"
+        elif not torch.equal(text_signature, session.text_signature) or (
+            layout.images[-1].grid != session.layout.images[-1].grid
+        ):
+            full_recompute = "layout changed"  # another instruction, or another current-frame size
         if full_recompute is None:
             with clock.section("analysis"):
-                source, image_records, plan = self._plan_positions(session, layout, frames, n_prefill)
-            n_prefix = layout.prefix_length
+                source, image_records, plan, n_prefix = self._plan_positions(
+                    session, layout, keys, current_frame, n_prefill
+                )
         else:
             source = torch.full((n_prefill,), -1, dtype=torch.long, device=ids.device)
-            image_records = [ImageRecord(n_tokens=span.length, n_reused=0, flushed=False) for span in layout.images]
+            image_records = [
+                ImageRecord(n_tokens=span.length, n_reused=0, flushed=False, role="history") for span in layout.images
+            ]
+            image_records[-1].role = "current"
             plan, n_prefix = None, 0
+        for record, cached in zip(image_records, vision_cached, strict=True):
+            record.vision_cached = cached
 
         with clock.section("prefill"):
             inputs_embeds = text_model.embed_tokens(input_ids[:, :n_prefill])
@@ -318,16 +338,17 @@ class FreqCacheController:
 
         session.kv = [(layer.keys[:, :, :length], layer.values[:, :, :length]) for layer in cache.layers]
         session.layout = layout
-        session.frames = frames
+        session.image_keys = keys
+        session.current_frame = current_frame
+        session.text_signature = text_signature
         session.last_plan = plan
-        n_visual_reused = sum(record.n_reused for record in image_records)
         current = image_records[-1]
         session.last_step = StepRecord(
             step=session.steps,
             session=session.name,
             strategy=self.strategy_name,
             n_tokens=layout.n_visual,
-            n_reused=n_visual_reused,
+            n_reused=sum(record.n_reused for record in image_records),
             n_recomputed=int(recompute.numel()),
             n_prefix_reused=n_prefix,
             n_prompt=length,
@@ -344,26 +365,103 @@ class FreqCacheController:
         session.steps += 1
         return output
 
-    def _plan_positions(
-        self, session: Session, layout: PromptLayout, frames: list[torch.Tensor], n_prefill: int
-    ) -> tuple[torch.Tensor, list[ImageRecord], TokenPlan | None]:
-        """For each prefill position, its source in the last prompt (-1: recompute), for a prompt
-        whose layout equals the last one: the text before the first image exactly, each image's
-        tokens as the strategy decides against the same image slot, the rest recomputed.
+    def _vision_features(
+        self, session: Session, slices: list[tuple[torch.Tensor, torch.Tensor]], keys: list[tuple]
+    ) -> tuple[torch.Tensor, list[bool]]:
+        """Vision features of every image, in prompt order, and which came from the cache.
 
-        Returns the sources, one record per image, and the last image's plan.
+        The vision tower sees each image alone, so a frame's features do not depend on the rest
+        of the prompt: every frame's features are kept (up to ``max_vision_frames``, least
+        recently used dropped) and computed once, so a frame shown again as history costs no
+        vision work."""
+        missing = [k for k, key in enumerate(keys) if key not in session.vision]
+        computed: dict[int, torch.Tensor] = {}
+        if missing:
+            pixels = torch.cat([slices[k][0] for k in missing])
+            grids = torch.stack([slices[k][1] for k in missing])
+            features = self.model.model.get_image_features(pixels, grids).pooler_output
+            computed = dict(zip(missing, features, strict=True))
+        parts = []
+        for k, key in enumerate(keys):
+            if k in computed:
+                part = computed[k]
+                session.vision[key] = part
+            else:
+                part = session.vision[key]
+                session.vision.move_to_end(key)
+            parts.append(part)
+        while len(session.vision) > self.max_vision_frames:
+            session.vision.popitem(last=False)
+        return torch.cat(parts), [k not in computed for k in range(len(keys))]
+
+    def _plan_positions(
+        self,
+        session: Session,
+        layout: PromptLayout,
+        keys: list[tuple],
+        current_frame: torch.Tensor,
+        n_prefill: int,
+    ) -> tuple[torch.Tensor, list[ImageRecord], TokenPlan | None, int]:
+        """For each prefill position, its source in the last prompt (-1: recompute).
+
+        - Text before the first image: reused exactly as far as it equals the last prompt's.
+        - A history frame that was in the last prompt (any slot, the current one included):
+          every token takes its K/V from there, moved to the new position by re-rotation.
+        - The current frame (the last image): as the strategy decides against the last prompt's
+          current frame.
+        - Everything else, text after the first image included: recomputed.
+
+        Returns the sources, one record per image, the current frame's plan, and the length of
+        the exactly reused prefix.
         """
         device = layout.input_ids.device
+        previous = session.layout
         source = torch.full((n_prefill,), -1, dtype=torch.long, device=device)
-        source[: layout.prefix_length] = torch.arange(layout.prefix_length, device=device)
-        records, plan = [], None
-        for slot, span in enumerate(layout.images):
-            plan = self.strategy.plan(session.frames[slot], frames[slot])
-            reused = torch.nonzero(plan.reuse_mask.flatten()).flatten().to(device)
-            # Same layout: the image starts where it did last step.
-            source[span.start + reused] = span.start + plan.source_index.flatten().to(device)[reused]
-            records.append(_image_record(plan, span.length))
-        return source, records, plan
+        limit = min(layout.prefix_length, previous.prefix_length)
+        same = layout.input_ids[:limit] == previous.input_ids[:limit].to(device)
+        n_prefix = int(same.long().cumprod(0).sum())
+        source[:n_prefix] = torch.arange(n_prefix, device=device)
+
+        previous_span = dict(zip(session.image_keys, previous.images, strict=True))
+        records: list[ImageRecord] = []
+        for span, key in zip(layout.images[:-1], keys[:-1], strict=True):
+            earlier = previous_span.get(key) if self.reuse_history else None
+            if earlier is None:
+                records.append(ImageRecord(n_tokens=span.length, n_reused=0, flushed=False, role="history"))
+                continue
+            source[span.start : span.end] = torch.arange(earlier.start, earlier.end, device=device)
+            records.append(ImageRecord(n_tokens=span.length, n_reused=span.length, flushed=False, role="history",
+                                       source="last prompt"))  # fmt: skip
+
+        span, earlier = layout.images[-1], previous.images[-1]
+        plan = self.strategy.plan(session.current_frame, current_frame)
+        reused = torch.nonzero(plan.reuse_mask.flatten()).flatten().to(device)
+        source[span.start + reused] = earlier.start + plan.source_index.flatten().to(device)[reused]
+        record = _image_record(plan, span.length)
+        record.source = "strategy"
+        records.append(record)
+        return source, records, plan, n_prefix
+
+
+def _image_slices(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Each image's rows of ``pixel_values`` with its (t, h, w) patch grid."""
+    counts = image_grid_thw.prod(-1).tolist()
+    return list(zip(torch.split(pixel_values, counts), image_grid_thw, strict=True))
+
+
+def image_key(pixels: torch.Tensor, grid: torch.Tensor) -> tuple:
+    """Identity of an image from its processed pixels: its grid and two float64 projections of
+    the pixels (a sum and a fixed pseudo-random +-1 weighting). Different frames collide with
+    negligible probability; the same frame gives the same key wherever it sits in a prompt."""
+    flat = pixels.reshape(-1).double()
+    signs = _signs(flat.numel(), str(flat.device))
+    return (*grid.tolist(), round(float(flat.sum()), 6), round(float(flat @ signs), 6))
+
+
+@functools.lru_cache(maxsize=8)
+def _signs(length: int, device: str) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(20251213)
+    return (torch.randint(0, 2, (length,), generator=generator).double() * 2 - 1).to(device)
 
 
 def _image_record(plan: TokenPlan, n_tokens: int) -> ImageRecord:
