@@ -16,7 +16,6 @@ import argparse
 import os
 import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import torch
@@ -26,6 +25,7 @@ from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
 from freqcache_hf.kv import engine
 from freqcache_hf.testing import OfficeWalk, save_tiny_model
+from freqcache_hf.timing import timed_call
 
 # Shaped like InternVLA-N1's System-2 prompt (instruction, then the observation, then the question).
 INSTRUCTION = (
@@ -48,16 +48,6 @@ def build_prompt(processor, image):
     ]
     text = processor.apply_chat_template(messages, add_generation_prompt=True)
     return processor(text=[text], images=[image], return_tensors="pt")
-
-
-def timed(fn, device) -> float:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    start = time.perf_counter()
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return (time.perf_counter() - start) * 1e3
 
 
 def main() -> None:
@@ -104,9 +94,9 @@ def main() -> None:
     )
     for step, image in enumerate(frames):
         inputs = build_prompt(processor, image).to(device)
-        stock_ms = timed(lambda inputs=inputs: stock.generate(**inputs, **gen), device)
+        _, stock_ms = timed_call(lambda inputs=inputs: stock.generate(**inputs, **gen), device)
         with fast.freqcache.session("episode"):
-            fast_ms = timed(lambda inputs=inputs: fast.generate(**inputs, **gen), device)
+            _, fast_ms = timed_call(lambda inputs=inputs: fast.generate(**inputs, **gen), device)
             record = fast.freqcache.last_step
         with fast.freqcache.session("full"):
             fast.freqcache.reset("full")

@@ -15,7 +15,6 @@ import argparse
 import os
 import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import torch
@@ -26,6 +25,7 @@ import freqcache_hf  # noqa: F401
 from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.prompts import navigation_messages, sample_history
 from freqcache_hf.testing import OfficeWalk, save_tiny_model
+from freqcache_hf.timing import timed_call
 
 INSTRUCTION = "Walk along the corridor, pass the sofa on your left and stop at the coffee machine in the kitchen."
 
@@ -51,15 +51,6 @@ def main() -> None:
     gen = {"max_new_tokens": 4, "min_new_tokens": 4, "do_sample": False}
     print(f"machine: {os.cpu_count()} CPU cores, device {device}, torch {torch.__version__}")
 
-    def timed(fn) -> float:
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        start = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        return (time.perf_counter() - start) * 1e3
-
     rows = []
     print(f"{'step':>4} {'images':>6} {'visual':>6} {'none ms':>8} | {'current-only':>20} | {'with history':>20}")
     for step, image in enumerate(frames):
@@ -68,9 +59,9 @@ def main() -> None:
             navigation_messages(INSTRUCTION, "internvla-n1", n_history=len(history)), add_generation_prompt=True
         )
         inputs = processor(text=[text], images=[*history, image], return_tensors="pt").to(device)
-        stock_ms = timed(lambda inputs=inputs: model.generate(**inputs, **gen))
-        current_ms = timed(lambda inputs=inputs: current_only.generate(**inputs, **gen))
-        history_ms = timed(lambda inputs=inputs: with_history.generate(**inputs, **gen))
+        _, stock_ms = timed_call(lambda inputs=inputs: model.generate(**inputs, **gen), device)
+        _, current_ms = timed_call(lambda inputs=inputs: current_only.generate(**inputs, **gen), device)
+        _, history_ms = timed_call(lambda inputs=inputs: with_history.generate(**inputs, **gen), device)
         a, b = current_only.last_step, with_history.last_step
         rows.append((stock_ms, current_ms, history_ms, a, b))
         print(f"{step:>4} {len(b.images):>6} {b.n_tokens:>6} {stock_ms:>8.0f} | "

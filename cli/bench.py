@@ -14,7 +14,6 @@ from __future__ import annotations
 import csv
 import json
 import statistics
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from freqcache_hf.kv import engine
 from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.prompts import sample_history
 from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy
+from freqcache_hf.timing import timed_call
 
 
 @dataclass
@@ -49,16 +49,6 @@ class BenchOptions:
     device: str = "auto"
     out_dir: Path = Path("freqcache-bench")
     settings: dict[str, Any] | None = None  # FrequencyConfig overrides for the FreqCache family
-
-
-def _timed(fn: Callable[[], Any], device: torch.device) -> tuple[Any, float]:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    start = time.perf_counter()
-    result = fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return result, (time.perf_counter() - start) * 1e3
 
 
 def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float]:
@@ -130,10 +120,10 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
             controller.reset()
         for step, inputs in enumerate(inputs_per_step):
             prompt_length = inputs["input_ids"].shape[1]
-            reference, ms = _timed(lambda inputs=inputs: model.generate(**inputs, **gen), device)
+            reference, ms = timed_call(lambda inputs=inputs: model.generate(**inputs, **gen), device)
             latency[NO_STRATEGY][step].append(ms)
             for name, controller in controllers.items():
-                output, ms = _timed(lambda c=controller, inputs=inputs: c.generate(**inputs, **gen), device)
+                output, ms = timed_call(lambda c=controller, inputs=inputs: c.generate(**inputs, **gen), device)
                 latency[name][step].append(ms)
                 if repeat == options.repeat - 1:
                     record = controller.last_step
