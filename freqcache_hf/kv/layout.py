@@ -1,4 +1,4 @@
-"""The layout of a prompt: where its images sit, and whether two prompts share one."""
+"""The layout of a prompt: its tokens, positions, and where its images sit."""
 
 from __future__ import annotations
 
@@ -43,15 +43,6 @@ class PromptLayout:
     @property
     def n_visual(self) -> int:
         return sum(span.length for span in self.images)
-
-    def same_layout(self, other: PromptLayout | None) -> bool:
-        """Same length, same image spans and grids, same text everywhere outside the images."""
-        if other is None or self.length != other.length or self.images != other.images:
-            return False
-        text = torch.ones(self.length, dtype=torch.bool, device=self.input_ids.device)
-        for span in self.images:
-            text[span.start : span.end] = False
-        return bool(torch.equal(self.input_ids[text], other.input_ids.to(self.input_ids.device)[text]))
 
 
 def find_images(input_ids: torch.Tensor, image_token_id: int, grids: list[tuple[int, int]]) -> list[ImageSpan]:

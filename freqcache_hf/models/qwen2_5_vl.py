@@ -3,18 +3,20 @@
 ``attach`` gives a loaded model a ``model.freqcache`` controller and replaces the instance's
 ``generate``. Each call then:
 
-1. runs the vision tower once on the prompt's images, and recovers each frame as the model saw
-   it from ``pixel_values`` (for the analysis);
-2. plans every prompt position: the text before the first image is reused exactly when the
-   layout is unchanged; each image's tokens follow the strategy against the same image slot of
-   the previous step; everything else (text after the first image included) is recomputed;
+1. runs the vision tower on the prompt's images it has not seen before in this session (each
+   frame's features are kept), and recovers the current frame as the model saw it from
+   ``pixel_values`` (for the analysis);
+2. plans every prompt position: the text before the first image is reused exactly as far as it
+   is unchanged; a history frame that was in the last prompt takes its K/V from there; the
+   current frame (the last image) follows the strategy against the last current frame;
+   everything else (text after the first image included) is recomputed;
 3. fills the K/V of prompt positions 0 .. L-2 with the engine (``freqcache_hf.kv``): reused
    positions gathered and re-rotated, recomputed ones through the decoder layers;
 4. hands that cache to the stock ``generate``, which computes the last prompt token and decodes
    as usual; the prompt part of the resulting cache becomes the session's history.
 
-A session's first step, and any step whose prompt layout changed (other text, other image
-sizes or count), recompute everything.
+A session's first step, a change of the text outside the images (another instruction) and a
+change of the current frame's size recompute everything.
 """
 
 from __future__ import annotations
