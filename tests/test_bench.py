@@ -79,3 +79,14 @@ def test_identical_frames_are_exact_for_the_freqcache_family(tiny_model_dir, tmp
 def test_bench_rejects_an_unknown_strategy(tiny_model_dir, tmp_path):
     result = CliRunner().invoke(app, ["bench", str(EXAMPLES), "--model", tiny_model_dir, "--strategies", "none,fast"])
     assert result.exit_code == 2 and "unknown strategy 'fast'" in result.stderr
+
+
+def test_bench_with_history_frames(tiny_model_dir, tmp_path):
+    options = BenchOptions(source=EXAMPLES, strategies=["none", "freqcache"], instruction="Go.",
+                           model=Path(tiny_model_dir), max_steps=4, max_new_tokens=2, prompt_template="internvla-n1",
+                           history=8, out_dir=tmp_path / "out")  # fmt: skip
+    run_bench(options, quiet)
+    rows = [row for row in json.loads((tmp_path / "out" / "bench.json").read_text())["steps"]
+            if row["strategy"] == "freqcache"]  # fmt: skip
+    assert [row["n_tokens"] // 247 for row in rows] == [1, 2, 3, 4]  # 540x360 frames: 247 tokens each
+    assert rows[-1]["n_reused"] >= 2 * 247  # the history frames moved from the last prompt
