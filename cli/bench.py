@@ -20,10 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from PIL import Image
 from torch.utils.flop_counter import FlopCounterMode
 
-from cli.runner import RunError, RunOptions, load_model, step_inputs
+from cli.runner import RunError, RunOptions, load_model, select_frames, step_inputs
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.kv import engine
 from freqcache_hf.models.qwen2_5_vl import make_controller
@@ -95,15 +94,7 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
     gen = {"max_new_tokens": options.max_new_tokens, "min_new_tokens": options.max_new_tokens, "do_sample": False,
            "output_logits": True, "output_hidden_states": True, "return_dict_in_generate": True}  # fmt: skip
 
-    frames = []
-    for index, (name, image) in enumerate(source.frames()):
-        if index % options.stride:
-            continue
-        if options.max_steps is not None and len(frames) >= options.max_steps:
-            break
-        if options.resize is not None:
-            image = image.resize(options.resize, Image.Resampling.BICUBIC)
-        frames.append((name, image))
+    frames = list(select_frames(source, options.stride, options.max_steps, options.resize))
     if not frames:
         raise RunError(f"no readable frame in {options.source}")
     images = [image for _, image in frames]

@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import statistics
 import tempfile
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ from cli.frames import open_source
 from freqcache_hf import FreqCacheError
 from freqcache_hf.prompts import navigation_messages, sample_history
 from freqcache_hf.selection import NO_STRATEGY
+from freqcache_hf.timing import timed_call
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -151,6 +151,20 @@ class Prepared:
     processor: Any
 
 
+def select_frames(
+    source: Any, stride: int, max_steps: int | None, resize: tuple[int, int] | None
+) -> Iterator[tuple[str, Image.Image]]:
+    """Every ``stride``-th frame of ``source``, at most ``max_steps`` of them, resized if asked."""
+    taken = 0
+    for index, (name, image) in enumerate(source.frames()):
+        if index % stride:
+            continue
+        if max_steps is not None and taken >= max_steps:
+            return
+        taken += 1
+        yield name, image if resize is None else image.resize(resize, Image.Resampling.BICUBIC)
+
+
 def step_inputs(
     processor: Any, instruction: str, template: str, history: list[Image.Image], image: Image.Image, size: dict
 ) -> Any:
@@ -190,30 +204,20 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
     gen = {"max_new_tokens": options.max_new_tokens, "do_sample": False}
     device = model.device
 
-    step = 0
+    stock_generate = controller.stock_generate if controller else model.generate
     produced = False
     past: list[Image.Image] = []  # every step's frame, for history sampling
-    for index, (name, image) in enumerate(source.frames()):
-        if index % options.stride:
-            continue
-        if options.max_steps is not None and step >= options.max_steps:
-            break
-        if options.resize is not None:
-            image = image.resize(options.resize, Image.Resampling.BICUBIC)
+    for step, (name, image) in enumerate(select_frames(source, options.stride, options.max_steps, options.resize)):
         history = [past[i] for i in sample_history(step, options.history)]
         inputs = step_inputs(processor, options.instruction, options.prompt_template, history, image, size).to(device)
         if options.history:
             past.append(image)
         prompt_length = inputs["input_ids"].shape[1]
-        start = time.perf_counter()
-        output = model.generate(**inputs, **gen)
-        total_ms = (time.perf_counter() - start) * 1e3
+        output, total_ms = timed_call(lambda inputs=inputs: model.generate(**inputs, **gen), device)
         answer = processor.decode(output[0, prompt_length:], skip_special_tokens=True)
         record = _step_record(step, name, options.strategy, controller, inputs, model, total_ms, answer)
         if options.compare:
-            start = time.perf_counter()
-            stock = (controller.stock_generate if controller else model.generate)(**inputs, **gen)
-            stock_ms = (time.perf_counter() - start) * 1e3
+            stock, stock_ms = timed_call(lambda inputs=inputs: stock_generate(**inputs, **gen), device)
             record["compare"] = {
                 "stock_ms": stock_ms,
                 "speedup": stock_ms / record["latency_ms"]["total"],
@@ -221,25 +225,16 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
                 "stock_output": processor.decode(stock[0, prompt_length:], skip_special_tokens=True),
             }
         if options.save_masks is not None and controller is not None and controller.last_plan is not None:
-            shown = _model_view(inputs, controller)
             path = options.save_masks / f"step{step:04d}.png"
-            mask_overlay(shown, record, controller.last_plan).save(path)
+            mask_overlay(_as_image(controller.last_frame), record, controller.last_plan).save(path)
         produced = True
         yield record
-        step += 1
     if not produced:
         raise RunError(f"no readable frame in {options.source}")
 
 
-def _model_view(inputs: Any, controller: Any) -> Image.Image:
-    """The current frame exactly as the model saw it (resized), recovered from pixel_values."""
-    from freqcache_hf.models.qwen2_5_vl import frames_from_pixel_values
-
-    vision = controller.model.config.vision_config
-    frame = frames_from_pixel_values(
-        inputs["pixel_values"], inputs["image_grid_thw"], vision.patch_size, vision.spatial_merge_size,
-        vision.temporal_patch_size, controller.image_mean, controller.image_std,
-    )[-1]  # fmt: skip
+def _as_image(frame: torch.Tensor) -> Image.Image:
+    """A ``(3, H, W)`` frame in [0, 1] as a PIL image."""
     array = (frame.permute(1, 2, 0).float().cpu().numpy() * 255).round().astype("uint8")
     return Image.fromarray(array)
 

@@ -216,6 +216,11 @@ class FreqCacheController:
         return self._session(self._current).last_step
 
     @property
+    def last_frame(self) -> torch.Tensor | None:
+        """The current session's latest current frame as the model saw it, ``(3, H, W)`` in [0, 1]."""
+        return self._session(self._current).current_frame
+
+    @property
     def last_plan(self) -> TokenPlan | None:
         """The strategy's plan for the last image of the current session's latest step (None
         after a full recompute)."""
