@@ -7,9 +7,16 @@ observations:", then the current observation and the question asking for the nex
 pixel goal. The wording follows InternNav's prompt in spirit; it is not copied from it.
 History frames are sampled as InternNav samples them: evenly over the steps so far
 (``np.linspace``), re-sampled every step.
+
+``internnav_messages`` / ``internnav_follow_up`` rebuild InternNav's own System-2 prompt
+construction (text that changes between steps, follow-up turns) for the example loop, the
+benchmark and the tests.
 """
 
 from __future__ import annotations
+
+import random
+import re
 
 import numpy as np
 
@@ -54,3 +61,61 @@ def navigation_messages(instruction: str, template: str = "qwen", n_history: int
         ]
         return [{"role": "user", "content": content}]
     raise ValueError(f"unknown prompt template {template!r}; choose one of: {', '.join(TEMPLATES)}")
+
+
+# --- InternNav's System-2 prompt, rebuilt step for step -----------------------------------------
+# InternNav builds one text with "<image>" placeholders, splits it at them (newlines dropped, parts
+# stripped, empty parts skipped) and draws the words before the current image at random each
+# step; after a "look down" answer it sends a follow-up turn. The structure and the drawn phrases
+# below are what FreqCache's matching has to follow; the task wording is this project's own.
+
+IMAGE_PLACEHOLDER = "<image>"
+INTERNNAV_TASK = (
+    "You are an autonomous navigation assistant. Your task is to {instruction}. Where should you go next to "
+    "stay on track? Please output the next waypoint's coordinates in the image. Please output STOP when you "
+    "have successfully completed the task."
+)
+INTERNNAV_HISTORY = " These are your historical observations: {placeholders}."
+INTERNNAV_CONJUNCTIONS = (
+    "you can see ",
+    "in front of you is ",
+    "there is ",
+    "you can spot ",
+    "you are toward the ",
+    "ahead of you is ",
+    "in your sight is ",
+)
+
+
+def split_at_images(text: str) -> list[dict]:
+    """Chat-message content from a text with ``<image>`` placeholders, split as InternNav splits
+    it: newlines removed, each text part stripped, empty parts dropped."""
+    content: list[dict] = []
+    for part in re.split(f"({re.escape(IMAGE_PLACEHOLDER)})", text):
+        if part == IMAGE_PLACEHOLDER:
+            content.append({"type": "image"})
+        elif part.replace("\n", "").strip():
+            content.append({"type": "text", "text": part.replace("\n", "").strip()})
+    return content
+
+
+def internnav_messages(instruction: str, n_history: int, rng: random.Random) -> list[dict]:
+    """One System-2 step's messages: the task with the instruction, ``n_history`` history image
+    placeholders after the history sentence (none at step 0), then a randomly drawn phrase and
+    the current image."""
+    text = INTERNNAV_TASK.format(instruction=instruction.rstrip(". "))
+    if n_history:
+        text += INTERNNAV_HISTORY.format(placeholders=(IMAGE_PLACEHOLDER + "\n") * n_history)
+    text += f" {rng.choice(INTERNNAV_CONJUNCTIONS)}{IMAGE_PLACEHOLDER}."
+    return [{"role": "user", "content": split_at_images(text)}]
+
+
+def internnav_follow_up(messages: list[dict], answer: str, rng: random.Random) -> list[dict]:
+    """The look-down turn: the last step's messages, the model's answer as the assistant's
+    message, and a new user turn with one more image (the view after looking down)."""
+    turn = split_at_images(f" {rng.choice(INTERNNAV_CONJUNCTIONS)}{IMAGE_PLACEHOLDER}.")
+    return [
+        *messages,
+        {"role": "assistant", "content": [{"type": "text", "text": answer}]},
+        {"role": "user", "content": turn},
+    ]

@@ -17,9 +17,11 @@ class ImageRecord:
     Attributes:
         role: ``"current"`` (the last image, planned by the strategy) or ``"history"``.
         n_tokens, n_reused: its visual tokens, and how many took K/V from the last step.
-        source: ``"strategy"`` (current frame), ``"last prompt"`` (a history frame found in the
-            last prompt, all its K/V moved to the new position), or ``None`` (recomputed).
-        vision_cached: its vision features came from the session's cache (exact reuse).
+        source: ``"exact"`` (inside the exact prefix), ``"last prompt"`` (the same picture found
+            in the last prompt, all its K/V moved to the new position), ``"strategy"`` (the
+            current frame, planned against the last one), or ``None`` (recomputed).
+        vision_cached: the vision tower did not run on it at this step (its features were in the
+            session's cache, or every token reused its K/V).
         flushed, shift, sim_freq, entropy, alpha, n_candidates: the strategy's analysis
             (current frame only).
     """
@@ -49,9 +51,10 @@ class StepRecord:
         n_reused: visual tokens whose K/V came from the previous step.
         n_recomputed: prompt positions that went through the decoder layers in the prefill
             (the last prompt token, computed with the decode, not included).
-        n_prefix_reused: text positions before the first image reused exactly.
+        n_prefix_reused: prompt positions reused exactly (the prefix equal to the last step's).
         n_prompt: prompt length.
-        full_recompute: why everything was recomputed (``first step``, ``layout changed``), or None.
+        full_recompute: why nothing was reused (``first step``, ``text changed``), or None.
+        follow_up: the prompt continued the last prompt and its answer (a follow-up turn).
         flushed: the strategy saw a scene cut (for the current frame).
         shift, sim_freq, entropy, alpha, n_candidates: the current frame's analysis (last image).
         images: one record per image.
@@ -67,6 +70,7 @@ class StepRecord:
     n_prefix_reused: int
     n_prompt: int
     full_recompute: str | None
+    follow_up: bool
     flushed: bool
     shift: tuple[int, int] | None
     sim_freq: float | None
@@ -88,24 +92,36 @@ class StepRecord:
 
 @dataclass
 class Session:
-    """What one session keeps between steps: the last prompt's layout and its prompt K/V per
-    layer, the identity of each of its images, the current frame as the model saw it, and (for
-    prompts with history frames) the vision features of the frames seen so far."""
+    """What one session keeps between steps.
+
+    Attributes:
+        cached: ids, M-RoPE positions and images of every position whose K/V are kept: the last
+            prompt, then the answer tokens the decode fed back.
+        kv: per layer, the keys and values ``(1, kv_heads, cached.length, head_dim)``.
+        prompt_length: length of the last prompt within ``cached``.
+        base_length: length of the base within ``cached``: the last prompt that was not a
+            follow-up turn, which the next step is planned against.
+        base_frame: the base's current frame as the model saw it (the strategy's reference).
+        current_frame: the last prompt's current frame as the model saw it.
+        vision: vision features of the frames seen so far, by picture.
+    """
 
     name: str
     steps: int = 0
-    layout: PromptLayout | None = None
+    cached: PromptLayout | None = None
     kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None
-    image_keys: list[tuple] | None = None
+    prompt_length: int = 0
+    base_length: int = 0
+    base_frame: torch.Tensor | None = None
     current_frame: torch.Tensor | None = None
-    text_signature: torch.Tensor | None = None
     vision: OrderedDict[tuple, torch.Tensor] = field(default_factory=OrderedDict)
     last_step: StepRecord | None = None
     last_plan: object | None = None  # the strategy's TokenPlan for the current frame, if one was made
 
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""
-        self.layout = self.kv = self.image_keys = self.current_frame = self.text_signature = None
+        self.cached = self.kv = self.base_frame = self.current_frame = None
+        self.prompt_length = self.base_length = 0
         self.vision = OrderedDict()
         self.last_step = self.last_plan = None
         self.steps = 0

@@ -63,8 +63,9 @@ def test_none_is_exact(tiny_model_dir, tmp_path):
     ids=["nothing reused", "everything reused"],
 )
 def test_identical_frames_are_exact_for_the_freqcache_family(tiny_model_dir, tmp_path, settings):
-    # Identical frames: reusing nothing, or every token (their K/V were computed on the same
-    # frame in the same context), must give the full-compute answer.
+    # Identical frames in the same prompt: the whole prompt is the exact prefix of the last one,
+    # so every token is reused exactly, whatever the strategy's settings, and the answer is the
+    # full-compute answer.
     strategies = ["freqcache", "freqcache-paper", "freqcache-no-migration", "freqcache-no-edge"]
     options = BenchOptions(source=repeated_frame(tmp_path), strategies=strategies, instruction="Go.",
                            model=Path(tiny_model_dir), max_new_tokens=3, flops_steps=2, out_dir=tmp_path / "out",
@@ -73,7 +74,7 @@ def test_identical_frames_are_exact_for_the_freqcache_family(tiny_model_dir, tmp
     for name in strategies:
         assert results[name]["kl_max"] < 1e-9, name
         assert results[name]["token_agreement"] == 1.0, name
-        assert results[name]["mean_reuse"] == (0.0 if settings["alpha_max"] == 0.0 else 1.0), name
+        assert results[name]["mean_reuse"] == 1.0, name
 
 
 def test_bench_rejects_an_unknown_strategy(tiny_model_dir, tmp_path):

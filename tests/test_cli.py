@@ -89,7 +89,8 @@ def test_history_frames_in_the_json_records(runner, tiny_model_dir, tmp_path):
         assert record["n_tokens"] == sum(image["n_tokens"] for image in record["images"])
         assert record["n_reused"] == sum(image["n_reused"] for image in record["images"])
         assert [image["role"] for image in record["images"]][-1] == "current"
-    assert steps[3]["images"][0]["source"] == "last prompt"
+    # Frames 0 and 1 stay where they were (an exact prefix); frame 2, the last current frame, moved.
+    assert [image["source"] for image in steps[3]["images"]] == ["exact", "exact", "last prompt", "strategy"]
     one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--history", 2), "needs --prompt-template")
 
 
@@ -140,7 +141,8 @@ def test_frames_of_changing_size_recompute_not_crash(runner, tiny_model_dir, tmp
     result = invoke(runner, tiny_model_dir, folder, "-i", "Go.", "--format", "json")
     assert result.exit_code == 0, result.stderr
     steps = [r for r in json_records(result.stdout) if r["type"] == "step"]
-    assert steps[2]["full_recompute"] == "layout changed" and steps[2]["n_reused"] == 0
+    assert steps[2]["full_recompute"] is None and steps[2]["n_reused"] == 0
+    assert steps[2]["images"][0]["source"] is None  # another grid: the frame is recomputed
 
 
 def test_unreadable_image_is_skipped_with_a_warning(runner, tiny_model_dir, tmp_path):

@@ -49,7 +49,7 @@ def test_nothing_reused_equals_stock_over_an_episode(office, processor, stock_mo
         assert record.full_recompute == ("first step" if step == 0 else None)
 
 
-def test_same_frame_with_every_token_reused_equals_stock(office, processor, stock_model, tiny_model_dir):
+def test_same_prompt_again_is_reused_exactly_and_equals_stock(office, processor, stock_model, tiny_model_dir):
     model = load(tiny_model_dir, EVERYTHING_REUSED)
     inputs = prompt(processor, office.image(40))
     expected = stock_model.generate(**inputs, **GEN)
@@ -59,9 +59,40 @@ def test_same_frame_with_every_token_reused_equals_stock(office, processor, stoc
         assert torch.equal(got.sequences, expected.sequences)
         assert max_logit_difference(got, expected) < 1e-5
         if step:
+            # The same tokens and the same picture: every prefill position is the cached one.
             assert record.n_reused == record.n_tokens == 196
-            # Only the text after the image goes through the decoder.
-            assert record.n_recomputed == record.n_prompt - 1 - record.n_prefix_reused - 196
+            assert record.n_prefix_reused == record.n_prompt - 1 and record.n_recomputed == 0
+            assert record.images[0].source == "exact"
+
+
+def conjunction_prompt(processor, image, words):
+    """The image after a phrase that changes between steps, as InternNav's prompt has it."""
+    content = [{"type": "text", "text": f"{INSTRUCTION} {words}"}, {"type": "image"}, {"type": "text", "text": "."}]
+    text = processor.apply_chat_template([{"role": "user", "content": content}], add_generation_prompt=True)
+    return processor(text=[text], images=[image], return_tensors="pt")
+
+
+def test_strategy_reuse_after_changed_text_matches_recomputation_at_layer_0(
+    office, processor, stock_model, tiny_model_dir
+):
+    # The same frame after a longer phrase: every token is reused through the strategy and moved
+    # by the phrase's length. Layer 0 depends on nothing but the token and its position, so its
+    # moved K/V must equal what the stock model computes there.
+    model = load(tiny_model_dir, EVERYTHING_REUSED)
+    model.generate(**conjunction_prompt(processor, office.image(40), "you can see"), **GEN)
+    inputs = conjunction_prompt(processor, office.image(40), "in front of you is")
+    model.generate(**inputs, **GEN)
+    record = model.freqcache.last_step
+    assert record.full_recompute is None and record.images[0].source == "strategy"
+    assert record.n_reused == 196 and record.shift == (0, 0)
+    session = model.freqcache.sessions["default"]
+    span = session.cached.images[0]
+    assert span.start > session.cached.truncate(record.n_prefix_reused).length  # it really moved
+    reference = stock_model(**inputs, use_cache=True).cache.layers[0]
+    keys, values = session.kv[0]
+    positions = slice(span.start, span.end)
+    assert torch.allclose(keys[:, :, positions], reference.keys[:, :, positions], atol=1e-5)
+    assert torch.allclose(values[:, :, positions], reference.values[:, :, positions], atol=1e-6)
 
 
 def test_migrated_tokens_take_their_source(office, processor, tiny_model_dir):
@@ -158,20 +189,31 @@ def test_a_long_episode_does_not_grow_memory(office, processor, tiny_model_dir):
     assert counts[299][1] <= counts[19][1] * 1.01
 
 
-@pytest.mark.parametrize("change", ["instruction", "image size"])
-def test_a_layout_change_triggers_full_recompute(office, processor, tiny_model_dir, stock_model, change):
+def test_another_instruction_after_the_image_keeps_the_image(office, processor, tiny_model_dir, stock_model):
+    # Causal attention: the image's K/V do not depend on the instruction after it.
     model = load(tiny_model_dir, EVERYTHING_REUSED)
     model.generate(**prompt(processor, office.image(40)), **GEN)
-    if change == "instruction":
-        inputs = prompt(processor, office.image(40), "Turn left and go to the kitchen.")
-    else:
-        inputs = prompt(processor, office.image(40, size=(448, 448)))
+    inputs = prompt(processor, office.image(40), "Turn left and go to the kitchen.")
     got = model.generate(**inputs, **GEN)
     record = model.freqcache.last_step
-    assert record.full_recompute == "layout changed"
-    assert record.n_reused == 0 and record.n_prefix_reused == 0
-    assert record.n_recomputed == record.n_prompt - 1
+    assert record.full_recompute is None and record.images[0].source == "exact" and record.n_reused == 196
+    assert record.n_recomputed == record.n_prompt - 1 - record.n_prefix_reused
     expected = stock_model.generate(**inputs, **GEN)
+    assert torch.equal(got.sequences, expected.sequences)
+    assert max_logit_difference(got, expected) < 1e-5
+
+
+def test_a_frame_of_another_size_is_recomputed_after_the_exact_prefix(office, processor, tiny_model_dir, stock_model):
+    model = load(tiny_model_dir, EVERYTHING_REUSED)
+    model.generate(**prompt(processor, office.image(40)), **GEN)
+    inputs = prompt(processor, office.image(40, size=(448, 448)))
+    got = model.generate(**inputs, **GEN)
+    record = model.freqcache.last_step
+    assert record.full_recompute is None and record.n_reused == 0 and record.images[0].source is None
+    assert record.n_prefix_reused > 0  # the system text before the image
+    assert record.n_recomputed == record.n_prompt - 1 - record.n_prefix_reused
+    expected = stock_model.generate(**inputs, **GEN)  # nothing approximated: equal to stock
+    assert torch.equal(got.sequences, expected.sequences)
     assert max_logit_difference(got, expected) < 1e-5
 
 

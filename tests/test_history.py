@@ -59,7 +59,8 @@ def test_with_reuse_disabled_equals_stock(office, processor, stock_model, tiny_m
         got = model.generate(**inputs, **GEN)
         assert torch.equal(got.sequences, expected.sequences)
         assert max((a - b).abs().max().item() for a, b in zip(got.logits, expected.logits, strict=True)) < 1e-5
-        assert model.freqcache.last_step.n_reused == 0
+        # Only the exact prefix is reused (frame 0 stays first in the history): nothing approximated.
+        assert all(image.source == "exact" or image.n_reused == 0 for image in model.freqcache.last_step.images)
 
 
 def test_history_frames_reuse_their_kv_and_statistics_add_up(office, processor, tiny_model_dir):
@@ -72,14 +73,16 @@ def test_history_frames_reuse_their_kv_and_statistics_add_up(office, processor, 
         assert record.n_reused == sum(image.n_reused for image in record.images)
         assert [image.role for image in record.images] == ["history"] * (len(record.images) - 1) + ["current"]
         history = sample_history(step, 3)
-        if step >= 2:  # step 1 changes the text (the history sentence appears): a full recompute
+        if step >= 1:  # step 1: the history sentence appears beside the first history frame
             assert record.full_recompute is None
             for frame, image in zip(history, record.images[:-1], strict=True):
-                # A history frame that was in the last prompt (history or current) moves its K/V.
+                # A history frame that was in the last prompt (history or current) keeps its K/V:
+                # exactly while everything before it is unchanged, else moved by re-rotation.
                 in_last = frame in shown_before
-                assert image.source == ("last prompt" if in_last else None)
+                assert image.source in (("exact", "last prompt") if in_last else (None,))
                 assert image.n_reused == (196 if in_last else 0)
                 assert image.vision_cached  # every history frame was seen at an earlier step
+            assert record.images[0].source == ("exact" if step >= 2 else "last prompt")
             assert not record.images[-1].vision_cached
         shown_before = {*history, step}
     assert record.n_reused >= 196
@@ -95,10 +98,10 @@ def test_a_moved_history_frame_matches_recomputation_at_layer_0(office, processo
     model = load(tiny_model_dir, {"alpha_min": 0.0, "alpha_max": 0.0})
     for inputs in steps[:3]:
         model.generate(**inputs, **GEN)
-    before = model.freqcache.sessions["default"].layout.images[-1]
+    before = model.freqcache.sessions["default"].cached.images[-1]
     model.generate(**steps[3], **GEN)
     session = model.freqcache.sessions["default"]
-    moved = session.layout.images[2]
+    moved = session.cached.images[2]
     assert session.last_step.images[2].source == "last prompt"
     assert moved.start != before.start  # it really moved
     reference = stock_model(**steps[3], use_cache=True).cache.layers[0]

@@ -59,13 +59,6 @@ def test_a_model_outside_the_family_is_refused(tmp_path):
     assert isinstance(LlamaForCausalLM.from_pretrained(tmp_path), LlamaForCausalLM)  # stock loading unaffected
 
 
-def test_flash_attention_is_refused(tiny_model_dir):
-    with pytest.raises(FreqCacheError, match="attn_implementation='flash_attention_2' is not supported"):
-        Qwen2_5_VLForConditionalGeneration.from_pretrained(
-            tiny_model_dir, cache_strategy="freqcache", attn_implementation="flash_attention_2"
-        )
-
-
 def test_eager_attention_works(tiny_model_dir, processor, office, stock_model):
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
         tiny_model_dir, cache_strategy="freqcache", attn_implementation="eager",

@@ -24,7 +24,7 @@ from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_
 from freqcache_hf.kv.rope import rotate, rotation_for
 
 # Attention implementations that take an explicit 4-D mask (FlashAttention-2's causal kernel does not).
-SUPPORTED_ATTENTION = ("sdpa", "eager")
+MASKED_ATTENTION = ("sdpa", "eager")
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]
 
@@ -78,6 +78,12 @@ def empty_buffers(text_model: torch.nn.Module, length: int, like: torch.Tensor) 
     attn = text_model.layers[0].self_attn
     shape = (1, attn.config.num_key_value_heads, length, attn.head_dim)
     return [(like.new_empty(shape), like.new_empty(shape)) for _ in text_model.layers]
+
+
+def prefill_attention(model_attention: str) -> str:
+    """The attention the partial prefill runs with: the model's own where it takes an explicit
+    mask, SDPA otherwise (a FlashAttention model keeps its kernel for the stock decode)."""
+    return model_attention if model_attention in MASKED_ATTENTION else "sdpa"
 
 
 def causal_mask(recompute: torch.Tensor, length: int, attn_implementation: str, dtype: torch.dtype) -> torch.Tensor:

@@ -2,8 +2,8 @@
 
 The patch is installed once (``enable()``, done on ``import freqcache_hf``) and only pops two
 keyword arguments: without ``cache_strategy`` (or with ``"none"``) loading is stock. With a
-strategy it checks the Transformers version, the model family and the attention
-implementation, then attaches a :class:`~freqcache_hf.models.qwen2_5_vl.FreqCacheController`.
+strategy it checks the Transformers version and the model family, then attaches a
+:class:`~freqcache_hf.models.qwen2_5_vl.FreqCacheController`.
 This module imports no Transformers internals, so importing freqcache_hf works on any version.
 """
 
@@ -52,11 +52,7 @@ def _from_pretrained(cls, *args: Any, cache_strategy: str | None = None, freqcac
             f"cache_strategy={cache_strategy!r} needs a Qwen2.5-VL model (Qwen2_5_VLForConditionalGeneration "
             f"or a subclass); {cls.__name__} is not one"
         )
-    from freqcache_hf.models.qwen2_5_vl import attach, check_attention_implementation
-
-    if kwargs.get("attn_implementation") is not None:
-        # Before loading: Transformers itself fails deep inside for a kernel that is not installed.
-        check_attention_implementation(kwargs["attn_implementation"])
+    from freqcache_hf.models.qwen2_5_vl import attach
 
     model = _original_from_pretrained(cls, *args, **kwargs)
     source = args[0] if args else kwargs.get("pretrained_model_name_or_path")

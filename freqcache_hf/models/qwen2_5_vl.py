@@ -1,22 +1,21 @@
 """FreqCache on Qwen2.5-VL: the controller that makes a plain per-step ``generate()`` reuse K/V.
 
 ``attach`` gives a loaded model a ``model.freqcache`` controller and replaces the instance's
-``generate``. Each call then:
+``generate``. Each call goes through these stages, one method each:
 
-1. runs the vision tower on the prompt's images it has not seen before in this session (each
-   frame's features are kept), and recovers the current frame as the model saw it from
-   ``pixel_values`` (for the analysis);
-2. plans every prompt position: the text before the first image is reused exactly as far as it
-   is unchanged; a history frame that was in the last prompt takes its K/V from there; the
-   current frame (the last image) follows the strategy against the last current frame;
-   everything else (text after the first image included) is recomputed;
-3. fills the K/V of prompt positions 0 .. L-2 with the engine (``freqcache_hf.kv``): reused
-   positions gathered and re-rotated, recomputed ones through the decoder layers;
-4. hands that cache to the stock ``generate``, which computes the last prompt token and decodes
-   as usual; the prompt part of the resulting cache becomes the session's history.
-
-A session's first step, a change of the text outside the images (another instruction) and a
-change of the current frame's size recompute everything.
+1. **request**: the prompt's tensors are taken out of the keyword arguments and checked;
+2. **layout**: token ids, M-RoPE positions and image spans (each image identified by its pixels);
+3. **match** (``freqcache_hf.kv.matching``): the prompt against the session's cached sequence —
+   exact prefix, follow-up turn, local text edits, images by identity, or a restart;
+4. **plan**: the strategy decides the current frame's tokens against the base's current frame,
+   and every prefill position gets its source (or "recompute"), checked against the plan's
+   invariants;
+5. **vision**: features for the images that have a recomputed token (kept per session);
+6. **prefill** (``freqcache_hf.kv.engine``): reused K/V gathered and re-rotated, the recomputed
+   positions through the decoder layers;
+7. **decode**: the stock ``generate`` from that cache computes the last prompt token and the answer;
+8. **bookkeeping**: the K/V of the prompt and the answer are kept for the next step, and the
+   step's record is written.
 """
 
 from __future__ import annotations
@@ -26,6 +25,7 @@ import functools
 import json
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.kv import engine
 from freqcache_hf.kv.layout import PromptLayout, find_images
+from freqcache_hf.kv.matching import Match, build_sources, check_sources, match_prompt
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
 from freqcache_hf.session import ImageRecord, Session, StepRecord
@@ -69,7 +70,6 @@ def make_controller(
     its own sessions), as ``freqcache bench`` does to compare strategies on the same weights."""
     if not isinstance(model, Qwen2_5_VLForConditionalGeneration):
         raise FreqCacheError(f"FreqCache needs a Qwen2.5-VL model; got {type(model).__name__}")
-    check_attention_implementation(model.config._attn_implementation)
     try:
         check_rotary_is_a_rotation(model.model.language_model.rotary_emb)
         strategy = make_strategy(strategy_name, config)
@@ -77,15 +77,6 @@ def make_controller(
         raise FreqCacheError(str(error)) from error
     mean, std = _normalisation(checkpoint)
     return FreqCacheController(model, strategy_name, strategy, mean, std)
-
-
-def check_attention_implementation(name: str) -> None:
-    """Reused tokens need an explicit attention mask, which only some implementations take."""
-    if name not in engine.SUPPORTED_ATTENTION:
-        raise FreqCacheError(
-            f"attn_implementation={name!r} is not supported by FreqCache (reused tokens need an explicit "
-            f"attention mask); use one of: {', '.join(engine.SUPPORTED_ATTENTION)}"
-        )
 
 
 def _normalisation(checkpoint: str | Path | None) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -182,8 +173,13 @@ class FreqCacheController:
         self.sessions: dict[str, Session] = {}
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
-        # Move history frames' K/V to their new position (off: only the current frame is reused).
+        # Move images seen in the last prompt to their new position (off: only the exact prefix and
+        # the current frame are reused).
         self.reuse_history = True
+        # Text may change by this many tokens beside an image without a restart (matching rule 3).
+        self.max_text_edit = 16
+        config = model.config
+        self._markers = {config.vision_start_token_id, config.vision_end_token_id}
         # Vision features kept per session (a 7B model's 196-token frame is about 1.4 MB in bf16).
         self.max_vision_frames = 256
 
@@ -236,218 +232,240 @@ class FreqCacheController:
     def generate(self, inputs: torch.Tensor | None = None, **kwargs: Any) -> Any:
         """``generate`` with K/V reuse across calls of the current session. Same arguments and
         outputs as the stock method; batch size 1, images only (no video)."""
-        input_ids = kwargs.pop("input_ids", inputs)
-        pixel_values = kwargs.pop("pixel_values", None)
-        image_grid_thw = kwargs.pop("image_grid_thw", None)
-        attention_mask = kwargs.pop("attention_mask", None)
-        mm_token_type_ids = kwargs.pop("mm_token_type_ids", None)
-        for unsupported in ("inputs_embeds", "pixel_values_videos", "cache", "past_key_values"):
-            if kwargs.get(unsupported) is not None:
-                raise FreqCacheError(f"FreqCache does not support passing {unsupported} to generate")
-        if input_ids is None:
-            raise FreqCacheError("FreqCache needs input_ids")
-        if input_ids.shape[0] != 1:
-            raise FreqCacheError(f"FreqCache supports batch size 1 per generate call, got {input_ids.shape[0]}")
-        if attention_mask is not None and not bool(attention_mask.all()):
-            raise FreqCacheError("FreqCache does not support padded prompts (attention_mask with zeros)")
-        if pixel_values is None or kwargs.get("use_cache") is False:
+        request = _Request.pop_from(inputs, kwargs, self.model.config.image_token_id)
+        if request.pixel_values is None or kwargs.get("use_cache") is False:
             # Nothing to reuse: a text-only prompt, or caching switched off.
-            return self._stock_generate(
-                input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values,
-                image_grid_thw=image_grid_thw, mm_token_type_ids=mm_token_type_ids, **kwargs,
-            )  # fmt: skip
-        if image_grid_thw is None:
-            raise FreqCacheError("pixel_values were given without image_grid_thw")
+            return self._stock_generate(**request.model_inputs(), **kwargs)
 
         session = self._session(self._current)
-        clock = _Clock(input_ids.device)
-        qwen = self.model.model
-        config = self.model.config
-        vision = config.vision_config
-        text_model = qwen.language_model
-        ids = input_ids[0]
-        if int(ids[-1]) == config.image_token_id:
-            raise FreqCacheError("the prompt must end with text (use add_generation_prompt=True)")
+        clock = _Clock(request.input_ids.device)
+        slices = _image_slices(request.pixel_values, request.image_grid_thw)
+        layout, rope_deltas = self._layout(request, [image_key(pixels, grid) for pixels, grid in slices])
+        n_prefill = layout.length - 1  # the last prompt token goes with the decode
+        match = match_prompt(
+            session.cached, session.prompt_length, session.base_length, layout, self._markers,
+            self.max_text_edit, self.reuse_history,
+        )  # fmt: skip
 
-        slices = _image_slices(pixel_values, image_grid_thw)
-        keys = [image_key(pixels, grid) for pixels, grid in slices]
-        with clock.section("vision"):
-            image_embeds, vision_cached = self._vision_features(session, slices, keys)
         with clock.section("analysis"):
-            current_pixels, current_grid = slices[-1]
-            current_frame = frames_from_pixel_values(
-                current_pixels, current_grid[None], vision.patch_size, vision.spatial_merge_size,
-                vision.temporal_patch_size, self.image_mean, self.image_std,
-            )[0]  # fmt: skip
+            frame = self._current_frame(slices[-1])
+            plan = self.strategy.plan(session.base_frame, frame) if match.current is not None else None
+            current_sources = None if plan is None else torch.where(plan.reuse_mask, plan.source_index, -1).flatten()
+            source = build_sources(match, layout, n_prefill, current_sources)
+            check_sources(source, layout, session.cached, match.n_exact)
+        recompute = torch.nonzero(source < 0).flatten()
 
+        with clock.section("vision"):
+            features, computed = self._vision_features(session, slices, layout, recompute)
+        with clock.section("prefill"):
+            buffers = self._prefill(session, request, layout, features, source, recompute)
+        with clock.section("decode"):
+            output, cache = self._decode(request, rope_deltas, buffers, kwargs)
+
+        records = _image_records(layout, match, plan, computed)
+        self._remember(session, layout, match, cache, output, frame, plan)
+        session.last_step = self._step_record(session, layout, match, records, recompute, clock)
+        session.steps += 1
+        return output
+
+    def _layout(self, request: _Request, keys: list[tuple]) -> tuple[PromptLayout, torch.Tensor]:
+        """Token ids, M-RoPE positions (the model's own ``get_rope_index``) and image spans, and
+        the rope deltas the stock decode needs."""
+        config = self.model.config
+        mm_token_type_ids = request.mm_token_type_ids
         if mm_token_type_ids is None:
-            mm_token_type_ids = (input_ids == config.image_token_id).to(torch.int32)
-        positions, rope_deltas = qwen.get_rope_index(
-            input_ids, mm_token_type_ids, image_grid_thw=image_grid_thw, attention_mask=attention_mask
-        )
-        merge = vision.spatial_merge_size
-        grids = [(h // merge, w // merge) for _, h, w in image_grid_thw.tolist()]
+            mm_token_type_ids = (request.input_ids == config.image_token_id).to(torch.int32)
+        positions, rope_deltas = self.model.model.get_rope_index(
+            request.input_ids, mm_token_type_ids, image_grid_thw=request.image_grid_thw,
+            attention_mask=request.attention_mask,
+        )  # fmt: skip
+        merge = config.vision_config.spatial_merge_size
+        grids = [(h // merge, w // merge) for _, h, w in request.image_grid_thw.tolist()]
+        ids = request.input_ids[0]
         try:
-            layout = PromptLayout(ids, positions[:, 0], find_images(ids, config.image_token_id, grids))
+            images = find_images(ids, config.image_token_id, grids, keys)
         except ValueError as error:
             raise FreqCacheError(str(error)) from error
-        vision_markers = torch.tensor(
-            [config.image_token_id, config.vision_start_token_id, config.vision_end_token_id], device=ids.device
-        )
-        text_signature = ids[~torch.isin(ids, vision_markers)]
+        return PromptLayout(ids, positions[:, 0], images), rope_deltas
 
-        length = layout.length
-        n_prefill = length - 1  # the last prompt token goes with the decode
-        full_recompute = None
-        if session.kv is None:
-            full_recompute = "first step"
-        elif not torch.equal(text_signature, session.text_signature) or (
-            layout.images[-1].grid != session.layout.images[-1].grid
-        ):
-            full_recompute = "layout changed"  # another instruction, or another current-frame size
-        if full_recompute is None:
-            with clock.section("analysis"):
-                source, image_records, plan, n_prefix = self._plan_positions(
-                    session, layout, keys, current_frame, n_prefill
-                )
+    def _current_frame(self, current: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """The last image as the model saw it, ``(3, H, W)`` in [0, 1], for the strategy."""
+        vision = self.model.config.vision_config
+        pixels, grid = current
+        return frames_from_pixel_values(
+            pixels, grid[None], vision.patch_size, vision.spatial_merge_size, vision.temporal_patch_size,
+            self.image_mean, self.image_std,
+        )[0]  # fmt: skip
+
+    def _vision_features(
+        self,
+        session: Session,
+        slices: list[tuple[torch.Tensor, torch.Tensor]],
+        layout: PromptLayout,
+        recompute: torch.Tensor,
+    ) -> tuple[dict[int, torch.Tensor], list[bool]]:
+        """Vision features of the images with a recomputed token (by image index), and which
+        images went through the vision tower at this step.
+
+        The vision tower sees each image alone, so a frame's features do not depend on the rest
+        of the prompt: they are kept per session (up to ``max_vision_frames``, least recently
+        used dropped) and computed once. An image whose tokens all reuse K/V needs none."""
+        needed = torch.zeros(layout.length, dtype=torch.bool, device=recompute.device)
+        needed[recompute] = True
+        wanted = [k for k, span in enumerate(layout.images) if bool(needed[span.start : span.end].any())]
+        missing = [k for k in wanted if layout.images[k].key not in session.vision]
+        if missing:
+            pixels = torch.cat([slices[k][0] for k in missing])
+            grids = torch.stack([slices[k][1] for k in missing])
+            features = self.model.model.get_image_features(pixels, grids).pooler_output
+            for k, part in zip(missing, features, strict=True):
+                session.vision[layout.images[k].key] = part
+        features = {}
+        for k in wanted:
+            session.vision.move_to_end(layout.images[k].key)
+            features[k] = session.vision[layout.images[k].key]
+        while len(session.vision) > self.max_vision_frames:
+            session.vision.popitem(last=False)
+        return features, [k in missing for k in range(len(layout.images))]
+
+    def _prefill(
+        self,
+        session: Session,
+        request: _Request,
+        layout: PromptLayout,
+        features: dict[int, torch.Tensor],
+        source: torch.Tensor,
+        recompute: torch.Tensor,
+    ) -> engine.KV:
+        """K/V of the prompt positions 0 .. L-2: reused ones gathered (keys re-rotated), the
+        rest through the decoder layers."""
+        text_model = self.model.model.language_model
+        n_prefill = source.shape[0]
+        inputs_embeds = text_model.embed_tokens(request.input_ids[:, :n_prefill])
+        for k, image in features.items():
+            span = layout.images[k]
+            inputs_embeds[0, span.start : span.end] = image.to(inputs_embeds.dtype)
+        positions = layout.position_ids[:, :n_prefill]
+        if bool((source >= 0).any()):
+            buffers = engine.gather_history(
+                session.kv, session.cached.position_ids, positions, source, text_model.rotary_emb
+            )
         else:
-            source = torch.full((n_prefill,), -1, dtype=torch.long, device=ids.device)
-            image_records = [
-                ImageRecord(n_tokens=span.length, n_reused=0, flushed=False, role="history") for span in layout.images
-            ]
-            image_records[-1].role = "current"
-            plan, n_prefix = None, 0
-        for record, cached in zip(image_records, vision_cached, strict=True):
-            record.vision_cached = cached
+            buffers = engine.empty_buffers(text_model, n_prefill, inputs_embeds)
+        attention = engine.prefill_attention(self.model.config._attn_implementation)
+        engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, attention)
+        return buffers
 
-        with clock.section("prefill"):
-            inputs_embeds = text_model.embed_tokens(input_ids[:, :n_prefill])
-            image_mask = ids[:n_prefill] == config.image_token_id
-            inputs_embeds[0, image_mask] = image_embeds.to(inputs_embeds.dtype)
-            prefill_positions = positions[:, 0, :n_prefill]
-            if full_recompute is None:
-                buffers = engine.gather_history(
-                    session.kv, session.layout.position_ids, prefill_positions, source, text_model.rotary_emb
-                )
-            else:
-                buffers = engine.empty_buffers(text_model, n_prefill, inputs_embeds)
-            recompute = torch.nonzero(source < 0).flatten()
-            engine.partial_prefill(
-                text_model, inputs_embeds, prefill_positions, recompute, buffers, config._attn_implementation
-            )
+    def _decode(
+        self, request: _Request, rope_deltas: torch.Tensor, buffers: engine.KV, kwargs: dict[str, Any]
+    ) -> tuple[Any, DynamicCache]:
+        """The stock ``generate`` from the filled cache: it computes the last prompt token (its
+        logits are the first answer token's) and decodes as usual."""
+        cache = DynamicCache(ddp_cache_data=buffers, config=self.model.config)
+        self.model.model.rope_deltas = rope_deltas
+        output = self._stock_generate(
+            input_ids=request.input_ids, attention_mask=torch.ones_like(request.input_ids), cache=cache, **kwargs
+        )
+        return output, cache
 
-        with clock.section("decode"):
-            cache = DynamicCache(ddp_cache_data=buffers, config=config)
-            qwen.rope_deltas = rope_deltas
-            output = self._stock_generate(
-                input_ids=input_ids, attention_mask=torch.ones_like(input_ids), cache=cache, **kwargs
-            )
-
-        session.kv = [(layer.keys[:, :, :length], layer.values[:, :, :length]) for layer in cache.layers]
-        session.layout = layout
-        session.image_keys = keys
-        session.current_frame = current_frame
-        session.text_signature = text_signature
+    def _remember(
+        self,
+        session: Session,
+        layout: PromptLayout,
+        match: Match,
+        cache: DynamicCache,
+        output: Any,
+        frame: torch.Tensor,
+        plan: TokenPlan | None,
+    ) -> None:
+        """Keep this step's K/V (the prompt and the answer tokens the decode fed back) for the next."""
+        sequences = output if isinstance(output, torch.Tensor) else output.sequences
+        session.kv = [(layer.keys, layer.values) for layer in cache.layers]
+        n_cached = session.kv[0][0].shape[2]
+        session.cached = layout.extend(sequences[0, layout.length : n_cached])
+        session.prompt_length = layout.length
+        if not match.follow_up:  # a follow-up turn keeps the base it continues
+            session.base_length, session.base_frame = layout.length, frame
+        session.current_frame = frame
         session.last_plan = plan
-        current = image_records[-1]
-        session.last_step = StepRecord(
+
+    def _step_record(
+        self,
+        session: Session,
+        layout: PromptLayout,
+        match: Match,
+        images: list[ImageRecord],
+        recompute: torch.Tensor,
+        clock: _Clock,
+    ) -> StepRecord:
+        current = images[-1]
+        return StepRecord(
             step=session.steps,
             session=session.name,
             strategy=self.strategy_name,
             n_tokens=layout.n_visual,
-            n_reused=sum(record.n_reused for record in image_records),
+            n_reused=sum(record.n_reused for record in images),
             n_recomputed=int(recompute.numel()),
-            n_prefix_reused=n_prefix,
-            n_prompt=length,
-            full_recompute=full_recompute,
+            n_prefix_reused=match.n_exact,
+            n_prompt=layout.length,
+            full_recompute=match.restart,
+            follow_up=match.follow_up,
             flushed=current.flushed,
             shift=current.shift,
             sim_freq=current.sim_freq,
             entropy=current.entropy,
             alpha=current.alpha,
             n_candidates=current.n_candidates,
-            images=image_records,
+            images=images,
             latency_ms=clock.total(),
         )
-        session.steps += 1
-        return output
 
-    def _vision_features(
-        self, session: Session, slices: list[tuple[torch.Tensor, torch.Tensor]], keys: list[tuple]
-    ) -> tuple[torch.Tensor, list[bool]]:
-        """Vision features of every image, in prompt order, and which came from the cache.
 
-        The vision tower sees each image alone, so a frame's features do not depend on the rest
-        of the prompt: every frame's features are kept (up to ``max_vision_frames``, least
-        recently used dropped) and computed once, so a frame shown again as history costs no
-        vision work."""
-        missing = [k for k, key in enumerate(keys) if key not in session.vision]
-        computed: dict[int, torch.Tensor] = {}
-        if missing:
-            pixels = torch.cat([slices[k][0] for k in missing])
-            grids = torch.stack([slices[k][1] for k in missing])
-            features = self.model.model.get_image_features(pixels, grids).pooler_output
-            computed = dict(zip(missing, features, strict=True))
-        parts = []
-        for k, key in enumerate(keys):
-            if k in computed:
-                part = computed[k]
-                session.vision[key] = part
-            else:
-                part = session.vision[key]
-                session.vision.move_to_end(key)
-            parts.append(part)
-        while len(session.vision) > self.max_vision_frames:
-            session.vision.popitem(last=False)
-        return torch.cat(parts), [k not in computed for k in range(len(keys))]
+@dataclass
+class _Request:
+    """The prompt part of a ``generate`` call, taken out of its keyword arguments and checked."""
 
-    def _plan_positions(
-        self,
-        session: Session,
-        layout: PromptLayout,
-        keys: list[tuple],
-        current_frame: torch.Tensor,
-        n_prefill: int,
-    ) -> tuple[torch.Tensor, list[ImageRecord], TokenPlan | None, int]:
-        """For each prefill position, its source in the last prompt (-1: recompute).
+    input_ids: torch.Tensor
+    pixel_values: torch.Tensor | None
+    image_grid_thw: torch.Tensor | None
+    attention_mask: torch.Tensor | None
+    mm_token_type_ids: torch.Tensor | None
 
-        - Text before the first image: reused exactly as far as it equals the last prompt's.
-        - A history frame that was in the last prompt (any slot, the current one included):
-          every token takes its K/V from there, moved to the new position by re-rotation.
-        - The current frame (the last image): as the strategy decides against the last prompt's
-          current frame.
-        - Everything else, text after the first image included: recomputed.
+    @classmethod
+    def pop_from(cls, inputs: torch.Tensor | None, kwargs: dict[str, Any], image_token_id: int) -> _Request:
+        for name in ("past_key_values", "cache"):  # InternNav passes past_key_values=None
+            if kwargs.get(name) is None:
+                kwargs.pop(name, None)
+        for unsupported in ("inputs_embeds", "pixel_values_videos", "cache", "past_key_values"):
+            if kwargs.get(unsupported) is not None:
+                raise FreqCacheError(f"FreqCache does not support passing {unsupported} to generate")
+        request = cls(
+            input_ids=kwargs.pop("input_ids", inputs),
+            pixel_values=kwargs.pop("pixel_values", None),
+            image_grid_thw=kwargs.pop("image_grid_thw", None),
+            attention_mask=kwargs.pop("attention_mask", None),
+            mm_token_type_ids=kwargs.pop("mm_token_type_ids", None),
+        )
+        request.check(image_token_id)
+        return request
 
-        Returns the sources, one record per image, the current frame's plan, and the length of
-        the exactly reused prefix.
-        """
-        device = layout.input_ids.device
-        previous = session.layout
-        source = torch.full((n_prefill,), -1, dtype=torch.long, device=device)
-        limit = min(layout.prefix_length, previous.prefix_length)
-        same = layout.input_ids[:limit] == previous.input_ids[:limit].to(device)
-        n_prefix = int(same.long().cumprod(0).sum())
-        source[:n_prefix] = torch.arange(n_prefix, device=device)
+    def check(self, image_token_id: int) -> None:
+        if self.input_ids is None:
+            raise FreqCacheError("FreqCache needs input_ids")
+        if self.input_ids.shape[0] != 1:
+            raise FreqCacheError(f"FreqCache supports batch size 1 per generate call, got {self.input_ids.shape[0]}")
+        if self.attention_mask is not None and not bool(self.attention_mask.all()):
+            raise FreqCacheError("FreqCache does not support padded prompts (attention_mask with zeros)")
+        if self.pixel_values is not None and self.image_grid_thw is None:
+            raise FreqCacheError("pixel_values were given without image_grid_thw")
+        if self.pixel_values is not None and int(self.input_ids[0, -1]) == image_token_id:
+            raise FreqCacheError("the prompt must end with text (use add_generation_prompt=True)")
 
-        previous_span = dict(zip(session.image_keys, previous.images, strict=True))
-        records: list[ImageRecord] = []
-        for span, key in zip(layout.images[:-1], keys[:-1], strict=True):
-            earlier = previous_span.get(key) if self.reuse_history else None
-            if earlier is None:
-                records.append(ImageRecord(n_tokens=span.length, n_reused=0, flushed=False, role="history"))
-                continue
-            source[span.start : span.end] = torch.arange(earlier.start, earlier.end, device=device)
-            records.append(ImageRecord(n_tokens=span.length, n_reused=span.length, flushed=False, role="history",
-                                       source="last prompt"))  # fmt: skip
-
-        span, earlier = layout.images[-1], previous.images[-1]
-        plan = self.strategy.plan(session.current_frame, current_frame)
-        reused = torch.nonzero(plan.reuse_mask.flatten()).flatten().to(device)
-        source[span.start + reused] = earlier.start + plan.source_index.flatten().to(device)[reused]
-        record = _image_record(plan, span.length)
-        record.source = "strategy"
-        records.append(record)
-        return source, records, plan, n_prefix
+    def model_inputs(self) -> dict[str, Any]:
+        return {
+            "input_ids": self.input_ids, "attention_mask": self.attention_mask, "pixel_values": self.pixel_values,
+            "image_grid_thw": self.image_grid_thw, "mm_token_type_ids": self.mm_token_type_ids,
+        }  # fmt: skip
 
 
 def _image_slices(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -471,8 +489,29 @@ def _signs(length: int, device: str) -> torch.Tensor:
     return (torch.randint(0, 2, (length,), generator=generator).double() * 2 - 1).to(device)
 
 
-def _image_record(plan: TokenPlan, n_tokens: int) -> ImageRecord:
-    record = ImageRecord(n_tokens=n_tokens, n_reused=plan.n_reused, flushed=plan.flushed)
+def _image_records(
+    layout: PromptLayout, match: Match, plan: TokenPlan | None, computed: list[bool]
+) -> list[ImageRecord]:
+    """One record per image: how many of its tokens reused K/V, and from where."""
+    records = []
+    for index, span in enumerate(layout.images):
+        role = "current" if index == len(layout.images) - 1 else "history"
+        if span.end <= match.n_exact:
+            record = ImageRecord(n_tokens=span.length, n_reused=span.length, flushed=False, source="exact")
+        elif index in match.carried:
+            record = ImageRecord(n_tokens=span.length, n_reused=span.length, flushed=False, source="last prompt")
+        elif role == "current" and plan is not None:
+            record = _strategy_record(plan, span.length)
+        else:
+            record = ImageRecord(n_tokens=span.length, n_reused=0, flushed=False)
+        record.role = role
+        record.vision_cached = not computed[index]
+        records.append(record)
+    return records
+
+
+def _strategy_record(plan: TokenPlan, n_tokens: int) -> ImageRecord:
+    record = ImageRecord(n_tokens=n_tokens, n_reused=plan.n_reused, flushed=plan.flushed, source="strategy")
     details = plan.details
     if details is not None:
         record.shift = (int(details.shift[0]), int(details.shift[1]))
