@@ -4,9 +4,10 @@
 
 The `mini` random checkpoint on every `stride`-th frame of the office walk, resized to 384x384
 (392x392 after the processor: 196 tokens a frame), history sampled as InternNav does. Three runs
-per step on the same weights, interleaved: `none` (stock), FreqCache on the current frame only
-(history frames recomputed, their vision features still cached), and FreqCache with history
-frames' K/V moved from the last prompt. Prints per-step figures and a summary.
+per step on the same weights, interleaved: `none` (stock), FreqCache without moved images
+(`reuse_history = False`: the exact prefix and the current frame only; vision features still
+cached), and FreqCache with images' K/V moved from the last prompt. Prints per-step figures and
+a summary.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} CPU cores, device {device}, torch {torch.__version__}")
 
     rows = []
-    print(f"{'step':>4} {'images':>6} {'visual':>6} {'none ms':>8} | {'current-only':>20} | {'with history':>20}")
+    print(f"{'step':>4} {'images':>6} {'visual':>6} {'none ms':>8} | {'not moved':>20} | {'with history':>20}")
     for step, image in enumerate(frames):
         history: list[Image.Image] = [frames[i] for i in sample_history(step, args.history)]
         text = processor.apply_chat_template(
@@ -71,7 +72,7 @@ def main() -> None:
     steady = [row for row in rows if row[4].full_recompute is None]
     print(f"\n## summary over the {len(steady)} steps without a full recompute (of {len(rows)})")
     print(f"visual tokens per prompt (median): {statistics.median(r[4].n_tokens for r in steady):.0f}")
-    for label, index, record in (("current frame only", 1, 3), ("with history K/V", 2, 4)):
+    for label, index, record in (("without moved images", 1, 3), ("with history K/V", 2, 4)):
         reuse = statistics.mean(r[record].reuse_ratio for r in steady)
         recomputed = statistics.mean(r[record].n_recomputed / (r[record].n_prompt - 1) for r in steady)
         speedup = statistics.median(r[0] / r[index] for r in steady)
@@ -79,7 +80,7 @@ def main() -> None:
         print(f"{label:20}: mean reuse {reuse:.3f} of visual tokens, recomputed share {recomputed:.3f}, "
               f"median speedup vs none {speedup:.2f}x, vision {vision:.0f} ms")  # fmt: skip
     gain = statistics.median(r[1] / r[2] for r in steady)
-    print(f"with history vs current frame only: median speedup {gain:.2f}x")
+    print(f"moved images vs not: median speedup {gain:.2f}x")
 
 
 if __name__ == "__main__":

@@ -119,3 +119,33 @@ def internnav_follow_up(messages: list[dict], answer: str, rng: random.Random) -
         {"role": "assistant", "content": [{"type": "text", "text": answer}]},
         {"role": "user", "content": turn},
     ]
+
+
+class InternNavPrompts:
+    """Each System-2 call's messages and images, built the way InternNav's evaluator builds them.
+
+    ``step(frame)`` is a regular step: the frame joins the episode's frames, up to
+    ``num_history`` earlier ones are sampled as history (``np.linspace``), and the words before
+    the current image are drawn at random. ``follow_up(answer, view)`` is the look-down turn
+    after that step. Images are whatever the caller passes (PIL images for a processor).
+    """
+
+    def __init__(self, instruction: str, num_history: int = 8, seed: int = 0) -> None:
+        self.instruction = instruction
+        self.num_history = num_history
+        self.rng = random.Random(seed)
+        self.frames: list[object] = []
+        self.messages: list[dict] = []
+        self.images: list[object] = []
+
+    def step(self, frame: object) -> tuple[list[dict], list[object]]:
+        history = [self.frames[i] for i in sample_history(len(self.frames), self.num_history)]
+        self.frames.append(frame)
+        self.messages = internnav_messages(self.instruction, len(history), self.rng)
+        self.images = [*history, frame]
+        return self.messages, self.images
+
+    def follow_up(self, answer: str, view: object) -> tuple[list[dict], list[object]]:
+        self.messages = internnav_follow_up(self.messages, answer, self.rng)
+        self.images = [*self.images, view]
+        return self.messages, self.images

@@ -54,7 +54,8 @@ class StepRecord:
         n_prefix_reused: prompt positions reused exactly (the prefix equal to the last step's).
         n_prompt: prompt length.
         full_recompute: why nothing was reused (``first step``, ``text changed``), or None.
-        follow_up: the prompt continued the last prompt and its answer (a follow-up turn).
+        follow_up: the prompt continued the last prompt and its answer (a follow-up turn), or
+            repeated the last prompt: all reused exactly, nothing planned.
         flushed: the strategy saw a scene cut (for the current frame).
         shift, sim_freq, entropy, alpha, n_candidates: the current frame's analysis (last image).
         images: one record per image.

@@ -12,7 +12,7 @@ from transformers import AttentionInterface, Qwen2_5_VLForConditionalGeneration
 from transformers.integrations.sdpa_attention import sdpa_attention_forward
 
 import freqcache_hf  # noqa: F401
-from freqcache_hf.prompts import internnav_follow_up, internnav_messages, sample_history
+from freqcache_hf.prompts import InternNavPrompts, internnav_messages
 
 INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 GEN = {"max_new_tokens": 3, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
@@ -35,15 +35,12 @@ def inputs_for(processor, messages, images):
 
 
 def internnav_episode(processor, office, steps: int, max_history: int = 3, seed: int = 0):
-    """Per step: (messages, images, processor inputs) as InternNav's System 2 builds them."""
-    rng = random.Random(seed)
-    frames = [office.image(3 * t) for t in range(steps)]
+    """Per step: (prompt builder, images, processor inputs) as InternNav's System 2 builds them."""
+    prompts = InternNavPrompts(INSTRUCTION, num_history=max_history, seed=seed)
     episode = []
     for t in range(steps):
-        history = [frames[i] for i in sample_history(t, max_history)]
-        messages = internnav_messages(INSTRUCTION, len(history), rng)
-        images = [*history, frames[t]]
-        episode.append((messages, images, inputs_for(processor, messages, images)))
+        messages, images = prompts.step(office.image(3 * t))
+        episode.append((prompts, images, inputs_for(processor, messages, images)))
     return episode
 
 
@@ -93,11 +90,9 @@ def test_a_follow_up_turn_reuses_everything_before_it_exactly(office, processor,
     episode = internnav_episode(processor, office, 3)
     for _, _, inputs in episode:
         output = model.generate(**inputs, **GEN)
-    messages, images, inputs = episode[-1]
+    prompts, images, inputs = episode[-1]
     answer = processor.decode(output.sequences[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True)
-    follow_up = inputs_for(
-        processor, internnav_follow_up(messages, answer, random.Random(2)), [*images, office.image(100)]
-    )
+    follow_up = inputs_for(processor, *prompts.follow_up(answer, office.image(100)))
     got = model.generate(**follow_up, **GEN)
     record = model.freqcache.last_step
     assert record.follow_up and record.full_recompute is None
@@ -109,10 +104,7 @@ def test_a_follow_up_turn_reuses_everything_before_it_exactly(office, processor,
     assert max_logit_difference(got, expected) < 1e-5
 
     # The next step is planned against the forward frame, not the look-down view.
-    rng = random.Random(3)
-    history = [office.image(3 * i) for i in sample_history(3, 3)]
-    step = inputs_for(processor, internnav_messages(INSTRUCTION, 3, rng), [*history, office.image(9)])
-    model.generate(**step, **GEN)
+    model.generate(**inputs_for(processor, *prompts.step(office.image(9))), **GEN)
     record = model.freqcache.last_step
     assert not record.follow_up and record.full_recompute is None
     assert record.images[-1].source == "strategy" and not record.flushed

@@ -49,13 +49,20 @@ def gather_history(
         Per layer, new (keys, values) ``(1, kv_heads, L, head_dim)``; entries at recomputed
         positions are left uninitialised for ``partial_prefill`` to fill.
     """
-    reused = torch.nonzero(source >= 0).flatten()
+    length = source.shape[0]
+    # The leading run of unmoved positions that reuse themselves (the exact prefix): a plain copy.
+    same = source == torch.arange(length, device=source.device)
+    span = min(length, history_positions.shape[1])
+    same[:span] &= (positions[:, :span] == history_positions[:, :span].to(positions.device)).all(dim=0)
+    same[span:] = False
+    head = int(same.long().cumprod(0).sum())
+
+    reused = head + torch.nonzero(source[head:] >= 0).flatten()
     src = source[reused]
     delta = positions[:, reused] - history_positions[:, src].to(positions.device)
     moved = (delta != 0).any(dim=0)
     moved_dst, moved_src = reused[moved], src[moved]
     kept_dst, kept_src = reused[~moved], src[~moved]
-    length = source.shape[0]
 
     buffers: KV = []
     cos = sin = None
@@ -63,6 +70,8 @@ def gather_history(
         batch, heads, _, head_dim = keys_prev.shape
         keys = keys_prev.new_empty(batch, heads, length, head_dim)
         values = values_prev.new_empty(batch, heads, length, head_dim)
+        keys[:, :, :head] = keys_prev[:, :, :head]
+        values[:, :, :head] = values_prev[:, :, :head]
         keys[:, :, kept_dst] = keys_prev[:, :, kept_src]
         values[:, :, reused] = values_prev[:, :, src]  # values carry no position
         if moved_dst.numel():

@@ -11,7 +11,8 @@ pixels). The rules, in order:
    identical, so they are what the model would compute.
 2. **Follow-up turn.** A prompt that starts with the whole last prompt (and, as far as they match,
    the tokens generated for it) continues the conversation: its exact prefix is reused and
-   everything after it is computed. Nothing is approximated.
+   everything after it is computed. Nothing is approximated. (The last prompt sent again is
+   treated the same way: all of it is the exact prefix.)
 3. **Text edits.** Otherwise the prompt is compared with the base segment by segment. Text may
    change only near an image: each edit, with the text between it and the nearest image, spans
    at most ``max_text_edit`` tokens (InternNav's random words before the current frame, its
@@ -49,7 +50,7 @@ class Match:
 
     Attributes:
         n_exact: positions ``0 .. n_exact-1`` reuse the cached K/V exactly.
-        follow_up: the prompt continues the last prompt and its answer (rule 2).
+        follow_up: the prompt continues (or repeats) the last prompt (rule 2).
         restart: why nothing is reused (``first step``, ``text changed``), or None.
         carried: new image index -> the same picture in the cached sequence (rule 4).
         current: the base's current image, which the strategy plans the new current image
@@ -163,7 +164,7 @@ def match_prompt(
         return Match(restart=FIRST_STEP)
     n_prefill = new.length - 1  # the last prompt token goes with the decode
     n_exact = exact_prefix(cached, new, n_prefill)
-    if n_exact >= prompt_length:
+    if n_exact >= prompt_length or n_exact == n_prefill:  # continues the last prompt, or repeats it
         return Match(n_exact=n_exact, follow_up=True)
     base = cached.truncate(base_length)
     if not text_edits_are_local(base, new, markers, max_text_edit):

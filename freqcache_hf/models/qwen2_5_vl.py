@@ -475,18 +475,20 @@ def _image_slices(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> l
 
 
 def image_key(pixels: torch.Tensor, grid: torch.Tensor) -> tuple:
-    """Identity of an image from its processed pixels: its grid and two float64 projections of
-    the pixels (a sum and a fixed pseudo-random +-1 weighting). Different frames collide with
-    negligible probability; the same frame gives the same key wherever it sits in a prompt."""
-    flat = pixels.reshape(-1).double()
-    signs = _signs(flat.numel(), str(flat.device))
-    return (*grid.tolist(), round(float(flat.sum()), 6), round(float(flat @ signs), 6))
+    """Identity of an image from its processed pixels: its grid and two sums of the pixels' bit
+    patterns, plain and weighted by fixed pseudo-random odd integers, both wrapping in 32 bits.
+    Equal pixels give equal keys wherever the image sits in a prompt; a changed pixel changes
+    the key except with negligible probability."""
+    flat = pixels.contiguous().reshape(-1)
+    bits = flat.view(torch.int32) if flat.element_size() == 4 else flat.float().view(torch.int32)
+    weights = _weights(bits.numel(), str(bits.device))
+    return (*grid.tolist(), int(bits.sum(dtype=torch.int32)), int((bits * weights).sum(dtype=torch.int32)))
 
 
 @functools.lru_cache(maxsize=8)
-def _signs(length: int, device: str) -> torch.Tensor:
+def _weights(length: int, device: str) -> torch.Tensor:
     generator = torch.Generator().manual_seed(20251213)
-    return (torch.randint(0, 2, (length,), generator=generator).double() * 2 - 1).to(device)
+    return (torch.randint(0, 2**30, (length,), generator=generator, dtype=torch.int32) * 2 + 1).to(device)
 
 
 def _image_records(
