@@ -42,6 +42,21 @@ def test_config_is_passed_to_the_strategy(tiny_model_dir):
     assert paper.freqcache.strategy.config == FrequencyConfig.paper(edge_lambda=0.5)
 
 
+def test_a_config_of_another_preset_is_refused_before_loading(tiny_model_dir, monkeypatch):
+    def no_loading(*args, **kwargs):
+        raise AssertionError("the weights were loaded")
+
+    monkeypatch.setattr(freqcache_hf.models.patch, "_original_from_pretrained", no_loading)
+    with pytest.raises(FreqCacheError, match="strategy 'freqcache-paper' uses the 'paper' preset"):
+        Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            tiny_model_dir, cache_strategy="freqcache-paper", freqcache_config=FrequencyConfig.default(alpha_max=0.3)
+        )
+    with pytest.raises(FreqCacheError, match="FreqCache setting tau_mig must be a number, got 'abc'"):
+        Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            tiny_model_dir, cache_strategy="freqcache", freqcache_config={"tau_mig": "abc"}
+        )
+
+
 def test_unknown_strategy_lists_the_valid_ones(tiny_model_dir):
     with pytest.raises(
         FreqCacheError,

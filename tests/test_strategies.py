@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from freqcache_hf import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.selection import (
     STRATEGIES,
@@ -83,10 +84,45 @@ def test_ablations_keep_user_settings():
 
 
 def test_bad_strategy_settings_are_clear():
-    with pytest.raises(ValueError, match="bad settings for strategy 'visual'"):
+    with pytest.raises(FreqCacheError, match="unknown setting 'speed' for strategy 'visual'; known: threshold"):
         make_strategy("visual", {"speed": 3})
-    with pytest.raises(ValueError, match="not a FrequencyConfig"):
+    with pytest.raises(FreqCacheError, match="setting threshold of strategy 'visual' must be float, got 'high'"):
+        make_strategy("visual", {"threshold": "high"})
+    with pytest.raises(FreqCacheError, match="not a FrequencyConfig"):
         make_strategy("naive-freq", FrequencyConfig.default())
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"nosuch": 1}, "unknown FreqCache setting 'nosuch'; known: block_size, spectrum_scale"),
+        ({"tau_mig": "abc"}, "FreqCache setting tau_mig must be a number, got 'abc'"),
+        ({"token_gate": 1}, "FreqCache setting token_gate must be true or false, got 1"),
+        ({"window": "gauss"}, "FreqCache setting window must be one of 'none', 'hann', 'tukey', got 'gauss'"),
+        ({"preset_name": "paper"}, "unknown FreqCache setting 'preset_name'"),
+        ({"dct_cutoff": 2.5}, "FreqCache setting dct_cutoff must be an integer or null, got 2.5"),
+    ],
+)
+def test_freqcache_settings_are_checked(settings, message):
+    with pytest.raises(FreqCacheError, match=message):
+        make_strategy("freqcache", settings)
+
+
+@pytest.mark.parametrize("name", ["freqcache", "freqcache-paper", "freqcache-no-edge"])
+def test_a_strategy_keeps_its_own_preset(name):
+    # The config actually used, not the label: settings apply on top of the strategy's preset.
+    strategy = make_strategy(name, {"alpha_max": 0.4})
+    preset = STRATEGIES[name].preset
+    assert strategy.config == FrequencyConfig.preset(preset, alpha_max=0.4).replace(**STRATEGIES[name].overrides)
+    other = FrequencyConfig.paper() if preset == "default" else FrequencyConfig.default()
+    with pytest.raises(FreqCacheError, match=f"strategy '{name}' uses the '{preset}' preset"):
+        make_strategy(name, other)
+
+
+def test_an_ablation_refuses_to_switch_its_module_back_on():
+    with pytest.raises(FreqCacheError, match="'freqcache-no-edge' sets edge_refresh=False"):
+        make_strategy("freqcache-no-edge", {"edge_refresh": True})
+    assert make_strategy("freqcache-no-edge", {"edge_refresh": False}).config.edge_refresh is False
 
 
 def test_users_can_register_their_own_strategy(office, tiny_model_dir, processor):

@@ -8,12 +8,16 @@ on the HoloLens office walk (see ``docs/default-preset.md`` for the measurements
 from __future__ import annotations
 
 import dataclasses
+import types
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
 from freqcache_hf.frequency.spectra import WindowKind
 
 EntropyNorm = Literal["raw", "log_n", "calibrated"]
+PresetName = Literal["default", "paper"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,11 @@ class FrequencyConfig:
         edge_refresh: Module II's refresh mask; ``False`` (an ablation) marks no token as an edge.
         fixed_alpha: replace Module III by a fixed budget alpha_t (an ablation); ``None`` for the
             entropy-driven budget.
+        preset_name: the preset the other fields started from (``default`` or ``paper``); not
+            a setting of its own: a strategy refuses a config of another preset than its own.
+
+    Every field is type-checked (an int is accepted for a float); ``from_settings`` also refuses
+    names that are not fields.
     """
 
     block_size: int = 28
@@ -82,8 +91,13 @@ class FrequencyConfig:
     migration: bool = True
     edge_refresh: bool = True
     fixed_alpha: float | None = None
+    preset_name: PresetName = "default"
 
     def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for field in dataclasses.fields(self):
+            value = _checked(field.name, getattr(self, field.name), hints[field.name])
+            object.__setattr__(self, field.name, value)
         if self.block_size < 2:
             raise ValueError(f"block_size must be at least 2, got {self.block_size}")
         if not 0.0 <= self.alpha_min <= self.alpha_max <= 1.0:
@@ -118,6 +132,7 @@ class FrequencyConfig:
             entropy_norm="raw",
             alpha_min=0.08,
             alpha_max=0.5,
+            preset_name="paper",
         )
         values.update(overrides)
         return cls(**values)  # type: ignore[arg-type]
@@ -135,6 +150,16 @@ class FrequencyConfig:
             raise ValueError(f"unknown preset {name!r}; choose one of: {', '.join(presets)}")
         return presets[name](**overrides)
 
+    @classmethod
+    def from_settings(cls, preset: str, settings: Mapping[str, object]) -> FrequencyConfig:
+        """Preset ``preset`` with ``settings`` (field name -> value) applied, every name and value
+        checked: the one way strategies, ``from_pretrained`` and the CLI build a config."""
+        known = setting_names()
+        for name in settings:
+            if name not in known:
+                raise ValueError(f"unknown FreqCache setting {name!r}; known: {', '.join(known)}")
+        return cls.preset(preset, **settings)
+
     def replace(self, **changes: object) -> FrequencyConfig:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
@@ -143,3 +168,38 @@ class FrequencyConfig:
     def effective_dct_cutoff(self) -> int:
         """The cutoff of Eq. 3-4: max(1, floor(P / 4)) unless set explicitly."""
         return self.dct_cutoff if self.dct_cutoff is not None else max(1, self.block_size // 4)
+
+
+def setting_names() -> list[str]:
+    """The fields a user may set (every field but ``preset_name``)."""
+    return [field.name for field in dataclasses.fields(FrequencyConfig) if field.name != "preset_name"]
+
+
+def _checked(name: str, value: object, expected: object) -> object:
+    """``value`` if it has the annotated type (an int given for a float becomes a float), else a
+    ValueError naming the setting."""
+    options = typing.get_args(expected) if isinstance(expected, types.UnionType) else (expected,)
+    for option in options:
+        if option is type(None) and value is None:
+            return value
+        if typing.get_origin(option) is Literal and isinstance(value, str) and value in typing.get_args(option):
+            return value
+        if option is bool and isinstance(value, bool):
+            return value
+        if option is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if option is float and isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+    raise ValueError(f"FreqCache setting {name} must be {_describe(options)}, got {value!r}")
+
+
+def _describe(options: tuple[object, ...]) -> str:
+    words = []
+    for option in options:
+        if typing.get_origin(option) is Literal:
+            words.append("one of " + ", ".join(repr(v) for v in typing.get_args(option)))
+        elif option is type(None):
+            words.append("null")
+        else:
+            words.append({bool: "true or false", int: "an integer", float: "a number"}.get(option, str(option)))
+    return " or ".join(words)

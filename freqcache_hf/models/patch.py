@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.selection.registry import NO_STRATEGY, STRATEGIES, strategy_names
+from freqcache_hf.selection.registry import NO_STRATEGY, STRATEGIES, make_strategy, strategy_names
 
 # The range the engine is tested on; it drives Transformers internals that move between minors.
 TESTED_TRANSFORMERS = ((5, 27), (5, 28))
@@ -44,6 +44,7 @@ def _from_pretrained(cls, *args: Any, cache_strategy: str | None = None, freqcac
     if not isinstance(cache_strategy, str) or cache_strategy not in STRATEGIES:
         raise FreqCacheError(f"unknown cache_strategy {cache_strategy!r}; valid: {', '.join(strategy_names())}")
     check_transformers_version()
+    make_strategy(cache_strategy, freqcache_config)  # bad settings fail here, before the weights load
 
     from transformers import Qwen2_5_VLForConditionalGeneration
 

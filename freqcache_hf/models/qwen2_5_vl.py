@@ -70,9 +70,9 @@ def make_controller(
     its own sessions), as ``freqcache bench`` does to compare strategies on the same weights."""
     if not isinstance(model, Qwen2_5_VLForConditionalGeneration):
         raise FreqCacheError(f"FreqCache needs a Qwen2.5-VL model; got {type(model).__name__}")
+    strategy = make_strategy(strategy_name, config)
     try:
         check_rotary_is_a_rotation(model.model.language_model.rotary_emb)
-        strategy = make_strategy(strategy_name, config)
     except ValueError as error:
         raise FreqCacheError(str(error)) from error
     mean, std = _normalisation(checkpoint)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import ClassVar
 
 import torch
@@ -17,9 +18,23 @@ class FreqCacheStrategy(ReuseStrategy):
     preset = "default"
     overrides: ClassVar[dict[str, object]] = {}  # what an ablation switches off
 
-    def __init__(self, config: FrequencyConfig | dict | None = None) -> None:
-        if config is None or isinstance(config, dict):
-            config = FrequencyConfig.preset(self.preset, **(config or {}))
+    def __init__(self, config: FrequencyConfig | Mapping[str, object] | None = None) -> None:
+        """``config``: settings applied to this strategy's preset (a mapping of ``FrequencyConfig``
+        fields), or a ``FrequencyConfig`` built from that same preset. Raises ValueError for an
+        unknown setting, a value of the wrong type, a config of another preset, or a setting that
+        contradicts what this strategy switches off."""
+        if isinstance(config, FrequencyConfig):
+            if config.preset_name != self.preset:
+                raise ValueError(
+                    f"strategy {self.name!r} uses the {self.preset!r} preset, but the FrequencyConfig given was "
+                    f"built from {config.preset_name!r}; pass the settings to change as a dict instead"
+                )
+        else:
+            settings = dict(config or {})
+            for name, value in self.overrides.items():
+                if name in settings and settings[name] != value:
+                    raise ValueError(f"strategy {self.name!r} sets {name}={value!r}; it cannot be changed")
+            config = FrequencyConfig.from_settings(self.preset, settings)
         self.config = config.replace(**self.overrides) if self.overrides else config
 
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:

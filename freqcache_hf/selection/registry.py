@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import inspect
+import typing
+from collections.abc import Mapping
+
+from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.selection.ablations import FreqCacheFixedBudget, FreqCacheNoEdge, FreqCacheNoMigration
 from freqcache_hf.selection.base import ReuseStrategy
@@ -26,20 +31,37 @@ def strategy_names() -> list[str]:
     return [NO_STRATEGY, *STRATEGIES]
 
 
-def make_strategy(name: str, config: FrequencyConfig | dict | None = None) -> ReuseStrategy:
-    """Build a registered strategy. ``config``: for the FreqCache family a ``FrequencyConfig`` or
-    a dict of its fields; for other strategies a dict of constructor arguments."""
+def make_strategy(name: str, settings: FrequencyConfig | Mapping[str, object] | None = None) -> ReuseStrategy:
+    """Build a registered strategy: the one way ``from_pretrained``, ``freqcache run`` and
+    ``freqcache bench`` configure one. ``settings``: for the FreqCache family, ``FrequencyConfig``
+    fields applied to the strategy's own preset (or a ``FrequencyConfig`` of that preset); for
+    other strategies, their constructor arguments. Raises FreqCacheError (one line) for an
+    unknown strategy or setting and for a value of the wrong type."""
     if name not in STRATEGIES:
-        raise ValueError(f"unknown cache_strategy {name!r}; valid: {', '.join(strategy_names())}")
+        raise FreqCacheError(f"unknown cache_strategy {name!r}; valid: {', '.join(strategy_names())}")
     cls = STRATEGIES[name]
-    if issubclass(cls, FreqCacheStrategy):
-        return cls(config)
-    if isinstance(config, FrequencyConfig):
-        raise ValueError(f"strategy {name!r} takes a dict of its own settings, not a FrequencyConfig")
     try:
-        return cls(**(config or {}))
-    except TypeError as error:
-        raise ValueError(f"bad settings for strategy {name!r}: {error}") from error
+        if issubclass(cls, FreqCacheStrategy):
+            return cls(settings)
+        if isinstance(settings, FrequencyConfig):
+            raise ValueError(f"strategy {name!r} takes a dict of its own settings, not a FrequencyConfig")
+        return cls(**_checked_arguments(cls, dict(settings or {})))
+    except ValueError as error:
+        raise FreqCacheError(str(error)) from error
+
+
+def _checked_arguments(cls: type[ReuseStrategy], settings: dict[str, object]) -> dict[str, object]:
+    """A strategy's constructor arguments, checked against its signature and annotations."""
+    hints = typing.get_type_hints(cls.__init__)
+    known = [name for name in inspect.signature(cls.__init__).parameters if name != "self"]
+    for key, value in settings.items():
+        if key not in known:
+            raise ValueError(f"unknown setting {key!r} for strategy {cls.name!r}; known: {', '.join(known) or 'none'}")
+        expected = hints.get(key)
+        numeric = expected in (int, float) and isinstance(value, int | float) and not isinstance(value, bool)
+        if expected in (int, float, bool) and not (numeric or (expected is bool and isinstance(value, bool))):
+            raise ValueError(f"setting {key} of strategy {cls.name!r} must be {expected.__name__}, got {value!r}")
+    return settings
 
 
 for _strategy in (
