@@ -1,31 +1,35 @@
 """The ``freqcache`` command line: ``run`` (instruction-plus-video inference with per-step reuse
-and latency) and ``tiny-model`` (write the embedded random checkpoints).
+and latency), ``bench`` (strategies side by side), ``strategies`` and ``tiny-model``.
 
-Data goes to stdout (the table, or JSON lines with ``--format json``); progress, notes and
-warnings go to stderr. Bad input is one line on stderr and exit code 2.
+Data goes to stdout (the table, or JSON lines with ``--format json``); notes and warnings go to
+stderr. Bad input — a usage error included — is one line ``error: …`` on stderr and exit code 2.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import IO, Annotated, Any
 
 import typer
-from rich.console import Console
-from rich.live import Live
-from rich.table import Table
+from typer.exceptions import TyperException
+
+from freqcache_hf.cli.checks import RunError, parse_settings, parse_size
 
 app = typer.Typer(
-    help="FreqCache for Qwen2.5-VL navigation models.", no_args_is_help=True, pretty_exceptions_enable=False
-)
-# A pipe or a file gets the whole table rather than one squeezed to 80 columns.
-stdout = Console(width=None if sys.stdout.isatty() else 200)
-stderr = Console(stderr=True, width=None if sys.stderr.isatty() else 200)
+    help="FreqCache for Qwen2.5-VL navigation models.", pretty_exceptions_enable=False,
+    rich_markup_mode=None, add_completion=False,
+)  # fmt: skip
 
 USAGE_ERROR = 2
+RANDOM_WEIGHTS_NOTE = (
+    "agree: the answer equals the stock model's on the same prompt; with random weights this says whether reuse "
+    "flips an untrained network's greedy tokens, not whether a trained robot would still steer right"
+)
 
 
 class OutputFormat(str, Enum):
@@ -34,204 +38,206 @@ class OutputFormat(str, Enum):
 
 
 class PromptTemplate(str, Enum):
-    qwen = "qwen"
+    internnav = "internnav"
     internvla_n1 = "internvla-n1"
+    qwen = "qwen"
+
+
+class Preset(str, Enum):
+    default = "default"
+    paper = "paper"
+
+
+class DType(str, Enum):
+    float32 = "float32"
+    bfloat16 = "bfloat16"
+    float16 = "float16"
+
+
+class Size(str, Enum):
+    tiny = "tiny"
+    mini = "mini"
 
 
 def fail(message: str) -> None:
     """One line on stderr, exit code 2."""
-    stderr.print(f"error: {message}", markup=False, highlight=False)
+    print(f"error: {message}", file=sys.stderr)
     raise typer.Exit(USAGE_ERROR)
 
 
 def log(message: str) -> None:
-    stderr.print(message, markup=False, highlight=False)
+    print(message, file=sys.stderr)
 
 
-def parse_overrides(values: list[str]) -> dict[str, Any]:
-    """``--set key=value`` pairs, values read as JSON where they parse (numbers, true, null).
-    The strategy validates the keys: FrequencyConfig fields for the FreqCache family, constructor
-    arguments (e.g. ``threshold``, ``top_k``) for the baselines."""
-    overrides: dict[str, Any] = {}
-    for item in values:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            fail(f"--set expects key=value, got {item!r}")
-        try:
-            overrides[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            overrides[key] = raw
-    return overrides
+def line_width() -> int:
+    """The terminal's width, or ``$COLUMNS``, or 100 for a pipe or a file."""
+    if sys.stdout.isatty():
+        return shutil.get_terminal_size((100, 24)).columns
+    return int(os.environ.get("COLUMNS", "100"))
 
 
-def parse_size(value: str | None) -> tuple[int, int] | None:
-    if value is None:
-        return None
-    width, sep, height = value.lower().partition("x")
-    if not sep or not width.isdigit() or not height.isdigit() or int(width) < 28 or int(height) < 28:
-        fail(f"--resize expects WIDTHxHEIGHT of at least 28x28, got {value!r}")
-    return int(width), int(height)
+class JsonSink:
+    """``--json FILE``: opened when the first record is ready (an existing file is not truncated
+    by a run that fails before it starts), one record per line, flushed at each step."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path, self.handle = path, None
+
+    def write(self, record: dict[str, Any]) -> None:
+        if self.path is None:
+            return
+        if self.handle is None:
+            self.handle = self.path.open("w")
+        self.handle.write(json.dumps(record) + "\n")
+        self.handle.flush()
+
+    def close(self) -> None:
+        if self.handle is not None:
+            self.handle.close()
 
 
-def _fmt(value: Any, spec: str = "") -> str:
-    if value is None:
-        return "–"
-    return format(value, spec)
+def print_strategies(out: IO[str]) -> None:
+    from freqcache_hf.selection import strategy_names
 
-
-def step_row(record: dict[str, Any]) -> list[str]:
-    latency = record["latency_ms"]
-    reused = f"{record['n_reused']}/{record['n_tokens']} ({100 * record['reuse_ratio']:.0f}%)"
-    flush = "layout" if record.get("full_recompute") == "layout changed" else ("yes" if record["flushed"] else "")
-    row = [
-        str(record["step"]), record["frame"], flush,
-        "–" if record["shift"] is None else f"{record['shift'][0]},{record['shift'][1]}",
-        _fmt(record["sim_freq"], ".3f"), _fmt(record["entropy"], ".2f"), _fmt(record["alpha"], ".3f"),
-        _fmt(record["n_candidates"]), reused, _fmt(latency["analysis"], ".1f"), _fmt(latency["prefill"], ".1f"),
-        _fmt(latency["decode"], ".1f"), f"{latency['total']:.1f}",
-    ]  # fmt: skip
-    if "compare" in record:
-        compare = record["compare"]
-        row += [f"{compare['speedup']:.2f}x", "yes" if compare["agree"] else "NO"]
-    row.append(record["output"].replace("\n", " ")[:40])
-    return row
-
-
-def make_table(compare: bool) -> Table:
-    table = Table(title="freqcache run", show_lines=False)
-    for name in ("step", "frame", "flush", "shift", "Sim_freq", "entropy", "α_t", "cand.", "reused/N",
-                 "analysis ms", "prefill ms", "decode ms", "total ms"):  # fmt: skip
-        table.add_column(name, justify="left" if name == "frame" else "right", no_wrap=True)
-    if compare:
-        table.add_column("speedup", justify="right")
-        table.add_column("agree", justify="center")
-    table.add_column("output", no_wrap=True)
-    return table
+    for name in strategy_names():
+        print(name, file=out)
 
 
 @app.command()
 def run(
-    path: Annotated[Path, typer.Argument(help="A folder of frames, a video file or a dataset saved with `datasets`.")],
-    instruction: Annotated[str, typer.Option("--instruction", "-i", help="The navigation instruction.")] = "",
-    model: Annotated[Path | None, typer.Option(help="Checkpoint folder (default: the embedded tiny model).")] = None,
-    strategy: Annotated[str, typer.Option(help="Cache strategy (see --list-strategies).")] = "freqcache",
+    path: Annotated[
+        Path | None,
+        typer.Argument(metavar="PATH", help="A folder of frames, a video file or a dataset saved with `datasets`."),
+    ] = None,
+    instruction: Annotated[
+        str, typer.Option("--instruction", "-i", metavar="TEXT", help="The navigation instruction.")
+    ] = "",
+    model: Annotated[
+        Path | None, typer.Option(metavar="DIR", help="Checkpoint folder (default: the embedded mini model).")
+    ] = None,
+    strategy: Annotated[str, typer.Option(metavar="NAME", help="Cache strategy (see `freqcache strategies`).")] = (
+        "freqcache"
+    ),
     list_strategies: Annotated[bool, typer.Option("--list-strategies", help="Print the strategies and exit.")] = False,
-    preset: Annotated[str, typer.Option(help="FreqCache preset: default or paper.")] = "default",
+    preset: Annotated[Preset | None, typer.Option(help="Check that the strategy uses this FreqCache preset.")] = None,
     settings: Annotated[
-        list[str] | None, typer.Option("--set", help="Override a FreqCache setting: key=value.")
+        list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the strategy.")
     ] = None,
-    alpha_max: Annotated[float | None, typer.Option(help="Upper bound of the reuse budget α_t.")] = None,
-    alpha_min: Annotated[float | None, typer.Option(help="Lower bound of the reuse budget α_t.")] = None,
-    stride: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
-    max_steps: Annotated[int | None, typer.Option(min=1, help="Stop after this many steps.")] = None,
-    max_new_tokens: Annotated[int, typer.Option(min=1, help="Answer length limit.")] = 8,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
-    dtype: Annotated[str, typer.Option(help="float32, bfloat16 or float16.")] = "float32",
+    alpha_max: Annotated[float | None, typer.Option(metavar="X", help="Upper bound of the reuse budget α_t.")] = None,
+    alpha_min: Annotated[float | None, typer.Option(metavar="X", help="Lower bound of the reuse budget α_t.")] = None,
+    stride: Annotated[int, typer.Option(min=1, metavar="N", help="Use every N-th frame.")] = 1,
+    max_steps: Annotated[int | None, typer.Option(min=1, metavar="N", help="Stop after this many steps.")] = None,
+    max_new_tokens: Annotated[int, typer.Option(min=1, metavar="N", help="Answer length limit.")] = 8,
+    device: Annotated[str, typer.Option(metavar="DEVICE", help="auto, cpu, cuda or cuda:N.")] = "auto",
+    dtype: Annotated[DType, typer.Option(help="Model dtype.")] = DType.float32,
     resize: Annotated[
-        str | None, typer.Option(help="Resize frames to WIDTHxHEIGHT first (InternVLA-N1: 384x384).")
+        str, typer.Option(metavar="WxH", help="Resize frames first (InternVLA-N1: 384x384), or none.")
+    ] = "384x384",
+    min_pixels: Annotated[int | None, typer.Option(metavar="N", help="Image processor's lower pixel bound.")] = None,
+    max_pixels: Annotated[int | None, typer.Option(metavar="N", help="Image processor's upper pixel bound.")] = None,
+    prompt_template: Annotated[
+        PromptTemplate, typer.Option(help="Prompt built each step (internnav: as InternNav's System 2 does).")
+    ] = PromptTemplate.internnav,
+    history: Annotated[
+        int | None, typer.Option(min=0, metavar="N", help="History frames per prompt (default 8; none with qwen).")
     ] = None,
-    min_pixels: Annotated[int | None, typer.Option(help="Image processor's lower pixel bound.")] = None,
-    max_pixels: Annotated[int | None, typer.Option(help="Image processor's upper pixel bound.")] = None,
-    prompt_template: Annotated[PromptTemplate, typer.Option(help="Prompt layout.")] = PromptTemplate.qwen,
-    history: Annotated[int, typer.Option(min=0, help="History frames per prompt (internvla-n1; InternVLA-N1: 8).")] = 0,
-    json_file: Annotated[Path | None, typer.Option("--json", help="Write JSON records here, one per line.")] = None,
-    output_format: Annotated[
-        OutputFormat, typer.Option("--format", help="table or json (stdout).")
-    ] = OutputFormat.table,
-    compare: Annotated[
-        bool, typer.Option(help="Also run the stock model each step; report speedup and agreement.")
-    ] = False,
+    json_file: Annotated[
+        Path | None, typer.Option("--json", metavar="FILE", help="Also write JSON records here, one per line.")
+    ] = None,
+    output_format: Annotated[OutputFormat, typer.Option("--format", help="stdout: a table or JSON lines.")] = (
+        OutputFormat.table
+    ),
+    compare: Annotated[bool, typer.Option(help="Also run the stock model each step: speedup and agreement.")] = False,
     save_masks: Annotated[
-        Path | None, typer.Option(help="Write one PNG per step: reused, recomputed, edge tokens.")
+        Path | None, typer.Option(metavar="DIR", help="Write one PNG per step: reused, recomputed, edge tokens.")
     ] = None,
 ) -> None:
     """Run instruction-plus-video inference and print each step's reuse and latency."""
-    from freqcache_hf.selection import strategy_names
-
     if list_strategies:
-        for name in strategy_names():
-            stdout.print(name, markup=False, highlight=False)
+        print_strategies(sys.stdout)
         return
-    if not instruction.strip():
-        fail("--instruction is required")
-    if strategy not in strategy_names():
-        fail(f"unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
-
-    from cli.frames import FrameSourceError
-    from cli.runner import RunError, RunOptions, prepare, summarise
-    from cli.runner import run as run_steps
-    from freqcache_hf import FreqCacheError
-
-    overrides = parse_overrides(settings or [])
-    for key, value in (("alpha_max", alpha_max), ("alpha_min", alpha_min)):
-        if value is not None:
-            overrides[key] = value
-    options = RunOptions(
-        source=path, instruction=instruction, model=model, strategy=strategy, preset=preset, overrides=overrides,
-        stride=stride, max_steps=max_steps, max_new_tokens=max_new_tokens, device=device, dtype=dtype,
-        resize=parse_size(resize), min_pixels=min_pixels, max_pixels=max_pixels,
-        prompt_template=prompt_template.value, history=history, compare=compare, save_masks=save_masks,
-    )  # fmt: skip
+    if path is None:
+        fail("missing PATH: a folder of frames, a video file or a saved dataset")
+    from freqcache_hf.cli.runner import RunOptions, prepare, summarise
+    from freqcache_hf.cli.runner import run as run_steps
 
     try:
+        overrides = parse_settings(settings or [])
+        overrides.update({k: v for k, v in (("alpha_max", alpha_max), ("alpha_min", alpha_min)) if v is not None})
+        options = RunOptions(
+            source=path, instruction=instruction, model=model, strategy=strategy,
+            preset=preset.value if preset else None, settings=overrides, stride=stride, max_steps=max_steps,
+            max_new_tokens=max_new_tokens, device=device, dtype=dtype.value, resize=parse_size(resize),
+            min_pixels=min_pixels, max_pixels=max_pixels, prompt_template=prompt_template.value, history=history,
+            compare=compare, save_masks=save_masks, json_file=json_file,
+        )  # fmt: skip
         prepared = prepare(options, log)
-    except (RunError, FrameSourceError, FreqCacheError) as error:
+    except RunError as error:
         fail(str(error))
+    from freqcache_hf import FreqCacheError
+    from freqcache_hf.cli.table import StepTable
+
     records: list[dict[str, Any]] = []
-    sink = json_file.open("w") if json_file is not None else None
-    table = make_table(compare)
-    live = Live(table, console=stdout, auto_refresh=False) if output_format == OutputFormat.table else None
-    if live is not None:
-        live.start()
+    sink = JsonSink(json_file)
+    table = None
+    if output_format == OutputFormat.table:
+        table = StepTable(lambda line: print(line, flush=True), line_width(), compare)
+        print(f"freqcache run: strategy {strategy}, latency in ms", flush=True)
+        table.header()
     try:
         for record in run_steps(prepared, log):
             records.append(record)
-            if sink is not None:
-                sink.write(json.dumps(record) + "\n")
-            if live is not None:
-                table.add_row(*step_row(record))
-                live.refresh()
+            sink.write(record)
+            if table is not None:
+                table.row(record)
             else:
-                stdout.file.write(json.dumps(record) + "\n")
-            log(f"step {record['step']} ({record['frame']}): {record['latency_ms']['total']:.0f} ms")
+                print(json.dumps(record), flush=True)
         summary = summarise(records, strategy)
-        if sink is not None:
-            sink.write(json.dumps(summary) + "\n")
-    except (RunError, FrameSourceError, FreqCacheError) as error:
+        sink.write(summary)
+    except (RunError, FreqCacheError) as error:
         fail(str(error))
     finally:
-        if live is not None:
-            live.stop()
-        if sink is not None:
-            sink.close()
-    if live is None:
-        stdout.file.write(json.dumps(summary) + "\n")
+        sink.close()
+    if table is None:
+        print(json.dumps(summary))
     else:
-        stdout.print()
-        print_summary(summary)
+        print_summary(summary, random_weights=options.model is None)
 
 
-def print_summary(summary: dict[str, Any]) -> None:
+def print_summary(summary: dict[str, Any], random_weights: bool) -> None:
     latency = summary["latency_ms"]
     line = (
         f"{summary['steps']} steps, strategy {summary['strategy']}: "
-        f"mean reuse {100 * summary['mean_reuse_ratio']:.1f}%, "
-        f"{summary['flushes']} flushes, latency p50 {latency['p50']:.1f} ms, p95 {latency['p95']:.1f} ms"
+        f"mean reuse {100 * summary['mean_reuse_ratio']:.1f}% of visual tokens, "
+        f"{summary['flushes']} flushes, {summary['restarts']} restarts, "
+        f"latency p50 {latency['p50']:.1f} ms, p95 {latency['p95']:.1f} ms"
     )
     if "compare" in summary:
         compare = summary["compare"]
         line += (
             f"; vs stock: median speedup {compare['median_speedup']:.2f}x, "
-            f"outputs agree on {100 * compare['agreement']:.0f}% of steps"
+            f"answers agree on {100 * compare['agreement']:.0f}% of steps"
         )
-    stdout.print(line, markup=False, highlight=False)
+        if random_weights:
+            line += f"\n({RANDOM_WEIGHTS_NOTE})"
+    print(line)
+
+
+@app.command()
+def strategies() -> None:
+    """Print the valid cache strategies, one a line."""
+    print_strategies(sys.stdout)
 
 
 @app.command()
 def bench(
     path: Annotated[Path, typer.Argument(help="A folder of frames, a video file or a saved dataset.")],
-    strategies: Annotated[str, typer.Option(help="Comma-separated strategies (default: all registered).")] = "",
-    model: Annotated[Path | None, typer.Option(help="Checkpoint folder (default: the embedded tiny model).")] = None,
+    strategies: Annotated[
+        str, typer.Option(metavar="A,B,...", help="Comma-separated strategies (default: all registered).")
+    ] = "",
+    model: Annotated[
+        Path | None, typer.Option(metavar="DIR", help="Checkpoint folder (default: the embedded mini model).")
+    ] = None,
     instruction: Annotated[str, typer.Option("--instruction", "-i", help="The navigation instruction.")] = (
         "Walk along the corridor and stop at the second door on the left."
     ),
@@ -243,64 +249,66 @@ def bench(
         int | None, typer.Option(min=2, help="Steps replayed under the FLOP counter (default: all).")
     ] = None,
     settings: Annotated[
-        list[str] | None, typer.Option("--set", help="FreqCache setting for the FreqCache family: key=value.")
+        list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the FreqCache strategies.")
     ] = None,
-    resize: Annotated[str | None, typer.Option(help="Resize frames to WIDTHxHEIGHT first.")] = None,
-    prompt_template: Annotated[PromptTemplate, typer.Option(help="Prompt layout.")] = PromptTemplate.qwen,
-    history: Annotated[int, typer.Option(min=0, help="History frames per prompt (internvla-n1).")] = 0,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
-    out: Annotated[Path, typer.Option(help="Folder for bench.json, bench.csv, steps.csv, bench.png.")] = Path(
-        "freqcache-bench"
+    resize: Annotated[str, typer.Option(metavar="WxH", help="Resize frames first, or none.")] = "384x384",
+    prompt_template: Annotated[PromptTemplate, typer.Option(help="Prompt built each step.")] = (
+        PromptTemplate.internnav
     ),
+    history: Annotated[
+        int | None, typer.Option(min=0, help="History frames per prompt (default 8; none with qwen).")
+    ] = None,
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+    out: Annotated[
+        Path, typer.Option(metavar="DIR", help="Folder for bench.json, bench.csv, steps.csv, bench.png.")
+    ] = Path("freqcache-bench"),
 ) -> None:
     """Compare strategies against full compute: reuse, latency, FLOPs and fidelity per strategy."""
-    from cli.bench import BenchOptions, run_bench
-    from cli.frames import FrameSourceError
-    from cli.runner import RunError
-    from freqcache_hf import FreqCacheError
-    from freqcache_hf.selection import STRATEGIES
-
-    names = [name.strip() for name in strategies.split(",") if name.strip()] or ["none", *STRATEGIES]
-    options = BenchOptions(
-        source=path, strategies=names, instruction=instruction, model=model, stride=stride, max_steps=max_steps,
-        repeat=repeat, max_new_tokens=max_new_tokens, flops_steps=flops_steps, resize=parse_size(resize),
-        prompt_template=prompt_template.value, history=history, device=device, out_dir=out,
-        settings=parse_overrides(settings or []) or None,
-    )  # fmt: skip
     try:
-        results = run_bench(options, log)
-    except (RunError, FrameSourceError, FreqCacheError) as error:
-        fail(str(error))
-    table = Table(title=f"freqcache bench: {results['steps']} steps (means over steps 1..N)")
-    for column in ("strategy", "reuse", "latency ratio", "FLOPs ratio", "KL (mean)", "KL (max)", "agreement",
-                   "hidden cos", "analysis ms", "flushes"):  # fmt: skip
-        table.add_column(column, justify="left" if column == "strategy" else "right", no_wrap=True)
-    for name, values in results["strategies"].items():
-        table.add_row(
-            name, f"{values['mean_reuse']:.3f}", f"{values['latency_ratio']:.2f}x",
-            f"{values['prefill_flops_ratio']:.3f}", f"{values['kl_mean']:.2e}", f"{values['kl_max']:.2e}",
-            f"{values['token_agreement']:.3f}", f"{values['hidden_cosine']:.4f}", f"{values['analysis_ms']:.2f}",
-            str(values["flushes"]),
+        from freqcache_hf.cli.bench import BenchOptions, run_bench
+        from freqcache_hf.selection import STRATEGIES
+
+        names = [name.strip() for name in strategies.split(",") if name.strip()] or ["none", *STRATEGIES]
+        options = BenchOptions(
+            source=path, strategies=names, instruction=instruction, model=model, stride=stride, max_steps=max_steps,
+            repeat=repeat, max_new_tokens=max_new_tokens, flops_steps=flops_steps, resize=parse_size(resize),
+            prompt_template=prompt_template.value, history=history, device=device, out_dir=out,
+            settings=parse_settings(settings or []),
         )  # fmt: skip
-    stdout.print(table)
+        results = run_bench(options, log)
+    except RunError as error:
+        fail(str(error))
+    columns = ("strategy", "reuse", "latency", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
+    print(f"freqcache bench: {results['steps']} steps (means over steps 1..N; latency: ratio to none, analysis: ms)")
+    print(" ".join(f"{name:>10}" if k else f"{name:<22}" for k, name in enumerate(columns)))
+    for name, values in results["strategies"].items():
+        cells = [
+            f"{values['mean_reuse']:.3f}", f"{values['latency_ratio']:.2f}x", f"{values['prefill_flops_ratio']:.3f}",
+            f"{values['kl_mean']:.2e}", f"{values['kl_max']:.2e}", f"{values['token_agreement']:.3f}",
+            f"{values['hidden_cosine']:.4f}", f"{values['analysis_ms']:.2f}", str(values["flushes"]),
+        ]  # fmt: skip
+        print(" ".join([f"{name:<22}", *(f"{cell:>10}" for cell in cells)]))
     log(f"wrote {out / 'bench.json'}, {out / 'bench.csv'}, {out / 'steps.csv'}, {out / 'bench.png'}")
 
 
 @app.command("tiny-model")
 def tiny_model(
     directory: Annotated[Path, typer.Argument(help="Where to write the checkpoint folder.")],
-    size: Annotated[str, typer.Option(help="tiny (tests) or mini (benchmarks).")] = "tiny",
+    size: Annotated[Size, typer.Option(help="tiny (tests) or mini (the embedded default).")] = Size.tiny,
     seed: Annotated[int, typer.Option(help="Weight seed.")] = 0,
 ) -> None:
     """Write an embedded random Qwen2.5-VL checkpoint (config, weights, tokenizer, processor)."""
-    from freqcache_hf.testing import save_tiny_model
+    from freqcache_hf.cli.checks import check_output_dir
 
-    if size not in ("tiny", "mini"):
-        fail(f"unknown size {size!r}; choose tiny or mini")
+    try:
+        check_output_dir(directory, "DIRECTORY")
+    except RunError as error:
+        fail(str(error))
     if directory.exists() and any(directory.iterdir()):
         fail(f"{directory} exists and is not empty")
-    path = save_tiny_model(directory, size=size, seed=seed)
-    stdout.print(str(path), markup=False, highlight=False)
+    from freqcache_hf.testing import save_tiny_model
+
+    print(save_tiny_model(directory, size=size.value, seed=seed))
 
 
 @app.command()
@@ -308,14 +316,21 @@ def version() -> None:
     """Print the installed freqcache-hf version."""
     from freqcache_hf import __version__
 
-    stdout.print(__version__, markup=False, highlight=False)
+    print(__version__)
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point: usage errors too are one line ``error: …``, exit code 2."""
+    command = typer.main.get_command(app)
+    args = sys.argv[1:] or ["--help"]
     try:
-        app()
-    except KeyboardInterrupt:
+        command.main(args, prog_name="freqcache", standalone_mode=False)
+    except TyperException as error:  # Typer's usage errors (unknown option, bad value, ...)
+        print(f"error: {error.format_message()}", file=sys.stderr)
+        sys.exit(USAGE_ERROR)
+    except typer.Exit as error:
+        sys.exit(error.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
         sys.exit(130)
 
 

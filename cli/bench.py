@@ -15,18 +15,19 @@ import csv
 import json
 import statistics
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from cli.runner import RunError, RunOptions, load_model, select_frames, step_inputs
+from freqcache_hf.cli.checks import RunError, check_output_dir, check_strategy
+from freqcache_hf.cli.runner import RunOptions, check_options, load_model, processor_inputs, select_frames
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.kv import engine
 from freqcache_hf.models.qwen2_5_vl import make_controller
-from freqcache_hf.prompts import sample_history
+from freqcache_hf.prompts import step_prompts
 from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy
 from freqcache_hf.timing import timed_call
 
@@ -42,12 +43,31 @@ class BenchOptions:
     repeat: int = 1
     max_new_tokens: int = 4
     flops_steps: int | None = None  # steps replayed under the FLOP counter; None: all
-    resize: tuple[int, int] | None = None
-    prompt_template: str = "qwen"
-    history: int = 0
+    resize: tuple[int, int] | None = (384, 384)
+    prompt_template: str = "internnav"
+    history: int | None = None  # None: 8 with history-capable templates, 0 with qwen
     device: str = "auto"
     out_dir: Path = Path("freqcache-bench")
-    settings: dict[str, Any] | None = None  # FrequencyConfig overrides for the FreqCache family
+    settings: dict[str, Any] = field(default_factory=dict)  # settings of the FreqCache family
+
+    def run_options(self) -> RunOptions:
+        """The model, input and prompt part, checked as ``freqcache run`` checks them."""
+        return RunOptions(source=self.source, instruction=self.instruction, model=self.model, strategy=NO_STRATEGY,
+                          device=self.device, resize=self.resize, prompt_template=self.prompt_template,
+                          history=self.history)  # fmt: skip
+
+    def settings_for(self, name: str) -> dict[str, Any]:
+        return self.settings if issubclass(STRATEGIES[name], FreqCacheStrategy) else {}
+
+    def check(self) -> RunOptions:
+        """Every check that needs no model; returns the checked run options."""
+        for name in self.strategies:
+            if name != NO_STRATEGY:
+                check_strategy(name, None, self.settings_for(name) if name in STRATEGIES else {})
+        check_output_dir(self.out_dir, "--out")
+        run_options = self.run_options()
+        check_options(run_options)
+        return run_options
 
 
 def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float]:
@@ -69,40 +89,29 @@ def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float
 
 def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, Any]:
     """Run the benchmark and write JSON, CSV and PNG into ``options.out_dir``; return the results."""
-    from cli.frames import open_source
+    from freqcache_hf.cli.frames import FrameSourceError, open_source
 
-    unknown = [name for name in options.strategies if name != NO_STRATEGY and name not in STRATEGIES]
-    if unknown:
-        raise RunError(f"unknown strategy {unknown[0]!r}; valid: {', '.join([NO_STRATEGY, *STRATEGIES])}")
+    run_options = options.check()
     names = [NO_STRATEGY] + [name for name in dict.fromkeys(options.strategies) if name != NO_STRATEGY]
-    source = open_source(options.source, log)
+    try:
+        source = open_source(options.source, log)
+    except FrameSourceError as error:
+        raise RunError(str(error)) from error
     log(f"input: {source.description}")
-    run_options = RunOptions(source=options.source, instruction=options.instruction, model=options.model,
-                             strategy=NO_STRATEGY, device=options.device)  # fmt: skip
     model, processor, checkpoint = load_model(run_options, log)
     device = model.device
-
-    def settings_for(name: str) -> dict[str, Any] | None:
-        return options.settings if issubclass(STRATEGIES[name], FreqCacheStrategy) else None
-
     try:
-        controllers = {name: make_controller(model, name, settings_for(name), checkpoint) for name in names[1:]}
+        controllers = {name: make_controller(model, name, options.settings_for(name), checkpoint) for name in names[1:]}
     except FreqCacheError as error:
         raise RunError(str(error)) from error
-    if options.history and options.prompt_template != "internvla-n1":
-        raise RunError("--history needs --prompt-template internvla-n1")
     gen = {"max_new_tokens": options.max_new_tokens, "min_new_tokens": options.max_new_tokens, "do_sample": False,
            "output_logits": True, "output_hidden_states": True, "return_dict_in_generate": True}  # fmt: skip
 
     frames = list(select_frames(source, options.stride, options.max_steps, options.resize))
     if not frames:
         raise RunError(f"no readable frame in {options.source}")
-    images = [image for _, image in frames]
-    inputs_per_step = [
-        step_inputs(processor, options.instruction, options.prompt_template,
-                    [images[i] for i in sample_history(step, options.history)], image, {}).to(device)
-        for step, image in enumerate(images)
-    ]  # fmt: skip
+    prompts = step_prompts(options.prompt_template, options.instruction, run_options.num_history)
+    inputs_per_step = [processor_inputs(processor, *prompts.step(image), {}).to(device) for _, image in frames]
 
     latency: dict[str, list[list[float]]] = {name: [[] for _ in frames] for name in names}
     rows: list[dict[str, Any]] = []
@@ -131,7 +140,7 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
                              "analysis_ms": 0.0, **fidelity(reference, reference, prompt_length)})  # fmt: skip
             log(f"step {step} ({frames[step][0]}) done")
 
-    replay = {name: make_controller(model, name, settings_for(name), checkpoint) for name in names[1:]}
+    replay = {name: make_controller(model, name, options.settings_for(name), checkpoint) for name in names[1:]}
     flops = count_prefill_flops(model, checkpoint, replay, inputs_per_step[: options.flops_steps], gen)
     for row in rows:
         row["latency_ms"] = statistics.median(latency[row["strategy"]][row["step"]])
@@ -198,7 +207,7 @@ def summarise_bench(names: list[str], rows: list[dict[str, Any]], flops: dict[st
 
 
 def write_outputs(out_dir: Path, results: dict[str, Any], rows: list[dict[str, Any]]) -> None:
-    from cli.plot import bench_figure
+    from freqcache_hf.cli.plot import bench_figure
 
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "bench.json").write_text(json.dumps({"summary": results, "steps": rows}, indent=1))

@@ -3,16 +3,18 @@
 Every source yields ``(name, image)`` with ``image`` a PIL RGB image. Policy for bad content:
 files in a folder without an image extension are ignored (counted in a note); an image file that
 cannot be decoded is skipped with a warning; a source that yields no frame at all is an error.
-RGBA, palette and grayscale frames are converted to RGB.
+RGBA, palette, grayscale and 16-bit frames are converted to RGB (see ``to_rgb``).
 """
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
@@ -101,6 +103,9 @@ def _video_source(path: Path) -> FrameSource:
 def _dataset_source(path: Path) -> FrameSource:
     import datasets
 
+    state = path / "state.json"
+    if state.is_file() and json.loads(state.read_text()).get("_data_files") == []:
+        raise FrameSourceError(f"the dataset in {path} is empty")  # datasets itself fails on it deep inside
     try:
         dataset = datasets.load_from_disk(str(path))
     except Exception as error:  # datasets raises many types for a damaged folder
@@ -123,9 +128,21 @@ def _dataset_source(path: Path) -> FrameSource:
 
 
 def to_rgb(image: Image.Image) -> Image.Image:
-    """RGB copy of any PIL image (RGBA composited on black, grayscale and palettes expanded)."""
+    """RGB copy of any PIL image: RGBA composited on black, grayscale and palettes expanded, and
+    high-bit-depth grayscale scaled to 8 bits — 16-bit (``I;16``) by its full range, 32-bit
+    integer (``I``) as 16-bit when a value exceeds 255, float (``F``) as [0, 1] when no value
+    exceeds 1, else as [0, 255]."""
     if image.mode == "RGB":
         return image.copy()
+    if image.mode.startswith("I") or image.mode == "F":
+        values = np.asarray(image, dtype=np.float64)
+        peak = float(values.max()) if values.size else 0.0
+        if image.mode.startswith("I;16") or (image.mode == "I" and peak > 255):
+            values = values / 257.0
+        elif image.mode == "F" and peak <= 1.0:
+            values = values * 255.0
+        gray = Image.fromarray(np.clip(np.round(values), 0, 255).astype(np.uint8), mode="L")
+        return gray.convert("RGB")
     if image.mode in ("RGBA", "LA") or (image.mode == "P" and "transparency" in image.info):
         image = image.convert("RGBA")
         background = Image.new("RGB", image.size)

@@ -1,4 +1,5 @@
-"""The work behind ``freqcache run``: load the model, walk the frames, one record per step.
+"""The work behind ``freqcache run``: check the input, load the model, walk the frames, one
+record per step.
 
 Kept apart from the Typer app so that it can be driven (and tested) without a terminal.
 """
@@ -13,23 +14,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from PIL import Image, ImageDraw
 
-from cli.frames import open_source
-from freqcache_hf import FreqCacheError
-from freqcache_hf.prompts import navigation_messages, sample_history
-from freqcache_hf.selection import NO_STRATEGY
-from freqcache_hf.timing import timed_call
+from freqcache_hf.cli.checks import (
+    RunError,
+    check_checkpoint,
+    check_output_dir,
+    check_output_file,
+    check_pixels,
+    check_strategy,
+    parse_device,
+)
+from freqcache_hf.cli.frames import FrameSourceError, open_source
 
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+DTYPES = ("float32", "bfloat16", "float16")
+DEFAULT_SIZE = "mini"  # the embedded default: a language model that dominates the step, as in real checkpoints
 
 
-class RunError(ValueError):
-    """Bad input to ``freqcache run``: reported as one line, exit code 2."""
-
-
-def default_model_dir(size: str = "tiny") -> Path:
+def default_model_dir(size: str = DEFAULT_SIZE) -> Path:
     """The embedded random checkpoint, built on first use into ``$FREQCACHE_HOME`` (default
     ``~/.cache/freqcache-hf``) without any network."""
     from freqcache_hf.testing import save_tiny_model
@@ -47,81 +49,81 @@ def default_model_dir(size: str = "tiny") -> Path:
 
 @dataclass
 class RunOptions:
-    """Everything ``freqcache run`` was asked for."""
+    """Everything ``freqcache run`` was asked for (defaults: InternVLA-N1's prompt shape)."""
 
     source: Path
     instruction: str
     model: Path | None = None
     strategy: str = "freqcache"
-    preset: str = "default"
-    overrides: dict[str, Any] = field(default_factory=dict)
+    preset: str | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
     stride: int = 1
     max_steps: int | None = None
     max_new_tokens: int = 8
     device: str = "auto"
     dtype: str = "float32"
-    resize: tuple[int, int] | None = None
+    resize: tuple[int, int] | None = (384, 384)
     min_pixels: int | None = None
     max_pixels: int | None = None
-    prompt_template: str = "qwen"
-    history: int = 0
+    prompt_template: str = "internnav"
+    history: int | None = None  # None: 8 with history-capable templates, 0 with qwen
     compare: bool = False
     save_masks: Path | None = None
+    json_file: Path | None = None
+
+    @property
+    def num_history(self) -> int:
+        if self.history is not None:
+            return self.history
+        return 0 if self.prompt_template == "qwen" else 8
+
+
+def check_options(options: RunOptions) -> None:
+    """Every check that needs no model, cheapest first (see ``freqcache_hf.cli.checks``)."""
+    if not options.source.exists():
+        raise RunError(f"{options.source} does not exist")
+    if not options.instruction.strip():
+        raise RunError("--instruction is required")
+    check_output_file(options.json_file, "--json")
+    check_output_dir(options.save_masks, "--save-masks")
+    check_pixels(options.min_pixels, options.max_pixels)
+    if options.num_history and options.prompt_template == "qwen":
+        raise RunError("--history needs --prompt-template internnav or internvla-n1")
+    if options.dtype not in DTYPES:
+        raise RunError(f"unknown dtype {options.dtype!r}; choose one of: {', '.join(DTYPES)}")
+    check_strategy(options.strategy, options.preset, options.settings)
+    if options.save_masks is not None and options.strategy == "none":
+        raise RunError("--save-masks needs a cache strategy other than none")
+    if options.model is not None:
+        check_checkpoint(options.model)
+    options.device = parse_device(options.device)
 
 
 def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, Any, Path]:
-    """Model and processor, with clear errors for a missing or foreign checkpoint."""
-    from transformers import AutoConfig, AutoModelForImageTextToText, AutoProcessor, Qwen2_5_VLConfig
+    """Model and processor, once ``check_options`` passed."""
+    import torch
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    from freqcache_hf import FreqCacheError
 
     if options.model is None:
-        path = default_model_dir("tiny")
-        log(f"model: the embedded tiny random Qwen2.5-VL checkpoint ({path})")
+        path = default_model_dir()
+        log(f"model: the embedded {DEFAULT_SIZE} random Qwen2.5-VL checkpoint ({path})")
     else:
         path = options.model
-        if not path.is_dir():
-            raise RunError(f"model folder {path} does not exist")
-        if not (path / "config.json").is_file():
-            raise RunError(f"{path} is not a model checkpoint (no config.json)")
+    strategy = {}
+    if options.strategy != "none":
+        strategy = {"cache_strategy": options.strategy, "freqcache_config": options.settings or None}
     try:
-        config = AutoConfig.from_pretrained(path)
-    except (OSError, ValueError, KeyError) as error:
-        raise RunError(f"cannot read the model config in {path}: {error}") from error
-    if not isinstance(config, Qwen2_5_VLConfig):
-        raise RunError(f"{path} is a {config.model_type!r} checkpoint, not Qwen2.5-VL")
-    if options.dtype not in DTYPES:
-        raise RunError(f"unknown dtype {options.dtype!r}; choose one of: {', '.join(DTYPES)}")
-    device = options.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise RunError("--device cuda was asked for but CUDA is not available")
-
-    strategy_kwargs: dict[str, Any] = {}
-    if options.strategy != NO_STRATEGY:
-        from freqcache_hf.frequency import FrequencyConfig
-        from freqcache_hf.selection import STRATEGIES, FreqCacheStrategy
-
-        settings: Any = options.overrides or None
-        if issubclass(STRATEGIES[options.strategy], FreqCacheStrategy):
-            known = set(FrequencyConfig.__dataclass_fields__)
-            for key in options.overrides:
-                if key not in known:
-                    raise RunError(f"unknown FreqCache setting {key!r}; known: {', '.join(sorted(known))}")
-            try:
-                settings = FrequencyConfig.preset(options.preset, **options.overrides)
-            except (TypeError, ValueError) as error:
-                raise RunError(f"bad FreqCache settings: {error}") from error
-        strategy_kwargs = {"cache_strategy": options.strategy, "freqcache_config": settings}
-    try:
-        model = AutoModelForImageTextToText.from_pretrained(path, dtype=DTYPES[options.dtype], **strategy_kwargs)
+        model = AutoModelForImageTextToText.from_pretrained(path, dtype=getattr(torch, options.dtype), **strategy)
     except FreqCacheError as error:
         raise RunError(str(error)) from error
-    model = model.to(device).eval()
+    model = model.to(options.device).eval()
     processor = AutoProcessor.from_pretrained(path)
     return model, processor, path
 
 
-def mask_overlay(image: Image.Image, record: Any, plan: Any, block: int = 28) -> Image.Image:
+def mask_overlay(image: Image.Image, plan: Any, block: int = 28) -> Image.Image:
     """The frame with its token grid coloured: reused green, edge (refreshed) yellow, other
     recomputed red, as in the paper's Fig. 7."""
     overlay = Image.new("RGBA", image.size, (0, 0, 0, 0))
@@ -165,23 +167,28 @@ def select_frames(
         yield name, image if resize is None else image.resize(resize, Image.Resampling.BICUBIC)
 
 
-def step_inputs(
-    processor: Any, instruction: str, template: str, history: list[Image.Image], image: Image.Image, size: dict
-) -> Any:
-    """Processor inputs for one step: the prompt with ``history`` frames, then the current one."""
-    messages = navigation_messages(instruction, template, n_history=len(history))
+def processor_inputs(processor: Any, messages: list[dict], images: list[Image.Image], size: dict) -> Any:
+    """Processor inputs for one step's messages and images."""
     text = processor.apply_chat_template(messages, add_generation_prompt=True)
-    return processor(text=[text], images=[*history, image], return_tensors="pt", **size)
+    return processor(text=[text], images=images, return_tensors="pt", **size)
+
+
+def pixel_bounds(options: RunOptions) -> dict:
+    """The processor's size keywords for ``--min-pixels`` / ``--max-pixels`` (none: its own)."""
+    if not (options.min_pixels or options.max_pixels):
+        return {}
+    shortest, longest = options.min_pixels or 56 * 56, options.max_pixels or 28 * 28 * 1280
+    return {"size": {"shortest_edge": min(shortest, longest), "longest_edge": longest}}
 
 
 def prepare(options: RunOptions, log: Callable[[str], None]) -> Prepared:
-    """Open the frame source and load the model, raising RunError / FrameSourceError early."""
-    if options.history and options.prompt_template != "internvla-n1":
-        raise RunError("--history needs --prompt-template internvla-n1")
-    source = open_source(options.source, log)
+    """Check the options, open the frame source and load the model, raising RunError early."""
+    check_options(options)
+    try:
+        source = open_source(options.source, log)
+    except FrameSourceError as error:
+        raise RunError(str(error)) from error
     log(f"input: {source.description}")
-    if options.save_masks is not None and options.strategy == NO_STRATEGY:
-        raise RunError("--save-masks needs a cache strategy other than none")
     model, processor, _ = load_model(options, log)
     if options.save_masks is not None:
         options.save_masks.mkdir(parents=True, exist_ok=True)
@@ -191,89 +198,57 @@ def prepare(options: RunOptions, log: Callable[[str], None]) -> Prepared:
 def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, Any]]:
     """Yield one step record per frame (see README, "JSON records"); the caller builds the
     summary with :func:`summarise`."""
+    import torch
+
+    from freqcache_hf.prompts import step_prompts
+    from freqcache_hf.session import StepRecord
+    from freqcache_hf.timing import timed_call
+
     options, source, model, processor = prepared.options, prepared.source, prepared.model, prepared.processor
     controller = getattr(model, "freqcache", None)
-    size = {}
-    if options.min_pixels or options.max_pixels:
-        size = {
-            "size": {
-                "shortest_edge": options.min_pixels or 56 * 56,
-                "longest_edge": options.max_pixels or 28 * 28 * 1280,
-            }
-        }
-    gen = {"max_new_tokens": options.max_new_tokens, "do_sample": False}
-    device = model.device
-
     stock_generate = controller.stock_generate if controller else model.generate
+    gen = {"max_new_tokens": options.max_new_tokens, "do_sample": False}
+    size = pixel_bounds(options)
+    prompts = step_prompts(options.prompt_template, options.instruction, options.num_history)
     produced = False
-    past: list[Image.Image] = []  # every step's frame, for history sampling
-    for step, (name, image) in enumerate(select_frames(source, options.stride, options.max_steps, options.resize)):
-        history = [past[i] for i in sample_history(step, options.history)]
-        inputs = step_inputs(processor, options.instruction, options.prompt_template, history, image, size).to(device)
-        if options.history:
-            past.append(image)
+    frames = select_frames(source, options.stride, options.max_steps, options.resize)
+    for step, (name, image) in enumerate(frames):
+        inputs = processor_inputs(processor, *prompts.step(image), size).to(model.device)
         prompt_length = inputs["input_ids"].shape[1]
-        output, total_ms = timed_call(lambda inputs=inputs: model.generate(**inputs, **gen), device)
+        output, total_ms = timed_call(lambda inputs=inputs: model.generate(**inputs, **gen), model.device)
+        if controller is not None:
+            record = controller.last_step
+        else:
+            n_tokens = int((inputs["input_ids"] == model.config.image_token_id).sum())
+            record = StepRecord.stock(step, n_tokens, prompt_length, total_ms)
         answer = processor.decode(output[0, prompt_length:], skip_special_tokens=True)
-        record = _step_record(step, name, options.strategy, controller, inputs, model, total_ms, answer)
+        row = {"type": "step", "frame": name, **record.to_dict(), "output": answer}
         if options.compare:
-            stock, stock_ms = timed_call(lambda inputs=inputs: stock_generate(**inputs, **gen), device)
-            record["compare"] = {
+            stock, stock_ms = timed_call(lambda inputs=inputs: stock_generate(**inputs, **gen), model.device)
+            row["compare"] = {
                 "stock_ms": stock_ms,
-                "speedup": stock_ms / record["latency_ms"]["total"],
+                "speedup": stock_ms / record.latency_ms["total"],
                 "agree": bool(torch.equal(stock, output)),
                 "stock_output": processor.decode(stock[0, prompt_length:], skip_special_tokens=True),
             }
-        if options.save_masks is not None and controller is not None and controller.last_plan is not None:
-            path = options.save_masks / f"step{step:04d}.png"
-            mask_overlay(_as_image(controller.last_frame), record, controller.last_plan).save(path)
+        if options.save_masks is not None and controller.last_plan is not None:
+            image = _as_image(controller.last_frame)
+            mask_overlay(image, controller.last_plan).save(options.save_masks / f"step{step:04d}.png")
         produced = True
-        yield record
+        yield row
     if not produced:
         raise RunError(f"no readable frame in {options.source}")
 
 
-def _as_image(frame: torch.Tensor) -> Image.Image:
+def _as_image(frame: Any) -> Image.Image:
     """A ``(3, H, W)`` frame in [0, 1] as a PIL image."""
     array = (frame.permute(1, 2, 0).float().cpu().numpy() * 255).round().astype("uint8")
     return Image.fromarray(array)
 
 
-def _images(controller: Any) -> list[dict[str, Any]] | None:
-    if controller is None:
-        return None
-    return [
-        {"role": image.role, "n_tokens": image.n_tokens, "n_reused": image.n_reused, "source": image.source,
-         "vision_cached": image.vision_cached}
-        for image in controller.last_step.images
-    ]  # fmt: skip
-
-
-def _step_record(
-    step: int, frame: str, strategy: str, controller: Any, inputs: Any, model: Any, total_ms: float, answer: str
-) -> dict[str, Any]:
-    n_tokens = int((inputs["input_ids"] == model.config.image_token_id).sum())
-    if controller is None:
-        return {
-            "type": "step", "step": step, "frame": frame, "strategy": strategy, "flushed": None, "shift": None,
-            "sim_freq": None, "entropy": None, "alpha": None, "n_tokens": n_tokens, "n_candidates": None,
-            "n_reused": 0, "reuse_ratio": 0.0, "n_recomputed": None, "full_recompute": None,
-            "latency_ms": {"analysis": None, "vision": None, "prefill": None, "decode": None, "total": total_ms},
-            "output": answer, "images": None,
-        }  # fmt: skip
-    last = controller.last_step
-    return {
-        "type": "step", "step": step, "frame": frame, "strategy": strategy, "flushed": last.flushed,
-        "shift": list(last.shift) if last.shift is not None else None, "sim_freq": last.sim_freq,
-        "entropy": last.entropy, "alpha": last.alpha, "n_tokens": last.n_tokens, "n_candidates": last.n_candidates,
-        "n_reused": last.n_reused, "reuse_ratio": last.reuse_ratio, "n_recomputed": last.n_recomputed,
-        "full_recompute": last.full_recompute, "latency_ms": dict(last.latency_ms), "output": answer,
-        "images": _images(controller),
-    }  # fmt: skip
-
-
 def summarise(records: list[dict[str, Any]], strategy: str) -> dict[str, Any]:
-    """The closing record: mean reuse, p50/p95 step latency and, when compared, the speedup."""
+    """The closing record: mean reuse, flushes and restarts, p50/p95 step latency and, when
+    compared, the speedup."""
     totals = sorted(r["latency_ms"]["total"] for r in records)
 
     def percentile(q: float) -> float:
@@ -285,6 +260,7 @@ def summarise(records: list[dict[str, Any]], strategy: str) -> dict[str, Any]:
         "steps": len(records),
         "mean_reuse_ratio": statistics.mean(r["reuse_ratio"] for r in records),
         "flushes": sum(1 for r in records if r["flushed"]),
+        "restarts": sum(1 for r in records if r["full_recompute"] == "text changed"),
         "latency_ms": {"p50": percentile(0.5), "p95": percentile(0.95)},
     }
     compared = [r["compare"] for r in records if "compare" in r]

@@ -8,9 +8,11 @@ pixel goal. The wording follows InternNav's prompt in spirit; it is not copied f
 History frames are sampled as InternNav samples them: evenly over the steps so far
 (``np.linspace``), re-sampled every step.
 
-``internnav_messages`` / ``internnav_follow_up`` rebuild InternNav's own System-2 prompt
-construction (text that changes between steps, follow-up turns) for the example loop, the
-benchmark and the tests.
+``internnav``: InternNav's own System-2 prompt construction, rebuilt step for step
+(``InternNavPrompts``: text that changes between steps, follow-up turns).
+
+``step_prompts(template, instruction, num_history)`` gives, for any of them, an object whose
+``step(frame)`` returns each step's messages and images.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import re
 
 import numpy as np
 
-TEMPLATES = ("qwen", "internvla-n1")
+TEMPLATES = ("qwen", "internvla-n1", "internnav")
 
 INTERNVLA_N1_TASK = "You are an autonomous navigation assistant. Your task is to {instruction}"
 INTERNVLA_N1_HISTORY = " These are your historical observations: "
@@ -41,8 +43,8 @@ def sample_history(step: int, max_history: int = 8) -> list[int]:
 
 
 def navigation_messages(instruction: str, template: str = "qwen", n_history: int = 0) -> list[dict]:
-    """Chat messages for one step: ``n_history`` history image placeholders (InternVLA-N1 only),
-    then the current frame's."""
+    """Chat messages for one step of this project's templates (``qwen``, ``internvla-n1``):
+    ``n_history`` history image placeholders (InternVLA-N1 only), then the current frame's."""
     if template == "qwen":
         if n_history:
             raise ValueError("history frames need the internvla-n1 prompt template")
@@ -60,7 +62,7 @@ def navigation_messages(instruction: str, template: str = "qwen", n_history: int
             {"type": "text", "text": INTERNVLA_N1_QUESTION},
         ]
         return [{"role": "user", "content": content}]
-    raise ValueError(f"unknown prompt template {template!r}; choose one of: {', '.join(TEMPLATES)}")
+    raise ValueError(f"unknown prompt template {template!r}; choose one of: qwen, internvla-n1")
 
 
 # --- InternNav's System-2 prompt, rebuilt step for step -----------------------------------------
@@ -149,3 +151,28 @@ class InternNavPrompts:
         self.messages = internnav_follow_up(self.messages, answer, self.rng)
         self.images = [*self.images, view]
         return self.messages, self.images
+
+
+class TemplatePrompts:
+    """Each step's messages and images with this project's ``qwen`` or ``internvla-n1`` template,
+    up to ``num_history`` earlier frames sampled as history (``internvla-n1`` only)."""
+
+    def __init__(self, instruction: str, template: str = "qwen", num_history: int = 0) -> None:
+        navigation_messages(instruction, template, n_history=num_history)  # checks the combination
+        self.instruction, self.template, self.num_history = instruction, template, num_history
+        self.frames: list[object] = []
+
+    def step(self, frame: object) -> tuple[list[dict], list[object]]:
+        history = [self.frames[i] for i in sample_history(len(self.frames), self.num_history)]
+        self.frames.append(frame)
+        return navigation_messages(self.instruction, self.template, n_history=len(history)), [*history, frame]
+
+
+def step_prompts(template: str, instruction: str, num_history: int = 0) -> TemplatePrompts | InternNavPrompts:
+    """A prompt builder for ``template`` (one of ``TEMPLATES``); ``internnav`` draws its words
+    with a fixed seed, so runs repeat."""
+    if template == "internnav":
+        return InternNavPrompts(instruction, num_history=num_history, seed=0)
+    if template not in TEMPLATES:
+        raise ValueError(f"unknown prompt template {template!r}; choose one of: {', '.join(TEMPLATES)}")
+    return TemplatePrompts(instruction, template, num_history)

@@ -79,14 +79,28 @@ class StepRecord:
     alpha: float | None
     n_candidates: int | None
     images: list[ImageRecord]
-    latency_ms: dict[str, float] = field(default_factory=dict)
+    latency_ms: dict[str, float | None] = field(default_factory=dict)
+
+    @classmethod
+    def stock(cls, step: int, n_tokens: int, n_prompt: int, total_ms: float) -> StepRecord:
+        """The record of a step computed without FreqCache (strategy ``none``): nothing reused,
+        only the total latency measured."""
+        return cls(
+            step=step, session="", strategy="none", n_tokens=n_tokens, n_reused=0, n_recomputed=n_prompt,
+            n_prefix_reused=0, n_prompt=n_prompt, full_recompute=None, follow_up=False, flushed=False, shift=None,
+            sim_freq=None, entropy=None, alpha=None, n_candidates=None, images=[],
+            latency_ms={"analysis": None, "vision": None, "prefill": None, "decode": None, "total": total_ms},
+        )  # fmt: skip
 
     @property
     def reuse_ratio(self) -> float:
         return self.n_reused / self.n_tokens if self.n_tokens else 0.0
 
     def to_dict(self) -> dict:
+        """The record as JSON-ready values (the CLI's step records are this, plus the frame name,
+        the answer and, with ``--compare``, the comparison)."""
         record = asdict(self)
+        record["shift"] = list(self.shift) if self.shift is not None else None
         record["reuse_ratio"] = self.reuse_ratio
         return record
 

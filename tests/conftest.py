@@ -1,10 +1,19 @@
-"""Shared fixtures: the real office walk from shared/data (see freqcache_hf.testing.office)."""
+"""Shared fixtures: real office frames (see freqcache_hf.testing.office) and a tiny random model.
+
+``frames`` are the 12 frames bundled in examples/frames (frame numbers 0, 3, ..., 33): the model
+tests use them, so they run the same from a clean clone. ``office`` is the whole walk with its
+camera poses, from shared/data beside the checkout; tests that need it skip without it.
+"""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 
 from freqcache_hf.testing import OfficeWalk, find_office_dir
+
+BUNDLED_FRAMES = Path(__file__).resolve().parents[1] / "examples" / "frames"
 
 
 @pytest.fixture(scope="session")
@@ -12,6 +21,11 @@ def office() -> OfficeWalk:
     if find_office_dir() is None:
         pytest.skip("shared/data/hololens-office is not beside this checkout (set FREQCACHE_OFFICE_DIR)")
     return OfficeWalk()
+
+
+@pytest.fixture(scope="session")
+def frames() -> OfficeWalk:
+    return OfficeWalk(BUNDLED_FRAMES)
 
 
 @pytest.fixture(scope="session")

@@ -10,8 +10,8 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from cli.app import app
-from cli.bench import BenchOptions, run_bench
+from freqcache_hf.cli.app import app
+from freqcache_hf.cli.bench import BenchOptions, run_bench
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "frames"
 
@@ -63,13 +63,13 @@ def test_none_is_exact(tiny_model_dir, tmp_path):
     ids=["nothing reused", "everything reused"],
 )
 def test_identical_frames_are_exact_for_the_freqcache_family(tiny_model_dir, tmp_path, settings):
-    # Identical frames in the same prompt: the whole prompt is the exact prefix of the last one,
+    # Identical frames in the same (qwen) prompt: the whole prompt is the exact prefix of the last one,
     # so every token is reused exactly, whatever the strategy's settings, and the answer is the
     # full-compute answer.
     strategies = ["freqcache", "freqcache-paper", "freqcache-no-migration", "freqcache-no-edge"]
     options = BenchOptions(source=repeated_frame(tmp_path), strategies=strategies, instruction="Go.",
                            model=Path(tiny_model_dir), max_new_tokens=3, flops_steps=2, out_dir=tmp_path / "out",
-                           settings=settings)  # fmt: skip
+                           settings=settings, prompt_template="qwen", resize=None)  # fmt: skip
     results = run_bench(options, quiet)["strategies"]
     for name in strategies:
         assert results[name]["kl_max"] < 1e-9, name
@@ -85,7 +85,7 @@ def test_bench_rejects_an_unknown_strategy(tiny_model_dir, tmp_path):
 def test_bench_with_history_frames(tiny_model_dir, tmp_path):
     options = BenchOptions(source=EXAMPLES, strategies=["none", "freqcache"], instruction="Go.",
                            model=Path(tiny_model_dir), max_steps=4, max_new_tokens=2, prompt_template="internvla-n1",
-                           history=8, out_dir=tmp_path / "out")  # fmt: skip
+                           history=8, resize=None, out_dir=tmp_path / "out")  # fmt: skip
     run_bench(options, quiet)
     rows = [row for row in json.loads((tmp_path / "out" / "bench.json").read_text())["steps"]
             if row["strategy"] == "freqcache"]  # fmt: skip

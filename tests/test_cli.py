@@ -1,4 +1,5 @@
-"""`freqcache run` and `freqcache tiny-model` through Typer's runner on the tiny model."""
+"""`freqcache run`, `strategies` and `tiny-model` through Typer's runner on the tiny model, and
+the console entry point's one-line usage errors."""
 
 from __future__ import annotations
 
@@ -10,11 +11,12 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from cli.app import app
+from freqcache_hf.cli.app import app
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "frames"
-STEP_FIELDS = {"type", "step", "frame", "strategy", "flushed", "shift", "sim_freq", "entropy", "alpha", "n_tokens",
-               "n_candidates", "n_reused", "reuse_ratio", "latency_ms", "output"}  # fmt: skip
+STEP_FIELDS = {"type", "step", "frame", "session", "strategy", "flushed", "shift", "sim_freq", "entropy", "alpha",
+               "n_tokens", "n_candidates", "n_reused", "reuse_ratio", "n_recomputed", "n_prefix_reused", "n_prompt",
+               "full_recompute", "follow_up", "images", "latency_ms", "output"}  # fmt: skip
 
 
 @pytest.fixture()
@@ -54,10 +56,22 @@ def test_happy_path_on_the_example_folder(runner, tiny_model_dir, tmp_path):
         assert record["reuse_ratio"] == pytest.approx(record["n_reused"] / record["n_tokens"])
         assert isinstance(record["compare"]["agree"], bool)
     assert records[0]["frame"] == "0000.jpg" and records[1]["frame"] == "0003.jpg"  # natural order
+    # The default prompt is InternNav's: 384x384 frames (196 tokens), history frames from step 1.
+    assert [len(r["images"]) for r in records[:-1]] == [1, 2, 3] and records[0]["n_tokens"] == 196
     assert records[1]["shift"] is not None and len(records[1]["shift"]) == 2
     assert sorted(p.name for p in (tmp_path / "masks").iterdir()) == ["step0001.png", "step0002.png"]
     summary = records[-1]
-    assert summary["steps"] == 3 and "median_speedup" in summary["compare"]
+    assert summary["steps"] == 3 and "median_speedup" in summary["compare"] and summary["restarts"] == 0
+
+
+def test_the_json_record_is_the_step_record(runner, tiny_model_dir, tmp_path):
+    # One schema: the CLI's record is StepRecord.to_dict() plus the frame and the answer.
+    from freqcache_hf.session import StepRecord
+
+    result = invoke(runner, tiny_model_dir, frames_folder(tmp_path, 2), "-i", "Go.", "--format", "json")
+    step = json_records(result.stdout)[1]
+    fields = set(StepRecord.__dataclass_fields__) | {"reuse_ratio"}
+    assert set(step) == fields | {"type", "frame", "output"}
 
 
 def test_json_format_on_stdout_and_logs_on_stderr(runner, tiny_model_dir, tmp_path):
@@ -67,7 +81,7 @@ def test_json_format_on_stdout_and_logs_on_stderr(runner, tiny_model_dir, tmp_pa
     records = json_records(result.stdout)
     assert len(records) == 4 and records[-1]["type"] == "summary"
     assert all(r["strategy"] == "freqcache-paper" for r in records)
-    assert "step 0" in result.stderr and "input:" in result.stderr
+    assert "input:" in result.stderr
 
 
 def test_stride_and_strategy_none(runner, tiny_model_dir, tmp_path):
@@ -91,7 +105,8 @@ def test_history_frames_in_the_json_records(runner, tiny_model_dir, tmp_path):
         assert [image["role"] for image in record["images"]][-1] == "current"
     # Frames 0 and 1 stay where they were (an exact prefix); frame 2, the last current frame, moved.
     assert [image["source"] for image in steps[3]["images"]] == ["exact", "exact", "last prompt", "strategy"]
-    one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--history", 2), "needs --prompt-template")
+    one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--history", 2, "--prompt-template", "qwen"),
+                   "needs --prompt-template internnav or internvla-n1")  # fmt: skip
 
 
 def test_video_input(runner, tiny_model_dir, tmp_path):
@@ -138,7 +153,8 @@ def test_frames_of_changing_size_recompute_not_crash(runner, tiny_model_dir, tmp
     folder = frames_folder(tmp_path, 2)
     with Image.open(EXAMPLES / "0006.jpg") as image:
         image.resize((280, 196)).save(folder / "frame2.png")
-    result = invoke(runner, tiny_model_dir, folder, "-i", "Go.", "--format", "json")
+    result = invoke(runner, tiny_model_dir, folder, "-i", "Go.", "--format", "json", "--resize", "none",
+                    "--prompt-template", "qwen")  # fmt: skip
     assert result.exit_code == 0, result.stderr
     steps = [r for r in json_records(result.stdout) if r["type"] == "step"]
     assert steps[2]["full_recompute"] is None and steps[2]["n_reused"] == 0
@@ -208,17 +224,20 @@ def test_bad_setting(runner, tiny_model_dir):
         invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--set", "speed=11"), "unknown FreqCache setting 'speed'"
     )
     one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--strategy", "visual", "--set", "speed=1"),
-                   "bad settings for strategy 'visual'")  # fmt: skip
+                   "unknown setting 'speed' for strategy 'visual'")  # fmt: skip
     one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--alpha-max", "3"), "alpha_max")
 
 
-def test_list_strategies(runner):
-    result = runner.invoke(app, ["run", str(EXAMPLES), "--list-strategies"])
+STRATEGY_NAMES = ["none", "freqcache", "freqcache-paper", "freqcache-no-migration", "freqcache-no-edge",
+                  "freqcache-fixed-budget", "naive-freq", "visual"]  # fmt: skip
+
+
+@pytest.mark.parametrize("args", [["run", "--list-strategies"], ["run", str(EXAMPLES), "--list-strategies"],
+                                  ["strategies"]])  # fmt: skip
+def test_list_strategies(runner, args):
+    result = runner.invoke(app, args)
     assert result.exit_code == 0
-    assert result.stdout.split() == [
-        "none", "freqcache", "freqcache-paper", "freqcache-no-migration", "freqcache-no-edge",
-        "freqcache-fixed-budget", "naive-freq", "visual",
-    ]  # fmt: skip
+    assert result.stdout.split() == STRATEGY_NAMES
 
 
 def test_tiny_model_command(runner, tmp_path):
@@ -226,13 +245,191 @@ def test_tiny_model_command(runner, tmp_path):
     assert result.exit_code == 0, result.stderr
     assert (tmp_path / "m" / "config.json").is_file()
     one_line_error(runner.invoke(app, ["tiny-model", str(tmp_path / "m")]), "not empty")
-    one_line_error(runner.invoke(app, ["tiny-model", str(tmp_path / "x"), "--size", "huge"]), "unknown size")
+    result = runner.invoke(app, ["tiny-model", str(tmp_path / "x"), "--size", "huge"])
+    assert result.exit_code == 2 and "'huge' is not one of 'tiny', 'mini'" in result.stderr
 
 
 def test_default_model_is_built_once_without_network(runner, tmp_path, monkeypatch):
+    # The embedded default is the mini model (the tiny one cannot show a speed-up); building it
+    # takes seconds, so this test builds it once and checks the second run reuses it.
     monkeypatch.setenv("FREQCACHE_HOME", str(tmp_path / "home"))
-    folder = frames_folder(tmp_path, 2)
-    result = runner.invoke(app, ["run", str(folder), "-i", "Go.", "--format", "json", "--max-new-tokens", "1"])
+    folder = frames_folder(tmp_path, 1)
+    args = ["run", str(folder), "-i", "Go.", "--format", "json", "--max-new-tokens", "1"]
+    result = runner.invoke(app, args)
     assert result.exit_code == 0, result.stderr
-    assert (tmp_path / "home" / "tiny-seed0" / "config.json").is_file()
-    shutil.rmtree(folder)
+    built = tmp_path / "home" / "mini-seed0" / "config.json"
+    assert built.is_file() and "embedded mini" in result.stderr
+    stamp = built.stat().st_mtime_ns
+    assert runner.invoke(app, args).exit_code == 0 and built.stat().st_mtime_ns == stamp
+
+
+# --- bad input: one line, exit code 2, before the model loads ----------------------------------
+
+
+@pytest.fixture()
+def no_model_loading(monkeypatch):
+    """Fail the test if a model is loaded: the error must come first."""
+    import freqcache_hf.cli.runner as runner_module
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the model was loaded before the error")
+
+    monkeypatch.setattr(runner_module, "load_model", refuse)
+    monkeypatch.setattr(runner_module, "default_model_dir", refuse)
+
+
+def checkpoint_without(tiny_model_dir, tmp_path, *patterns) -> Path:
+    copy = tmp_path / "checkpoint"
+    shutil.copytree(tiny_model_dir, copy)
+    for pattern in patterns:
+        for path in copy.glob(pattern):
+            path.unlink()
+    return copy
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (
+            ["--json", "{tmp}/missing/run.jsonl"],
+            "--json {tmp}/missing/run.jsonl: the folder {tmp}/missing does not exist",
+        ),
+        (["--json", "{tmp}"], "--json {tmp} is a folder, not a file"),
+        (["--save-masks", "{tmp}/file.txt"], "--save-masks {tmp}/file.txt exists and is not a folder"),
+        (["--device", "tpu"], "unknown --device 'tpu'; use auto, cpu, cuda or cuda:N"),
+        (["--device", "cuda:x"], "unknown --device 'cuda:x'"),
+        (["--set", "tau_mig=abc"], "FreqCache setting tau_mig must be a number, got 'abc'"),
+        (["--set", "nosuch=1"], "unknown FreqCache setting 'nosuch'"),
+        (
+            ["--strategy", "freqcache", "--preset", "paper"],
+            "uses the 'default' preset; for 'paper', --strategy freqcache-paper",
+        ),
+        (["--resize", "100000x100000"], "--resize sides must lie in 28..4096"),
+        (["--resize", "big"], "--resize expects WIDTHxHEIGHT (or none)"),
+        (["--min-pixels", "100000", "--max-pixels", "50000"], "--min-pixels 100000 is larger than --max-pixels 50000"),
+        (["--max-pixels", "10"], "--max-pixels must lie in 784.."),
+        (["--instruction", " "], "--instruction is required"),
+    ],
+)
+def test_bad_input_is_answered_before_the_model_loads(runner, tmp_path, no_model_loading, args, fragment):
+    (tmp_path / "file.txt").write_text("x")
+    args = [arg.format(tmp=tmp_path) for arg in args]
+    result = runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", *args])
+    one_line_error(result, fragment.format(tmp=tmp_path))
+
+
+def test_a_missing_input_path_is_answered_first(runner, tmp_path, no_model_loading):
+    result = runner.invoke(app, ["run", str(tmp_path / "nowhere"), "-i", "Go.", "--json", str(tmp_path / "x" / "y")])
+    one_line_error(result, "nowhere does not exist")
+
+
+def test_an_output_that_cannot_be_written_is_refused(runner, tmp_path, no_model_loading, monkeypatch):
+    # As root, permission bits do not stop a write; a read-only filesystem is what os.access reports.
+    import os
+
+    readonly = tmp_path / "readonly"
+    readonly.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: False if Path(path) == readonly else real_access(path, mode))
+    one_line_error(runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", "--json", str(readonly / "r.jsonl")]),
+                   "is not writable")  # fmt: skip
+    one_line_error(runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", "--save-masks", str(readonly / "m")]),
+                   "is not writable")  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("removed", "fragment"),
+    [(["model.safetensors"], "has no weights files"), (["processor_config.json", "preprocessor_config.json"],
+                                                        "has no processor files"),
+     (["tokenizer.json", "tokenizer_config.json"], "has no tokenizer files")],
+)  # fmt: skip
+def test_an_incomplete_checkpoint_is_refused(runner, tiny_model_dir, tmp_path, monkeypatch, removed, fragment):
+    import freqcache_hf.cli.runner as runner_module
+
+    monkeypatch.setattr(runner_module, "load_model", lambda *a, **k: pytest.fail("the model was loaded"))
+    model = checkpoint_without(tiny_model_dir, tmp_path, *removed)
+    one_line_error(runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", "--model", str(model)]), fragment)
+
+
+def test_a_failed_run_leaves_an_existing_json_file_alone(runner, tmp_path):
+    out = tmp_path / "run.jsonl"
+    out.write_text("earlier results\n")
+    one_line_error(runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", "--json", str(out), "--model",
+                                       str(tmp_path / "nowhere")]), "model folder")  # fmt: skip
+    assert out.read_text() == "earlier results\n"
+
+
+def test_json_records_are_written_as_the_steps_go(runner, tiny_model_dir, tmp_path, monkeypatch):
+    import freqcache_hf.cli.runner as runner_module
+    from freqcache_hf.cli.checks import RunError
+
+    real_run = runner_module.run
+
+    def crash_after_two(prepared, log):
+        for index, record in enumerate(real_run(prepared, log)):
+            if index == 2:
+                raise RunError("the robot fell over")
+            yield record
+
+    monkeypatch.setattr(runner_module, "run", crash_after_two)
+    out = tmp_path / "run.jsonl"
+    one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--json", out), "the robot fell over")
+    assert [r["step"] for r in json_records(out.read_text())] == [0, 1]
+
+
+def test_an_empty_dataset_is_a_clear_error(runner, tiny_model_dir, tmp_path):
+    import datasets
+
+    empty = datasets.Dataset.from_dict({"image": []}, features=datasets.Features({"image": datasets.Image()}))
+    empty.save_to_disk(str(tmp_path / "empty"))
+    one_line_error(invoke(runner, tiny_model_dir, tmp_path / "empty", "-i", "Go."), "is empty")
+
+
+@pytest.mark.parametrize("mode", ["I;16", "I", "F"])
+def test_high_bit_depth_frames_keep_their_brightness(mode):
+    import numpy as np
+
+    from freqcache_hf.cli.frames import to_rgb
+
+    ramp = np.linspace(0.0, 1.0, 64 * 64).reshape(64, 64)
+    scale = {"I;16": 65535, "I": 65535, "F": 1.0}[mode]
+    dtype = {"I;16": np.uint16, "I": np.int32, "F": np.float32}[mode]
+    image = Image.fromarray((ramp * scale).astype(dtype))
+    assert image.mode == mode
+    rgb = np.asarray(to_rgb(image), dtype=np.float64)
+    assert rgb.shape == (64, 64, 3) and abs(rgb.mean() - 127.5) < 1.0  # a ramp, not a white frame
+
+
+def test_the_table_keeps_its_numbers_in_100_columns(runner, tiny_model_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "100")
+    folder = tmp_path / "tum"
+    folder.mkdir()
+    for index, name in enumerate(("1341847995.870641.png", "1341847996.102937.png")):
+        with Image.open(EXAMPLES / f"{3 * index:04d}.jpg") as image:
+            image.save(folder / name)
+    result = invoke(runner, tiny_model_dir, folder, "-i", "Go.", "--compare")
+    assert result.exit_code == 0, result.stderr
+    lines = result.stdout.splitlines()
+    header = next(line for line in lines if line.startswith("step"))
+    rows = [line for line in lines if line[:4].strip().isdigit()]
+    assert len(rows) == 2 and all(len(line) <= 100 for line in [header, *rows])
+    for column in ("frame", "shift", "Sim_freq", "reused/N", "prefill", "total", "speedup", "agree"):
+        assert column in header
+    assert ("…7996.102937.png" in rows[1] and rows[1].split()[-2].endswith("x")) or "x " in rows[1]
+
+
+def test_usage_errors_are_one_line_from_the_console_script():
+    import subprocess
+    import sys
+
+    for args in (["run", "--bogus"], ["run", str(EXAMPLES), "--stride", "0"], ["nosuch"]):
+        result = subprocess.run([sys.executable, "-m", "freqcache_hf.cli.app", *args], capture_output=True, text=True)
+        assert result.returncode == 2, (args, result.stderr)
+        assert result.stderr.startswith("error: ") and len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+def test_help_names_its_choices_without_type_placeholders(runner):
+    result = runner.invoke(app, ["run", "--help"])
+    assert result.exit_code == 0
+    assert "<bool>" not in result.stdout and "<str>" not in result.stdout
+    assert "internnav|internvla-n1|qwen" in result.stdout and "float32|bfloat16|float16" in result.stdout

@@ -36,10 +36,10 @@ def max_logit_difference(a, b) -> float:
     return max((x - y).abs().max().item() for x, y in zip(a.logits, b.logits, strict=True))
 
 
-def test_nothing_reused_equals_stock_over_an_episode(office, processor, stock_model, tiny_model_dir):
+def test_nothing_reused_equals_stock_over_an_episode(frames, processor, stock_model, tiny_model_dir):
     model = load(tiny_model_dir, NOTHING_REUSED)
     for step, index in enumerate(range(0, 24, 3)):
-        inputs = prompt(processor, office.image(index))
+        inputs = prompt(processor, frames.image(index))
         expected = stock_model.generate(**inputs, **GEN)
         got = model.generate(**inputs, **GEN)
         assert torch.equal(got.sequences, expected.sequences)
@@ -49,9 +49,9 @@ def test_nothing_reused_equals_stock_over_an_episode(office, processor, stock_mo
         assert record.full_recompute == ("first step" if step == 0 else None)
 
 
-def test_same_prompt_again_is_reused_exactly_and_equals_stock(office, processor, stock_model, tiny_model_dir):
+def test_same_prompt_again_is_reused_exactly_and_equals_stock(frames, processor, stock_model, tiny_model_dir):
     model = load(tiny_model_dir, EVERYTHING_REUSED)
-    inputs = prompt(processor, office.image(40))
+    inputs = prompt(processor, frames.image(30))
     expected = stock_model.generate(**inputs, **GEN)
     for step in range(3):
         got = model.generate(**inputs, **GEN)
@@ -73,14 +73,14 @@ def conjunction_prompt(processor, image, words):
 
 
 def test_strategy_reuse_after_changed_text_matches_recomputation_at_layer_0(
-    office, processor, stock_model, tiny_model_dir
+    frames, processor, stock_model, tiny_model_dir
 ):
     # The same frame after a longer phrase: every token is reused through the strategy and moved
     # by the phrase's length. Layer 0 depends on nothing but the token and its position, so its
     # moved K/V must equal what the stock model computes there.
     model = load(tiny_model_dir, EVERYTHING_REUSED)
-    model.generate(**conjunction_prompt(processor, office.image(40), "you can see"), **GEN)
-    inputs = conjunction_prompt(processor, office.image(40), "in front of you is")
+    model.generate(**conjunction_prompt(processor, frames.image(30), "you can see"), **GEN)
+    inputs = conjunction_prompt(processor, frames.image(30), "in front of you is")
     model.generate(**inputs, **GEN)
     record = model.freqcache.last_step
     assert record.full_recompute is None and record.images[0].source == "strategy"
@@ -95,9 +95,9 @@ def test_strategy_reuse_after_changed_text_matches_recomputation_at_layer_0(
     assert torch.allclose(values[:, :, positions], reference.values[:, :, positions], atol=1e-6)
 
 
-def test_migrated_tokens_take_their_source(office, processor, tiny_model_dir):
+def test_migrated_tokens_take_their_source(frames, processor, tiny_model_dir):
     # A crop moving right by one token: reused tokens come from the column to their left.
-    big = office.image(100, size=(672, 588))
+    big = frames.image(30, size=(672, 588))
     model = load(tiny_model_dir, EVERYTHING_REUSED)
     for dx in (0, 28):
         model.generate(**prompt(processor, big.crop((140 - dx, 98, 532 - dx, 490))), **GEN)
@@ -137,10 +137,10 @@ def count_prefill_flops(monkeypatch) -> list[int]:
     return counts
 
 
-def test_prefill_flops_fall_in_proportion_to_recomputed_tokens(office, processor, tiny_model_dir, monkeypatch):
+def test_prefill_flops_fall_in_proportion_to_recomputed_tokens(frames, processor, tiny_model_dir, monkeypatch):
     counts = count_prefill_flops(monkeypatch)
     model = load(tiny_model_dir, EVERYTHING_REUSED)
-    inputs = prompt(processor, office.image(40))
+    inputs = prompt(processor, frames.image(30))
     model.generate(**inputs, **GEN)
     full = model.freqcache.last_step.n_recomputed
     model.generate(**inputs, **GEN)
@@ -149,10 +149,10 @@ def test_prefill_flops_fall_in_proportion_to_recomputed_tokens(office, processor
     assert counts[1] / counts[0] == pytest.approx(partial / full, rel=0.05)
 
 
-def test_interleaved_sessions_equal_each_alone(office, processor, tiny_model_dir):
+def test_interleaved_sessions_equal_each_alone(frames, processor, tiny_model_dir):
     config = {"alpha_max": 0.9}
-    episodes = {"a": [prompt(processor, office.image(i)) for i in (30, 33, 36, 39)],
-                "b": [prompt(processor, office.image(i)) for i in (150, 153, 156, 159)]}  # fmt: skip
+    episodes = {"a": [prompt(processor, frames.image(i)) for i in (0, 3, 6, 9)],
+                "b": [prompt(processor, frames.image(i)) for i in (24, 27, 30, 33)]}  # fmt: skip
     shared = load(tiny_model_dir, config)
     interleaved = {"a": [], "b": []}
     for step in range(4):
@@ -176,9 +176,9 @@ def live_tensor_bytes() -> tuple[int, int]:
     return len(tensors), sum(t.untyped_storage().nbytes() for t in tensors)
 
 
-def test_a_long_episode_does_not_grow_memory(office, processor, tiny_model_dir):
+def test_a_long_episode_does_not_grow_memory(frames, processor, tiny_model_dir):
     model = load(tiny_model_dir, {"alpha_max": 0.9})
-    frames = [prompt(processor, office.image(i)) for i in range(0, 30, 3)]
+    frames = [prompt(processor, frames.image(i)) for i in range(0, 30, 3)]
     gen = {"max_new_tokens": 1, "do_sample": False}
     counts = {}
     for step in range(300):
@@ -189,11 +189,11 @@ def test_a_long_episode_does_not_grow_memory(office, processor, tiny_model_dir):
     assert counts[299][1] <= counts[19][1] * 1.01
 
 
-def test_another_instruction_after_the_image_keeps_the_image(office, processor, tiny_model_dir, stock_model):
+def test_another_instruction_after_the_image_keeps_the_image(frames, processor, tiny_model_dir, stock_model):
     # Causal attention: the image's K/V do not depend on the instruction after it.
     model = load(tiny_model_dir, EVERYTHING_REUSED)
-    model.generate(**prompt(processor, office.image(40)), **GEN)
-    inputs = prompt(processor, office.image(40), "Turn left and go to the kitchen.")
+    model.generate(**prompt(processor, frames.image(30)), **GEN)
+    inputs = prompt(processor, frames.image(30), "Turn left and go to the kitchen.")
     got = model.generate(**inputs, **GEN)
     record = model.freqcache.last_step
     assert record.full_recompute is None and record.images[0].source == "exact" and record.n_reused == 196
@@ -203,10 +203,10 @@ def test_another_instruction_after_the_image_keeps_the_image(office, processor, 
     assert max_logit_difference(got, expected) < 1e-5
 
 
-def test_a_frame_of_another_size_is_recomputed_after_the_exact_prefix(office, processor, tiny_model_dir, stock_model):
+def test_a_frame_of_another_size_is_recomputed_after_the_exact_prefix(frames, processor, tiny_model_dir, stock_model):
     model = load(tiny_model_dir, EVERYTHING_REUSED)
-    model.generate(**prompt(processor, office.image(40)), **GEN)
-    inputs = prompt(processor, office.image(40, size=(448, 448)))
+    model.generate(**prompt(processor, frames.image(30)), **GEN)
+    inputs = prompt(processor, frames.image(30, size=(448, 448)))
     got = model.generate(**inputs, **GEN)
     record = model.freqcache.last_step
     assert record.full_recompute is None and record.n_reused == 0 and record.images[0].source is None
@@ -228,10 +228,10 @@ def test_reset_and_flush_recompute_the_image(office, processor, tiny_model_dir):
     assert model.freqcache.last_step.full_recompute == "first step"
 
 
-def test_step_record_fields(office, processor, tiny_model_dir):
+def test_step_record_fields(frames, processor, tiny_model_dir):
     model = load(tiny_model_dir)
     for index in (30, 33):
-        model.generate(**prompt(processor, office.image(index)), **GEN)
+        model.generate(**prompt(processor, frames.image(index)), **GEN)
     record = model.freqcache.last_step.to_dict()
     for name in ("n_tokens", "n_reused", "n_recomputed", "flushed", "shift", "sim_freq", "entropy", "alpha",
                  "n_candidates", "latency_ms", "reuse_ratio"):  # fmt: skip

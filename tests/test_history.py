@@ -13,9 +13,9 @@ INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 GEN = {"max_new_tokens": 3, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
 
 
-def episode_inputs(processor, office, steps: int, max_history: int = 3, stride: int = 3):
+def episode_inputs(processor, frames, steps: int, max_history: int = 3, stride: int = 3):
     """Per step: the processor inputs of an InternVLA-N1 prompt with sampled history frames."""
-    images = [office.image(stride * t) for t in range(steps)]
+    images = [frames.image(stride * t) for t in range(steps)]
     per_step = []
     for t in range(steps):
         history = [images[i] for i in sample_history(t, max_history)]
@@ -51,10 +51,10 @@ def test_prompt_has_the_history_and_the_current_frame(processor):
         navigation_messages("Go.", "qwen", n_history=2)
 
 
-def test_with_reuse_disabled_equals_stock(office, processor, stock_model, tiny_model_dir):
+def test_with_reuse_disabled_equals_stock(frames, processor, stock_model, tiny_model_dir):
     model = load(tiny_model_dir, {"alpha_min": 0.0, "alpha_max": 0.0})
     model.freqcache.reuse_history = False
-    for inputs in episode_inputs(processor, office, 6):
+    for inputs in episode_inputs(processor, frames, 6):
         expected = stock_model.generate(**inputs, **GEN)
         got = model.generate(**inputs, **GEN)
         assert torch.equal(got.sequences, expected.sequences)
@@ -63,10 +63,10 @@ def test_with_reuse_disabled_equals_stock(office, processor, stock_model, tiny_m
         assert all(image.source == "exact" or image.n_reused == 0 for image in model.freqcache.last_step.images)
 
 
-def test_history_frames_reuse_their_kv_and_statistics_add_up(office, processor, tiny_model_dir):
+def test_history_frames_reuse_their_kv_and_statistics_add_up(frames, processor, tiny_model_dir):
     model = load(tiny_model_dir)
     shown_before: set[int] = set()
-    for step, inputs in enumerate(episode_inputs(processor, office, 8)):
+    for step, inputs in enumerate(episode_inputs(processor, frames, 8)):
         model.generate(**inputs, **GEN)
         record = model.freqcache.last_step
         assert record.n_tokens == sum(image.n_tokens for image in record.images) == 196 * len(record.images)
@@ -88,13 +88,13 @@ def test_history_frames_reuse_their_kv_and_statistics_add_up(office, processor, 
     assert record.n_reused >= 196
 
 
-def test_a_moved_history_frame_matches_recomputation_at_layer_0(office, processor, stock_model, tiny_model_dir):
+def test_a_moved_history_frame_matches_recomputation_at_layer_0(frames, processor, stock_model, tiny_model_dir):
     # Step 3 shows frames 0, 1, 2 as history; frame 2 was the current frame of step 2, one slot
     # earlier in the prompt and 12 positions before. Its layer-0 K/V, moved by re-rotation, must
     # equal what the stock model computes at the new position (layer 0 depends on nothing but the
     # token and its position). The current frame reuses nothing here, so that frame 2's K/V were
     # computed, not themselves reused from frame 1, at step 2.
-    steps = episode_inputs(processor, office, 4)
+    steps = episode_inputs(processor, frames, 4)
     model = load(tiny_model_dir, {"alpha_min": 0.0, "alpha_max": 0.0})
     for inputs in steps[:3]:
         model.generate(**inputs, **GEN)
@@ -111,7 +111,7 @@ def test_a_moved_history_frame_matches_recomputation_at_layer_0(office, processo
     assert torch.allclose(values[:, :, positions], reference.values[:, :, positions], atol=1e-6)
 
 
-def test_vision_features_are_computed_once_per_frame(office, processor, tiny_model_dir, monkeypatch):
+def test_vision_features_are_computed_once_per_frame(frames, processor, tiny_model_dir, monkeypatch):
     model = load(tiny_model_dir)
     seen: list[int] = []
     original = model.model.get_image_features
@@ -121,6 +121,6 @@ def test_vision_features_are_computed_once_per_frame(office, processor, tiny_mod
         return original(pixel_values, image_grid_thw, **kwargs)
 
     monkeypatch.setattr(model.model, "get_image_features", counted)
-    for inputs in episode_inputs(processor, office, 6):
+    for inputs in episode_inputs(processor, frames, 6):
         model.generate(**inputs, max_new_tokens=1)
     assert seen == [1, 1, 1, 1, 1, 1]  # only each step's new current frame goes through the tower

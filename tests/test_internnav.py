@@ -34,12 +34,12 @@ def inputs_for(processor, messages, images):
     return processor(text=[text], images=images, return_tensors="pt")
 
 
-def internnav_episode(processor, office, steps: int, max_history: int = 3, seed: int = 0):
+def internnav_episode(processor, frames, steps: int, max_history: int = 3, seed: int = 0):
     """Per step: (prompt builder, images, processor inputs) as InternNav's System 2 builds them."""
     prompts = InternNavPrompts(INSTRUCTION, num_history=max_history, seed=seed)
     episode = []
     for t in range(steps):
-        messages, images = prompts.step(office.image(3 * t))
+        messages, images = prompts.step(frames.image(3 * t))
         episode.append((prompts, images, inputs_for(processor, messages, images)))
     return episode
 
@@ -48,9 +48,9 @@ def max_logit_difference(a, b) -> float:
     return max((x - y).abs().max().item() for x, y in zip(a.logits, b.logits, strict=True))
 
 
-def test_changing_words_before_the_frame_keep_the_history(office, processor, tiny_model_dir):
+def test_changing_words_before_the_frame_keep_the_history(frames, processor, tiny_model_dir):
     model = load(tiny_model_dir)
-    for step, (_, images, inputs) in enumerate(internnav_episode(processor, office, 6, max_history=8)):
+    for step, (_, images, inputs) in enumerate(internnav_episode(processor, frames, 6, max_history=8)):
         model.generate(**inputs, **GEN)
         record = model.freqcache.last_step
         assert record.full_recompute == ("first step" if step == 0 else None)
@@ -61,38 +61,38 @@ def test_changing_words_before_the_frame_keep_the_history(office, processor, tin
             assert record.n_reused >= 196 * (len(images) - 1)
 
 
-def test_with_nothing_approximated_the_loop_equals_stock(office, processor, stock_model, tiny_model_dir):
+def test_with_nothing_approximated_the_loop_equals_stock(frames, processor, stock_model, tiny_model_dir):
     model = load(tiny_model_dir, {"alpha_min": 0.0, "alpha_max": 0.0})
     model.freqcache.reuse_history = False
-    for _, _, inputs in internnav_episode(processor, office, 5):
+    for _, _, inputs in internnav_episode(processor, frames, 5):
         expected = stock_model.generate(**inputs, **GEN)
         got = model.generate(**inputs, **GEN)
         assert torch.equal(got.sequences, expected.sequences)
         assert max_logit_difference(got, expected) < 1e-5
 
 
-def test_another_instruction_restarts(office, processor, tiny_model_dir, stock_model):
+def test_another_instruction_restarts(frames, processor, tiny_model_dir, stock_model):
     model = load(tiny_model_dir)
-    for _, _, inputs in internnav_episode(processor, office, 3):
+    for _, _, inputs in internnav_episode(processor, frames, 3):
         model.generate(**inputs, **GEN)
     messages = internnav_messages("Turn around and go back to the kitchen.", 0, random.Random(1))
-    inputs = inputs_for(processor, messages, [office.image(9)])
+    inputs = inputs_for(processor, messages, [frames.image(9)])
     got = model.generate(**inputs, **GEN)
     record = model.freqcache.last_step
     assert record.full_recompute == "text changed" and record.n_reused == 0
     assert max_logit_difference(got, stock_model.generate(**inputs, **GEN)) < 1e-5
 
 
-def test_a_follow_up_turn_reuses_everything_before_it_exactly(office, processor, stock_model, tiny_model_dir):
+def test_a_follow_up_turn_reuses_everything_before_it_exactly(frames, processor, stock_model, tiny_model_dir):
     # Nothing approximated at the earlier steps either, so that the follow-up must equal stock.
     model = load(tiny_model_dir, {"alpha_min": 0.0, "alpha_max": 0.0})
     model.freqcache.reuse_history = False
-    episode = internnav_episode(processor, office, 3)
+    episode = internnav_episode(processor, frames, 3)
     for _, _, inputs in episode:
         output = model.generate(**inputs, **GEN)
     prompts, images, inputs = episode[-1]
     answer = processor.decode(output.sequences[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True)
-    follow_up = inputs_for(processor, *prompts.follow_up(answer, office.image(100)))
+    follow_up = inputs_for(processor, *prompts.follow_up(answer, frames.image(33)))
     got = model.generate(**follow_up, **GEN)
     record = model.freqcache.last_step
     assert record.follow_up and record.full_recompute is None
@@ -104,7 +104,7 @@ def test_a_follow_up_turn_reuses_everything_before_it_exactly(office, processor,
     assert max_logit_difference(got, expected) < 1e-5
 
     # The next step is planned against the forward frame, not the look-down view.
-    model.generate(**inputs_for(processor, *prompts.step(office.image(9))), **GEN)
+    model.generate(**inputs_for(processor, *prompts.step(frames.image(9))), **GEN)
     record = model.freqcache.last_step
     assert not record.follow_up and record.full_recompute is None
     assert record.images[-1].source == "strategy" and not record.flushed
@@ -131,7 +131,7 @@ def flash_like_attention():
     yield "maskless_causal"
 
 
-def test_a_flash_attention_model_works_with_the_cache(office, processor, tiny_model_dir, flash_like_attention):
+def test_a_flash_attention_model_works_with_the_cache(frames, processor, tiny_model_dir, flash_like_attention):
     # With nothing approximated: equal to stock. With reuse (recomputed positions scattered among
     # reused ones, which a mask-less causal kernel cannot express): equal to the same strategy on
     # an SDPA model, since the engine's own prefill runs SDPA with its explicit mask.
@@ -141,7 +141,7 @@ def test_a_flash_attention_model_works_with_the_cache(office, processor, tiny_mo
     reusing = load(tiny_model_dir, attn_implementation=flash_like_attention)
     reference = load(tiny_model_dir)
     assert reusing.config._attn_implementation == flash_like_attention
-    for _, _, inputs in internnav_episode(processor, office, 4):
+    for _, _, inputs in internnav_episode(processor, frames, 4):
         calls = causal_without_a_mask.calls
         got = exact.generate(**inputs, **GEN)
         assert causal_without_a_mask.calls > calls  # the stock decode kept the model's attention
@@ -153,10 +153,10 @@ def test_a_flash_attention_model_works_with_the_cache(office, processor, tiny_mo
 
 
 @pytest.mark.parametrize("extra", [{}, {"output_scores": True, "output_logits": True}])
-def test_internnav_generate_arguments_behave_as_stock(office, processor, stock_model, tiny_model_dir, extra):
+def test_internnav_generate_arguments_behave_as_stock(frames, processor, stock_model, tiny_model_dir, extra):
     model = load(tiny_model_dir, {"alpha_min": 0.0, "alpha_max": 0.0})
     model.freqcache.reuse_history = False
-    for _, _, inputs in internnav_episode(processor, office, 2):
+    for _, _, inputs in internnav_episode(processor, frames, 2):
         with warnings.catch_warnings(record=True) as stock_warnings:
             warnings.simplefilter("always")
             expected = stock_model.generate(**inputs, **INTERNNAV_GEN, **extra)

@@ -74,14 +74,14 @@ def test_a_model_outside_the_family_is_refused(tmp_path):
     assert isinstance(LlamaForCausalLM.from_pretrained(tmp_path), LlamaForCausalLM)  # stock loading unaffected
 
 
-def test_eager_attention_works(tiny_model_dir, processor, office, stock_model):
+def test_eager_attention_works(tiny_model_dir, processor, frames, stock_model):
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
         tiny_model_dir, cache_strategy="freqcache", attn_implementation="eager",
         freqcache_config={"alpha_min": 1.0, "alpha_max": 1.0, "edge_lambda": 1e9},
     )  # fmt: skip
     messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Go."}]}]
     text = processor.apply_chat_template(messages, add_generation_prompt=True)
-    inputs = processor(text=[text], images=[office.image(40)], return_tensors="pt")
+    inputs = processor(text=[text], images=[frames.image(30)], return_tensors="pt")
     gen = {"max_new_tokens": 3, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
     expected = stock_model.generate(**inputs, **gen)
     for _ in range(2):
@@ -97,14 +97,14 @@ def test_untested_transformers_version_is_refused(tiny_model_dir, monkeypatch, v
         Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
 
 
-def test_bad_generate_inputs_are_clear_errors(tiny_model_dir, processor, office):
+def test_bad_generate_inputs_are_clear_errors(tiny_model_dir, processor, frames):
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
     messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Go."}]}]
     text = processor.apply_chat_template(messages, add_generation_prompt=True)
-    batch = processor(text=[text, text], images=[office.image(1), office.image(2)], return_tensors="pt")
+    batch = processor(text=[text, text], images=[frames.image(0), frames.image(3)], return_tensors="pt")
     with pytest.raises(FreqCacheError, match="batch size 1"):
         model.generate(**batch, max_new_tokens=2)
-    single = processor(text=[text], images=[office.image(1)], return_tensors="pt")
+    single = processor(text=[text], images=[frames.image(0)], return_tensors="pt")
     with pytest.raises(FreqCacheError, match="inputs_embeds"):
         model.generate(inputs_embeds=torch.zeros(1, 4, 64), input_ids=single["input_ids"])
 

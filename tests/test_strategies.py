@@ -125,7 +125,7 @@ def test_an_ablation_refuses_to_switch_its_module_back_on():
     assert make_strategy("freqcache-no-edge", {"edge_refresh": False}).config.edge_refresh is False
 
 
-def test_users_can_register_their_own_strategy(office, tiny_model_dir, processor):
+def test_users_can_register_their_own_strategy(frames, tiny_model_dir, processor):
     from transformers import Qwen2_5_VLForConditionalGeneration
 
     class EveryOtherToken(ReuseStrategy):
@@ -143,7 +143,7 @@ def test_users_can_register_their_own_strategy(office, tiny_model_dir, processor
         text = processor.apply_chat_template(messages, add_generation_prompt=True)
         for index in (30, 33):
             model.generate(
-                **processor(text=[text], images=[office.image(index)], return_tensors="pt"), max_new_tokens=2
+                **processor(text=[text], images=[frames.image(index)], return_tensors="pt"), max_new_tokens=2
             )
         assert model.freqcache.last_step.n_reused == 98
     finally:

@@ -36,25 +36,38 @@ class OfficeWalk:
     """Frames and poses of the office walk.
 
     Args:
-        root: the dataset folder (``find_office_dir()`` when omitted).
+        root: the dataset folder (``find_office_dir()`` when omitted), or a folder of frames
+            alone, such as the bundled ``examples/frames`` (frames 0, 3, ..., 33 under their
+            numbers, no poses). Frames are addressed by their number, the file name's stem.
     """
 
     def __init__(self, root: Path | str | None = None) -> None:
         root = Path(root) if root is not None else find_office_dir()
-        if root is None or not (root / "frames").is_dir():
+        if root is None or not root.is_dir():
             raise FileNotFoundError(f"office walk not found; set {ENV_VAR} to the hololens-office folder")
+        frames = root / "frames" if (root / "frames").is_dir() else root
         self.root = root
-        self.paths = sorted((root / "frames").glob("*.jpg"))
-        self.poses = np.loadtxt(root / "poses.txt").reshape(-1, 4, 4)
-        self.intrinsics = np.loadtxt(root / "K.txt")
-        self.native_size = Image.open(self.paths[0]).size  # (width, height)
+        self.paths = {int(path.stem): path for path in frames.glob("*.jpg") if path.stem.isdigit()}
+        if not self.paths:
+            raise FileNotFoundError(f"no numbered .jpg frames in {frames}")
+        poses = root / "poses.txt"
+        self.poses = np.loadtxt(poses).reshape(-1, 4, 4) if poses.is_file() else None
+        self.intrinsics = np.loadtxt(root / "K.txt") if (root / "K.txt").is_file() else None
+        self.native_size = Image.open(next(iter(self.paths.values()))).size  # (width, height)
 
     def __len__(self) -> int:
         return len(self.paths)
 
+    @property
+    def indices(self) -> list[int]:
+        """The frame numbers present, in order."""
+        return sorted(self.paths)
+
     def image(self, index: int, size: tuple[int, int] | None = (392, 392)) -> Image.Image:
         """Frame ``index`` as RGB, resized (bicubic, as the Qwen2.5-VL processor does) to
         ``size`` = (width, height), or native when ``size`` is None."""
+        if index not in self.paths:
+            raise KeyError(f"frame {index} is not in {self.root} (it has {self.indices[0]}..{self.indices[-1]})")
         return _load(str(self.paths[index]), size)
 
     def frame(self, index: int, size: tuple[int, int] | None = (392, 392)) -> torch.Tensor:
@@ -70,6 +83,8 @@ class OfficeWalk:
         imaged in ``a`` at x = fx * r[0] / r[2] from the centre, so content moved by minus that.
         Translation (parallax) is ignored, as in a yaw-only estimate.
         """
+        if self.poses is None or self.intrinsics is None:
+            raise ValueError(f"{self.root} has no camera poses (poses.txt, K.txt)")
         relative = self.poses[a, :3, :3].T @ self.poses[b, :3, :3]
         ray = relative[:, 2]
         fx = self.intrinsics[0, 0]

@@ -1,0 +1,150 @@
+"""Checks of the command line's input that need no model, run before anything heavy loads.
+
+Each check raises ``RunError`` with one line; the app prints it as ``error: …`` with exit code 2.
+Cheap checks (paths, sizes, settings) come first; a missing input path is answered before
+torch or Transformers are imported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+MAX_SIDE = 4096  # --resize bound per side: 4096x4096 is already 21,000 visual tokens a frame
+MIN_PIXELS, MAX_PIXELS = 28 * 28, 28 * 28 * 16384  # the processor's pixel bounds: 1 .. 16,384 tokens
+WEIGHT_FILES = (
+    "model.safetensors", "model.safetensors.index.json", "pytorch_model.bin", "pytorch_model.bin.index.json",
+)  # fmt: skip
+PROCESSOR_FILES = ("preprocessor_config.json", "processor_config.json")
+TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json")
+
+
+class RunError(ValueError):
+    """Bad input to the command line: reported as one line, exit code 2."""
+
+
+def parse_size(value: str | None) -> tuple[int, int] | None:
+    """``WIDTHxHEIGHT`` (each 28 .. 4096), or ``none`` / absent for no resize."""
+    if value is None or value.lower() == "none":
+        return None
+    width, sep, height = value.lower().partition("x")
+    if not sep or not width.isdigit() or not height.isdigit():
+        raise RunError(f"--resize expects WIDTHxHEIGHT (or none), got {value!r}")
+    size = int(width), int(height)
+    if not all(28 <= side <= MAX_SIDE for side in size):
+        raise RunError(f"--resize sides must lie in 28..{MAX_SIDE}, got {value!r}")
+    return size
+
+
+def check_pixels(min_pixels: int | None, max_pixels: int | None) -> None:
+    for name, value in (("--min-pixels", min_pixels), ("--max-pixels", max_pixels)):
+        if value is not None and not MIN_PIXELS <= value <= MAX_PIXELS:
+            raise RunError(f"{name} must lie in {MIN_PIXELS}..{MAX_PIXELS} (1 to 16,384 visual tokens), got {value}")
+    if min_pixels is not None and max_pixels is not None and min_pixels > max_pixels:
+        raise RunError(f"--min-pixels {min_pixels} is larger than --max-pixels {max_pixels}")
+
+
+def parse_device(device: str) -> str:
+    """``auto`` (CUDA when available), ``cpu``, ``cuda`` or ``cuda:N`` of a device that exists."""
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cpu":
+        return device
+    kind, _, index = device.partition(":")
+    if kind != "cuda" or (index and not index.isdigit()):
+        raise RunError(f"unknown --device {device!r}; use auto, cpu, cuda or cuda:N")
+    if not torch.cuda.is_available():
+        raise RunError(f"--device {device} was asked for but CUDA is not available")
+    if index and int(index) >= torch.cuda.device_count():
+        raise RunError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
+    return device
+
+
+def parse_settings(values: list[str]) -> dict[str, Any]:
+    """``--set key=value`` pairs, values read as JSON where they parse (numbers, true, null),
+    else kept as text; the strategy checks names and types."""
+    settings: dict[str, Any] = {}
+    for item in values:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise RunError(f"--set expects key=value, got {item!r}")
+        try:
+            settings[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            settings[key] = raw
+    return settings
+
+
+def check_output_file(path: Path | None, option: str) -> None:
+    """``path`` can be written as a file: not a folder, in a folder that exists and is writable.
+    Nothing is created or truncated here."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise RunError(f"{option} {path} is a folder, not a file")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise RunError(f"{option} {path}: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise RunError(f"{option} {path} is not writable")
+
+
+def check_output_dir(path: Path | None, option: str) -> None:
+    """``path`` is a writable folder, or can be created as one."""
+    if path is None:
+        return
+    if path.exists() and not path.is_dir():
+        raise RunError(f"{option} {path} exists and is not a folder")
+    existing = path
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise RunError(f"{option} {path}: {existing} is not a folder")
+    if not os.access(existing, os.W_OK):
+        raise RunError(f"{option} {path} is not writable")
+
+
+def check_checkpoint(path: Path) -> None:
+    """A Qwen2.5-VL checkpoint folder: a config of that model type, weights, and the processor
+    and tokenizer files."""
+    if not path.is_dir():
+        raise RunError(f"model folder {path} does not exist")
+    if not (path / "config.json").is_file():
+        raise RunError(f"{path} is not a model checkpoint (no config.json)")
+    try:
+        model_type = json.loads((path / "config.json").read_text()).get("model_type")
+    except (OSError, ValueError, AttributeError) as error:
+        raise RunError(f"cannot read the model config in {path}: {error}") from error
+    if model_type != "qwen2_5_vl":
+        raise RunError(f"{path} is a {model_type!r} checkpoint, not Qwen2.5-VL")
+    for kind, names in (("weights", WEIGHT_FILES), ("processor", PROCESSOR_FILES), ("tokenizer", TOKENIZER_FILES)):
+        if not any((path / name).is_file() for name in names):
+            raise RunError(f"{path} has no {kind} files (one of {', '.join(names)})")
+
+
+def check_strategy(strategy: str, preset: str | None, settings: dict[str, Any]) -> None:
+    """The strategy exists and takes these settings; ``--preset``, if given, is its own."""
+    from freqcache_hf import FreqCacheError
+    from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy, make_strategy, strategy_names
+
+    if strategy == NO_STRATEGY:
+        if settings or preset:
+            raise RunError("--set and --preset need a cache strategy other than none")
+        return
+    if strategy not in STRATEGIES:
+        raise RunError(f"unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
+    cls = STRATEGIES[strategy]
+    if preset is not None:
+        if not issubclass(cls, FreqCacheStrategy):
+            raise RunError(f"--preset applies to the FreqCache strategies, not {strategy!r}")
+        if preset != cls.preset:
+            name = "freqcache-paper" if preset == "paper" else "freqcache"
+            raise RunError(f"strategy {strategy!r} uses the {cls.preset!r} preset; for {preset!r}, --strategy {name}")
+    try:
+        make_strategy(strategy, settings)
+    except FreqCacheError as error:
+        raise RunError(str(error)) from error

@@ -1,0 +1,64 @@
+"""The per-step table of ``freqcache run``: fixed-width columns, printed a row at a time.
+
+Every numeric column keeps its width; long frame names are shortened from the left, and the
+answer text takes what is left of the line (dropped when too little is). Rows are whole lines,
+so the table reads the same on a terminal, in a pipe or in a file, and progress on stderr
+cannot split a row.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+# (header, width, align) of the fixed columns (latencies in ms); the answer text comes last.
+COLUMNS = [
+    ("step", 4, ">"), ("frame", 12, "<"), ("flush", 7, "<"), ("shift", 5, ">"), ("Sim_freq", 8, ">"),
+    ("α_t", 5, ">"), ("reused/N", 11, ">"), ("prefill", 7, ">"), ("total", 7, ">"),
+]  # fmt: skip
+COMPARE_COLUMNS = [("speedup", 7, ">"), ("agree", 5, ">")]
+MIN_OUTPUT = 8
+
+
+def _number(value: Any, spec: str) -> str:
+    return "–" if value is None else format(value, spec)
+
+
+def short(text: str, width: int) -> str:
+    """``text`` cut to ``width`` characters, keeping its end (where frame numbers are)."""
+    return text if len(text) <= width else "…" + text[-(width - 1) :]
+
+
+class StepTable:
+    """Writes the header and one line per step record (the CLI's JSON step record) to ``write``."""
+
+    def __init__(self, write: Any, width: int, compare: bool) -> None:
+        self.write = write
+        self.columns = COLUMNS + (COMPARE_COLUMNS if compare else [])
+        fixed = sum(width for _, width, _ in self.columns) + len(self.columns)
+        self.output_width = width - fixed if width - fixed >= MIN_OUTPUT else 0
+
+    def _line(self, cells: list[str], output: str) -> str:
+        columns = zip(cells, self.columns, strict=True)
+        parts = [format(short(cell, width), f"{align}{width}") for cell, (_, width, align) in columns]
+        if self.output_width:
+            fits = len(output) <= self.output_width
+            parts.append(output if fits else output[: self.output_width - 1] + "…")
+        return " ".join(parts).rstrip()
+
+    def header(self) -> None:
+        self.write(self._line([name for name, _, _ in self.columns], "output"))
+
+    def row(self, record: dict[str, Any]) -> None:
+        latency = record["latency_ms"]
+        restart = record["full_recompute"]
+        flush = "restart" if restart == "text changed" else "yes" if record["flushed"] else ""
+        shift = record["shift"]
+        cells = [
+            str(record["step"]), record["frame"], flush, "–" if shift is None else f"{shift[0]},{shift[1]}",
+            _number(record["sim_freq"], ".3f"), _number(record["alpha"], ".3f"),
+            f"{record['n_reused']}/{record['n_tokens']}", _number(latency["prefill"], ".1f"), f"{latency['total']:.1f}",
+        ]  # fmt: skip
+        if "compare" in record:
+            compare = record["compare"]
+            cells += [f"{compare['speedup']:.2f}x", "yes" if compare["agree"] else "NO"]
+        self.write(self._line(cells, " ".join(record["output"].split())))
