@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import sys
+import textwrap
 from enum import Enum
 from pathlib import Path
 from typing import IO, Annotated, Any
@@ -181,8 +182,10 @@ def run(
     sink = JsonSink(json_file)
     table = None
     if output_format == OutputFormat.table:
-        table = StepTable(lambda line: print(line, flush=True), line_width(), compare)
-        print(f"freqcache run: strategy {strategy}, latency in ms", flush=True)
+        random_weights = options.model is None
+        table = StepTable(lambda line: print(line, flush=True), line_width(), compare, show_output=not random_weights)
+        note = ", answers not shown (random weights)" if random_weights else ""
+        print(f"freqcache run: strategy {strategy}, latency in ms{note}", flush=True)
         table.header()
     try:
         for record in run_steps(prepared, log):
@@ -206,21 +209,21 @@ def run(
 
 def print_summary(summary: dict[str, Any], random_weights: bool) -> None:
     latency = summary["latency_ms"]
-    line = (
-        f"{summary['steps']} steps, strategy {summary['strategy']}: "
-        f"mean reuse {100 * summary['mean_reuse_ratio']:.1f}% of visual tokens, "
-        f"{summary['flushes']} flushes, {summary['restarts']} restarts, "
-        f"latency p50 {latency['p50']:.1f} ms, p95 {latency['p95']:.1f} ms"
+    print(
+        f"{summary['steps']} steps, strategy {summary['strategy']}: mean reuse "
+        f"{100 * summary['mean_reuse_ratio']:.1f}% of visual tokens, {summary['flushes']} flushes, "
+        f"{summary['restarts']} restarts"
     )
+    line = f"latency p50 {latency['p50']:.1f} ms, p95 {latency['p95']:.1f} ms"
     if "compare" in summary:
         compare = summary["compare"]
         line += (
             f"; vs stock: median speedup {compare['median_speedup']:.2f}x, "
             f"answers agree on {100 * compare['agreement']:.0f}% of steps"
         )
-        if random_weights:
-            line += f"\n({RANDOM_WEIGHTS_NOTE})"
     print(line)
+    if "compare" in summary and random_weights:
+        print(textwrap.fill(f"({RANDOM_WEIGHTS_NOTE})", width=min(line_width(), 100)))
 
 
 @app.command()

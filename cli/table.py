@@ -1,7 +1,8 @@
 """The per-step table of ``freqcache run``: fixed-width columns, printed a row at a time.
 
 Every numeric column keeps its width; long frame names are shortened from the left, and the
-answer text takes what is left of the line (dropped when too little is). Rows are whole lines,
+answer text takes what is left of the line (dropped when too little is, and for the embedded
+random model, whose answers are noise). Rows are whole lines,
 so the table reads the same on a terminal, in a pipe or in a file, and progress on stderr
 cannot split a row.
 """
@@ -31,11 +32,11 @@ def short(text: str, width: int) -> str:
 class StepTable:
     """Writes the header and one line per step record (the CLI's JSON step record) to ``write``."""
 
-    def __init__(self, write: Any, width: int, compare: bool) -> None:
+    def __init__(self, write: Any, width: int, compare: bool, show_output: bool = True) -> None:
         self.write = write
         self.columns = COLUMNS + (COMPARE_COLUMNS if compare else [])
         fixed = sum(width for _, width, _ in self.columns) + len(self.columns)
-        self.output_width = width - fixed if width - fixed >= MIN_OUTPUT else 0
+        self.output_width = width - fixed if show_output and width - fixed >= MIN_OUTPUT else 0
 
     def _line(self, cells: list[str], output: str) -> str:
         columns = zip(cells, self.columns, strict=True)
@@ -61,4 +62,9 @@ class StepTable:
         if "compare" in record:
             compare = record["compare"]
             cells += [f"{compare['speedup']:.2f}x", "yes" if compare["agree"] else "NO"]
-        self.write(self._line(cells, " ".join(record["output"].split())))
+        self.write(self._line(cells, printable(record["output"])))
+
+
+def printable(text: str) -> str:
+    """The answer on one line, with undecodable bytes and control characters shown as ``?``."""
+    return "".join(ch if ch.isprintable() and ch != "\ufffd" else "?" for ch in " ".join(text.split()))

@@ -3,9 +3,10 @@
     python examples/quickstart.py [MODEL_DIR]
 
 Without an argument it builds the embedded `tiny` random Qwen2.5-VL checkpoint (no network) and
-walks 10 steps of the office walk (every 3rd frame). The loop is the one a VLN evaluation already
-has: build the prompt, call `model.generate`, read the answer. The only change is
-`cache_strategy="freqcache"` in `from_pretrained`; `model.freqcache.last_step` tells what was reused.
+walks the 12 bundled frames of a real office walk (examples/frames, every 3rd frame of it). The
+loop is the one a VLN evaluation already has: build the prompt, call `model.generate`, read the
+answer. The only change is `cache_strategy="freqcache"` in `from_pretrained`;
+`model.freqcache.last_step` tells what was reused.
 """
 
 from __future__ import annotations
@@ -19,16 +20,18 @@ from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 import freqcache_hf  # noqa: F401  (installs cache_strategy on from_pretrained)
 from freqcache_hf.testing import OfficeWalk, save_tiny_model
 
+FRAMES = Path(__file__).parent / "frames"
+
 
 def main() -> None:
     model_dir = sys.argv[1] if len(sys.argv) > 1 else save_tiny_model(Path(tempfile.mkdtemp()) / "tiny")
     processor = AutoProcessor.from_pretrained(model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, cache_strategy="freqcache").eval()
 
-    walk = OfficeWalk()
+    walk = OfficeWalk(FRAMES)
     instruction = "Walk along the corridor and stop at the second door on your left."
-    for step in range(10):
-        image = walk.image(3 * step)  # the robot's current camera frame, resized as InternVLA-N1 does
+    for step, index in enumerate(walk.indices):
+        image = walk.image(index)  # the robot's current camera frame (392x392: 14x14 visual tokens)
         messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": instruction}]}]
         text = processor.apply_chat_template(messages, add_generation_prompt=True)
         inputs = processor(text=[text], images=[image], return_tensors="pt")
