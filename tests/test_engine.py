@@ -9,10 +9,11 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 from transformers import Qwen2_5_VLForConditionalGeneration
-from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
-from freqcache_hf.kv import engine, rotate, rotation_for
+from freqcache_hf.kv import engine, rotate
+from freqcache_hf.models.backends import backend
+from freqcache_hf.testing import stock_kv
 
 INSTRUCTION = "Walk down the corridor and stop at the second door."
 NOTHING_REUSED = {"alpha_min": 0.0, "alpha_max": 0.0}
@@ -88,11 +89,11 @@ def test_strategy_reuse_after_changed_text_matches_recomputation_at_layer_0(
     session = model.freqcache.sessions["default"]
     span = session.cached.images[0]
     assert span.start > session.cached.truncate(record.n_prefix_reused).length  # it really moved
-    reference = stock_model(**inputs, use_cache=True).cache.layers[0]
+    reference_keys, reference_values = stock_kv(stock_model, inputs)
     keys, values = session.kv[0]
     positions = slice(span.start, span.end)
-    assert torch.allclose(keys[:, :, positions], reference.keys[:, :, positions], atol=1e-5)
-    assert torch.allclose(values[:, :, positions], reference.values[:, :, positions], atol=1e-6)
+    assert torch.allclose(keys[:, :, positions], reference_keys[:, :, positions], atol=1e-5)
+    assert torch.allclose(values[:, :, positions], reference_values[:, :, positions], atol=1e-6)
 
 
 def test_migrated_tokens_take_their_source(frames, processor, tiny_model_dir):
@@ -107,7 +108,7 @@ def test_migrated_tokens_take_their_source(frames, processor, tiny_model_dir):
 
 
 def test_rerotated_key_equals_key_computed_at_the_new_position(stock_model):
-    text_model = stock_model.model.language_model
+    text_model = backend().text_model(stock_model)
     attn = text_model.layers[0].self_attn
     generator = torch.Generator().manual_seed(0)
     n = 50
@@ -117,11 +118,10 @@ def test_rerotated_key_equals_key_computed_at_the_new_position(stock_model):
     delta = torch.randint(-40, 40, (3, n), generator=generator)
 
     def rope(at):
-        cos, sin = text_model.rotary_emb(hidden, at.view(3, 1, n))
-        return apply_rotary_pos_emb(keys, keys, cos, sin)[1]
+        return rotate(keys, *backend().rotary(stock_model, keys, at))
 
-    cos, sin = rotation_for(text_model.rotary_emb, delta, keys)
-    assert torch.allclose(rotate(rope(position), cos, sin), rope(position + delta), atol=1e-5)
+    assert torch.allclose(rotate(rope(position), *backend().rotary(stock_model, keys, delta)), rope(position + delta),
+                          atol=1e-5)  # fmt: skip
 
 
 def count_prefill_flops(monkeypatch) -> list[int]:

@@ -8,6 +8,7 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
 from freqcache_hf.prompts import navigation_messages, sample_history
+from freqcache_hf.testing import stock_kv
 
 INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 GEN = {"max_new_tokens": 3, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
@@ -104,11 +105,11 @@ def test_a_moved_history_frame_matches_recomputation_at_layer_0(frames, processo
     moved = session.cached.images[2]
     assert session.last_step.images[2].source == "last prompt"
     assert moved.start != before.start  # it really moved
-    reference = stock_model(**steps[3], use_cache=True).cache.layers[0]
+    reference_keys, reference_values = stock_kv(stock_model, steps[3])
     keys, values = session.kv[0]
     positions = slice(moved.start, moved.end)
-    assert torch.allclose(keys[:, :, positions], reference.keys[:, :, positions], atol=1e-5)
-    assert torch.allclose(values[:, :, positions], reference.values[:, :, positions], atol=1e-6)
+    assert torch.allclose(keys[:, :, positions], reference_keys[:, :, positions], atol=1e-5)
+    assert torch.allclose(values[:, :, positions], reference_values[:, :, positions], atol=1e-6)
 
 
 def test_vision_features_are_computed_once_per_frame(frames, processor, tiny_model_dir, monkeypatch):

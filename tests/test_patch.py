@@ -90,11 +90,18 @@ def test_eager_attention_works(tiny_model_dir, processor, frames, stock_model):
     assert model.freqcache.last_step.n_reused == 196
 
 
-@pytest.mark.parametrize("version", ["4.51.3", "5.26.0", "5.28.0", "6.0.0"])
+@pytest.mark.parametrize("version", ["4.50.3", "4.52.0", "5.26.0", "5.28.0", "6.0.0"])
 def test_untested_transformers_version_is_refused(tiny_model_dir, monkeypatch, version):
     monkeypatch.setattr(transformers, "__version__", version)
-    with pytest.raises(FreqCacheError, match=f"supports transformers >=5.27,<5.28; found {version}"):
+    with pytest.raises(FreqCacheError, match=f"supports transformers 4.51.x and 5.27.x .*; found {version}"):
         Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
+
+
+@pytest.mark.parametrize(("version", "line"), [("4.51.0", "4.51"), ("4.51.3", "4.51"), ("5.27.1", "5.27")])
+def test_the_supported_lines(version, line):
+    from freqcache_hf.models.backends import check_transformers_version
+
+    assert check_transformers_version(version) == line
 
 
 def test_bad_generate_inputs_are_clear_errors(tiny_model_dir, processor, frames):

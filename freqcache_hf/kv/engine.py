@@ -11,6 +11,11 @@ which computes its logits and decodes as usual from the cache this engine fills)
    o_proj and the MLP — and scatter their fresh K/V into the buffer. Reused positions cost
    nothing here. In the last layer only K/V are needed (nothing reads that layer's output for
    these positions), so its attention and MLP are skipped, for full and partial prefill alike.
+
+The attention is torch's SDPA with that mask, whatever the model's own attention (a
+FlashAttention kernel cannot express which rows see which positions); the stock decode keeps the
+model's. Nothing here imports Transformers: the model-specific rotary embedding comes in as a
+function ``rotary(like, positions) -> (cos, sin)`` (see ``freqcache_hf.models.backends``).
 """
 
 from __future__ import annotations
@@ -18,15 +23,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
-from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import apply_rotary_pos_emb, eager_attention_forward
+import torch.nn.functional as F
 
-from freqcache_hf.kv.rope import rotate, rotation_for
-
-# Attention implementations that take an explicit 4-D mask (FlashAttention-2's causal kernel does not).
-MASKED_ATTENTION = ("sdpa", "eager")
+from freqcache_hf.kv.rope import rotate
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]
+Rotary = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
 def gather_history(
@@ -34,7 +36,7 @@ def gather_history(
     history_positions: torch.Tensor,
     positions: torch.Tensor,
     source: torch.Tensor,
-    rotary_emb: torch.nn.Module,
+    rotary: Rotary,
 ) -> KV:
     """Fresh K/V buffers for this step's prefill positions, filled where ``source >= 0``.
 
@@ -43,7 +45,8 @@ def gather_history(
         history_positions: ``(3, L_prev)`` M-RoPE positions of the last prompt.
         positions: ``(3, L)`` M-RoPE positions of this step's prefill positions.
         source: ``(L,)`` index of each position's source in the last prompt, -1 to recompute.
-        rotary_emb: the text model's rotary embedding (used to build rotations).
+        rotary: the model's M-RoPE, ``rotary(like, positions) -> (cos, sin)`` (used on position
+            changes, to build rotations).
 
     Returns:
         Per layer, new (keys, values) ``(1, kv_heads, L, head_dim)``; entries at recomputed
@@ -76,7 +79,7 @@ def gather_history(
         values[:, :, reused] = values_prev[:, :, src]  # values carry no position
         if moved_dst.numel():
             if cos is None:
-                cos, sin = rotation_for(rotary_emb, delta[:, moved], keys_prev)
+                cos, sin = rotary(keys_prev, delta[:, moved])
             keys[:, :, moved_dst] = rotate(keys_prev[:, :, moved_src], cos, sin)
         buffers.append((keys, values))
     return buffers
@@ -89,20 +92,18 @@ def empty_buffers(text_model: torch.nn.Module, length: int, like: torch.Tensor) 
     return [(like.new_empty(shape), like.new_empty(shape)) for _ in text_model.layers]
 
 
-def prefill_attention(model_attention: str) -> str:
-    """The attention the partial prefill runs with: the model's own where it takes an explicit
-    mask, SDPA otherwise (a FlashAttention model keeps its kernel for the stock decode)."""
-    return model_attention if model_attention in MASKED_ATTENTION else "sdpa"
+def causal_mask(recompute: torch.Tensor, length: int) -> torch.Tensor:
+    """``(1, 1, R, L)`` boolean mask letting the query at prompt index q see every index <= q."""
+    return (torch.arange(length, device=recompute.device)[None, :] <= recompute[:, None])[None, None]
 
 
-def causal_mask(recompute: torch.Tensor, length: int, attn_implementation: str, dtype: torch.dtype) -> torch.Tensor:
-    """``(1, 1, R, L)`` mask letting the query at prompt index q see every index <= q: boolean
-    for SDPA, additive for eager attention."""
-    allowed = torch.arange(length, device=recompute.device)[None, :] <= recompute[:, None]
-    if attn_implementation == "sdpa":
-        return allowed[None, None]
-    additive = torch.zeros(allowed.shape, dtype=dtype, device=recompute.device)
-    return additive.masked_fill(~allowed, torch.finfo(dtype).min)[None, None]
+def attend(query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """SDPA of ``(1, heads, R, d)`` queries over ``(1, kv_heads, L, d)`` keys and values (grouped
+    query heads share a key head) under a boolean mask; ``(1, R, heads * d)`` out."""
+    groups = query.shape[1] // keys.shape[1]
+    keys, values = keys.repeat_interleave(groups, dim=1), values.repeat_interleave(groups, dim=1)
+    output = F.scaled_dot_product_attention(query, keys, values, attn_mask=allowed, scale=query.shape[-1] ** -0.5)
+    return output.transpose(1, 2).reshape(1, query.shape[2], -1)
 
 
 def partial_prefill(
@@ -111,27 +112,26 @@ def partial_prefill(
     positions: torch.Tensor,
     recompute: torch.Tensor,
     buffers: KV,
-    attn_implementation: str,
+    rotary: Rotary,
 ) -> None:
     """Run the recomputed positions through the decoder and write their K/V into ``buffers``.
 
     Args:
-        text_model: the stock ``Qwen2_5_VLTextModel`` (its layers and rotary embedding are used).
+        text_model: the stock language model (its ``layers`` are used).
         inputs_embeds: ``(1, L, hidden)`` input embeddings of the prefill positions (text
             embeddings with the image features scattered in); only rows ``recompute`` are read.
         positions: ``(3, L)`` M-RoPE positions.
         recompute: ``(R,)`` sorted prompt indices to compute.
         buffers: per layer (keys, values) ``(1, kv_heads, L, head_dim)``, filled at every
             index not in ``recompute``.
-        attn_implementation: ``sdpa`` or ``eager``.
+        rotary: the model's M-RoPE, ``rotary(like, positions) -> (cos, sin)``.
     """
     if recompute.numel() == 0:
         return
     length = inputs_embeds.shape[1]
     hidden = inputs_embeds[:, recompute]
-    cos, sin = text_model.rotary_emb(hidden, positions[:, recompute].view(3, 1, -1))
-    mask = causal_mask(recompute, length, attn_implementation, hidden.dtype)
-    attention: Callable = ALL_ATTENTION_FUNCTIONS.get_interface(attn_implementation, eager_attention_forward)
+    cos, sin = rotary(hidden, positions[:, recompute])
+    mask = causal_mask(recompute, length)
     last = len(text_model.layers) - 1
 
     for index, layer in enumerate(text_model.layers):
@@ -139,16 +139,10 @@ def partial_prefill(
         keys, values = buffers[index]
         normed = layer.input_layernorm(hidden)
         shape = (1, recompute.numel(), -1, attn.head_dim)
-        key_states = attn.k_proj(normed).view(shape).transpose(1, 2)
+        keys[:, :, recompute] = rotate(attn.k_proj(normed).view(shape).transpose(1, 2), cos, sin)
         values[:, :, recompute] = attn.v_proj(normed).view(shape).transpose(1, 2)
         if index == last:
-            # Only this layer's K/V are read later (by the last prompt token and the decode).
-            keys[:, :, recompute] = rotate(key_states, cos, sin)
-            break
-        query_states = attn.q_proj(normed).view(shape).transpose(1, 2)
-        query_states, key_states = apply_rotary_pos_emb(query_states, key_states, cos, sin)
-        keys[:, :, recompute] = key_states
-
-        attn_output, _ = attention(attn, query_states, keys, values, mask, dropout=0.0, scaling=attn.scaling)
-        hidden = hidden + attn.o_proj(attn_output.reshape(1, recompute.numel(), -1))
+            break  # only this layer's K/V are read later (by the last prompt token and the decode)
+        query_states = rotate(attn.q_proj(normed).view(shape).transpose(1, 2), cos, sin)
+        hidden = hidden + attn.o_proj(attend(query_states, keys, values, mask))
         hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))

@@ -9,21 +9,19 @@ given the position delta instead of a position (its angles are linear in the pos
 from __future__ import annotations
 
 import torch
-from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import rotate_half
 
 
-def rotation_for(
-    rotary_emb: torch.nn.Module, delta: torch.Tensor, like: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """cos, sin ``(1, N, head_dim)`` of the rotation by ``delta`` ``(3, N)`` (t, h, w position
-    changes), in the dtype of ``like``."""
-    return rotary_emb(like, delta.view(3, 1, -1))
+def rotate_half(x: torch.Tensor) -> torch.Tensor:
+    """The second half of the last dimension, negated, then the first half (RoPE's pairing)."""
+    first, second = x.chunk(2, dim=-1)
+    return torch.cat((-second, first), dim=-1)
 
 
-def rotate(keys: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Apply a rotation to keys ``(1, heads, N, head_dim)``: the second half of RoPE's formula."""
+def rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Apply a rotation ``(1, N, head_dim)`` cos/sin to queries or keys ``(1, heads, N, head_dim)``:
+    ``x * cos + rotate_half(x) * sin``, RoPE's formula."""
     cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)
-    return keys * cos + rotate_half(keys) * sin
+    return x * cos + rotate_half(x) * sin
 
 
 def check_rotary_is_a_rotation(rotary_emb: torch.nn.Module) -> None:

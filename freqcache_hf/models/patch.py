@@ -12,28 +12,10 @@ from __future__ import annotations
 from typing import Any
 
 from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.models.backends import check_transformers_version
 from freqcache_hf.selection.registry import NO_STRATEGY, STRATEGIES, make_strategy, strategy_names
 
-# The range the engine is tested on; it drives Transformers internals that move between minors.
-TESTED_TRANSFORMERS = ((5, 27), (5, 28))
-
 _original_from_pretrained: Any = None
-
-
-def check_transformers_version(version: str | None = None) -> None:
-    """Raise a clear error outside the tested Transformers range."""
-    import transformers
-
-    version = version or transformers.__version__
-    try:
-        major_minor = tuple(int(part) for part in version.split(".")[:2])
-    except ValueError as error:
-        raise FreqCacheError(f"cannot read the Transformers version {version!r}") from error
-    low, high = TESTED_TRANSFORMERS
-    if not low <= major_minor < high:
-        raise FreqCacheError(
-            f"freqcache-hf supports transformers >={low[0]}.{low[1]},<{high[0]}.{high[1]}; found {version}"
-        )
 
 
 def _from_pretrained(cls, *args: Any, cache_strategy: str | None = None, freqcache_config: Any = None, **kwargs: Any):

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from transformers import DynamicCache, Qwen2_5_VLForConditionalGeneration
+from transformers import Qwen2_5_VLForConditionalGeneration
 
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig
@@ -38,6 +38,7 @@ from freqcache_hf.kv import engine
 from freqcache_hf.kv.layout import PromptLayout, find_images
 from freqcache_hf.kv.matching import Match, build_sources, check_sources, match_prompt
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
+from freqcache_hf.models.backends import backend
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
 from freqcache_hf.session import ImageRecord, Session, StepRecord
 
@@ -72,7 +73,7 @@ def make_controller(
         raise FreqCacheError(f"FreqCache needs a Qwen2.5-VL model; got {type(model).__name__}")
     strategy = make_strategy(strategy_name, config)
     try:
-        check_rotary_is_a_rotation(model.model.language_model.rotary_emb)
+        check_rotary_is_a_rotation(backend().text_model(model).rotary_emb)
     except ValueError as error:
         raise FreqCacheError(str(error)) from error
     mean, std = _normalisation(checkpoint)
@@ -272,13 +273,9 @@ class FreqCacheController:
         """Token ids, M-RoPE positions (the model's own ``get_rope_index``) and image spans, and
         the rope deltas the stock decode needs."""
         config = self.model.config
-        mm_token_type_ids = request.mm_token_type_ids
-        if mm_token_type_ids is None:
-            mm_token_type_ids = (request.input_ids == config.image_token_id).to(torch.int32)
-        positions, rope_deltas = self.model.model.get_rope_index(
-            request.input_ids, mm_token_type_ids, image_grid_thw=request.image_grid_thw,
-            attention_mask=request.attention_mask,
-        )  # fmt: skip
+        positions, rope_deltas = backend().rope_index(
+            self.model, request.input_ids, request.image_grid_thw, request.attention_mask, request.mm_token_type_ids
+        )
         merge = config.vision_config.spatial_merge_size
         grids = [(h // merge, w // merge) for _, h, w in request.image_grid_thw.tolist()]
         ids = request.input_ids[0]
@@ -317,7 +314,7 @@ class FreqCacheController:
         if missing:
             pixels = torch.cat([slices[k][0] for k in missing])
             grids = torch.stack([slices[k][1] for k in missing])
-            features = self.model.model.get_image_features(pixels, grids).pooler_output
+            features = backend().image_features(self.model, pixels, grids)
             for k, part in zip(missing, features, strict=True):
                 session.vision[layout.images[k].key] = part
         features = {}
@@ -339,7 +336,8 @@ class FreqCacheController:
     ) -> engine.KV:
         """K/V of the prompt positions 0 .. L-2: reused ones gathered (keys re-rotated), the
         rest through the decoder layers."""
-        text_model = self.model.model.language_model
+        text_model = backend().text_model(self.model)
+        rotary = functools.partial(backend().rotary, self.model)
         n_prefill = source.shape[0]
         inputs_embeds = text_model.embed_tokens(request.input_ids[:, :n_prefill])
         for k, image in features.items():
@@ -347,25 +345,23 @@ class FreqCacheController:
             inputs_embeds[0, span.start : span.end] = image.to(inputs_embeds.dtype)
         positions = layout.position_ids[:, :n_prefill]
         if bool((source >= 0).any()):
-            buffers = engine.gather_history(
-                session.kv, session.cached.position_ids, positions, source, text_model.rotary_emb
-            )
+            buffers = engine.gather_history(session.kv, session.cached.position_ids, positions, source, rotary)
         else:
             buffers = engine.empty_buffers(text_model, n_prefill, inputs_embeds)
-        attention = engine.prefill_attention(self.model.config._attn_implementation)
-        engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, attention)
+        engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, rotary)
         return buffers
 
     def _decode(
         self, request: _Request, rope_deltas: torch.Tensor, buffers: engine.KV, kwargs: dict[str, Any]
-    ) -> tuple[Any, DynamicCache]:
+    ) -> tuple[Any, Any]:
         """The stock ``generate`` from the filled cache: it computes the last prompt token (its
         logits are the first answer token's) and decodes as usual."""
-        cache = DynamicCache(ddp_cache_data=buffers, config=self.model.config)
-        self.model.model.rope_deltas = rope_deltas
+        cache = backend().make_cache(self.model, buffers)
+        backend().set_rope_deltas(self.model, rope_deltas)
         output = self._stock_generate(
-            input_ids=request.input_ids, attention_mask=torch.ones_like(request.input_ids), cache=cache, **kwargs
-        )
+            input_ids=request.input_ids, attention_mask=torch.ones_like(request.input_ids),
+            **backend().generate_kwargs(cache), **kwargs,
+        )  # fmt: skip
         return output, cache
 
     def _remember(
@@ -373,14 +369,14 @@ class FreqCacheController:
         session: Session,
         layout: PromptLayout,
         match: Match,
-        cache: DynamicCache,
+        cache: Any,
         output: Any,
         frame: torch.Tensor,
         plan: TokenPlan | None,
     ) -> None:
         """Keep this step's K/V (the prompt and the answer tokens the decode fed back) for the next."""
         sequences = output if isinstance(output, torch.Tensor) else output.sequences
-        session.kv = [(layer.keys, layer.values) for layer in cache.layers]
+        session.kv = backend().cache_kv(cache)
         n_cached = session.kv[0][0].shape[2]
         session.cached = layout.extend(sequences[0, layout.length : n_cached])
         session.prompt_length = layout.length
@@ -462,10 +458,12 @@ class _Request:
             raise FreqCacheError("the prompt must end with text (use add_generation_prompt=True)")
 
     def model_inputs(self) -> dict[str, Any]:
-        return {
+        """The prompt part, for the stock ``generate``, without the ones not given."""
+        inputs = {
             "input_ids": self.input_ids, "attention_mask": self.attention_mask, "pixel_values": self.pixel_values,
             "image_grid_thw": self.image_grid_thw, "mm_token_type_ids": self.mm_token_type_ids,
         }  # fmt: skip
+        return {name: value for name, value in inputs.items() if value is not None}
 
 
 def _image_slices(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
