@@ -105,6 +105,7 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
     from freqcache_hf import FreqCacheError
+    from freqcache_hf.models.backends import backend
 
     if options.model is None:
         path = default_model_dir()
@@ -115,7 +116,8 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     if options.strategy != "none":
         strategy = {"cache_strategy": options.strategy, "freqcache_config": options.settings or None}
     try:
-        model = AutoModelForImageTextToText.from_pretrained(path, dtype=getattr(torch, options.dtype), **strategy)
+        dtype = {backend().dtype_keyword: getattr(torch, options.dtype)}  # torch_dtype= in 4.51, dtype= in 5.27
+        model = AutoModelForImageTextToText.from_pretrained(path, **dtype, **strategy)
     except FreqCacheError as error:
         raise RunError(str(error)) from error
     model = model.to(options.device).eval()

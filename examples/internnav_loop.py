@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path
 
 import torch
+import transformers
 from PIL import Image
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
@@ -36,10 +37,11 @@ def main() -> None:
     model_dir = sys.argv[1] if len(sys.argv) > 1 else save_tiny_model(Path(tempfile.mkdtemp()) / "tiny")
     device = "cuda" if torch.cuda.is_available() else "cpu"
     processor = AutoProcessor.from_pretrained(model_dir)
+    dtype = torch.bfloat16 if device == "cuda" else torch.float32
+    dtype_keyword = "torch_dtype" if transformers.__version__.startswith("4.") else "dtype"  # renamed in 5.0
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        model_dir, dtype=torch.bfloat16 if device == "cuda" else torch.float32, device_map={"": device},
-        cache_strategy="freqcache",
-    ).eval()  # fmt: skip
+        model_dir, **{dtype_keyword: dtype}, device_map={"": device}, cache_strategy="freqcache"
+    ).eval()
 
     def ask(messages: list[dict], images: list[Image.Image]) -> str:
         """One System-2 call, as InternNav makes it; prints what FreqCache reused."""

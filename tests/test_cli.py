@@ -381,7 +381,10 @@ def test_an_empty_dataset_is_a_clear_error(runner, tiny_model_dir, tmp_path):
     import datasets
 
     empty = datasets.Dataset.from_dict({"image": []}, features=datasets.Features({"image": datasets.Image()}))
-    empty.save_to_disk(str(tmp_path / "empty"))
+    try:
+        empty.save_to_disk(str(tmp_path / "empty"))
+    except ZeroDivisionError:
+        pytest.skip("datasets < 5 cannot save an empty dataset, so there is none to read")
     one_line_error(invoke(runner, tiny_model_dir, tmp_path / "empty", "-i", "Go."), "is empty")
 
 

@@ -7,6 +7,7 @@ import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.models.backends import backend
 from freqcache_hf.prompts import navigation_messages, sample_history
 from freqcache_hf.testing import stock_kv
 
@@ -115,13 +116,13 @@ def test_a_moved_history_frame_matches_recomputation_at_layer_0(frames, processo
 def test_vision_features_are_computed_once_per_frame(frames, processor, tiny_model_dir, monkeypatch):
     model = load(tiny_model_dir)
     seen: list[int] = []
-    original = model.model.get_image_features
+    original = backend().image_features
 
-    def counted(pixel_values, image_grid_thw, **kwargs):
+    def counted(model, pixel_values, image_grid_thw):
         seen.append(len(image_grid_thw))
-        return original(pixel_values, image_grid_thw, **kwargs)
+        return original(model, pixel_values, image_grid_thw)
 
-    monkeypatch.setattr(model.model, "get_image_features", counted)
+    monkeypatch.setattr(backend(), "image_features", counted)
     for inputs in episode_inputs(processor, frames, 6):
         model.generate(**inputs, max_new_tokens=1)
     assert seen == [1, 1, 1, 1, 1, 1]  # only each step's new current frame goes through the tower

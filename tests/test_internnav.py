@@ -8,10 +8,10 @@ import warnings
 
 import pytest
 import torch
-from transformers import AttentionInterface, Qwen2_5_VLForConditionalGeneration
-from transformers.integrations.sdpa_attention import sdpa_attention_forward
+from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.models.backends import backend
 from freqcache_hf.prompts import InternNavPrompts, internnav_messages
 
 INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
@@ -113,6 +113,8 @@ def test_a_follow_up_turn_reuses_everything_before_it_exactly(frames, processor,
 def causal_without_a_mask(module, query, key, value, attention_mask, **kwargs):
     """A stand-in for FlashAttention-2's contract: no mask is read; queries are aligned to the end
     of the keys (bottom-right causal), or see everything where ``is_causal=False`` (vision)."""
+    from transformers.integrations.sdpa_attention import sdpa_attention_forward
+
     causal_without_a_mask.calls += 1
     q_len, kv_len = query.shape[2], key.shape[2]
     causal = kwargs.pop("is_causal", None) is not False
@@ -126,11 +128,15 @@ def causal_without_a_mask(module, query, key, value, attention_mask, **kwargs):
 
 @pytest.fixture
 def flash_like_attention():
+    from transformers import AttentionInterface
+
     AttentionInterface.register("maskless_causal", causal_without_a_mask)
     causal_without_a_mask.calls = 0
     yield "maskless_causal"
 
 
+@pytest.mark.skipif(backend().line == "4.51", reason="Transformers 4.51's Qwen2.5-VL picks attention classes by "
+                    "name, so no stand-in can be registered; FlashAttention-2 itself needs a GPU")  # fmt: skip
 def test_a_flash_attention_model_works_with_the_cache(frames, processor, tiny_model_dir, flash_like_attention):
     # With nothing approximated: equal to stock. With reuse (recomputed positions scattered among
     # reused ones, which a mask-less causal kernel cannot express): equal to the same strategy on

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 import torch
-import transformers
 from transformers import AutoModelForImageTextToText, LlamaConfig, LlamaForCausalLM, Qwen2_5_VLForConditionalGeneration
+from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import Qwen2_5_VLModel
 
 import freqcache_hf
 from freqcache_hf import FreqCacheError, FrequencyConfig
@@ -92,7 +94,8 @@ def test_eager_attention_works(tiny_model_dir, processor, frames, stock_model):
 
 @pytest.mark.parametrize("version", ["4.50.3", "4.52.0", "5.26.0", "5.28.0", "6.0.0"])
 def test_untested_transformers_version_is_refused(tiny_model_dir, monkeypatch, version):
-    monkeypatch.setattr(transformers, "__version__", version)
+    # sys.modules' entry: Transformers 4.51's lazy module can be another object than the one imported here.
+    monkeypatch.setattr(sys.modules["transformers"], "__version__", version)
     with pytest.raises(FreqCacheError, match=f"supports transformers 4.51.x and 5.27.x .*; found {version}"):
         Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
 
@@ -130,3 +133,49 @@ def test_disable_restores_stock_loading(tiny_model_dir):
         freqcache_hf.enable()
     assert hasattr(Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache"),
                    "freqcache")  # fmt: skip
+
+
+class NavigationCore(Qwen2_5_VLModel):
+    """InternNav's shape: its own subclass of Qwen2_5_VLModel (4.51: the text decoder; 5.27: the
+    core holding the vision tower and the language model), with extra parameters."""
+
+    def __init__(self, config):
+        super().__init__(config)
+        hidden = getattr(config, "text_config", config).hidden_size
+        self.latent_queries = torch.nn.Parameter(torch.zeros(1, 4, hidden))
+
+
+class InternNavShapedModel(Qwen2_5_VLForConditionalGeneration):
+    """As InternVLAN1ForCausalLM: replaces self.model with its own core and adds heads."""
+
+    def __init__(self, config):
+        Qwen2_5_VLForConditionalGeneration.__init__(self, config)
+        text = getattr(config, "text_config", config)
+        self.model = NavigationCore(config)
+        self.rope_deltas = None
+        self.lm_head = torch.nn.Linear(text.hidden_size, text.vocab_size, bias=False)
+        self.trajectory_head = torch.nn.Linear(text.hidden_size, 8)
+        self.post_init()
+
+
+def test_a_model_in_internnavs_shape_equals_its_own_stock_generate(tiny_model_dir, processor, frames):
+    from freqcache_hf.prompts import InternNavPrompts
+
+    # The reference is the same model's own generate: under 5.27 such a subclass loads this
+    # 4.51-layout checkpoint with its language model left random (as InternVLA-N1's does), so two
+    # loads would not even hold the same weights.
+    model = InternNavShapedModel.from_pretrained(
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config={"alpha_min": 0.0, "alpha_max": 0.0}
+    ).eval()
+    model.freqcache.reuse_history = False
+    assert isinstance(model.model, NavigationCore)
+    gen = {"max_new_tokens": 3, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
+    prompts = InternNavPrompts("Walk to the second door.", num_history=3)
+    for index in (0, 3, 6, 9):
+        messages, images = prompts.step(frames.image(index))
+        text = processor.apply_chat_template(messages, add_generation_prompt=True)
+        inputs = processor(text=[text], images=images, return_tensors="pt")
+        expected, got = model.freqcache.stock_generate(**inputs, **gen), model.generate(**inputs, **gen)
+        assert torch.equal(got.sequences, expected.sequences)
+        assert max((a - b).abs().max().item() for a, b in zip(got.logits, expected.logits, strict=True)) < 1e-5
+    assert model.freqcache.last_step.n_prefix_reused > 0

@@ -1,7 +1,10 @@
-"""The tiny Qwen2.5-VL checkpoint loads with the stock Transformers classes and runs end to end, offline."""
+"""The tiny Qwen2.5-VL checkpoint loads with the stock Transformers classes and runs end to end, offline,
+under either supported Transformers line, and a checkpoint written under one line loads under the other."""
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -17,10 +20,18 @@ from transformers import (
     Qwen2_5_VLProcessor,
 )
 
+import freqcache_hf  # noqa: F401  (installs cache_strategy)
+from freqcache_hf.models.backends import backend
 from freqcache_hf.testing import save_tiny_model
-from freqcache_hf.testing.tiny_model import SIZES, SPECIAL_TOKENS, _build_config, _build_tokenizer
+from freqcache_hf.testing.tiny_model import SIZES, SPECIAL_TOKENS, _build_tokenizer, _flat_config
 
 MESSAGES = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Walk to the door."}]}]
+CROSS_CHECKPOINT = os.environ.get("FREQCACHE_CROSS_CHECKPOINT")
+
+
+def text_config(config):
+    """The text settings: ``config.text_config`` in Transformers 5, the config itself in 4.51."""
+    return getattr(config, "text_config", config)
 
 
 @pytest.fixture(scope="module")
@@ -50,17 +61,26 @@ def _inputs(processor: Qwen2_5_VLProcessor, side: int = 392) -> dict[str, torch.
 
 def test_folder_layout(tiny_path: Path) -> None:
     names = {p.name for p in tiny_path.iterdir()}
-    expected = {"config.json", "generation_config.json", "model.safetensors", "tokenizer.json", "tokenizer_config.json"}
-    assert expected <= names
-    assert {"processor_config.json", "chat_template.jinja"} <= names
+    assert names == {
+        "config.json",
+        "generation_config.json",
+        "model.safetensors",
+        "tokenizer.json",
+        "tokenizer_config.json",
+        "preprocessor_config.json",
+        "chat_template.json",
+        "chat_template.jinja",
+    }
+    config = json.loads((tiny_path / "config.json").read_text())
+    assert "text_config" not in config and config["hidden_size"] == 64  # flat: both lines read it
 
 
 def test_loads_with_stock_classes(tiny_path: Path, model: Qwen2_5_VLForConditionalGeneration) -> None:
     auto = AutoModelForImageTextToText.from_pretrained(tiny_path)
     assert isinstance(auto, Qwen2_5_VLForConditionalGeneration)
     assert model.dtype == torch.float32
-    assert model.config.text_config.hidden_size == 64
-    assert model.config.text_config.num_key_value_heads == 2
+    assert text_config(model.config).hidden_size == 64
+    assert text_config(model.config).num_key_value_heads == 2
     assert model.config.vision_config.out_hidden_size == 64
     assert model.config.vision_config.fullatt_block_indexes == [1]
 
@@ -70,19 +90,28 @@ def test_processor_and_token_ids_agree(
 ) -> None:
     assert isinstance(processor, Qwen2_5_VLProcessor)
     assert type(processor.image_processor).__name__.startswith("Qwen2VLImageProcessor")
-    assert type(processor.video_processor).__name__ == "Qwen2VLVideoProcessor"
+    if backend().line != "4.51":  # 4.51 processes videos with the image processor
+        assert type(processor.video_processor).__name__ == "Qwen2VLVideoProcessor"
     tok = processor.tokenizer
     ids = [tok.convert_tokens_to_ids(t) for t in SPECIAL_TOKENS]
     # Contiguous and in Qwen's order, right after the BPE vocab, like 151643..151656 in the real tokenizer.
     assert ids == list(range(ids[0], ids[0] + len(SPECIAL_TOKENS)))
-    assert ids[-1] == len(tok) - 1 == model.config.text_config.vocab_size - 1
+    assert ids[-1] == len(tok) - 1 == text_config(model.config).vocab_size - 1
     cfg = model.config
-    assert cfg.image_token_id == processor.image_token_id == tok.convert_tokens_to_ids("<|image_pad|>")
-    assert cfg.video_token_id == processor.video_token_id == tok.convert_tokens_to_ids("<|video_pad|>")
+    assert (
+        cfg.image_token_id
+        == tok.convert_tokens_to_ids(processor.image_token)
+        == tok.convert_tokens_to_ids("<|image_pad|>")
+    )
+    assert (
+        cfg.video_token_id
+        == tok.convert_tokens_to_ids(processor.video_token)
+        == tok.convert_tokens_to_ids("<|video_pad|>")
+    )
     assert cfg.vision_start_token_id == tok.convert_tokens_to_ids("<|vision_start|>")
     assert cfg.vision_end_token_id == tok.convert_tokens_to_ids("<|vision_end|>")
-    assert tok.eos_token == "<|im_end|>" and cfg.text_config.eos_token_id == tok.eos_token_id
-    assert tok.pad_token == "<|endoftext|>" and cfg.text_config.pad_token_id == tok.pad_token_id
+    assert tok.eos_token == "<|im_end|>" and text_config(cfg).eos_token_id == tok.eos_token_id
+    assert tok.pad_token == "<|endoftext|>" and text_config(cfg).pad_token_id == tok.pad_token_id
 
 
 def test_tokenizer_round_trips_actions_and_specials(tiny_path: Path) -> None:
@@ -108,7 +137,7 @@ def test_chat_template_is_qwen25vl(processor: Qwen2_5_VLProcessor) -> None:
 def test_image_keeps_its_size(processor: Qwen2_5_VLProcessor, side: int, grid: int) -> None:
     inputs = _inputs(processor, side)
     assert inputs["image_grid_thw"].tolist() == [[1, grid, grid]]
-    n_pad = int((inputs["input_ids"] == processor.image_token_id).sum())
+    n_pad = int((inputs["input_ids"] == processor.tokenizer.convert_tokens_to_ids(processor.image_token)).sum())
     assert n_pad == grid * grid // 4  # 2x2 spatial merge: 392 -> 196 visual tokens
     assert inputs["pixel_values"].shape[0] == grid * grid
 
@@ -149,14 +178,37 @@ def test_seed_does_not_disturb_global_rng(tmp_path: Path) -> None:
 
 
 def test_mini_config_proportions() -> None:
-    config = _build_config("mini", _build_tokenizer())
-    text, vision = config.text_config, config.vision_config
-    assert text.num_hidden_layers >= 12 and text.hidden_size >= 512
-    assert text.num_key_value_heads < text.num_attention_heads
-    head_dim = text.hidden_size // text.num_attention_heads
-    assert sum(text.rope_parameters["mrope_section"]) == head_dim // 2
-    assert vision.out_hidden_size == text.hidden_size
+    tokenizer = _build_tokenizer()
+    config = _flat_config("mini", {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS})
+    assert config["num_hidden_layers"] >= 12 and config["hidden_size"] >= 512
+    assert config["num_key_value_heads"] < config["num_attention_heads"]
+    head_dim = config["hidden_size"] // config["num_attention_heads"]
+    assert sum(config["rope_scaling"]["mrope_section"]) == head_dim // 2
+    assert config["vision_config"]["out_hidden_size"] == config["hidden_size"]
     assert set(SIZES) == {"tiny", "mini"}
+
+
+@pytest.mark.skipif(not CROSS_CHECKPOINT, reason="FREQCACHE_CROSS_CHECKPOINT: a checkpoint written under the other "
+                    "Transformers line (.ci/run writes one)")  # fmt: skip
+def test_a_checkpoint_from_the_other_line_loads_and_runs(processor) -> None:
+    import transformers
+
+    path = Path(CROSS_CHECKPOINT)
+    written_under = json.loads((path / "config.json").read_text())["transformers_version"]
+    assert written_under.split(".")[:2] != transformers.__version__.split(".")[:2]  # really the other line
+    other = AutoProcessor.from_pretrained(path)
+    text = other.apply_chat_template(MESSAGES, add_generation_prompt=True)
+    assert text == processor.apply_chat_template(MESSAGES, add_generation_prompt=True)
+    inputs = other(text=[text], images=[_image(392)], return_tensors="pt")
+    assert int((inputs["input_ids"] == other.tokenizer.convert_tokens_to_ids(other.image_token)).sum()) == 196
+    stock = Qwen2_5_VLForConditionalGeneration.from_pretrained(path).eval()
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(path, cache_strategy="freqcache").eval()
+    gen = {"max_new_tokens": 4, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
+    expected = stock.generate(**inputs, **gen)
+    for _ in range(2):  # the second time, the whole prompt is reused exactly
+        got = model.generate(**inputs, **gen)
+        assert torch.equal(got.sequences, expected.sequences)
+        assert max((a - b).abs().max().item() for a, b in zip(got.logits, expected.logits, strict=True)) < 1e-5
 
 
 def test_unknown_size_raises(tmp_path: Path) -> None:

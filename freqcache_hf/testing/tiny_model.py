@@ -1,9 +1,11 @@
 """Write small, random-weight Qwen2.5-VL checkpoints that load offline with the stock Transformers classes.
 
-The folder mirrors how the real ``Qwen/Qwen2.5-VL-*-Instruct`` checkpoints are organised (``config.json``,
-``generation_config.json``, ``model.safetensors``, ``tokenizer.json`` + ``tokenizer_config.json``,
-``processor_config.json`` and ``chat_template.jinja``), so code under test goes through exactly the same
-``from_pretrained`` paths as with a real model, just without a network and in seconds on a CPU.
+The folder is laid out as the real ``Qwen/Qwen2.5-VL-*-Instruct`` checkpoints are: a flat ``config.json``
+(text settings at the top level), ``generation_config.json``, ``model.safetensors`` (``model.*``,
+``visual.*``, ``lm_head``), ``tokenizer.json`` + ``tokenizer_config.json``, ``preprocessor_config.json`` and
+the chat template (``chat_template.json``, and ``chat_template.jinja`` as Transformers 5 writes it). Every
+JSON file is written here, not by the installed Transformers, so a checkpoint written under 4.51 loads
+under 5.27 and the other way round, through exactly the ``from_pretrained`` paths a real model takes.
 """
 
 from __future__ import annotations
@@ -13,17 +15,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tokenizers import Regex, Tokenizer, models, normalizers, pre_tokenizers, trainers
-from transformers import (
-    GenerationConfig,
-    Qwen2_5_VLConfig,
-    Qwen2_5_VLForConditionalGeneration,
-    Qwen2_5_VLProcessor,
-    Qwen2Tokenizer,
-    Qwen2VLImageProcessor,
-    Qwen2VLVideoProcessor,
-)
-from transformers.models.qwen2.tokenization_qwen2 import PRETOKENIZE_REGEX
+import transformers
+from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
+from transformers import GenerationConfig, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
 __all__ = ["QWEN25VL_CHAT_TEMPLATE", "SIZES", "SPECIAL_TOKENS", "save_tiny_model"]
 
@@ -65,6 +59,13 @@ QWEN25VL_CHAT_TEMPLATE = (
 )
 
 _BPE_VOCAB_SIZE = 1000
+# Qwen2's pre-tokenisation pattern (as in its tokenizer.json).
+PRETOKENIZE_REGEX = (
+    r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
+)
+# OpenAI CLIP's statistics, which Qwen2-VL's image processor normalises with.
+CLIP_MEAN = [0.48145466, 0.4578275, 0.40821073]
+CLIP_STD = [0.26862954, 0.26130258, 0.27577711]
 
 # A small navigation-instruction corpus so the BPE learns word-level merges for the text the tests use.
 _SENTENCES: tuple[str, ...] = (
@@ -144,7 +145,7 @@ _VISION_COMMON: dict[str, Any] = {
     "window_size": 112,
 }
 
-# Text hidden size is mirrored into vision_config.out_hidden_size by _build_config.
+# Text hidden size is mirrored into vision_config.out_hidden_size by _flat_config.
 SIZES: dict[str, dict[str, dict[str, Any]]] = {
     # Fast enough for unit tests on a 2-core CPU.
     "tiny": {
@@ -155,7 +156,8 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
             "num_key_value_heads": 2,
             "intermediate_size": 128,
             "max_position_embeddings": 4096,
-            "rope_parameters": {"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3]},
+            "rope_theta": 10000.0,
+            "rope_scaling": {"type": "mrope", "mrope_section": [2, 3, 3]},
         },
         "vision": {
             "depth": 2,
@@ -174,7 +176,8 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
             "num_key_value_heads": 2,
             "intermediate_size": 1536,
             "max_position_embeddings": 32768,
-            "rope_parameters": {"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": [8, 12, 12]},
+            "rope_theta": 1000000.0,
+            "rope_scaling": {"type": "mrope", "mrope_section": [8, 12, 12]},
         },
         "vision": {
             "depth": 4,
@@ -192,8 +195,9 @@ _MIN_PIXELS = 56 * 56
 _MAX_PIXELS = 28 * 28 * 1280
 
 
-def _build_tokenizer() -> Qwen2Tokenizer:
-    """Train a ~1000-token byte-level BPE with Qwen2's normaliser/pre-tokeniser and add Qwen2.5-VL's specials."""
+def _build_tokenizer() -> Tokenizer:
+    """Train a ~1000-token byte-level BPE with Qwen2's normaliser, pre-tokeniser and decoder, and add
+    Qwen2.5-VL's special tokens right after its vocabulary, in Qwen's order (``<|endoftext|>`` first)."""
     raw = Tokenizer(models.BPE())
     raw.normalizer = normalizers.NFC()
     raw.pre_tokenizer = pre_tokenizers.Sequence(
@@ -202,6 +206,7 @@ def _build_tokenizer() -> Qwen2Tokenizer:
             pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
         ]
     )
+    raw.decoder = decoders.ByteLevel()
     # The full 256-byte alphabet guarantees any text (arrows, accents) encodes without an unknown token.
     trainer = trainers.BpeTrainer(
         vocab_size=_BPE_VOCAB_SIZE,
@@ -210,62 +215,84 @@ def _build_tokenizer() -> Qwen2Tokenizer:
         show_progress=False,
     )
     raw.train_from_iterator(_corpus(), trainer=trainer)
-    state = json.loads(raw.to_str())["model"]
-    # Specials go right after the BPE vocab in Qwen's order (<|endoftext|> first, as at 151643) so their ids
-    # are stable and independent of which of them the tokenizer class registers first as eos/pad.
-    vocab: dict[str, int] = dict(state["vocab"])
-    for token in SPECIAL_TOKENS:
-        vocab[token] = len(vocab)
-    # Build through Qwen2's own tokenizer class so the saved tokenizer.json has exactly its pipeline.
-    tokenizer = Qwen2Tokenizer(
-        vocab=vocab,
-        merges=[tuple(m) if isinstance(m, list) else tuple(m.split(" ")) for m in state["merges"]],
-        unk_token=None,
-        bos_token=None,
-        eos_token="<|im_end|>",
-        pad_token="<|endoftext|>",
-        extra_special_tokens=list(SPECIAL_TOKENS[1:]),
-        errors="replace",
-        model_max_length=32768,
-        split_special_tokens=False,
-        clean_up_tokenization_spaces=False,
-    )
-    tokenizer.chat_template = QWEN25VL_CHAT_TEMPLATE
-    return tokenizer
+    raw.add_special_tokens([AddedToken(token, special=True, normalized=False) for token in SPECIAL_TOKENS])
+    return raw
 
 
-def _build_config(size: str, tokenizer: Qwen2Tokenizer) -> Qwen2_5_VLConfig:
-    """Qwen2.5-VL config of the given size whose token ids agree with ``tokenizer``."""
+def _tokenizer_config() -> dict[str, Any]:
+    """``tokenizer_config.json`` as the Qwen2.5-VL checkpoints ship it (both lines read it)."""
+    return {
+        "tokenizer_class": "Qwen2Tokenizer",
+        "processor_class": "Qwen2_5_VLProcessor",
+        "bos_token": None,
+        "eos_token": "<|im_end|>",
+        "pad_token": "<|endoftext|>",
+        "unk_token": None,
+        "additional_special_tokens": list(SPECIAL_TOKENS[1:]),
+        "add_prefix_space": False,
+        "errors": "replace",
+        "model_max_length": 32768,
+        "split_special_tokens": False,
+        "clean_up_tokenization_spaces": False,
+        "chat_template": QWEN25VL_CHAT_TEMPLATE,
+    }
+
+
+def _preprocessor_config() -> dict[str, Any]:
+    """``preprocessor_config.json`` as the Qwen2.5-VL checkpoints ship it."""
+    return {
+        "image_processor_type": "Qwen2VLImageProcessor",
+        "processor_class": "Qwen2_5_VLProcessor",
+        "min_pixels": _MIN_PIXELS,
+        "max_pixels": _MAX_PIXELS,
+        "patch_size": 14,
+        "temporal_patch_size": 2,
+        "merge_size": 2,
+        "image_mean": CLIP_MEAN,
+        "image_std": CLIP_STD,
+        "do_convert_rgb": True,
+        "do_normalize": True,
+        "do_rescale": True,
+        "do_resize": True,
+        "rescale_factor": 1 / 255,
+        "resample": 3,
+    }
+
+
+def _flat_config(size: str, ids: dict[str, int]) -> dict[str, Any]:
+    """``config.json`` of the given size in the checkpoints' flat form (text settings at the top level,
+    ``vision_config`` nested): Transformers 4.51 reads only that form, 5.27 reads it too."""
     spec = SIZES[size]
-    ids = {tok: tokenizer.convert_tokens_to_ids(tok) for tok in SPECIAL_TOKENS}
-    text = {
-        **spec["text"],
-        "vocab_size": len(tokenizer),
+    text = spec["text"]
+    vision = {**_VISION_COMMON, **spec["vision"], "out_hidden_size": text["hidden_size"], "initializer_range": 0.02}
+    return {
+        "architectures": ["Qwen2_5_VLForConditionalGeneration"],
+        "model_type": "qwen2_5_vl",
+        **text,
+        "vocab_size": max(ids.values()) + 1,
         "hidden_act": "silu",
         "rms_norm_eps": 1e-6,
         "initializer_range": 0.02,
         "use_sliding_window": False,
-        "max_window_layers": spec["text"]["num_hidden_layers"],
+        "max_window_layers": text["num_hidden_layers"],
         "attention_dropout": 0.0,
+        "tie_word_embeddings": False,
         "bos_token_id": ids["<|endoftext|>"],
         "eos_token_id": ids["<|im_end|>"],
         "pad_token_id": ids["<|endoftext|>"],
+        "image_token_id": ids["<|image_pad|>"],
+        "video_token_id": ids["<|video_pad|>"],
+        "vision_start_token_id": ids["<|vision_start|>"],
+        "vision_end_token_id": ids["<|vision_end|>"],
+        "torch_dtype": "float32",
+        "dtype": "float32",
+        "transformers_version": transformers.__version__,
+        "vision_config": vision,
     }
-    vision = {**_VISION_COMMON, **spec["vision"], "out_hidden_size": text["hidden_size"], "initializer_range": 0.02}
-    config = Qwen2_5_VLConfig(
-        text_config=text,
-        vision_config=vision,
-        image_token_id=ids["<|image_pad|>"],
-        video_token_id=ids["<|video_pad|>"],
-        vision_start_token_id=ids["<|vision_start|>"],
-        vision_end_token_id=ids["<|vision_end|>"],
-        tie_word_embeddings=False,
-        bos_token_id=ids["<|endoftext|>"],
-        eos_token_id=ids["<|im_end|>"],
-        pad_token_id=ids["<|endoftext|>"],
-    )
-    config.dtype = torch.float32
-    return config
+
+
+def _write_json(path: Path, values: dict[str, Any]) -> None:
+    path.write_text(json.dumps(values, indent=2, ensure_ascii=False) + "\n")
 
 
 def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0) -> Path:
@@ -274,11 +301,13 @@ def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0) -> Path
     Args:
         path: Folder to write (created if missing). Existing files of the same names are overwritten.
         size: ``"tiny"`` (unit tests, seconds on a CPU) or ``"mini"`` (benchmarks, ~12-layer language model).
-        seed: Seeds the weight initialisation; the same seed always gives the same weights.
+        seed: Seeds the weight initialisation; the same seed gives the same weights under one
+            Transformers line (their initialisation code differs between lines).
 
     Returns:
         The folder as a :class:`Path`, loadable with ``Qwen2_5_VLForConditionalGeneration.from_pretrained``,
-        ``AutoModelForImageTextToText.from_pretrained`` and ``AutoProcessor.from_pretrained``.
+        ``AutoModelForImageTextToText.from_pretrained`` and ``AutoProcessor.from_pretrained``, under
+        Transformers 4.51 and 5.27 alike.
 
     Raises:
         ValueError: If ``size`` is not one of :data:`SIZES`.
@@ -289,26 +318,25 @@ def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0) -> Path
     out.mkdir(parents=True, exist_ok=True)
 
     tokenizer = _build_tokenizer()
-    config = _build_config(size, tokenizer)
-
+    ids = {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS}
+    flat = _flat_config(size, ids)
+    config = Qwen2_5_VLConfig.from_dict(flat)
     # fork_rng: seed the init without clobbering the caller's global RNG state.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = Qwen2_5_VLForConditionalGeneration(config).to(torch.float32).eval()
+    model.save_pretrained(out)  # the weights; every JSON file is (re)written below
+    _write_json(out / "config.json", flat)
     # Greedy by default (real checkpoints ship sampling defaults, which would make tests nondeterministic).
-    model.generation_config = GenerationConfig(
-        bos_token_id=config.text_config.bos_token_id,
-        eos_token_id=[config.text_config.eos_token_id, config.text_config.pad_token_id],
-        pad_token_id=config.text_config.pad_token_id,
+    GenerationConfig(
+        bos_token_id=flat["bos_token_id"],
+        eos_token_id=[flat["eos_token_id"], flat["pad_token_id"]],
+        pad_token_id=flat["pad_token_id"],
         do_sample=False,
-    )
-    model.save_pretrained(out)
-
-    processor = Qwen2_5_VLProcessor(
-        image_processor=Qwen2VLImageProcessor(min_pixels=_MIN_PIXELS, max_pixels=_MAX_PIXELS),
-        tokenizer=tokenizer,
-        video_processor=Qwen2VLVideoProcessor(),
-        chat_template=QWEN25VL_CHAT_TEMPLATE,
-    )
-    processor.save_pretrained(out)
+    ).save_pretrained(out)
+    tokenizer.save(str(out / "tokenizer.json"))
+    _write_json(out / "tokenizer_config.json", _tokenizer_config())
+    _write_json(out / "preprocessor_config.json", _preprocessor_config())
+    _write_json(out / "chat_template.json", {"chat_template": QWEN25VL_CHAT_TEMPLATE})
+    (out / "chat_template.jinja").write_text(QWEN25VL_CHAT_TEMPLATE)
     return out
