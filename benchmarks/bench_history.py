@@ -15,17 +15,16 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import tempfile
 from pathlib import Path
 
 import torch
 from PIL import Image
-from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
 from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.prompts import navigation_messages, sample_history
-from freqcache_hf.testing import OfficeWalk, save_tiny_model
+from freqcache_hf.testing import OfficeWalk
+from freqcache_hf.testing.bench import benchmark_model
 from freqcache_hf.timing import timed_call
 
 INSTRUCTION = "Walk along the corridor, pass the sofa on your left and stop at the coffee machine in the kitchen."
@@ -41,9 +40,7 @@ def main() -> None:
     args = parser.parse_args()
 
     device = torch.device(args.device)
-    model_dir = args.model or save_tiny_model(Path(tempfile.mkdtemp()) / "mini", size="mini", seed=0)
-    processor = AutoProcessor.from_pretrained(model_dir)
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir).to(device).eval()
+    model_dir, processor, model = benchmark_model(args.model, device)
     current_only = make_controller(model, "freqcache", None, model_dir)
     current_only.reuse_history = False
     with_history = make_controller(model, "freqcache", None, model_dir)

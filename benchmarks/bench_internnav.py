@@ -21,16 +21,15 @@ import argparse
 import os
 import platform
 import statistics
-import tempfile
 from pathlib import Path
 
 import torch
-from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
 from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.prompts import InternNavPrompts
-from freqcache_hf.testing import OfficeWalk, save_tiny_model
+from freqcache_hf.testing import OfficeWalk
+from freqcache_hf.testing.bench import benchmark_model
 from freqcache_hf.timing import timed_call
 
 INSTRUCTION = "Walk along the corridor, pass the sofa on your left and stop at the coffee machine in the kitchen."
@@ -53,9 +52,7 @@ def main() -> None:
     args = parser.parse_args()
 
     device = torch.device(args.device)
-    model_dir = args.model or save_tiny_model(Path(tempfile.mkdtemp()) / "mini", size="mini", seed=0)
-    processor = AutoProcessor.from_pretrained(model_dir)
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir).to(device).eval()
+    model_dir, processor, model = benchmark_model(args.model, device)
     freqcache = make_controller(model, "freqcache", None, model_dir)
     walk = OfficeWalk()
     frames = [walk.image(i * args.stride, size=(384, 384)) for i in range(args.steps)]
