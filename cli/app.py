@@ -199,6 +199,8 @@ def run(
         sink.write(summary)
     except (RunError, FreqCacheError) as error:
         fail(str(error))
+    except OSError as error:  # a full disk, a folder that went away, ...
+        fail(f"cannot write: {error.strerror or error} ({error.filename or ''})")
     finally:
         sink.close()
     if table is None:
@@ -327,7 +329,8 @@ def main() -> None:
     command = typer.main.get_command(app)
     args = sys.argv[1:] or ["--help"]
     try:
-        command.main(args, prog_name="freqcache", standalone_mode=False)
+        # Without standalone mode, a command's typer.Exit comes back as the return value.
+        code = command.main(args, prog_name="freqcache", standalone_mode=False)
     except TyperException as error:  # Typer's usage errors (unknown option, bad value, ...)
         print(f"error: {error.format_message()}", file=sys.stderr)
         sys.exit(USAGE_ERROR)
@@ -335,6 +338,7 @@ def main() -> None:
         sys.exit(error.exit_code)
     except (typer.Abort, KeyboardInterrupt):
         sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Checks of the command line's input that need no model, run before anything heavy loads.
 
 Each check raises ``RunError`` with one line; the app prints it as ``error: …`` with exit code 2.
+Output paths are checked by writing to them for real (and a missing output folder is created).
 Cheap checks (paths, sizes, settings) come first; a missing input path is answered before
 torch or Transformers are imported.
 """
@@ -8,7 +9,7 @@ torch or Transformers are imported.
 from __future__ import annotations
 
 import json
-import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -80,8 +81,9 @@ def parse_settings(values: list[str]) -> dict[str, Any]:
 
 
 def check_output_file(path: Path | None, option: str) -> None:
-    """``path`` can be written as a file: not a folder, in a folder that exists and is writable.
-    Nothing is created or truncated here."""
+    """``path`` can be written as a file: not a folder, in a folder that exists and takes a new
+    file (tried for real: as root, permission bits say nothing about a read-only filesystem).
+    An existing file is opened for appending, never truncated here."""
     if path is None:
         return
     if path.is_dir():
@@ -89,23 +91,27 @@ def check_output_file(path: Path | None, option: str) -> None:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise RunError(f"{option} {path}: the folder {parent} does not exist")
-    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise RunError(f"{option} {path} is not writable")
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+        if path.exists():
+            path.open("a").close()
+    except OSError as error:
+        raise RunError(f"{option} {path} is not writable ({error.strerror or error})") from error
 
 
 def check_output_dir(path: Path | None, option: str) -> None:
-    """``path`` is a writable folder, or can be created as one."""
+    """``path`` is a folder that takes new files, created if missing (tried for real)."""
     if path is None:
         return
     if path.exists() and not path.is_dir():
         raise RunError(f"{option} {path} exists and is not a folder")
-    existing = path
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        raise RunError(f"{option} {path}: {existing} is not a folder")
-    if not os.access(existing, os.W_OK):
-        raise RunError(f"{option} {path} is not writable")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as error:
+        raise RunError(f"{option} {path} is not writable ({error.strerror or error})") from error
 
 
 def check_checkpoint(path: Path) -> None:

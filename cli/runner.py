@@ -192,8 +192,6 @@ def prepare(options: RunOptions, log: Callable[[str], None]) -> Prepared:
         raise RunError(str(error)) from error
     log(f"input: {source.description}")
     model, processor, _ = load_model(options, log)
-    if options.save_masks is not None:
-        options.save_masks.mkdir(parents=True, exist_ok=True)
     return Prepared(options, source, model, processor)
 
 

@@ -323,18 +323,20 @@ def test_a_missing_input_path_is_answered_first(runner, tmp_path, no_model_loadi
     one_line_error(result, "nowhere does not exist")
 
 
-def test_an_output_that_cannot_be_written_is_refused(runner, tmp_path, no_model_loading, monkeypatch):
-    # As root, permission bits do not stop a write; a read-only filesystem is what os.access reports.
-    import os
+@pytest.mark.parametrize("option", ["--json", "--save-masks"])
+def test_an_output_that_cannot_be_written_is_refused(runner, tmp_path, no_model_loading, monkeypatch, option):
+    # As root, permission bits do not stop a write, and /proc takes no new files: the check
+    # writes for real. A read-only filesystem fails the same way (simulated, to run anywhere).
+    one_line_error(runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", option, "/proc/freqcache-out"]),
+                   "/proc/freqcache-out")  # fmt: skip
+    import tempfile
 
-    readonly = tmp_path / "readonly"
-    readonly.mkdir()
-    real_access = os.access
-    monkeypatch.setattr(os, "access", lambda path, mode: False if Path(path) == readonly else real_access(path, mode))
-    one_line_error(runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", "--json", str(readonly / "r.jsonl")]),
-                   "is not writable")  # fmt: skip
-    one_line_error(runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", "--save-masks", str(readonly / "m")]),
-                   "is not writable")  # fmt: skip
+    def read_only(*args, **kwargs):
+        raise OSError(30, "Read-only file system")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", read_only)
+    one_line_error(runner.invoke(app, ["run", str(EXAMPLES), "-i", "Go.", option, str(tmp_path / "out")]),
+                   "is not writable (Read-only file system)")  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -421,11 +423,12 @@ def test_the_table_keeps_its_numbers_in_100_columns(runner, tiny_model_dir, tmp_
     assert ("…7996.102937.png" in rows[1] and rows[1].split()[-2].endswith("x")) or "x " in rows[1]
 
 
-def test_usage_errors_are_one_line_from_the_console_script():
+def test_errors_are_one_line_and_exit_2_from_the_console_script():
     import subprocess
     import sys
 
-    for args in (["run", "--bogus"], ["run", str(EXAMPLES), "--stride", "0"], ["nosuch"]):
+    for args in (["run", "--bogus"], ["run", str(EXAMPLES), "--stride", "0"], ["nosuch"],
+                 ["run", str(EXAMPLES / "nowhere"), "-i", "Go."]):  # fmt: skip
         result = subprocess.run([sys.executable, "-m", "freqcache_hf.cli.app", *args], capture_output=True, text=True)
         assert result.returncode == 2, (args, result.stderr)
         assert result.stderr.startswith("error: ") and len(result.stderr.strip().splitlines()) == 1, result.stderr
