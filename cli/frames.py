@@ -141,7 +141,7 @@ def to_rgb(image: Image.Image) -> Image.Image:
             values = values / 257.0
         elif image.mode == "F" and peak <= 1.0:
             values = values * 255.0
-        gray = Image.fromarray(np.clip(np.round(values), 0, 255).astype(np.uint8), mode="L")
+        gray = Image.fromarray(np.clip(np.round(values), 0, 255).astype(np.uint8))  # 2-D uint8: mode L
         return gray.convert("RGB")
     if image.mode in ("RGBA", "LA") or (image.mode == "P" and "transparency" in image.info):
         image = image.convert("RGBA")

@@ -108,12 +108,12 @@ def prepare(frames: torch.Tensor, window: WindowKind, taper: float = 0.5) -> tor
 
 def spectrum(frames: torch.Tensor) -> torch.Tensor:
     """Complex 2-D spectrum of real frames, one-sided along the last axis (``rfft2``)."""
-    return torch.fft.rfft2(frames)
+    return torch.fft.rfft2(frames.contiguous())  # torch 2.6's MKL FFT fails on expanded (stride-0) input
 
 
 def amplitude_phase(frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 3-2: amplitude A(u, v) = |F| and phase Phi(u, v) = atan2(I, R) of the full 2-D spectrum."""
-    full = torch.fft.fft2(frames.to(torch.float32))
+    full = torch.fft.fft2(frames.to(torch.float32).contiguous())
     return full.abs(), torch.angle(full)
 
 

@@ -50,7 +50,7 @@ def test_budget_formula_limits():
 def test_entropy_of_a_single_frequency_and_of_white_noise():
     height = width = 64
     y = torch.arange(height, dtype=torch.float32)[:, None]
-    tone = torch.cos(2 * math.pi * 4 * y / height).expand(height, width)
+    tone = torch.cos(2 * math.pi * 4 * y / height).expand(height, width).contiguous()
     spec = torch.fft.rfft2(tone[None])
     # Two conjugate bins of equal power: entropy log 2.
     assert spectral_entropy(spec.abs(), width, include_dc=False).item() == pytest.approx(math.log(2), abs=1e-4)
