@@ -59,7 +59,8 @@ class StepRecord:
         flushed: the strategy saw a scene cut (for the current frame).
         shift, sim_freq, entropy, alpha, n_candidates: the current frame's analysis (last image).
         images: one record per image.
-        latency_ms: ``analysis``, ``vision``, ``prefill``, ``decode``, ``total``.
+        latency_ms: ``analysis`` (FreqCache's own work before the model runs: image identities,
+            prompt matching, the strategy's plan), ``vision``, ``prefill``, ``decode``, ``total``.
     """
 
     step: int

@@ -240,15 +240,14 @@ class FreqCacheController:
 
         session = self._session(self._current)
         clock = _Clock(request.input_ids.device)
-        slices = _image_slices(request.pixel_values, request.image_grid_thw)
-        layout, rope_deltas = self._layout(request, [image_key(pixels, grid) for pixels, grid in slices])
-        n_prefill = layout.length - 1  # the last prompt token goes with the decode
-        match = match_prompt(
-            session.cached, session.prompt_length, session.base_length, layout, self._markers,
-            self.max_text_edit, self.reuse_history,
-        )  # fmt: skip
-
-        with clock.section("analysis"):
+        with clock.section("analysis"):  # everything FreqCache adds before the model runs
+            slices = _image_slices(request.pixel_values, request.image_grid_thw)
+            layout, rope_deltas = self._layout(request, [image_key(pixels, grid) for pixels, grid in slices])
+            n_prefill = layout.length - 1  # the last prompt token goes with the decode
+            match = match_prompt(
+                session.cached, session.prompt_length, session.base_length, layout, self._markers,
+                self.max_text_edit, self.reuse_history,
+            )  # fmt: skip
             frame = self._current_frame(slices[-1])
             plan = self.strategy.plan(session.base_frame, frame) if match.current is not None else None
             current_sources = None if plan is None else torch.where(plan.reuse_mask, plan.source_index, -1).flatten()
