@@ -74,7 +74,8 @@ def line_width() -> int:
     """The terminal's width, or ``$COLUMNS``, or 100 for a pipe or a file."""
     if sys.stdout.isatty():
         return shutil.get_terminal_size((100, 24)).columns
-    return int(os.environ.get("COLUMNS", "100"))
+    columns = os.environ.get("COLUMNS", "")
+    return int(columns) if columns.isdigit() else 100
 
 
 class JsonSink:
@@ -175,6 +176,8 @@ def run(
         prepared = prepare(options, log)
     except RunError as error:
         fail(str(error))
+    except OSError as error:  # the model cache folder, a checkpoint file that cannot be read, ...
+        fail(f"{error.strerror or error} ({error.filename or ''})")
     from freqcache_hf import FreqCacheError
     from freqcache_hf.cli.table import StepTable
 
@@ -269,6 +272,8 @@ def bench(
     ] = Path("freqcache-bench"),
 ) -> None:
     """Compare strategies against full compute: reuse, latency, FLOPs and fidelity per strategy."""
+    from freqcache_hf import FreqCacheError
+
     try:
         from freqcache_hf.cli.bench import BenchOptions, run_bench
         from freqcache_hf.selection import STRATEGIES
@@ -281,8 +286,10 @@ def bench(
             settings=parse_settings(settings or []),
         )  # fmt: skip
         results = run_bench(options, log)
-    except RunError as error:
+    except (RunError, FreqCacheError) as error:
         fail(str(error))
+    except OSError as error:
+        fail(f"{error.strerror or error} ({error.filename or ''})")
     columns = ("strategy", "reuse", "latency", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
     print(f"freqcache bench: {results['steps']} steps (means over steps 1..N; latency: ratio to none, analysis: ms)")
     print(" ".join(f"{name:>10}" if k else f"{name:<22}" for k, name in enumerate(columns)))

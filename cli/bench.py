@@ -89,14 +89,11 @@ def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float
 
 def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, Any]:
     """Run the benchmark and write JSON, CSV and PNG into ``options.out_dir``; return the results."""
-    from freqcache_hf.cli.frames import FrameSourceError, open_source
+    from freqcache_hf.cli.frames import open_source
 
     run_options = options.check()
     names = [NO_STRATEGY] + [name for name in dict.fromkeys(options.strategies) if name != NO_STRATEGY]
-    try:
-        source = open_source(options.source, log)
-    except FrameSourceError as error:
-        raise RunError(str(error)) from error
+    source = open_source(options.source, log)
     log(f"input: {source.description}")
     model, processor, checkpoint = load_model(run_options, log)
     device = model.device

@@ -2,8 +2,8 @@
 
 Each check raises ``RunError`` with one line; the app prints it as ``error: …`` with exit code 2.
 Output paths are checked by writing to them for real (and a missing output folder is created).
-Cheap checks (paths, sizes, settings) come first; a missing input path is answered before
-torch or Transformers are imported.
+Cheap checks (paths, sizes, settings) come first, before any model is built or loaded (the
+import of ``freqcache_hf`` itself, which patches Transformers, takes a few seconds).
 """
 
 from __future__ import annotations

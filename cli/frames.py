@@ -17,12 +17,14 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from freqcache_hf.cli.checks import RunError
+
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".webm", ".mkv")
 
 
-class FrameSourceError(ValueError):
-    """The frame source cannot be read at all."""
+class FrameSourceError(RunError):
+    """The frame source cannot be read at all (a ``RunError``: one line, exit code 2)."""
 
 
 @dataclass
@@ -103,11 +105,13 @@ def _video_source(path: Path) -> FrameSource:
 def _dataset_source(path: Path) -> FrameSource:
     import datasets
 
-    state = path / "state.json"
-    if state.is_file() and json.loads(state.read_text()).get("_data_files") == []:
-        raise FrameSourceError(f"the dataset in {path} is empty")  # datasets itself fails on it deep inside
     try:
+        state = path / "state.json"
+        if state.is_file() and json.loads(state.read_text()).get("_data_files") == []:
+            raise FrameSourceError(f"the dataset in {path} is empty")  # datasets itself fails on it deep inside
         dataset = datasets.load_from_disk(str(path))
+    except FrameSourceError:
+        raise
     except Exception as error:  # datasets raises many types for a damaged folder
         raise FrameSourceError(f"cannot load the dataset in {path}: {error}") from error
     if isinstance(dataset, datasets.DatasetDict):

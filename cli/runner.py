@@ -25,7 +25,7 @@ from freqcache_hf.cli.checks import (
     check_strategy,
     parse_device,
 )
-from freqcache_hf.cli.frames import FrameSourceError, open_source
+from freqcache_hf.cli.frames import open_source
 
 DTYPES = ("float32", "bfloat16", "float16")
 DEFAULT_SIZE = "mini"  # the embedded default: a language model that dominates the step, as in real checkpoints
@@ -186,10 +186,7 @@ def pixel_bounds(options: RunOptions) -> dict:
 def prepare(options: RunOptions, log: Callable[[str], None]) -> Prepared:
     """Check the options, open the frame source and load the model, raising RunError early."""
     check_options(options)
-    try:
-        source = open_source(options.source, log)
-    except FrameSourceError as error:
-        raise RunError(str(error)) from error
+    source = open_source(options.source, log)
     log(f"input: {source.description}")
     model, processor, _ = load_model(options, log)
     return Prepared(options, source, model, processor)
@@ -227,7 +224,7 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
             stock, stock_ms = timed_call(lambda inputs=inputs: stock_generate(**inputs, **gen), model.device)
             row["compare"] = {
                 "stock_ms": stock_ms,
-                "speedup": stock_ms / record.latency_ms["total"],
+                "speedup": stock_ms / total_ms,  # both timed the same way, around the whole call
                 "agree": bool(torch.equal(stock, output)),
                 "stock_output": processor.decode(stock[0, prompt_length:], skip_special_tokens=True),
             }

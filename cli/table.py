@@ -40,7 +40,9 @@ class StepTable:
 
     def _line(self, cells: list[str], output: str) -> str:
         columns = zip(cells, self.columns, strict=True)
-        parts = [format(short(cell, width), f"{align}{width}") for cell, (_, width, align) in columns]
+        # Only the frame name is shortened; a number wider than its column widens the line.
+        parts = [format(short(cell, width) if name == "frame" else cell, f"{align}{width}")
+                 for cell, (name, width, align) in columns]  # fmt: skip
         if self.output_width:
             fits = len(output) <= self.output_width
             parts.append(output if fits else output[: self.output_width - 1] + "…")

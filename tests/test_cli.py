@@ -298,7 +298,7 @@ def checkpoint_without(tiny_model_dir, tmp_path, *patterns) -> Path:
         (["--save-masks", "{tmp}/file.txt"], "--save-masks {tmp}/file.txt exists and is not a folder"),
         (["--device", "tpu"], "unknown --device 'tpu'; use auto, cpu, cuda or cuda:N"),
         (["--device", "cuda:x"], "unknown --device 'cuda:x'"),
-        (["--set", "tau_mig=abc"], "FreqCache setting tau_mig must be a number, got 'abc'"),
+        (["--set", "tau_mig=abc"], "FreqCache setting tau_mig must be a finite number, got 'abc'"),
         (["--set", "nosuch=1"], "unknown FreqCache setting 'nosuch'"),
         (
             ["--strategy", "freqcache", "--preset", "paper"],
@@ -439,3 +439,16 @@ def test_help_names_its_choices_without_type_placeholders(runner):
     assert result.exit_code == 0
     assert "<bool>" not in result.stdout and "<str>" not in result.stdout
     assert "internnav|internvla-n1|qwen" in result.stdout and "float32|bfloat16|float16" in result.stdout
+
+
+def test_table_numbers_are_never_cut():
+    from freqcache_hf.cli.table import StepTable
+
+    lines: list[str] = []
+    record = {"step": 3, "frame": "a-very-long-frame-name-0001.png", "full_recompute": None, "flushed": False,
+              "shift": [-11, -8], "sim_freq": 0.5, "alpha": 0.25, "n_reused": 10, "n_tokens": 196,
+              "latency_ms": {"prefill": 98765.4, "total": 123456.7}, "output": "↑ ← STOP"}  # fmt: skip
+    table = StepTable(lines.append, 100, compare=False)
+    table.row(record)
+    assert "-11,-8" in lines[0] and "98765.4" in lines[0] and "123456.7" in lines[0]
+    assert "…me-0001.png" in lines[0] and lines[0].endswith("↑ ← STOP")  # 12 characters, the end kept

@@ -128,6 +128,14 @@ def test_a_follow_up_turn_reuses_the_whole_last_prompt_and_answer():
     assert result.n_exact == cached.length and not result.carried and result.current is None
 
 
+def test_a_shorter_prompt_is_no_follow_up():
+    # The last prompt cut short (its end, the current frame, dropped): matched as a new step.
+    old = step(["a"], "b")
+    new = layout(SYSTEM, TASK, HISTORY_SENTENCE, image("a"), END)
+    result = match(old, new)
+    assert not result.follow_up
+
+
 def test_the_step_after_a_follow_up_is_matched_against_its_base():
     base = step(["a"], "b")
     follow_up = layout(*step_parts(["a"], "b"), [70, 71, 72], SEE, image("down"), END)

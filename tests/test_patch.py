@@ -53,7 +53,7 @@ def test_a_config_of_another_preset_is_refused_before_loading(tiny_model_dir, mo
         Qwen2_5_VLForConditionalGeneration.from_pretrained(
             tiny_model_dir, cache_strategy="freqcache-paper", freqcache_config=FrequencyConfig.default(alpha_max=0.3)
         )
-    with pytest.raises(FreqCacheError, match="FreqCache setting tau_mig must be a number, got 'abc'"):
+    with pytest.raises(FreqCacheError, match="FreqCache setting tau_mig must be a finite number, got 'abc'"):
         Qwen2_5_VLForConditionalGeneration.from_pretrained(
             tiny_model_dir, cache_strategy="freqcache", freqcache_config={"tau_mig": "abc"}
         )
@@ -179,3 +179,11 @@ def test_a_model_in_internnavs_shape_equals_its_own_stock_generate(tiny_model_di
         assert torch.equal(got.sequences, expected.sequences)
         assert max((a - b).abs().max().item() for a, b in zip(got.logits, expected.logits, strict=True)) < 1e-5
     assert model.freqcache.last_step.n_prefix_reused > 0
+
+
+def test_a_block_size_other_than_the_token_size_is_refused(tiny_model_dir):
+    # A 56-pixel block would plan a 7x7 grid for a 14x14-token image: reuse would hit wrong tokens.
+    with pytest.raises(FreqCacheError, match="block_size=56: one visual token of this model is 28 pixels wide"):
+        Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            tiny_model_dir, cache_strategy="freqcache", freqcache_config={"block_size": 56}
+        )

@@ -86,8 +86,14 @@ def test_ablations_keep_user_settings():
 def test_bad_strategy_settings_are_clear():
     with pytest.raises(FreqCacheError, match="unknown setting 'speed' for strategy 'visual'; known: threshold"):
         make_strategy("visual", {"speed": 3})
-    with pytest.raises(FreqCacheError, match="setting threshold of strategy 'visual' must be float, got 'high'"):
+    with pytest.raises(
+        FreqCacheError, match="setting threshold of strategy 'visual' must be a finite number, got 'high'"
+    ):
         make_strategy("visual", {"threshold": "high"})
+    with pytest.raises(
+        FreqCacheError, match=r"setting block_size of strategy 'naive-freq' must be an integer, got 27\.5"
+    ):
+        make_strategy("naive-freq", {"block_size": 27.5})
     with pytest.raises(FreqCacheError, match="not a FrequencyConfig"):
         make_strategy("naive-freq", FrequencyConfig.default())
 
@@ -96,7 +102,8 @@ def test_bad_strategy_settings_are_clear():
     ("settings", "message"),
     [
         ({"nosuch": 1}, "unknown FreqCache setting 'nosuch'; known: block_size, spectrum_scale"),
-        ({"tau_mig": "abc"}, "FreqCache setting tau_mig must be a number, got 'abc'"),
+        ({"tau_mig": "abc"}, "FreqCache setting tau_mig must be a finite number, got 'abc'"),
+        ({"tau_mig": float("nan")}, "FreqCache setting tau_mig must be a finite number, got nan"),
         ({"token_gate": 1}, "FreqCache setting token_gate must be true or false, got 1"),
         ({"window": "gauss"}, "FreqCache setting window must be one of 'none', 'hann', 'tukey', got 'gauss'"),
         ({"preset_name": "paper"}, "unknown FreqCache setting 'preset_name'"),

@@ -8,6 +8,7 @@ on the HoloLens office walk (see ``docs/default-preset.md`` for the measurements
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -96,7 +97,7 @@ class FrequencyConfig:
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
         for field in dataclasses.fields(self):
-            value = _checked(field.name, getattr(self, field.name), hints[field.name])
+            value = check_type(f"FreqCache setting {field.name}", getattr(self, field.name), hints[field.name])
             object.__setattr__(self, field.name, value)
         if self.block_size < 2:
             raise ValueError(f"block_size must be at least 2, got {self.block_size}")
@@ -175,9 +176,10 @@ def setting_names() -> list[str]:
     return [field.name for field in dataclasses.fields(FrequencyConfig) if field.name != "preset_name"]
 
 
-def _checked(name: str, value: object, expected: object) -> object:
-    """``value`` if it has the annotated type (an int given for a float becomes a float), else a
-    ValueError naming the setting."""
+def check_type(name: str, value: object, expected: object) -> object:
+    """``value`` if it has the annotated type ``expected`` (bool, int, float, a Literal of strings,
+    or a union of them with None; an int given for a float becomes a float; numbers must be
+    finite), else a ValueError that begins with ``name``."""
     options = typing.get_args(expected) if isinstance(expected, types.UnionType) else (expected,)
     for option in options:
         if option is type(None) and value is None:
@@ -188,9 +190,9 @@ def _checked(name: str, value: object, expected: object) -> object:
             return value
         if option is int and isinstance(value, int) and not isinstance(value, bool):
             return value
-        if option is float and isinstance(value, int | float) and not isinstance(value, bool):
+        if option is float and isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
             return float(value)
-    raise ValueError(f"FreqCache setting {name} must be {_describe(options)}, got {value!r}")
+    raise ValueError(f"{name} must be {_describe(options)}, got {value!r}")
 
 
 def _describe(options: tuple[object, ...]) -> str:
@@ -201,5 +203,5 @@ def _describe(options: tuple[object, ...]) -> str:
         elif option is type(None):
             words.append("null")
         else:
-            words.append({bool: "true or false", int: "an integer", float: "a number"}.get(option, str(option)))
+            words.append({bool: "true or false", int: "an integer", float: "a finite number"}.get(option, str(option)))
     return " or ".join(words)

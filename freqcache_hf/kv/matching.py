@@ -164,7 +164,8 @@ def match_prompt(
         return Match(restart=FIRST_STEP)
     n_prefill = new.length - 1  # the last prompt token goes with the decode
     n_exact = exact_prefix(cached, new, n_prefill)
-    if n_exact >= prompt_length or n_exact == n_prefill:  # continues the last prompt, or repeats it
+    repeats = n_exact == n_prefill and new.length == prompt_length
+    if n_exact >= prompt_length or repeats:  # continues the last prompt, or is the same prompt again
         return Match(n_exact=n_exact, follow_up=True)
     base = cached.truncate(base_length)
     if not text_edits_are_local(base, new, markers, max_text_edit):
@@ -204,6 +205,8 @@ def build_sources(
     if match.current is not None and current_sources is not None:
         span = new.images[-1]
         current_sources = current_sources.to(device)
+        if current_sources.numel() != span.length or int(current_sources.max()) >= match.current.length:
+            raise RuntimeError("FreqCache plan invariant violated: the strategy's grid is not the image's token grid")
         picked = current_sources >= 0
         offsets = torch.nonzero(picked).flatten()
         source[span.start + offsets] = match.current.start + current_sources[picked]

@@ -13,7 +13,7 @@ from typing import Any
 
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.models.backends import check_transformers_version
-from freqcache_hf.selection.registry import NO_STRATEGY, STRATEGIES, make_strategy, strategy_names
+from freqcache_hf.selection.registry import NO_STRATEGY, make_strategy
 
 _original_from_pretrained: Any = None
 
@@ -23,10 +23,8 @@ def _from_pretrained(cls, *args: Any, cache_strategy: str | None = None, freqcac
         if freqcache_config is not None:
             raise FreqCacheError("freqcache_config was given without a cache_strategy")
         return _original_from_pretrained(cls, *args, **kwargs)
-    if not isinstance(cache_strategy, str) or cache_strategy not in STRATEGIES:
-        raise FreqCacheError(f"unknown cache_strategy {cache_strategy!r}; valid: {', '.join(strategy_names())}")
+    make_strategy(cache_strategy, freqcache_config)  # a bad name or setting fails here, before the weights load
     check_transformers_version()
-    make_strategy(cache_strategy, freqcache_config)  # bad settings fail here, before the weights load
 
     from transformers import Qwen2_5_VLForConditionalGeneration
 

@@ -72,6 +72,11 @@ def make_controller(
     if not isinstance(model, Qwen2_5_VLForConditionalGeneration):
         raise FreqCacheError(f"FreqCache needs a Qwen2.5-VL model; got {type(model).__name__}")
     strategy = make_strategy(strategy_name, config)
+    vision = model.config.vision_config
+    token = vision.patch_size * vision.spatial_merge_size
+    block = getattr(getattr(strategy, "config", strategy), "block_size", token)
+    if block != token:
+        raise FreqCacheError(f"block_size={block}: one visual token of this model is {token} pixels wide")
     try:
         check_rotary_is_a_rotation(backend().text_model(model).rotary_emb)
     except ValueError as error:

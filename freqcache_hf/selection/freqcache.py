@@ -29,12 +29,14 @@ class FreqCacheStrategy(ReuseStrategy):
                     f"strategy {self.name!r} uses the {self.preset!r} preset, but the FrequencyConfig given was "
                     f"built from {config.preset_name!r}; pass the settings to change as a dict instead"
                 )
+            preset = FrequencyConfig.preset(self.preset)
+            changed = {name for name in self.overrides if getattr(config, name) != getattr(preset, name)}
         else:
-            settings = dict(config or {})
-            for name, value in self.overrides.items():
-                if name in settings and settings[name] != value:
-                    raise ValueError(f"strategy {self.name!r} sets {name}={value!r}; it cannot be changed")
-            config = FrequencyConfig.from_settings(self.preset, settings)
+            changed = set(config or {})
+            config = FrequencyConfig.from_settings(self.preset, dict(config or {}))
+        for name, value in self.overrides.items():
+            if name in changed and getattr(config, name) != value:
+                raise ValueError(f"strategy {self.name!r} sets {name}={value!r}; it cannot be changed")
         self.config = config.replace(**self.overrides) if self.overrides else config
 
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:

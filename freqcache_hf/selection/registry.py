@@ -7,7 +7,7 @@ import typing
 from collections.abc import Mapping
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.frequency import FrequencyConfig
+from freqcache_hf.frequency import FrequencyConfig, check_type
 from freqcache_hf.selection.ablations import FreqCacheFixedBudget, FreqCacheNoEdge, FreqCacheNoMigration
 from freqcache_hf.selection.base import ReuseStrategy
 from freqcache_hf.selection.baselines import NaiveFreqStrategy, VisualStrategy
@@ -37,7 +37,7 @@ def make_strategy(name: str, settings: FrequencyConfig | Mapping[str, object] | 
     fields applied to the strategy's own preset (or a ``FrequencyConfig`` of that preset); for
     other strategies, their constructor arguments. Raises FreqCacheError (one line) for an
     unknown strategy or setting and for a value of the wrong type."""
-    if name not in STRATEGIES:
+    if not isinstance(name, str) or name not in STRATEGIES:
         raise FreqCacheError(f"unknown cache_strategy {name!r}; valid: {', '.join(strategy_names())}")
     cls = STRATEGIES[name]
     try:
@@ -57,10 +57,8 @@ def _checked_arguments(cls: type[ReuseStrategy], settings: dict[str, object]) ->
     for key, value in settings.items():
         if key not in known:
             raise ValueError(f"unknown setting {key!r} for strategy {cls.name!r}; known: {', '.join(known) or 'none'}")
-        expected = hints.get(key)
-        numeric = expected in (int, float) and isinstance(value, int | float) and not isinstance(value, bool)
-        if expected in (int, float, bool) and not (numeric or (expected is bool and isinstance(value, bool))):
-            raise ValueError(f"setting {key} of strategy {cls.name!r} must be {expected.__name__}, got {value!r}")
+        if key in hints:
+            settings[key] = check_type(f"setting {key} of strategy {cls.name!r}", value, hints[key])
     return settings
 
 
