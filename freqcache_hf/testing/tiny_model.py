@@ -19,6 +19,8 @@ import transformers
 from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
 from transformers import GenerationConfig, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.models.qwen2_5_vl import CLIP_MEAN, CLIP_STD
+
 __all__ = ["QWEN25VL_CHAT_TEMPLATE", "SIZES", "SPECIAL_TOKENS", "save_tiny_model"]
 
 # Qwen2.5-VL's special tokens, in the order (and hence relative id order) of the real tokenizer (151643...).
@@ -63,9 +65,6 @@ _BPE_VOCAB_SIZE = 1000
 PRETOKENIZE_REGEX = (
     r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
 )
-# OpenAI CLIP's statistics, which Qwen2-VL's image processor normalises with.
-CLIP_MEAN = [0.48145466, 0.4578275, 0.40821073]
-CLIP_STD = [0.26862954, 0.26130258, 0.27577711]
 
 # A small navigation-instruction corpus so the BPE learns word-level merges for the text the tests use.
 _SENTENCES: tuple[str, ...] = (
@@ -248,8 +247,8 @@ def _preprocessor_config() -> dict[str, Any]:
         "patch_size": 14,
         "temporal_patch_size": 2,
         "merge_size": 2,
-        "image_mean": CLIP_MEAN,
-        "image_std": CLIP_STD,
+        "image_mean": list(CLIP_MEAN),
+        "image_std": list(CLIP_STD),
         "do_convert_rgb": True,
         "do_normalize": True,
         "do_rescale": True,
