@@ -15,6 +15,7 @@ from typing import Any
 
 MAX_SIDE = 4096  # --resize bound per side: 4096x4096 is already 21,000 visual tokens a frame
 MIN_PIXELS, MAX_PIXELS = 28 * 28, 28 * 28 * 16384  # the processor's pixel bounds: 1 .. 16,384 tokens
+DEFAULT_PIXELS = (56 * 56, 28 * 28 * 1280)  # Qwen2-VL's own, for the bound not given
 WEIGHT_FILES = (
     "model.safetensors", "model.safetensors.index.json", "pytorch_model.bin", "pytorch_model.bin.index.json",
 )  # fmt: skip
@@ -39,12 +40,20 @@ def parse_size(value: str | None) -> tuple[int, int] | None:
     return size
 
 
-def check_pixels(min_pixels: int | None, max_pixels: int | None) -> None:
+def pixel_range(min_pixels: int | None, max_pixels: int | None) -> tuple[int, int]:
+    """The processor's (shortest, longest) pixel bounds, a missing one at Qwen2-VL's default;
+    out of range or contradicting (also against that default) is an error."""
     for name, value in (("--min-pixels", min_pixels), ("--max-pixels", max_pixels)):
         if value is not None and not MIN_PIXELS <= value <= MAX_PIXELS:
             raise RunError(f"{name} must lie in {MIN_PIXELS}..{MAX_PIXELS} (1 to 16,384 visual tokens), got {value}")
-    if min_pixels is not None and max_pixels is not None and min_pixels > max_pixels:
-        raise RunError(f"--min-pixels {min_pixels} is larger than --max-pixels {max_pixels}")
+    low = min_pixels if min_pixels is not None else DEFAULT_PIXELS[0]
+    high = max_pixels if max_pixels is not None else DEFAULT_PIXELS[1]
+    if low > high:
+        default = (
+            "" if min_pixels is not None and max_pixels is not None else " (the one not given: Qwen2-VL's default)"
+        )
+        raise RunError(f"--min-pixels {low} is larger than --max-pixels {high}{default}")
+    return low, high
 
 
 def parse_device(device: str) -> str:

@@ -21,9 +21,9 @@ from freqcache_hf.cli.checks import (
     check_checkpoint,
     check_output_dir,
     check_output_file,
-    check_pixels,
     check_strategy,
     parse_device,
+    pixel_range,
 )
 from freqcache_hf.cli.frames import open_source
 
@@ -86,7 +86,7 @@ def check_options(options: RunOptions) -> None:
         raise RunError("--instruction is required")
     check_output_file(options.json_file, "--json")
     check_output_dir(options.save_masks, "--save-masks")
-    check_pixels(options.min_pixels, options.max_pixels)
+    pixel_range(options.min_pixels, options.max_pixels)
     if options.num_history and options.prompt_template == "qwen":
         raise RunError("--history needs --prompt-template internnav or internvla-n1")
     if options.dtype not in DTYPES:
@@ -179,8 +179,8 @@ def pixel_bounds(options: RunOptions) -> dict:
     """The processor's size keywords for ``--min-pixels`` / ``--max-pixels`` (none: its own)."""
     if not (options.min_pixels or options.max_pixels):
         return {}
-    shortest, longest = options.min_pixels or 56 * 56, options.max_pixels or 28 * 28 * 1280
-    return {"size": {"shortest_edge": min(shortest, longest), "longest_edge": longest}}
+    shortest, longest = pixel_range(options.min_pixels, options.max_pixels)
+    return {"size": {"shortest_edge": shortest, "longest_edge": longest}}
 
 
 def prepare(options: RunOptions, log: Callable[[str], None]) -> Prepared:

@@ -308,6 +308,7 @@ def checkpoint_without(tiny_model_dir, tmp_path, *patterns) -> Path:
         (["--resize", "big"], "--resize expects WIDTHxHEIGHT (or none)"),
         (["--min-pixels", "100000", "--max-pixels", "50000"], "--min-pixels 100000 is larger than --max-pixels 50000"),
         (["--max-pixels", "10"], "--max-pixels must lie in 784.."),
+        (["--min-pixels", "2000000"], "--min-pixels 2000000 is larger than --max-pixels 1003520 (the one not given"),
         (["--instruction", " "], "--instruction is required"),
     ],
 )

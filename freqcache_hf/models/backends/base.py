@@ -7,7 +7,7 @@ from typing import Any
 
 import torch
 
-KV = list[tuple[torch.Tensor, torch.Tensor]]
+from freqcache_hf.kv.engine import KV  # per layer, (keys, values)
 
 
 class Backend(ABC):
