@@ -55,9 +55,16 @@ class DType(str, Enum):
     float16 = "float16"
 
 
+class Split(str, Enum):
+    train = "train"
+    val = "val"
+    test = "test"
+
+
 class Size(str, Enum):
     tiny = "tiny"
     mini = "mini"
+    policy = "policy"
 
 
 def fail(message: str) -> None:
@@ -303,10 +310,60 @@ def bench(
     log(f"wrote {out / 'bench.json'}, {out / 'bench.csv'}, {out / 'steps.csv'}, {out / 'bench.png'}")
 
 
+@app.command("eval")
+def eval_command(
+    model: Annotated[
+        Path | None, typer.Option(metavar="DIR", help="Policy checkpoint (default: the shipped navsim policy).")
+    ] = None,
+    strategies: Annotated[
+        str, typer.Option(metavar="A,B,...", help="Comma-separated strategies; none is always run first.")
+    ] = "none,freqcache",
+    episodes: Annotated[int, typer.Option(min=1, metavar="N", help="Episodes per strategy.")] = 20,
+    split: Annotated[Split, typer.Option(help="Episode split (disjoint seeds).")] = "test",
+    seed: Annotated[int, typer.Option(min=0, metavar="S", help="Index of the first episode in the split.")] = 0,
+    max_steps: Annotated[int, typer.Option(min=1, metavar="N", help="Actions per episode before it ends.")] = 80,
+    settings: Annotated[
+        list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the FreqCache strategies.")
+    ] = None,
+    blank: Annotated[bool, typer.Option(help="Show the policy grey frames (the control: vision must matter).")] = False,
+    processes: Annotated[int, typer.Option(min=1, metavar="K", help="Split episodes across K processes.")] = 1,
+    device: Annotated[str, typer.Option(metavar="DEVICE", help="cpu, cuda or cuda:N (auto: cuda if any).")] = "cpu",
+    json_file: Annotated[
+        Path | None, typer.Option("--json", metavar="FILE", help="JSON lines: per episode, then per strategy.")
+    ] = None,
+    out: Annotated[Path | None, typer.Option(metavar="DIR", help="Folder for eval.png and trajectory.png.")] = None,
+) -> None:
+    """Closed-loop navigation episodes in MiniWorld per strategy: SR, SPL, NE, OS, reuse, latency
+    ratio, action agreement and ΔSR against none with a paired 95 % bootstrap interval."""
+    from freqcache_hf.cli.evaluate import EvalOptions, check_eval_options
+
+    options = EvalOptions(
+        model=model, strategies=[s.strip() for s in strategies.split(",") if s.strip()], episodes=episodes,
+        split=str(getattr(split, "value", split)), seed=seed, max_steps=max_steps, blank=blank,
+        json_file=json_file, out_dir=out, device=device,
+    )  # fmt: skip
+    try:
+        options.settings = parse_settings(settings or [])
+        check_eval_options(options)
+    except RunError as error:
+        fail(str(error))
+    if processes > 1:
+        from freqcache_hf.cli.evaluate import relaunch
+
+        raise typer.Exit(relaunch(processes, sys.argv[1:]))
+    from freqcache_hf import FreqCacheError
+    from freqcache_hf.cli.evaluate import evaluate
+
+    try:
+        evaluate(options, log)
+    except (RunError, FreqCacheError) as error:
+        fail(str(error))
+
+
 @app.command("tiny-model")
 def tiny_model(
     directory: Annotated[Path, typer.Argument(help="Where to write the checkpoint folder.")],
-    size: Annotated[Size, typer.Option(help="tiny (tests) or mini (the embedded default).")] = Size.tiny,
+    size: Annotated[Size, typer.Option(help="tiny (tests), mini (the default), policy (untrained).")] = Size.tiny,
     seed: Annotated[int, typer.Option(help="Weight seed.")] = 0,
 ) -> None:
     """Write an embedded random Qwen2.5-VL checkpoint (config, weights, tokenizer, processor)."""

@@ -118,6 +118,8 @@ class Session:
         base_length: length of the base within ``cached``: the last prompt that was not a
             follow-up turn, which the next step is planned against.
         base_frame: the base's current frame as the model saw it (the strategy's reference).
+        base_ages: ``(h, w)`` steps each token of the base's current frame has been reused in a
+            row (None: all computed), for the strategy's ``max_reuse_age``.
         current_frame: the last prompt's current frame as the model saw it.
         vision: vision features of the frames seen so far, by picture.
     """
@@ -129,6 +131,7 @@ class Session:
     prompt_length: int = 0
     base_length: int = 0
     base_frame: torch.Tensor | None = None
+    base_ages: torch.Tensor | None = None
     current_frame: torch.Tensor | None = None
     vision: OrderedDict[tuple, torch.Tensor] = field(default_factory=OrderedDict)
     last_step: StepRecord | None = None
@@ -136,7 +139,7 @@ class Session:
 
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""
-        self.cached = self.kv = self.base_frame = self.current_frame = None
+        self.cached = self.kv = self.base_frame = self.base_ages = self.current_frame = None
         self.prompt_length = self.base_length = 0
         self.vision = OrderedDict()
         self.last_step = self.last_plan = None

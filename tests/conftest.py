@@ -36,6 +36,14 @@ def tiny_model_dir(tmp_path_factory) -> str:
 
 
 @pytest.fixture(scope="session")
+def policy_model_dir(tmp_path_factory) -> str:
+    """The navsim policy's architecture and tokenizer, random weights (``freqcache eval`` tests)."""
+    from freqcache_hf.testing import save_tiny_model
+
+    return str(save_tiny_model(tmp_path_factory.mktemp("policy") / "model", size="policy", seed=0))
+
+
+@pytest.fixture(scope="session")
 def processor(tiny_model_dir):
     from transformers import AutoProcessor
 

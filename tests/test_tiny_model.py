@@ -185,7 +185,16 @@ def test_mini_config_proportions() -> None:
     head_dim = config["hidden_size"] // config["num_attention_heads"]
     assert sum(config["rope_scaling"]["mrope_section"]) == head_dim // 2
     assert config["vision_config"]["out_hidden_size"] == config["hidden_size"]
-    assert set(SIZES) == {"tiny", "mini"}
+    assert set(SIZES) == {"tiny", "mini", "policy"}
+
+
+def test_the_policy_architecture_fits_its_budget() -> None:
+    tokenizer = _build_tokenizer("policy")
+    config = _flat_config("policy", {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS})
+    head_dim = config["hidden_size"] // config["num_attention_heads"]
+    assert sum(config["rope_scaling"]["mrope_section"]) == head_dim // 2
+    for word in ("STOP", "↑", "←", "→"):  # each answer is one token
+        assert len(tokenizer.encode(word).ids) == 1
 
 
 @pytest.mark.skipif(not CROSS_CHECKPOINT, reason="FREQCACHE_CROSS_CHECKPOINT: a checkpoint written under the other "

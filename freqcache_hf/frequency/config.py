@@ -63,6 +63,10 @@ class FrequencyConfig:
         edge_refresh: Module II's refresh mask; ``False`` (an ablation) marks no token as an edge.
         fixed_alpha: replace Module III by a fixed budget alpha_t (an ablation); ``None`` for the
             entropy-driven budget.
+        max_reuse_age: how many consecutive steps a token of the current frame may be reused
+            before it is recomputed (not in the paper: a reused token's K/V came from an older
+            frame's context, and each reuse carries that approximation one step further);
+            ``None`` for no bound. Applied by the KV engine's caller, which knows each token's age.
         preset_name: the preset the other fields started from (``default`` or ``paper``); not
             a setting of its own: a strategy refuses a config of another preset than its own.
 
@@ -92,6 +96,7 @@ class FrequencyConfig:
     migration: bool = True
     edge_refresh: bool = True
     fixed_alpha: float | None = None
+    max_reuse_age: int | None = None
     preset_name: PresetName = "default"
 
     def __post_init__(self) -> None:
@@ -113,6 +118,8 @@ class FrequencyConfig:
             raise ValueError(f"entropy_temperature must be positive, got {self.entropy_temperature}")
         if self.fixed_alpha is not None and not 0.0 <= self.fixed_alpha <= 1.0:
             raise ValueError(f"fixed_alpha must lie in [0, 1], got {self.fixed_alpha}")
+        if self.max_reuse_age is not None and self.max_reuse_age < 1:
+            raise ValueError(f"max_reuse_age must be at least 1 (or None for no bound), got {self.max_reuse_age}")
         if self.dct_cutoff is not None and not 1 <= self.dct_cutoff <= self.block_size:
             raise ValueError(f"dct_cutoff must lie in [1, block_size], got {self.dct_cutoff}")
 

@@ -40,6 +40,7 @@ from freqcache_hf.kv.matching import Match, build_sources, check_sources, match_
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
 from freqcache_hf.models.backends import backend
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
+from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.session import ImageRecord, Session, StepRecord
 
 # Qwen2-VL's image processor normalises with OpenAI CLIP's statistics unless configured otherwise.
@@ -254,7 +255,10 @@ class FreqCacheController:
                 self.max_text_edit, self.reuse_history,
             )  # fmt: skip
             frame = self._current_frame(slices[-1])
-            plan = self.strategy.plan(session.base_frame, frame) if match.current is not None else None
+            plan, ages = None, None
+            if match.current is not None:
+                plan = self.strategy.plan(session.base_frame, frame)
+                plan, ages = bound_reuse_age(plan, session.base_ages, self.strategy.max_reuse_age)
             current_sources = None if plan is None else torch.where(plan.reuse_mask, plan.source_index, -1).flatten()
             source = build_sources(match, layout, n_prefill, current_sources)
             check_sources(source, layout, session.cached, match.n_exact)
@@ -268,7 +272,7 @@ class FreqCacheController:
             output, cache = self._decode(request, rope_deltas, buffers, kwargs)
 
         records = _image_records(layout, match, plan, computed)
-        self._remember(session, layout, match, cache, output, frame, plan)
+        self._remember(session, layout, match, cache, output, frame, plan, ages)
         session.last_step = self._step_record(session, layout, match, records, recompute, clock)
         session.steps += 1
         return output
@@ -377,15 +381,17 @@ class FreqCacheController:
         output: Any,
         frame: torch.Tensor,
         plan: TokenPlan | None,
+        ages: torch.Tensor | None,
     ) -> None:
-        """Keep this step's K/V (the prompt and the answer tokens the decode fed back) for the next."""
+        """Keep this step's K/V (the prompt and the answer tokens the decode fed back) for the next,
+        and the reuse age of each current-frame token (None: all computed)."""
         sequences = output if isinstance(output, torch.Tensor) else output.sequences
         session.kv = backend().cache_kv(cache)
         n_cached = session.kv[0][0].shape[2]
         session.cached = layout.extend(sequences[0, layout.length : n_cached])
         session.prompt_length = layout.length
         if not match.follow_up:  # a follow-up turn keeps the base it continues
-            session.base_length, session.base_frame = layout.length, frame
+            session.base_length, session.base_frame, session.base_ages = layout.length, frame, ages
         session.current_frame = frame
         session.last_plan = plan
 

@@ -49,6 +49,12 @@ class ReuseStrategy(ABC):
 
     name: ClassVar[str]
 
+    @property
+    def max_reuse_age(self) -> int | None:
+        """Consecutive steps a token may be reused before it is recomputed (None: no bound);
+        see :func:`freqcache_hf.selection.age.bound_reuse_age`."""
+        return None
+
     @abstractmethod
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
         """Plan ``cur_frame`` against ``prev_frame``, both ``(3, H, W)`` in [0, 1] as the model saw

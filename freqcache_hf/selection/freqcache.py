@@ -39,6 +39,10 @@ class FreqCacheStrategy(ReuseStrategy):
                 raise ValueError(f"strategy {self.name!r} sets {name}={value!r}; it cannot be changed")
         self.config = config.replace(**self.overrides) if self.overrides else config
 
+    @property
+    def max_reuse_age(self) -> int | None:
+        return self.config.max_reuse_age
+
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
         analysis = analyze(prev_frame, cur_frame, self.config)
         return TokenPlan(

@@ -21,7 +21,7 @@ from transformers import GenerationConfig, Qwen2_5_VLConfig, Qwen2_5_VLForCondit
 
 from freqcache_hf.models.qwen2_5_vl import CLIP_MEAN, CLIP_STD
 
-__all__ = ["QWEN25VL_CHAT_TEMPLATE", "SIZES", "SPECIAL_TOKENS", "save_tiny_model"]
+__all__ = ["QWEN25VL_CHAT_TEMPLATE", "SIZES", "SPECIAL_TOKENS", "save_checkpoint", "save_tiny_model"]
 
 # Qwen2.5-VL's special tokens, in the order (and hence relative id order) of the real tokenizer (151643...).
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -134,6 +134,17 @@ def _corpus() -> list[str]:
     return lines
 
 
+def _navigation_corpus() -> list[str]:
+    """The navsim task's instructions and answers (the ``policy`` size's tokenizer learns them as
+    words, and each action as one token)."""
+    from freqcache_hf.navsim.task import ACTION_WORDS, COLOURS, KINDS
+
+    names = [f"the {colour} {kind}" for colour in COLOURS for kind in KINDS]
+    pairs = zip(names, names[1:] + names[:1], strict=True)
+    lines = [f"go to {a}" for a in names] + [f"go to {a}, then {b}" for a, b in pairs]
+    return lines * 4 + list(ACTION_WORDS.values()) * 50  # each answer alone, as it follows "assistant\n"
+
+
 _VISION_COMMON: dict[str, Any] = {
     "hidden_act": "silu",
     "in_channels": 3,
@@ -186,6 +197,29 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
             "fullatt_block_indexes": [1, 3],
         },
     },
+    # The navsim policy shipped in examples/navsim-policy (about 4.5 M parameters, 18 MB in float32).
+    # M-RoPE gives the image's width axis the lowest frequencies; at theta 10,000 and 64-dim heads
+    # a 6-token-wide frame spans under 0.02 rad there, too little to tell left from right when
+    # learning from scratch, so this size rotates faster (theta 20: up to 0.15 rad per token).
+    "policy": {
+        "text": {
+            "hidden_size": 256,
+            "num_hidden_layers": 4,
+            "num_attention_heads": 4,
+            "num_key_value_heads": 2,
+            "intermediate_size": 768,
+            "max_position_embeddings": 4096,
+            "rope_theta": 20.0,
+            "rope_scaling": {"type": "mrope", "mrope_section": [8, 12, 12]},
+        },
+        "vision": {
+            "depth": 2,
+            "hidden_size": 128,
+            "num_heads": 4,
+            "intermediate_size": 256,
+            "fullatt_block_indexes": [1],
+        },
+    },
 }
 
 # 56*56 .. 28*28*1280 are the Qwen2-VL defaults; 392x392 and 448x448 are multiples of 28 inside that range,
@@ -194,9 +228,10 @@ _MIN_PIXELS = 56 * 56
 _MAX_PIXELS = 28 * 28 * 1280
 
 
-def _build_tokenizer() -> Tokenizer:
+def _build_tokenizer(size: str = "tiny") -> Tokenizer:
     """Train a ~1000-token byte-level BPE with Qwen2's normaliser, pre-tokeniser and decoder, and add
-    Qwen2.5-VL's special tokens right after its vocabulary, in Qwen's order (``<|endoftext|>`` first)."""
+    Qwen2.5-VL's special tokens right after its vocabulary, in Qwen's order (``<|endoftext|>`` first).
+    The ``policy`` size also learns the navsim task's words."""
     raw = Tokenizer(models.BPE())
     raw.normalizer = normalizers.NFC()
     raw.pre_tokenizer = pre_tokenizers.Sequence(
@@ -213,7 +248,8 @@ def _build_tokenizer() -> Tokenizer:
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
         show_progress=False,
     )
-    raw.train_from_iterator(_corpus(), trainer=trainer)
+    corpus = _corpus() + (_navigation_corpus() if size == "policy" else [])
+    raw.train_from_iterator(corpus, trainer=trainer)
     raw.add_special_tokens([AddedToken(token, special=True, normalized=False) for token in SPECIAL_TOKENS])
     return raw
 
@@ -299,7 +335,8 @@ def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0) -> Path
 
     Args:
         path: Folder to write (created if missing). Existing files of the same names are overwritten.
-        size: ``"tiny"`` (unit tests, seconds on a CPU) or ``"mini"`` (benchmarks, ~12-layer language model).
+        size: ``"tiny"`` (unit tests, seconds on a CPU), ``"mini"`` (benchmarks, ~12-layer language model)
+            or ``"policy"`` (the navsim policy's architecture, before training).
         seed: Seeds the weight initialisation; the same seed gives the same weights under one
             Transformers line (their initialisation code differs between lines).
 
@@ -316,14 +353,24 @@ def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0) -> Path
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
 
-    tokenizer = _build_tokenizer()
+    tokenizer = _build_tokenizer(size)
     ids = {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS}
-    flat = _flat_config(size, ids)
-    config = Qwen2_5_VLConfig.from_dict(flat)
+    config = Qwen2_5_VLConfig.from_dict(_flat_config(size, ids))
     # fork_rng: seed the init without clobbering the caller's global RNG state.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = Qwen2_5_VLForConditionalGeneration(config).to(torch.float32).eval()
+    return save_checkpoint(model, out, size)
+
+
+def save_checkpoint(model: Qwen2_5_VLForConditionalGeneration, path: str | Path, size: str) -> Path:
+    """Write ``model`` (of architecture ``size``, e.g. after training) as a checkpoint folder with
+    this project's own JSON files, so it loads under Transformers 4.51 and 5.27 alike."""
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    tokenizer = _build_tokenizer(size)  # deterministic: the same tokenizer the model was built with
+    ids = {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS}
+    flat = _flat_config(size, ids)
     model.save_pretrained(out)  # the weights; every JSON file is (re)written below
     _write_json(out / "config.json", flat)
     # Greedy by default (real checkpoints ship sampling defaults, which would make tests nondeterministic).

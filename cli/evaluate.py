@@ -1,0 +1,296 @@
+"""``freqcache eval``: closed-loop navigation episodes per strategy, on the same episodes and weights.
+
+Every strategy drives the same episodes of a split (MiniWorld, ``freqcache_hf.navsim``) with the
+same policy weights, one controller per strategy on one model (as ``freqcache bench`` does).
+At each step of a strategy other than ``none`` the stock model also answers the strategy's own
+observation: that gives the action agreement and, timed around both calls in the same step, the
+latency ratio. Episodes are split across processes with accelerate (``split_between_processes``,
+``gather_object``); each process has its own MiniWorld, as MiniWorld allows one per process.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from freqcache_hf.cli.checks import (
+    RunError,
+    check_checkpoint,
+    check_output_dir,
+    check_output_file,
+    check_strategy,
+    parse_device,
+)
+from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy
+
+SPLITS = ("train", "val", "test")
+
+
+def default_policy_dir() -> Path:
+    """The policy trained by ``scripts/train_policy.py``, shipped in the repository."""
+    return Path(__file__).resolve().parents[1] / "examples" / "navsim-policy"
+
+
+@dataclass
+class EvalOptions:
+    """Everything ``freqcache eval`` was asked for."""
+
+    model: Path | None = None
+    strategies: list[str] = field(default_factory=lambda: [NO_STRATEGY, "freqcache"])
+    episodes: int = 20
+    split: str = "test"
+    seed: int = 0  # the first episode's index in the split; episodes seed .. seed + episodes - 1
+    max_steps: int = 80
+    settings: dict[str, Any] = field(default_factory=dict)  # settings of the FreqCache family
+    blank: bool = False
+    json_file: Path | None = None
+    out_dir: Path | None = None
+    device: str = "cpu"
+
+    @property
+    def names(self) -> list[str]:
+        """``none`` first (the reference of ΔSR and of the latency ratio), each strategy once."""
+        return [NO_STRATEGY] + [name for name in dict.fromkeys(self.strategies) if name != NO_STRATEGY]
+
+    def settings_for(self, name: str) -> dict[str, Any]:
+        return self.settings if issubclass(STRATEGIES[name], FreqCacheStrategy) else {}
+
+    @property
+    def model_dir(self) -> Path:
+        return self.model if self.model is not None else default_policy_dir()
+
+
+def check_eval_options(options: EvalOptions) -> None:
+    """Every check that needs neither the model nor MiniWorld."""
+    if options.split not in SPLITS:
+        raise RunError(f"unknown --split {options.split!r}; choose one of: {', '.join(SPLITS)}")
+    if options.episodes < 1 or options.max_steps < 1 or options.seed < 0:
+        raise RunError("--episodes and --max-steps must be at least 1, --seed at least 0")
+    for name in options.names[1:]:
+        check_strategy(name, None, options.settings_for(name) if name in STRATEGIES else {})
+    if options.model is None and not (default_policy_dir() / "config.json").is_file():
+        raise RunError(f"the shipped policy is missing ({default_policy_dir()}); pass --model DIR")
+    check_checkpoint(options.model_dir)
+    check_output_file(options.json_file, "--json")
+    check_output_dir(options.out_dir, "--out")
+    options.device = parse_device(options.device)
+
+
+@dataclass
+class Loaded:
+    """The model, its processor, one controller per strategy and the policy's answer reader."""
+
+    model: Any
+    processor: Any
+    controllers: dict[str, Any]
+    reader: Any
+    num_history: int
+
+
+def load(options: EvalOptions) -> Loaded:
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    from freqcache_hf.errors import FreqCacheError
+    from freqcache_hf.models.qwen2_5_vl import make_controller
+    from freqcache_hf.navsim.policy import NUM_HISTORY, ActionReader
+
+    path = options.model_dir
+    try:
+        model = AutoModelForImageTextToText.from_pretrained(path).to(options.device).eval()
+        processor = AutoProcessor.from_pretrained(path)
+        reader = ActionReader(processor.tokenizer)
+        controllers = {
+            name: make_controller(model, name, options.settings_for(name), path) for name in options.names[1:]
+        }
+    except FreqCacheError as error:
+        raise RunError(str(error)) from error
+    training = path / "training.json"
+    num_history = NUM_HISTORY
+    if training.is_file():
+        num_history = int(json.loads(training.read_text())["settings"]["num_history"])
+    return Loaded(model, processor, controllers, reader, num_history)
+
+
+def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOptions) -> dict[str, Any]:
+    """One episode driven by strategy ``name``: its record (see the README's "freqcache eval")."""
+    from freqcache_hf.navsim.policy import generate_kwargs, step_inputs
+    from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
+    from freqcache_hf.navsim.task import make_episode
+    from freqcache_hf.navsim.world import world
+    from freqcache_hf.timing import timed_call
+
+    episode = make_episode(options.split, index)
+    controller = loaded.controllers.get(name)
+    if controller is not None:
+        controller.reset()
+    model, device = loaded.model, loaded.model.device
+    gen = generate_kwargs(loaded.processor.tokenizer)
+    steps: list[dict[str, float]] = []
+
+    def policy(state: Any) -> int:
+        inputs = step_inputs(loaded.processor, episode, state.frames, loaded.num_history, options.blank).to(device)
+        length = inputs["input_ids"].shape[1]
+        generate = controller.generate if controller is not None else model.generate
+        output, ms = timed_call(lambda: generate(**inputs, **gen), device)
+        action = loaded.reader(output, length)
+        if controller is None:
+            steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "agree": 1.0})
+            return action
+        stock, stock_ms = timed_call(lambda: controller.stock_generate(**inputs, **gen), device)
+        agree = float(loaded.reader(stock, length) == action)
+        steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": controller.last_step.reuse_ratio, "agree": agree})
+        return action
+
+    fields = goal_fields(episode)
+    trajectory = run_episode(world(), episode, policy, options.max_steps, fields)
+    metrics = score(episode, trajectory.poses, trajectory.stopped, fields)
+    return {
+        "type": "episode", "strategy": name, "split": options.split, "index": index, "seed": episode.seed,
+        "instruction": episode.instruction, "two_step": len(episode.goals) > 1,
+        "success": metrics["success"], "spl": metrics["spl"], "ne": metrics["ne"], "os": metrics["os"],
+        "steps": metrics["steps"], "stopped": trajectory.stopped,
+        "mean_reuse": statistics.mean(s["reuse"] for s in steps),
+        "agreement": statistics.mean(s["agree"] for s in steps),
+        "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
+        "decisions": len(steps), "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
+    }  # fmt: skip
+
+
+def run_episodes(
+    options: EvalOptions, log: Callable[[str], None], progress: Callable[[int, int], None] | None = None
+) -> list[dict[str, Any]] | None:
+    """Every (episode, strategy) record, gathered from all processes in episode order; None on
+    processes other than the main one."""
+    import torch
+    from accelerate import PartialState
+    from accelerate.utils import gather_object
+
+    state = PartialState(cpu=options.device == "cpu")
+    if state.num_processes > 1 and options.device != "cpu":
+        options.device = str(state.device)  # one accelerator per process
+    loaded = load(options)
+    records = []
+    indices = list(range(options.seed, options.seed + options.episodes))
+    with torch.no_grad(), state.split_between_processes(indices) as mine:
+        for done, index in enumerate(mine):
+            for name in options.names:
+                records.append(run_strategy_episode(loaded, name, index, options))
+            if progress is not None and state.is_main_process:
+                progress(done + 1, len(mine))
+    gathered = gather_object(records) if state.num_processes > 1 else records
+    if not state.is_main_process:
+        return None
+    order = {name: k for k, name in enumerate(options.names)}
+    return sorted(gathered, key=lambda r: (r["index"], order[r["strategy"]]))
+
+
+def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:
+    """One summary record per strategy: SR, SPL, NE, OS (overall and by instruction kind), mean
+    reuse and agreement over all decisions, latency ratio, ΔSR against ``none`` with its paired
+    95 % bootstrap interval."""
+    from freqcache_hf.navsim.stats import paired_bootstrap_ci
+
+    by_name = {name: [r for r in records if r["strategy"] == name] for name in names}
+    reference = [float(r["success"]) for r in by_name[NO_STRATEGY]]
+    summaries = []
+    for name, rows in by_name.items():
+        decisions = sum(r["decisions"] for r in rows)
+        success = [float(r["success"]) for r in rows]
+        single = [float(r["success"]) for r in rows if not r["two_step"]]
+        double = [float(r["success"]) for r in rows if r["two_step"]]
+        summaries.append({
+            "type": "summary", "strategy": name, "episodes": len(rows),
+            "sr": statistics.mean(success), "spl": statistics.mean(r["spl"] for r in rows),
+            "ne": statistics.mean(r["ne"] for r in rows), "os": statistics.mean(float(r["os"]) for r in rows),
+            "sr_single": statistics.mean(single) if single else None,
+            "sr_two_step": statistics.mean(double) if double else None,
+            "mean_reuse": sum(r["mean_reuse"] * r["decisions"] for r in rows) / decisions,
+            "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
+            "latency_ratio": sum(r["step_ms"] for r in rows) / sum(r["stock_ms"] for r in rows),
+            "delta_sr": statistics.mean(success) - statistics.mean(reference),
+            "delta_sr_ci": list(paired_bootstrap_ci(success, reference)),
+        })  # fmt: skip
+    return summaries
+
+
+def evaluate(options: EvalOptions, log: Callable[[str], None]) -> list[dict[str, Any]] | None:
+    """Run, then (main process only) print the table and write the JSON lines and figures."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from freqcache_hf.navsim.world import world
+
+    world()  # MiniWorld's start-up errors before the model loads
+    with Progress(console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("episodes", total=None)
+
+        def progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        records = run_episodes(options, log, progress)
+    if records is None:
+        return None
+    summaries = summarise(records, options.names)
+    print_table(summaries, options)
+    if options.json_file is not None:
+        with options.json_file.open("w") as handle:
+            for record in [*records, *summaries]:
+                handle.write(json.dumps(record) + "\n")
+    if options.out_dir is not None:
+        write_figures(records, summaries, options)
+    return summaries
+
+
+def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    title = f"{options.episodes} {options.split} episodes from #{options.seed}, max {options.max_steps} steps"
+    table = Table(title=title + (", blank frames" if options.blank else ""))
+    for column in ("strategy", "SR", "SPL", "NE m", "OS", "reuse", "latency", "agree", "ΔSR [95% CI]"):
+        table.add_column(column, justify="left" if column == "strategy" else "right")
+    for s in summaries:
+        low, high = s["delta_sr_ci"]
+        table.add_row(s["strategy"], f"{s['sr']:.2f}", f"{s['spl']:.2f}", f"{s['ne']:.2f}", f"{s['os']:.2f}",
+                      f"{s['mean_reuse']:.3f}", f"{s['latency_ratio']:.2f}x", f"{s['agreement']:.3f}",
+                      f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]")  # fmt: skip
+    Console(width=120).print(table)
+
+
+def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]], options: EvalOptions) -> None:
+    """``eval.png`` (SR and reuse per strategy) and ``trajectory.png``: the first episode where a
+    strategy's outcome differs from none's (else the first), every strategy's path."""
+    from freqcache_hf.cli.plot import eval_figure, trajectory_figure
+    from freqcache_hf.navsim.task import make_episode
+
+    eval_figure(summaries).save(options.out_dir / "eval.png")
+    indices = sorted({r["index"] for r in records})
+    outcome = {(r["index"], r["strategy"]): (r["success"], r["steps"]) for r in records}
+    differs = [i for i in indices if len({outcome[i, name] for name in options.names}) > 1]
+    chosen = (differs or indices)[0]
+    paths = {r["strategy"]: r["path"] for r in records if r["index"] == chosen}
+    trajectory_figure(make_episode(options.split, chosen), paths).save(options.out_dir / "trajectory.png")
+
+
+def relaunch(processes: int, argv: list[str]) -> int:
+    """``--processes K``: the same command under ``accelerate launch`` with K processes (its
+    torchrun launcher; on a CPU each process runs gloo), without ``--processes``."""
+    import subprocess
+    import sys
+
+    args, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--processes":
+            skip = True
+        elif not arg.startswith("--processes="):
+            args.append(arg)
+    command = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(processes),
+               "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
+               "-m", "freqcache_hf.cli.app", *args]  # fmt: skip
+    return subprocess.call(command)

@@ -1,0 +1,84 @@
+"""The scripted expert: the action that most shortens the path to the current goal.
+
+At each pose it looks at every heading reachable by turning (15 degree steps) and the position one
+forward step along it, and picks the heading with the fewest actions to go: the turns, the
+forward steps still needed to reach the goal's region (geodesic path length from the field) and,
+once inside the last goal's region, the turns left to face it. Turning first and then walking is
+the same plan seen one step later, so the choice does not flip back and forth.
+
+The last goal's region is ``STOP_DISTANCE`` from its surface (inside the 1 m success radius);
+there the expert turns to face the goal and stops. An earlier goal only has to be passed within
+``PASS_DISTANCE``; the tracker in ``rollout.py`` then moves the target on.
+"""
+
+from __future__ import annotations
+
+import math
+
+from freqcache_hf.navsim.geodesic import DistanceField
+from freqcache_hf.navsim.task import (
+    FORWARD,
+    FORWARD_STEP,
+    LEFT,
+    RIGHT,
+    STOP,
+    TURN_STEP,
+    Episode,
+    bearing,
+    blocked,
+    forward_vector,
+)
+
+STOP_DISTANCE = 0.8  # metres from the goal's surface: inside the 1 m success radius, with margin
+PASS_DISTANCE = 0.9
+FACING = math.radians(10.0)
+
+
+class Expert:
+    """Expert actions for one episode (its distance fields are built once, ~0.1 s per goal)."""
+
+    def __init__(self, episode: Episode, fields: list[DistanceField] | None = None) -> None:
+        self.episode = episode
+        self.fields = fields if fields is not None else [DistanceField(episode, g) for g in episode.goal_objects]
+
+    def act(self, x: float, z: float, direction: float, progress: int) -> int:
+        """The action at pose (x, z, direction) with ``progress`` goals already visited."""
+        leg = min(progress, len(self.fields) - 1)
+        field = self.fields[leg]
+        if leg == len(self.fields) - 1 and field.surface(x, z) <= STOP_DISTANCE:
+            turn = bearing(x, z, direction, field.target)
+            if abs(turn) <= FACING:
+                return STOP
+            return LEFT if turn > 0 else RIGHT
+        return self._step_towards(field, x, z, direction, final=leg == len(self.fields) - 1)
+
+    def _step_towards(self, field: DistanceField, x: float, z: float, direction: float, final: bool) -> int:
+        region = STOP_DISTANCE if final else PASS_DISTANCE
+        best: tuple[float, int, int] | None = None
+        for k, nx, nz, heading in self._moves(x, z, direction):
+            left = field.surface(nx, nz) - region
+            to_go = abs(k) + max(0.0, left) / FORWARD_STEP + self._turns_after(field, nx, nz, heading, final, left)
+            candidate = (to_go, abs(k), -k)  # ties: fewer turns, then left
+            if math.isfinite(to_go) and (best is None or candidate < best):
+                best = candidate
+        if best is None or best[2] == 0:
+            return FORWARD if best is not None else LEFT
+        return LEFT if best[2] < 0 else RIGHT
+
+    def _moves(self, x: float, z: float, direction: float) -> list[tuple[int, float, float, float]]:
+        """(turns, x', z', heading) of every free pose one forward step after 0..12 turns either way."""
+        out = []
+        for k in range(-12, 13):
+            heading = direction + math.radians(TURN_STEP * k)
+            nx, nz = (x, z) + FORWARD_STEP * forward_vector(heading)
+            if not blocked(self.episode, nx, nz):
+                out.append((k, float(nx), float(nz), heading))
+        return out
+
+    def _turns_after(self, field: DistanceField, x: float, z: float, heading: float, final: bool, left: float) -> float:
+        """Turns still needed at (x, z, heading): to face the last goal inside its region, else to
+        point along the path (the forward step that most shortens it)."""
+        if final and left <= 0:
+            return abs(bearing(x, z, heading, field.target)) / math.radians(TURN_STEP)
+        ahead = [(field.surface(nx, nz), abs(k)) for k, nx, nz, _ in self._moves(x, z, heading)]
+        return float(min(ahead)[1]) if ahead else 12.0

@@ -1,0 +1,169 @@
+"""The navigation task, without a renderer: seeded episodes, the action set and the geometry.
+
+An episode is one rectangular room with 3-5 objects (box, ball or key, in MiniWorld's colours),
+an instruction naming one goal object ("go to the red box") or two in turn ("go to the red box,
+then the blue ball"), and the agent's start pose. Every object is unique by (colour, kind) and the
+rooms are built so that a goal always has distractors sharing its colour or its kind.
+
+Everything here is pure numpy and deterministic in (split, index), so the layouts, the expert and
+the metrics are tested without OpenGL; ``world.py`` renders the same episode in MiniWorld.
+
+Coordinates are MiniWorld's floor plane: ``x`` and ``z`` in metres, heading ``dir`` in radians
+with the forward vector ``(cos dir, -sin dir)`` in (x, z), so turning left adds to ``dir``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# VLN-CE's discrete actions (Habitat's ids) and the word the policy answers for each.
+STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
+ACTION_WORDS = {STOP: "STOP", FORWARD: "↑", LEFT: "←", RIGHT: "→"}
+FORWARD_STEP = 0.25  # metres
+TURN_STEP = 15.0  # degrees
+
+AGENT_RADIUS = 0.4  # MiniWorld's agent
+OBJECT_RADIUS = 0.45  # at least the radius MiniWorld gives a 0.6 m box, ball or key (0.42-0.43)
+SUCCESS_DISTANCE = 1.0  # metres from the goal object's surface, as VLN-CE's 3 m is from a point
+
+COLOURS = ("blue", "green", "grey", "purple", "red", "yellow")
+KINDS = ("box", "ball", "key")
+
+# Disjoint seed ranges: episode i of a split is seeded by SPLIT_SEEDS[split] + i.
+SPLIT_SEEDS = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
+SPLIT_SIZES = {"train": 1_000_000, "val": 1_000_000, "test": 1_000_000}
+TWO_STEP_SHARE = 0.25
+
+
+@dataclass(frozen=True)
+class NavObject:
+    """One object on the floor: its colour, its kind and where it stands."""
+
+    colour: str
+    kind: str
+    x: float
+    z: float
+
+    @property
+    def name(self) -> str:
+        return f"{self.colour} {self.kind}"
+
+
+@dataclass(frozen=True)
+class Episode:
+    """A seeded episode: the room, its objects, the goals (indices into ``objects``, visited in
+    order) and the agent's start pose."""
+
+    split: str
+    index: int
+    seed: int
+    width: float
+    depth: float
+    objects: tuple[NavObject, ...]
+    goals: tuple[int, ...]
+    start: tuple[float, float, float]  # x, z, dir
+
+    @property
+    def instruction(self) -> str:
+        names = [self.objects[g].name for g in self.goals]
+        return "go to the " + ", then the ".join(names)
+
+    @property
+    def goal_objects(self) -> list[NavObject]:
+        return [self.objects[g] for g in self.goals]
+
+
+def episode_seed(split: str, index: int) -> int:
+    """The seed of episode ``index`` of ``split``; the splits' ranges never overlap."""
+    if split not in SPLIT_SEEDS:
+        raise ValueError(f"unknown split {split!r}; choose one of: {', '.join(SPLIT_SEEDS)}")
+    if not 0 <= index < SPLIT_SIZES[split]:
+        raise ValueError(f"episode index {index} is outside split {split!r}")
+    return SPLIT_SEEDS[split] + index
+
+
+def make_episode(split: str, index: int) -> Episode:
+    """Episode ``index`` of ``split``: the same arguments always give the same episode."""
+    seed = episode_seed(split, index)
+    rng = np.random.default_rng(seed)
+    width, depth = (float(v) for v in rng.uniform(5.0, 8.0, size=2))
+    goal_colour, goal_kind = str(rng.choice(COLOURS)), str(rng.choice(KINDS))
+    names = _object_names(rng, goal_colour, goal_kind, int(rng.integers(3, 6)))
+    positions = _place_objects(rng, width, depth, len(names))
+    objects = tuple(NavObject(c, k, x, z) for (c, k), (x, z) in zip(names, positions, strict=True))
+    goals: tuple[int, ...] = (0,)
+    if rng.random() < TWO_STEP_SHARE:
+        goals = (0, int(rng.integers(1, len(objects))))
+    start = _place_agent(rng, width, depth, objects, objects[0])
+    return Episode(split, index, seed, width, depth, objects, goals, start)
+
+
+def _object_names(rng: np.random.Generator, colour: str, kind: str, count: int) -> list[tuple[str, str]]:
+    """The goal first, then a distractor of the goal's colour, one of its kind, and random others;
+    no (colour, kind) twice, so every instruction names exactly one object."""
+    other_kinds = [k for k in KINDS if k != kind]
+    other_colours = [c for c in COLOURS if c != colour]
+    names = [(colour, kind), (colour, str(rng.choice(other_kinds))), (str(rng.choice(other_colours)), kind)]
+    while len(names) < count:
+        name = (str(rng.choice(COLOURS)), str(rng.choice(KINDS)))
+        if name not in names:
+            names.append(name)
+    return names[:count]
+
+
+def _place_objects(rng: np.random.Generator, width: float, depth: float, count: int) -> list[tuple[float, float]]:
+    """Object centres at least 0.7 m from the walls and 1.6 m apart (the agent fits between)."""
+    margin, spacing = 0.7, 1.6
+    while True:
+        xs = rng.uniform(margin, width - margin, size=count)
+        zs = rng.uniform(margin, depth - margin, size=count)
+        points = np.stack([xs, zs], axis=1)
+        gaps = np.linalg.norm(points[:, None] - points[None], axis=2) + np.eye(count) * 1e9
+        if gaps.min() >= spacing:
+            return [(float(x), float(z)) for x, z in points]
+
+
+def _place_agent(
+    rng: np.random.Generator, width: float, depth: float, objects: tuple[NavObject, ...], goal: NavObject
+) -> tuple[float, float, float]:
+    """A start pose clear of walls and objects and at least 2 m (straight line) from the goal's
+    surface, facing a random way."""
+    clearance = AGENT_RADIUS + OBJECT_RADIUS + 0.3
+    while True:
+        x = float(rng.uniform(AGENT_RADIUS + 0.2, width - AGENT_RADIUS - 0.2))
+        z = float(rng.uniform(AGENT_RADIUS + 0.2, depth - AGENT_RADIUS - 0.2))
+        if any(math.hypot(x - o.x, z - o.z) < clearance for o in objects):
+            continue
+        if math.hypot(x - goal.x, z - goal.z) - OBJECT_RADIUS < 2.0:
+            continue
+        return x, z, float(rng.uniform(-math.pi, math.pi))
+
+
+# --- motion -------------------------------------------------------------------------------------
+
+
+def forward_vector(direction: float) -> np.ndarray:
+    """MiniWorld's forward vector in (x, z) for heading ``direction``."""
+    return np.array([math.cos(direction), -math.sin(direction)])
+
+
+def blocked(episode: Episode, x: float, z: float) -> bool:
+    """Whether the agent's disc at (x, z) overlaps a wall or an object (MiniWorld's test for a
+    rectangular room: its wall segments are the room's sides)."""
+    if not (AGENT_RADIUS <= x <= episode.width - AGENT_RADIUS and AGENT_RADIUS <= z <= episode.depth - AGENT_RADIUS):
+        return True
+    return any(math.hypot(x - o.x, z - o.z) < AGENT_RADIUS + OBJECT_RADIUS for o in episode.objects)
+
+
+def bearing(x: float, z: float, direction: float, target: NavObject) -> float:
+    """The angle in radians from the heading to the target, in (-pi, pi], positive to the left."""
+    to_target = math.atan2(-(target.z - z), target.x - x)
+    return (to_target - direction + math.pi) % (2 * math.pi) - math.pi
+
+
+def surface_distance(x: float, z: float, target: NavObject) -> float:
+    """Straight-line distance from the agent's centre to the target's surface."""
+    return max(0.0, math.hypot(x - target.x, z - target.z) - OBJECT_RADIUS)

@@ -1,0 +1,229 @@
+"""Behaviour cloning of the expert: the data, the batches and the loop that made the shipped policy.
+
+Data: the expert drives train-split episodes; with probability ``noise`` a step executes a random
+motion instead of the expert's action (DART-style perturbation, so the data holds the off-course
+states a learner drifts into), and every visited state is labelled with the expert's action
+there. Inputs are built exactly as ``policy.step_inputs`` builds them at evaluation time; the
+image patches are cut here in torch (``patchify``, checked against the processor by the tests)
+because running Transformers' image processor on every sample of every epoch costs more than
+the model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from freqcache_hf.navsim.expert import Expert
+from freqcache_hf.navsim.policy import action_token_ids, step_messages
+from freqcache_hf.navsim.rollout import goal_fields, run_episode
+from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
+from freqcache_hf.prompts import sample_history
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Everything that decides the shipped policy (saved beside it as ``training.json``)."""
+
+    episodes: int = 400
+    noise: float = 0.3
+    epochs: int = 3
+    batch_size: int = 16
+    lr: float = 5e-4
+    warmup: int = 150  # batches of linear warm-up before the cosine decay
+    weight_decay: float = 0.01
+    stop_weight: float = 4.0
+    num_history: int = 3
+    seed: int = 0
+    max_steps: int = 120
+
+
+@dataclass
+class Demonstrations:
+    """Every view of every collected episode, and one sample per decision."""
+
+    frames: list[np.ndarray]  # per episode, (T, H, W, 3) uint8
+    samples: list[tuple[int, int, int]]  # (episode, step, expert action)
+    instructions: list[str]
+
+
+def collect(settings: TrainSettings, log: Callable[[str], None] = print) -> Demonstrations:
+    """Roll the noisy expert out on the first ``settings.episodes`` train episodes."""
+    from freqcache_hf.navsim.world import world
+
+    rng = random.Random(settings.seed)
+    env = world()
+    frames, samples, instructions = [], [], []
+    for index in range(settings.episodes):
+        episode = make_episode("train", index)
+        fields = goal_fields(episode)
+        expert = Expert(episode, fields)
+        labels: list[int] = []
+
+        def act(state, expert=expert, labels=labels) -> int:
+            label = expert.act(*state.pose, state.progress)
+            labels.append(label)
+            if label != STOP and rng.random() < settings.noise:
+                return rng.choice((FORWARD, LEFT, RIGHT))
+            return label
+
+        trajectory = run_episode(env, episode, act, settings.max_steps, fields)
+        frames.append(np.stack(trajectory.frames))
+        samples += [(index, step, label) for step, label in enumerate(labels)]
+        instructions.append(episode.instruction)
+        if index % 50 == 0:
+            log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
+    return Demonstrations(frames, samples, instructions)
+
+
+def save_demonstrations(demos: Demonstrations, path: Path) -> None:
+    """Keep collected demonstrations (a retrained policy then skips the collection)."""
+    arrays = {f"frames_{i}": frames for i, frames in enumerate(demos.frames)}
+    np.savez(path, samples=np.array(demos.samples), instructions=np.array(demos.instructions), **arrays)
+
+
+def load_demonstrations(path: Path) -> Demonstrations:
+    data = np.load(path)
+    count = len(data["instructions"])
+    samples = [tuple(int(v) for v in row) for row in data["samples"]]
+    return Demonstrations([data[f"frames_{i}"] for i in range(count)], samples, data["instructions"].tolist())
+
+
+def patchify(frames: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ...], patch: int = 14,
+             merge: int = 2, temporal: int = 2) -> torch.Tensor:  # fmt: skip
+    """The Qwen2-VL image processor's ``pixel_values`` for ``(N, H, W, 3)`` uint8 frames whose
+    sides are multiples of ``patch * merge`` (no resize): rescale, normalise, repeat in time and
+    cut into (t, h/m, w/m, m, m) ordered patches of (channel, temporal, p, p)."""
+    n, height, width, _ = frames.shape
+    x = frames.permute(0, 3, 1, 2).float() / 255.0
+    x = (x - torch.tensor(mean).view(1, 3, 1, 1)) / torch.tensor(std).view(1, 3, 1, 1)
+    x = x[:, None].expand(n, temporal, 3, height, width)
+    gh, gw = height // patch, width // patch
+    x = x.reshape(n, temporal, 3, gh // merge, merge, patch, gw // merge, merge, patch)
+    x = x.permute(0, 3, 6, 4, 7, 2, 1, 5, 8)
+    return x.reshape(n * gh * gw, 3 * temporal * patch * patch)
+
+
+class Batches:
+    """Training batches: token ids (right-padded), attention mask, pixel values, grids, the
+    position of each prompt's last token and the target token."""
+
+    def __init__(self, demos: Demonstrations, processor: Any, settings: TrainSettings) -> None:
+        self.demos, self.settings = demos, settings
+        self.mean = tuple(processor.image_processor.image_mean)
+        self.std = tuple(processor.image_processor.image_std)
+        self.targets = action_token_ids(processor.tokenizer)
+        self.pad = processor.tokenizer.pad_token_id
+        height, width = demos.frames[0].shape[1:3]
+        self.tokens_per_image = (height // 28) * (width // 28)
+        self.grid = [1, height // 14, width // 14]
+        self._ids: dict[tuple[int, int], list[int]] = {}
+        self.processor = processor
+
+    def prompt_ids(self, episode: int, n_history: int) -> list[int]:
+        """Token ids of an episode's prompt with ``n_history`` history images (cached: they
+        depend on nothing else)."""
+        key = (episode, n_history)
+        if key not in self._ids:
+            from freqcache_hf.navsim.task import make_episode as episode_of
+
+            messages = step_messages(episode_of("train", episode), n_history)
+            text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
+            pad = self.processor.image_token * self.tokens_per_image
+            ids = self.processor.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
+            self._ids[key] = ids
+        return self._ids[key]
+
+    def make(self, chosen: list[tuple[int, int, int]]) -> dict[str, torch.Tensor]:
+        views, rows, targets = [], [], []
+        for episode, step, label in chosen:
+            history = sample_history(step, self.settings.num_history)
+            views += [self.demos.frames[episode][i] for i in [*history, step]]
+            rows.append(self.prompt_ids(episode, len(history)))
+            targets.append(self.targets[label])
+        length = max(len(r) for r in rows)
+        input_ids = torch.full((len(rows), length), self.pad)
+        attention = torch.zeros((len(rows), length), dtype=torch.long)
+        for i, row in enumerate(rows):
+            input_ids[i, : len(row)] = torch.tensor(row)
+            attention[i, : len(row)] = 1
+        return {
+            "input_ids": input_ids,
+            "attention_mask": attention,
+            "pixel_values": patchify(torch.from_numpy(np.stack(views)), self.mean, self.std),
+            "image_grid_thw": torch.tensor([self.grid] * len(views)),
+            "last": torch.tensor([len(r) - 1 for r in rows]),
+            "target": torch.tensor(targets),
+            "label": torch.tensor([label for _, _, label in chosen]),
+        }
+
+
+def train(model: Any, processor: Any, demos: Demonstrations, settings: TrainSettings,
+          log: Callable[[str], None] = print) -> list[dict]:  # fmt: skip
+    """Behaviour cloning: cross-entropy of the expert's answer token at each prompt's last
+    position (STOP weighted ``stop_weight``), AdamW with linear warm-up and cosine decay."""
+    torch.manual_seed(settings.seed)
+    order_rng = random.Random(settings.seed)
+    batches = Batches(demos, processor, settings)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    per_epoch = math.ceil(len(demos.samples) / settings.batch_size)
+    total = per_epoch * settings.epochs
+
+    def rate(i: int) -> float:
+        if i < settings.warmup:
+            return (i + 1) / settings.warmup
+        return 0.5 * (1 + math.cos(math.pi * (i - settings.warmup) / max(1, total - settings.warmup)))
+
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, rate)
+    weights = torch.ones(model.lm_head.out_features)
+    weights[batches.targets[STOP]] = settings.stop_weight
+    history = []
+    model.train()
+    for epoch in range(settings.epochs):
+        samples = list(demos.samples)
+        order_rng.shuffle(samples)
+        seen, correct, loss_sum, begin = 0, 0, 0.0, time.time()
+        for start in range(0, len(samples), settings.batch_size):
+            batch = batches.make(samples[start : start + settings.batch_size])
+            logits = _answer_logits(model, batch)
+            loss = torch.nn.functional.cross_entropy(logits, batch["target"], weight=weights.to(logits.dtype))
+            optimiser.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimiser.step()
+            schedule.step()
+            seen += len(batch["target"])
+            correct += int((logits.argmax(-1) == batch["target"]).sum())
+            loss_sum += loss.item() * len(batch["target"])
+            if (start // settings.batch_size) % 100 == 0:
+                log(f"epoch {epoch} batch {start // settings.batch_size}/{per_epoch} loss {loss_sum / seen:.3f} "
+                    f"acc {correct / seen:.3f} ({time.time() - begin:.0f} s)")  # fmt: skip
+        seconds = time.time() - begin
+        history.append({"epoch": epoch, "loss": loss_sum / seen, "accuracy": correct / seen, "seconds": seconds})
+        log(json.dumps(history[-1]))
+    model.eval()
+    return history
+
+
+def _answer_logits(model: Any, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Logits of the first answer token: each prompt's last position."""
+    inputs = {k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw")}
+    logits = model(**inputs).logits
+    return logits[torch.arange(logits.shape[0]), batch["last"]]
+
+
+def save_policy(model: Any, out: Path, settings: TrainSettings, history: list[dict]) -> None:
+    """The trained policy as an ordinary checkpoint folder, with ``training.json`` beside it."""
+    from freqcache_hf.testing.tiny_model import save_checkpoint
+
+    save_checkpoint(model, out, "policy")
+    (out / "training.json").write_text(json.dumps({"settings": asdict(settings), "epochs": history}, indent=2) + "\n")

@@ -1,0 +1,138 @@
+"""An episode rendered and stepped in MiniWorld (Farama), headless through EGL.
+
+MiniWorld is an optional extra (``pip install -e .[sim]``) and needs Debian's ``libegl1
+libegl-mesa0 libgl1-mesa-dri libgles2`` (``scripts/install.sh`` installs them where it runs as
+root). Two facts shape this module:
+
+- One live environment per process: MiniWorld compiles every environment's static geometry
+  into the same OpenGL display list, so a second environment makes the first draw its walls.
+  ``NavWorld`` is therefore a per-process singleton, re-used across episodes by ``reset``.
+- The camera: MiniWorld's 1.5 m, level, 60 degree camera loses the goal from view at stopping
+  distance; this task's robot carries it at 1.2 m, 20 degrees down, with a 70 degree field of view.
+
+Motion is MiniWorld's own (``move_agent`` with its collision test, ``turn_agent``), with the
+task's step sizes and no randomisation.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.navsim.task import FORWARD, FORWARD_STEP, LEFT, RIGHT, TURN_STEP, Episode
+
+OBS_SIZE = 168  # pixels, square: 6 x 6 merged Qwen2.5-VL tokens per frame
+OBJECT_SIZE = 0.6  # metres
+
+_WORLD: NavWorld | None = None
+
+
+def _miniworld() -> Any:
+    os.environ.setdefault("PYGLET_HEADLESS", "True")  # read by pyglet when it is first imported
+    try:
+        import miniworld.entity
+        import miniworld.miniworld
+        import miniworld.params
+    except ImportError as error:
+        raise FreqCacheError(f"the navigation task needs MiniWorld: pip install -e '.[sim]' ({error})") from error
+    except Exception as error:  # pyglet raises its own errors when no EGL display can be opened
+        raise FreqCacheError(
+            "MiniWorld cannot open a headless OpenGL context; install libegl1 libegl-mesa0 libgl1-mesa-dri "
+            f"libgles2 ({type(error).__name__}: {error})"
+        ) from error
+    return miniworld
+
+
+def _params(mw: Any) -> Any:
+    params = mw.params.DEFAULT_PARAMS.no_random()
+    params.set("forward_step", FORWARD_STEP)
+    params.set("forward_drift", 0.0)
+    params.set("turn_step", TURN_STEP)
+    params.set("cam_height", 1.2)
+    params.set("cam_pitch", -20.0)
+    params.set("cam_fov_y", 70.0)
+    params.set("cam_fwd_disp", 0.0)
+    return params
+
+
+def _env_class(mw: Any) -> type:
+    entity = mw.entity
+
+    class _Env(mw.miniworld.MiniWorldEnv):
+        episode: Episode | None = None
+
+        def _gen_world(self) -> None:
+            ep = self.episode
+            if ep is None:  # MiniWorldEnv.__init__ resets once before any episode is set
+                self.add_rect_room(min_x=0, max_x=5, min_z=0, max_z=5)
+                self.place_agent(pos=np.array([2.5, 0.0, 2.5]), dir=0.0)
+                return
+            self.add_rect_room(min_x=0, max_x=ep.width, min_z=0, max_z=ep.depth)
+            makers = {
+                "box": lambda c: entity.Box(color=c, size=OBJECT_SIZE),
+                "ball": lambda c: entity.Ball(color=c, size=OBJECT_SIZE),
+                "key": lambda c: entity.Key(color=c),
+            }
+            for obj in ep.objects:
+                self.place_entity(makers[obj.kind](obj.colour), pos=np.array([obj.x, 0.0, obj.z]), dir=0.0)
+            x, z, direction = ep.start
+            self.place_agent(pos=np.array([x, 0.0, z]), dir=direction)
+
+    return _Env
+
+
+class NavWorld:
+    """The process's MiniWorld environment (see the module docstring); get it with ``world()``."""
+
+    def __init__(self, size: int = OBS_SIZE) -> None:
+        mw = _miniworld()
+        self.size = size
+        try:
+            self.env = _env_class(mw)(
+                max_episode_steps=10**9, params=_params(mw), obs_width=size, obs_height=size, domain_rand=False
+            )
+        except Exception as error:  # no EGL device, or pyglet imported before PYGLET_HEADLESS was set
+            raise FreqCacheError(
+                f"MiniWorld could not open a headless OpenGL context ({type(error).__name__}: {error}); it needs "
+                "libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 and PYGLET_HEADLESS=True before pyglet is imported"
+            ) from error
+
+    def reset(self, episode: Episode) -> np.ndarray:
+        """Build ``episode``'s room and return the first view, ``(size, size, 3)`` uint8."""
+        self.env.episode = episode
+        obs, _ = self.env.reset(seed=episode.seed)
+        return obs
+
+    def step(self, action: int) -> np.ndarray:
+        """Carry out a motion action (forward, left or right) and return the new view."""
+        env = self.env
+        if action == FORWARD:
+            env.move_agent(FORWARD_STEP, 0.0)
+        elif action in (LEFT, RIGHT):
+            env.turn_agent(TURN_STEP if action == LEFT else -TURN_STEP)
+        else:
+            raise ValueError(f"not a motion action: {action}")
+        return env.render_obs()
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """The agent's (x, z, direction)."""
+        agent = self.env.agent
+        return float(agent.pos[0]), float(agent.pos[2]), float(agent.dir)
+
+    def top_view(self) -> tuple[np.ndarray, dict]:
+        """The room from above and MiniWorld's pixel scale, for trajectory plots."""
+        return self.env.render_top_view(self.env.vis_fb, render_agent=False, return_scale=True)
+
+
+def world(size: int = OBS_SIZE) -> NavWorld:
+    """This process's one ``NavWorld`` (created on first use)."""
+    global _WORLD
+    if _WORLD is None:
+        _WORLD = NavWorld(size)
+    elif _WORLD.size != size:
+        raise FreqCacheError(f"this process's MiniWorld renders {_WORLD.size} px views, not {size}")
+    return _WORLD

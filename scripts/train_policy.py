@@ -1,0 +1,65 @@
+"""Train the navsim policy shipped in examples/navsim-policy (behaviour cloning of the expert).
+
+    .venv/bin/python scripts/train_policy.py [--out examples/navsim-policy] [--episodes 500] [--epochs 4]
+
+Reproducible: the random initial weights (seed 0), the train episodes, the noise and the batch
+order are all seeded (the same Transformers line and torch build give the same policy). On the
+project's 2-core CPU the default run takes about an hour and a half. CI never runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+from freqcache_hf.navsim.training import (
+    TrainSettings,
+    collect,
+    load_demonstrations,
+    save_demonstrations,
+    save_policy,
+    train,
+)
+from freqcache_hf.testing import save_tiny_model
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("examples/navsim-policy"))
+    parser.add_argument("--demos", type=Path, default=None, help="Keep (or reuse) the collected data in this .npz.")
+    for field in dataclasses.fields(TrainSettings):
+        parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
+    args = parser.parse_args()
+    settings = TrainSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainSettings)})
+    torch.manual_seed(settings.seed)
+
+    def log(message: str) -> None:
+        print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+    log(f"settings: {settings}")
+    if args.demos is not None and args.demos.is_file():
+        demos = load_demonstrations(args.demos)
+        log(f"demonstrations from {args.demos}")
+    else:
+        demos = collect(settings, log)
+        if args.demos is not None:
+            save_demonstrations(demos, args.demos)
+    log(f"{len(demos.samples)} samples from {settings.episodes} episodes")
+    with tempfile.TemporaryDirectory() as tmp:
+        init = save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
+        processor = AutoProcessor.from_pretrained(init)
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init)
+    history = train(model, processor, demos, settings, log)
+    save_policy(model, args.out, settings, history)
+    log(f"saved {args.out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""`freqcache eval` on the policy architecture with random weights: records, summaries, figures,
+bad input, and the 2-process accelerate run equal to the 1-process run."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from freqcache_hf.cli.app import app
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, reason="needs the sim extra")
+
+EPISODE_FIELDS = {"type", "strategy", "split", "index", "seed", "instruction", "two_step", "success", "spl", "ne",
+                  "os", "steps", "stopped", "mean_reuse", "agreement", "step_ms", "stock_ms", "decisions",
+                  "path"}  # fmt: skip
+SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
+                  "agreement", "latency_ratio", "delta_sr", "delta_sr_ci"}  # fmt: skip
+TIMINGS = {"step_ms", "stock_ms", "latency_ratio"}
+
+
+def records(path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path):
+    out = tmp_path / "figures"
+    result = CliRunner().invoke(app, ["eval", "--model", policy_model_dir, "--episodes", "2", "--max-steps", "3",
+                                      "--split", "val", "--seed", "5", "--json", str(tmp_path / "eval.jsonl"),
+                                      "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    rows = records(tmp_path / "eval.jsonl")
+    episodes = [r for r in rows if r["type"] == "episode"]
+    summaries = [r for r in rows if r["type"] == "summary"]
+    order = [(r["index"], r["strategy"]) for r in episodes]
+    assert order == [(5, "none"), (5, "freqcache"), (6, "none"), (6, "freqcache")]
+    assert all(set(r) == EPISODE_FIELDS for r in episodes) and all(set(r) == SUMMARY_FIELDS for r in summaries)
+    for r in episodes:
+        assert r["split"] == "val" and 1 <= r["decisions"] <= 3 and len(r["path"]) == r["steps"] + 1
+        assert 0.0 <= r["mean_reuse"] <= 1.0 and 0.0 <= r["agreement"] <= 1.0
+    none, freqcache = summaries
+    assert none["strategy"] == "none" and none["mean_reuse"] == 0.0 and none["delta_sr"] == 0.0
+    assert none["latency_ratio"] == 1.0 and none["agreement"] == 1.0
+    assert freqcache["mean_reuse"] > 0.0  # the second step onwards reuses the last frame
+    low, high = freqcache["delta_sr_ci"]
+    assert low <= freqcache["delta_sr"] <= high
+    assert (out / "eval.png").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
+    assert "freqcache" in result.stdout and "ΔSR" in result.stdout
+
+
+def one_line_error(result, fragment: str) -> None:
+    assert result.exit_code == 2, (result.exit_code, result.stdout, result.stderr)
+    lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and fragment in lines[0], result.stderr
+    assert "Traceback" not in result.stderr + result.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["--strategies", "none,fast"], "unknown strategy 'fast'"),
+        (["--set", "max_reuse_age=0"], "max_reuse_age must be at least 1"),
+        (["--json", "/nonexistent/folder/eval.jsonl"], "does not exist"),
+    ],
+)
+def test_bad_input_is_one_line(policy_model_dir, args, fragment):
+    one_line_error(CliRunner().invoke(app, ["eval", "--model", policy_model_dir, *args]), fragment)
+
+
+@pytest.mark.parametrize(("args", "fragment"), [(["--split", "dev"], "'dev' is not one of"),
+                                               (["--episodes", "0"], "--episodes")])  # fmt: skip
+def test_usage_errors_are_one_line(args, fragment):
+    done = subprocess.run([sys.executable, "-m", "freqcache_hf.cli.app", "eval", *args], capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.count("error:") == 1 and fragment in done.stderr, done.stderr
+
+
+def test_a_model_that_is_not_a_policy_is_refused(tiny_model_dir):
+    one_line_error(CliRunner().invoke(app, ["eval", "--model", tiny_model_dir, "--episodes", "1"]), "not a policy")
+
+
+def test_blank_frames_are_grey():
+    from freqcache_hf.navsim.policy import step_images
+
+    frames = [np.random.default_rng(0).integers(0, 256, (168, 168, 3), dtype=np.uint8) for _ in range(5)]
+    images = step_images(frames, 3, blank=True)
+    assert len(images) == 4 and all(np.all(np.asarray(image) == 128) for image in images)
+
+
+def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same arithmetic in both runs
+    base = [sys.executable, "-m", "freqcache_hf.cli.app", "eval", "--model", policy_model_dir, "--episodes", "3",
+            "--max-steps", "3", "--strategies", "none,freqcache"]  # fmt: skip
+    for name, extra in (("one", []), ("two", ["--processes", "2"])):
+        done = subprocess.run([*base, *extra, "--json", str(tmp_path / f"{name}.jsonl")], env=env,
+                              capture_output=True, text=True, timeout=600)  # fmt: skip
+        assert done.returncode == 0, done.stderr[-2000:]
+    one, two = records(tmp_path / "one.jsonl"), records(tmp_path / "two.jsonl")
+    strip = [{k: v for k, v in r.items() if k not in TIMINGS} for r in one]
+    assert strip == [{k: v for k, v in r.items() if k not in TIMINGS} for r in two]
+    assert len(one) == 3 * 2 + 2

@@ -1,0 +1,98 @@
+"""The task in MiniWorld: seeded rendering, the expert's success, the policy's inputs; skipped
+where MiniWorld or its headless EGL is missing."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+
+from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.navsim.expert import Expert
+from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
+from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
+
+
+@pytest.fixture(scope="module")
+def world():
+    if importlib.util.find_spec("miniworld") is None:  # not imported here: pyglet must start headless
+        pytest.skip("MiniWorld is not installed (pip install -e '.[sim]')")
+    from freqcache_hf.navsim.world import world
+
+    return world()  # installed but unable to render is a failure, not a skip
+
+
+def test_same_episode_same_pixels(world):
+    episode = make_episode("val", 3)
+    actions = [FORWARD, LEFT, FORWARD, RIGHT, RIGHT, FORWARD]
+    runs = []
+    for _ in range(2):
+        frames = [world.reset(episode)] + [world.step(a) for a in actions]
+        runs.append((np.stack(frames), world.pose))
+    other = world.reset(make_episode("val", 4))
+    assert np.array_equal(runs[0][0], runs[1][0]) and runs[0][1] == runs[1][1]
+    assert runs[0][0].shape == (7, 168, 168, 3) and not np.array_equal(runs[0][0][0], other)
+    assert len({frame.tobytes() for frame in runs[0][0]}) == 7  # every action changed the view
+
+
+def test_motion_is_the_task_step(world):
+    episode = make_episode("val", 5)
+    world.reset(episode)
+    x, z, direction = world.pose
+    assert (x, z, direction) == pytest.approx(episode.start)
+    world.step(LEFT)
+    assert world.pose[2] == pytest.approx(direction + np.radians(15))
+    world.step(RIGHT)
+    world.step(FORWARD)
+    assert np.hypot(world.pose[0] - x, world.pose[1] - z) == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="not a motion"):
+        world.step(STOP)
+
+
+@pytest.mark.parametrize(("split", "index"), [("train", 0), ("val", 1), ("test", 2), ("test", 3)])
+def test_the_expert_succeeds(world, split, index):
+    episode = make_episode(split, index)
+    fields = goal_fields(episode)
+    expert = Expert(episode, fields)
+    trajectory = run_episode(world, episode, lambda s: expert.act(*s.pose, s.progress), 150, fields)
+    result = score(episode, trajectory.poses, trajectory.stopped, fields)
+    assert result["success"] and result["spl"] > 0.6, result
+
+
+def test_patchify_is_the_processor(policy_model_dir):
+    from transformers import AutoProcessor
+
+    from freqcache_hf.navsim.policy import step_inputs
+    from freqcache_hf.navsim.training import patchify
+    from freqcache_hf.prompts import sample_history
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (168, 168, 3), dtype=np.uint8) for _ in range(6)]
+    inputs = step_inputs(processor, make_episode("train", 0), frames, 3)
+    chosen = np.stack([frames[i] for i in [*sample_history(5, 3), 5]])
+    ours = patchify(torch.from_numpy(chosen), processor.image_processor.image_mean, processor.image_processor.image_std)
+    torch.testing.assert_close(ours, inputs["pixel_values"], atol=1e-5, rtol=0)
+
+
+def test_the_policy_answers_only_actions(policy_model_dir):
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    from freqcache_hf.navsim.policy import ActionReader, action_token_ids, generate_kwargs, step_inputs
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = AutoModelForImageTextToText.from_pretrained(policy_model_dir).eval()
+    assert len(set(action_token_ids(processor.tokenizer).values())) == 4
+    frames = [np.full((168, 168, 3), v, dtype=np.uint8) for v in (10, 90, 200)]
+    inputs = step_inputs(processor, make_episode("train", 1), frames, 3)
+    output = model.generate(**inputs, **generate_kwargs(processor.tokenizer))
+    assert ActionReader(processor.tokenizer)(output, inputs["input_ids"].shape[1]) in (STOP, FORWARD, LEFT, RIGHT)
+
+
+def test_a_tokenizer_without_the_actions_is_refused(processor):
+    from freqcache_hf.navsim.policy import action_token_ids
+
+    with pytest.raises(FreqCacheError, match="into 2 tokens: not a policy"):
+        action_token_ids(processor.tokenizer)  # the tiny model's tokenizer never learnt "←" alone
