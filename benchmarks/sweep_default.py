@@ -106,14 +106,17 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--max-steps", type=int, default=80)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/sweep"))
+    parser.add_argument("--model", type=Path, default=None, help="Policy checkpoint (default: the shipped one).")
+    parser.add_argument("--points", type=int, default=len(GRID), help="Only the first N points of the grid.")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
 
-    options = EvalOptions(split="val", episodes=args.episodes, max_steps=args.max_steps, strategies=["none"])
-    base = load(options)
-    labels = [label(s) for s in GRID]
+    options = EvalOptions(model=args.model, split="val", episodes=args.episodes, max_steps=args.max_steps)
+    grid = GRID[: args.points]
+    base = load(EvalOptions(model=args.model, strategies=["none"]))
+    labels = [label(s) for s in grid]
     controllers = {
-        lab: make_controller(base.model, "freqcache", s, options.model_dir) for lab, s in zip(labels, GRID, strict=True)
+        lab: make_controller(base.model, "freqcache", s, options.model_dir) for lab, s in zip(labels, grid, strict=True)
     }
     loaded = Loaded(base.model, base.processor, controllers, base.reader, base.num_history)
     names = ["none", *labels]
@@ -124,7 +127,7 @@ def main() -> None:
                 records.append(run_strategy_episode(loaded, name, index, options))
             print(f"episode {index} done", flush=True)
     summaries = summarise(records, names)
-    for summary, settings in zip(summaries[1:], GRID, strict=True):
+    for summary, settings in zip(summaries[1:], grid, strict=True):
         summary["settings"] = settings
         summary["flush"] = office_flush_rates(settings)
     summaries[0]["flush"] = {}

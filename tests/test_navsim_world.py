@@ -61,20 +61,24 @@ def test_the_expert_succeeds(world, split, index):
     assert result["success"] and result["spl"] > 0.6, result
 
 
-def test_patchify_is_the_processor(policy_model_dir):
+def test_training_batches_are_what_the_processor_gives(policy_model_dir):
+    """Every model input of a training batch equals the processor's for the same step (a missing
+    mm_token_type_ids once trained a policy on 1-D positions that it never saw again)."""
     from transformers import AutoProcessor
 
-    from freqcache_hf.navsim.policy import step_inputs
-    from freqcache_hf.navsim.training import patchify
-    from freqcache_hf.prompts import sample_history
+    from freqcache_hf.navsim.policy import NUM_HISTORY, step_inputs
+    from freqcache_hf.navsim.training import Batches, Demonstrations, TrainSettings
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     rng = np.random.default_rng(0)
-    frames = [rng.integers(0, 256, (168, 168, 3), dtype=np.uint8) for _ in range(6)]
-    inputs = step_inputs(processor, make_episode("train", 0), frames, 3)
-    chosen = np.stack([frames[i] for i in [*sample_history(5, 3), 5]])
-    ours = patchify(torch.from_numpy(chosen), processor.image_processor.image_mean, processor.image_processor.image_std)
-    torch.testing.assert_close(ours, inputs["pixel_values"], atol=1e-5, rtol=0)
+    frames = rng.integers(0, 256, (6, 168, 168, 3), dtype=np.uint8)
+    demos = Demonstrations([frames], [(0, 5, FORWARD)], [make_episode("train", 0).instruction])
+    batches = Batches(demos, processor, TrainSettings())
+    ours = batches.model_inputs(batches.make(demos.samples))
+    theirs = step_inputs(processor, make_episode("train", 0), list(frames), NUM_HISTORY)
+    assert set(theirs) == set(ours)
+    for name, value in ours.items():
+        torch.testing.assert_close(value, theirs[name], atol=1e-5, rtol=0, check_dtype=False, msg=name)
 
 
 def test_the_policy_answers_only_actions(policy_model_dir):

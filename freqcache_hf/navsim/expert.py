@@ -9,6 +9,11 @@ the same plan seen one step later, so the choice does not flip back and forth.
 The last goal's region is ``STOP_DISTANCE`` from its surface (inside the 1 m success radius);
 there the expert turns to face the goal and stops. An earlier goal only has to be passed within
 ``PASS_DISTANCE``; the tracker in ``rollout.py`` then moves the target on.
+
+When the goal is in view and the straight line to it is clear, the expert servos on what it
+sees instead: forward while the goal lies within ``DEADBAND`` of the image centre, else a turn
+towards it. That costs a little path length (SPL 0.8-0.9 rather than the planner's own) but
+makes its actions a function of the view, which a policy cloned from it has to learn.
 """
 
 from __future__ import annotations
@@ -17,21 +22,26 @@ import math
 
 from freqcache_hf.navsim.geodesic import DistanceField
 from freqcache_hf.navsim.task import (
+    AGENT_RADIUS,
     FORWARD,
     FORWARD_STEP,
     LEFT,
+    OBJECT_RADIUS,
     RIGHT,
     STOP,
     TURN_STEP,
     Episode,
     bearing,
     blocked,
+    blocked_by_others,
     forward_vector,
 )
 
 STOP_DISTANCE = 0.8  # metres from the goal's surface: inside the 1 m success radius, with margin
 PASS_DISTANCE = 0.9
 FACING = math.radians(10.0)
+DEADBAND = math.radians(16.0)
+IN_VIEW = math.radians(33.0)  # inside the 70 degree field of view, with a margin
 
 
 class Expert:
@@ -50,7 +60,25 @@ class Expert:
             if abs(turn) <= FACING:
                 return STOP
             return LEFT if turn > 0 else RIGHT
+        turn = bearing(x, z, direction, field.target)
+        if abs(turn) <= IN_VIEW and self._clear_line(x, z, field):
+            ahead = (x, z) + FORWARD_STEP * forward_vector(direction)
+            if abs(turn) <= DEADBAND and not blocked(self.episode, *ahead):
+                return FORWARD
+            if abs(turn) > DEADBAND:
+                return LEFT if turn > 0 else RIGHT
         return self._step_towards(field, x, z, direction, final=leg == len(self.fields) - 1)
+
+    def _clear_line(self, x: float, z: float, field: DistanceField) -> bool:
+        """The straight path to the target is free for the agent's disc (up to its own disc)."""
+        target = field.target
+        length = math.hypot(target.x - x, target.z - z)
+        stop = max(0.0, length - (AGENT_RADIUS + OBJECT_RADIUS))
+        for k in range(1, 1 + int(stop / 0.1)):
+            t = k * 0.1 / length
+            if blocked_by_others(self.episode, x + t * (target.x - x), z + t * (target.z - z), target):
+                return False
+        return True
 
     def _step_towards(self, field: DistanceField, x: float, z: float, direction: float, final: bool) -> int:
         region = STOP_DISTANCE if final else PASS_DISTANCE

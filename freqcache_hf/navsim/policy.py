@@ -19,7 +19,7 @@ from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.task import ACTION_WORDS, Episode
 from freqcache_hf.prompts import navigation_messages, sample_history
 
-NUM_HISTORY = 3
+NUM_HISTORY = 2
 TEMPLATE = "internvla-n1"
 
 

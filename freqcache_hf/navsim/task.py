@@ -158,6 +158,13 @@ def blocked(episode: Episode, x: float, z: float) -> bool:
     return any(math.hypot(x - o.x, z - o.z) < AGENT_RADIUS + OBJECT_RADIUS for o in episode.objects)
 
 
+def blocked_by_others(episode: Episode, x: float, z: float, target: NavObject) -> bool:
+    """``blocked`` with ``target`` itself ignored (the way to an object ends at the object)."""
+    if not (AGENT_RADIUS <= x <= episode.width - AGENT_RADIUS and AGENT_RADIUS <= z <= episode.depth - AGENT_RADIUS):
+        return True
+    return any(math.hypot(x - o.x, z - o.z) < AGENT_RADIUS + OBJECT_RADIUS for o in episode.objects if o is not target)
+
+
 def bearing(x: float, z: float, direction: float, target: NavObject) -> float:
     """The angle in radians from the heading to the target, in (-pi, pi], positive to the left."""
     to_target = math.atan2(-(target.z - z), target.x - x)

@@ -35,14 +35,14 @@ class TrainSettings:
     """Everything that decides the shipped policy (saved beside it as ``training.json``)."""
 
     episodes: int = 400
-    noise: float = 0.3
-    epochs: int = 3
+    noise: float = 0.2
+    epochs: int = 2
     batch_size: int = 16
     lr: float = 5e-4
     warmup: int = 150  # batches of linear warm-up before the cosine decay
     weight_decay: float = 0.01
     stop_weight: float = 4.0
-    num_history: int = 3
+    num_history: int = 2
     seed: int = 0
     max_steps: int = 120
 
@@ -128,6 +128,9 @@ class Batches:
         self.grid = [1, height // 14, width // 14]
         self._ids: dict[tuple[int, int], list[int]] = {}
         self.processor = processor
+        # Transformers 5 computes M-RoPE's 2-D image positions only when told which tokens are
+        # image tokens; without mm_token_type_ids a forward silently falls back to 1-D positions.
+        self.token_types = "mm_token_type_ids" in processor.model_input_names
 
     def prompt_ids(self, episode: int, n_history: int) -> list[int]:
         """Token ids of an episode's prompt with ``n_history`` history images (cached: they
@@ -156,7 +159,7 @@ class Batches:
         for i, row in enumerate(rows):
             input_ids[i, : len(row)] = torch.tensor(row)
             attention[i, : len(row)] = 1
-        return {
+        batch = {
             "input_ids": input_ids,
             "attention_mask": attention,
             "pixel_values": patchify(torch.from_numpy(np.stack(views)), self.mean, self.std),
@@ -165,6 +168,14 @@ class Batches:
             "target": torch.tensor(targets),
             "label": torch.tensor([label for _, _, label in chosen]),
         }
+        if self.token_types:
+            batch["mm_token_type_ids"] = (input_ids == self.processor.image_token_id).long()
+        return batch
+
+    def model_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """What the model's forward takes, as the processor would have given it."""
+        names = ["input_ids", "attention_mask", "pixel_values", "image_grid_thw"]
+        return {name: batch[name] for name in names + (["mm_token_type_ids"] if self.token_types else [])}
 
 
 def train(model: Any, processor: Any, demos: Demonstrations, settings: TrainSettings,
@@ -194,7 +205,7 @@ def train(model: Any, processor: Any, demos: Demonstrations, settings: TrainSett
         seen, correct, loss_sum, begin = 0, 0, 0.0, time.time()
         for start in range(0, len(samples), settings.batch_size):
             batch = batches.make(samples[start : start + settings.batch_size])
-            logits = _answer_logits(model, batch)
+            logits = _answer_logits(model, batches.model_inputs(batch), batch["last"])
             loss = torch.nn.functional.cross_entropy(logits, batch["target"], weight=weights.to(logits.dtype))
             optimiser.zero_grad()
             loss.backward()
@@ -214,11 +225,10 @@ def train(model: Any, processor: Any, demos: Demonstrations, settings: TrainSett
     return history
 
 
-def _answer_logits(model: Any, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+def _answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tensor) -> torch.Tensor:
     """Logits of the first answer token: each prompt's last position."""
-    inputs = {k: batch[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw")}
     logits = model(**inputs).logits
-    return logits[torch.arange(logits.shape[0]), batch["last"]]
+    return logits[torch.arange(logits.shape[0]), last]
 
 
 def save_policy(model: Any, out: Path, settings: TrainSettings, history: list[dict]) -> None:

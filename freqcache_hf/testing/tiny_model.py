@@ -138,11 +138,20 @@ def _navigation_corpus() -> list[str]:
     """The navsim task's instructions and answers (the ``policy`` size's tokenizer learns them as
     words, and each action as one token)."""
     from freqcache_hf.navsim.task import ACTION_WORDS, COLOURS, KINDS
+    from freqcache_hf.prompts import (
+        INTERNVLA_N1_CURRENT,
+        INTERNVLA_N1_HISTORY,
+        INTERNVLA_N1_QUESTION,
+        INTERNVLA_N1_TASK,
+    )
 
     names = [f"the {colour} {kind}" for colour in COLOURS for kind in KINDS]
     pairs = zip(names, names[1:] + names[:1], strict=True)
     lines = [f"go to {a}" for a in names] + [f"go to {a}, then {b}" for a, b in pairs]
-    return lines * 4 + list(ACTION_WORDS.values()) * 50  # each answer alone, as it follows "assistant\n"
+    # The prompt's fixed words as whole tokens: a policy step is then ~105 text tokens, not ~160.
+    task = INTERNVLA_N1_TASK.format(instruction="")
+    template = [task, INTERNVLA_N1_HISTORY, INTERNVLA_N1_CURRENT, INTERNVLA_N1_QUESTION]
+    return lines * 4 + template * 20 + list(ACTION_WORDS.values()) * 50  # answers alone, as after "assistant\n"
 
 
 _VISION_COMMON: dict[str, Any] = {
