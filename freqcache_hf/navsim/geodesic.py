@@ -66,13 +66,18 @@ def dijkstra(free: np.ndarray, initial: np.ndarray) -> np.ndarray:
 
 
 def _lookup(grid: np.ndarray, free: np.ndarray, x: float, z: float) -> float:
-    """The value at (x, z): the best of the four surrounding free cells plus the straight step."""
+    """The value at (x, z): the best of the surrounding free cells plus the straight step to it.
+    The four cells around the point first; where none is free (MiniWorld lets the agent a few
+    cm closer to an object or a wall than this grid's discs do), the cells up to 3 away."""
     i, j = x / CELL, z / CELL
-    best = math.inf
-    for a in {math.floor(i), math.ceil(i)}:
-        for b in {math.floor(j), math.ceil(j)}:
-            if 0 <= a < grid.shape[0] and 0 <= b < grid.shape[1] and free[a, b]:
-                best = min(best, float(grid[a, b]) + math.hypot(x - a * CELL, z - b * CELL))
+    for reach in (1, 2, 3):
+        best = math.inf
+        for a in range(math.ceil(i) - reach, math.floor(i) + reach + 1):
+            for b in range(math.ceil(j) - reach, math.floor(j) + reach + 1):
+                if 0 <= a < grid.shape[0] and 0 <= b < grid.shape[1] and free[a, b]:
+                    best = min(best, float(grid[a, b]) + math.hypot(x - a * CELL, z - b * CELL))
+        if math.isfinite(best):
+            return best
     return best
 
 
