@@ -355,7 +355,7 @@ def eval_command(
     from freqcache_hf.cli.evaluate import evaluate
 
     try:
-        evaluate(options, log)
+        evaluate(options)
     except (RunError, FreqCacheError) as error:
         fail(str(error))
 

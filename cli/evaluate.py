@@ -161,7 +161,7 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
 
 
 def run_episodes(
-    options: EvalOptions, log: Callable[[str], None], progress: Callable[[int, int], None] | None = None
+    options: EvalOptions, progress: Callable[[int, int], None] | None = None
 ) -> list[dict[str, Any]] | None:
     """Every (episode, strategy) record, gathered from all processes in episode order; None on
     processes other than the main one."""
@@ -217,7 +217,7 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
     return summaries
 
 
-def evaluate(options: EvalOptions, log: Callable[[str], None]) -> list[dict[str, Any]] | None:
+def evaluate(options: EvalOptions) -> list[dict[str, Any]] | None:
     """Run, then (main process only) print the table and write the JSON lines and figures."""
     from rich.console import Console
     from rich.progress import Progress
@@ -231,7 +231,7 @@ def evaluate(options: EvalOptions, log: Callable[[str], None]) -> list[dict[str,
         def progress(done: int, total: int) -> None:
             bar.update(task, completed=done, total=total)
 
-        records = run_episodes(options, log, progress)
+        records = run_episodes(options, progress)
     if records is None:
         return None
     summaries = summarise(records, options.names)

@@ -137,9 +137,7 @@ class Batches:
         depend on nothing else)."""
         key = (episode, n_history)
         if key not in self._ids:
-            from freqcache_hf.navsim.task import make_episode as episode_of
-
-            messages = step_messages(episode_of("train", episode), n_history)
+            messages = step_messages(make_episode("train", episode), n_history)
             text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
             pad = self.processor.image_token * self.tokens_per_image
             ids = self.processor.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
