@@ -33,7 +33,6 @@ from freqcache_hf.navsim.task import (
     Episode,
     bearing,
     blocked,
-    blocked_by_others,
     forward_vector,
 )
 
@@ -76,7 +75,7 @@ class Expert:
         stop = max(0.0, length - (AGENT_RADIUS + OBJECT_RADIUS))
         for k in range(1, 1 + int(stop / 0.1)):
             t = k * 0.1 / length
-            if blocked_by_others(self.episode, x + t * (target.x - x), z + t * (target.z - z), target):
+            if blocked(self.episode, x + t * (target.x - x), z + t * (target.z - z), passable=target):
                 return False
         return True
 

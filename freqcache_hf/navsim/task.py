@@ -150,19 +150,14 @@ def forward_vector(direction: float) -> np.ndarray:
     return np.array([math.cos(direction), -math.sin(direction)])
 
 
-def blocked(episode: Episode, x: float, z: float) -> bool:
-    """Whether the agent's disc at (x, z) overlaps a wall or an object (MiniWorld's test for a
-    rectangular room: its wall segments are the room's sides)."""
+def blocked(episode: Episode, x: float, z: float, passable: NavObject | None = None) -> bool:
+    """Whether the agent's disc at (x, z) overlaps a wall or an object other than ``passable``
+    (MiniWorld's test for a rectangular room: its wall segments are the room's sides)."""
     if not (AGENT_RADIUS <= x <= episode.width - AGENT_RADIUS and AGENT_RADIUS <= z <= episode.depth - AGENT_RADIUS):
         return True
-    return any(math.hypot(x - o.x, z - o.z) < AGENT_RADIUS + OBJECT_RADIUS for o in episode.objects)
-
-
-def blocked_by_others(episode: Episode, x: float, z: float, target: NavObject) -> bool:
-    """``blocked`` with ``target`` itself ignored (the way to an object ends at the object)."""
-    if not (AGENT_RADIUS <= x <= episode.width - AGENT_RADIUS and AGENT_RADIUS <= z <= episode.depth - AGENT_RADIUS):
-        return True
-    return any(math.hypot(x - o.x, z - o.z) < AGENT_RADIUS + OBJECT_RADIUS for o in episode.objects if o is not target)
+    return any(
+        math.hypot(x - o.x, z - o.z) < AGENT_RADIUS + OBJECT_RADIUS for o in episode.objects if o is not passable
+    )
 
 
 def bearing(x: float, z: float, direction: float, target: NavObject) -> float:
