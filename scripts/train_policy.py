@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import tempfile
 import time
@@ -34,6 +35,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("examples/navsim-policy"))
     parser.add_argument("--demos", type=Path, default=None, help="Keep (or reuse) the collected data in this .npz.")
+    parser.add_argument("--init", type=Path, default=None, help="Go on from this policy instead of random weights.")
     for field in dataclasses.fields(TrainSettings):
         parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
     args = parser.parse_args()
@@ -53,11 +55,17 @@ def main() -> None:
             save_demonstrations(demos, args.demos)
     log(f"{len(demos.samples)} samples from {settings.episodes} episodes")
     with tempfile.TemporaryDirectory() as tmp:
-        init = save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
+        init = args.init or save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
         processor = AutoProcessor.from_pretrained(init)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init)
-    history = train(model, processor, demos, settings, log)
-    save_policy(model, args.out, settings, history)
+    earlier = json.loads((args.init / "training.json").read_text()) if args.init else None
+    history: list[dict] = []
+
+    def keep(epoch: int) -> None:  # a checkpoint per epoch, to evaluate while training goes on
+        save_policy(model, args.out.with_name(f"{args.out.name}-epoch{epoch}"), settings, history, earlier)
+
+    history = train(model, processor, demos, settings, log, after_epoch=keep)
+    save_policy(model, args.out, settings, history, earlier)
     log(f"saved {args.out}")
 
 

@@ -29,6 +29,8 @@ from freqcache_hf.navsim.rollout import goal_fields, run_episode
 from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
 from freqcache_hf.prompts import sample_history
 
+MIRRORED = {LEFT: RIGHT, RIGHT: LEFT}
+
 
 @dataclass(frozen=True)
 class TrainSettings:
@@ -45,6 +47,7 @@ class TrainSettings:
     num_history: int = 2
     seed: int = 0
     max_steps: int = 120
+    mirror: float = 0.5  # share of samples shown left-right mirrored, their turns swapped
 
 
 @dataclass
@@ -144,13 +147,20 @@ class Batches:
             self._ids[key] = ids
         return self._ids[key]
 
-    def make(self, chosen: list[tuple[int, int, int]]) -> dict[str, torch.Tensor]:
-        views, rows, targets = [], [], []
-        for episode, step, label in chosen:
+    def make(self, chosen: list[tuple[int, int, int]], mirrored: list[bool] | None = None) -> dict[str, torch.Tensor]:
+        """A batch of ``chosen`` samples; a ``mirrored`` sample's views are flipped left-right and
+        its turn swapped (the mirror image of a room is another room the expert would solve so)."""
+        views, rows, targets, labels = [], [], [], []
+        for k, (episode, step, label) in enumerate(chosen):
             history = sample_history(step, self.settings.num_history)
-            views += [self.demos.frames[episode][i] for i in [*history, step]]
+            sample_views = [self.demos.frames[episode][i] for i in [*history, step]]
+            if mirrored is not None and mirrored[k]:
+                sample_views = [np.ascontiguousarray(view[:, ::-1]) for view in sample_views]
+                label = MIRRORED.get(label, label)
+            views += sample_views
             rows.append(self.prompt_ids(episode, len(history)))
             targets.append(self.targets[label])
+            labels.append(label)
         length = max(len(r) for r in rows)
         input_ids = torch.full((len(rows), length), self.pad)
         attention = torch.zeros((len(rows), length), dtype=torch.long)
@@ -164,7 +174,7 @@ class Batches:
             "image_grid_thw": torch.tensor([self.grid] * len(views)),
             "last": torch.tensor([len(r) - 1 for r in rows]),
             "target": torch.tensor(targets),
-            "label": torch.tensor([label for _, _, label in chosen]),
+            "label": torch.tensor(labels),
         }
         if self.token_types:
             batch["mm_token_type_ids"] = (input_ids == self.processor.image_token_id).long()
@@ -176,10 +186,17 @@ class Batches:
         return {name: batch[name] for name in names + (["mm_token_type_ids"] if self.token_types else [])}
 
 
-def train(model: Any, processor: Any, demos: Demonstrations, settings: TrainSettings,
-          log: Callable[[str], None] = print) -> list[dict]:  # fmt: skip
+def train(
+    model: Any,
+    processor: Any,
+    demos: Demonstrations,
+    settings: TrainSettings,
+    log: Callable[[str], None] = print,
+    after_epoch: Callable[[int], None] | None = None,
+) -> list[dict]:
     """Behaviour cloning: cross-entropy of the expert's answer token at each prompt's last
-    position (STOP weighted ``stop_weight``), AdamW with linear warm-up and cosine decay."""
+    position (STOP weighted ``stop_weight``), AdamW with linear warm-up and cosine decay.
+    ``after_epoch(epoch)`` runs after each epoch (the script keeps a checkpoint there)."""
     torch.manual_seed(settings.seed)
     order_rng = random.Random(settings.seed)
     batches = Batches(demos, processor, settings)
@@ -202,7 +219,8 @@ def train(model: Any, processor: Any, demos: Demonstrations, settings: TrainSett
         order_rng.shuffle(samples)
         seen, correct, loss_sum, begin = 0, 0, 0.0, time.time()
         for start in range(0, len(samples), settings.batch_size):
-            batch = batches.make(samples[start : start + settings.batch_size])
+            chosen = samples[start : start + settings.batch_size]
+            batch = batches.make(chosen, [order_rng.random() < settings.mirror for _ in chosen])
             logits = _answer_logits(model, batches.model_inputs(batch), batch["last"])
             loss = torch.nn.functional.cross_entropy(logits, batch["target"], weight=weights.to(logits.dtype))
             optimiser.zero_grad()
@@ -219,6 +237,10 @@ def train(model: Any, processor: Any, demos: Demonstrations, settings: TrainSett
         seconds = time.time() - begin
         history.append({"epoch": epoch, "loss": loss_sum / seen, "accuracy": correct / seen, "seconds": seconds})
         log(json.dumps(history[-1]))
+        if after_epoch is not None:
+            model.eval()
+            after_epoch(epoch)
+            model.train()
     model.eval()
     return history
 
@@ -229,9 +251,11 @@ def _answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tens
     return logits[torch.arange(logits.shape[0]), last]
 
 
-def save_policy(model: Any, out: Path, settings: TrainSettings, history: list[dict]) -> None:
-    """The trained policy as an ordinary checkpoint folder, with ``training.json`` beside it."""
+def save_policy(model: Any, out: Path, settings: TrainSettings, history: list[dict], init: dict | None = None) -> None:
+    """The trained policy as an ordinary checkpoint folder, with ``training.json`` beside it
+    (``init``: the ``training.json`` of the policy this run went on from, if any)."""
     from freqcache_hf.testing.tiny_model import save_checkpoint
 
     save_checkpoint(model, out, "policy")
-    (out / "training.json").write_text(json.dumps({"settings": asdict(settings), "epochs": history}, indent=2) + "\n")
+    record = {"settings": asdict(settings), "epochs": history, "init": init}
+    (out / "training.json").write_text(json.dumps(record, indent=2) + "\n")
