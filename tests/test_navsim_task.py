@@ -14,7 +14,9 @@ from freqcache_hf.navsim.rollout import score, track_progress
 from freqcache_hf.navsim.stats import paired_bootstrap_ci
 from freqcache_hf.navsim.task import (
     AGENT_RADIUS,
+    LEFT,
     OBJECT_RADIUS,
+    RIGHT,
     SPLIT_SEEDS,
     SUCCESS_DISTANCE,
     Episode,
@@ -148,3 +150,23 @@ def test_paired_bootstrap():
 def test_episode_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         make_episode("test", 0).width = 3.0
+
+
+@pytest.mark.parametrize("side", [1, -1])
+def test_the_expert_searches_one_way_and_goes_round_what_blocks(side):
+    """Out of view with nothing in the way the expert turns SEARCH_TURN on either side (the way
+    to turn is not in the view); in view it turns towards the goal; a wall of boxes in between
+    hands the decision to the planner."""
+    from freqcache_hf.navsim.expert import SEARCH_TURN, Expert
+
+    goal = NavObject("red", "box", 6.0, 3.0)
+    expert = Expert(open_room((goal,)))
+    facing_goal = 0.0  # heading +x from (1, 3): bearing 0
+    assert expert.act(1.0, 3.0, facing_goal + side * math.radians(90), 0) == SEARCH_TURN
+    assert expert.searching(1.0, 3.0, facing_goal + side * math.radians(90), 0)
+    in_view = expert.act(1.0, 3.0, facing_goal + side * math.radians(25), 0)
+    assert in_view == (RIGHT if side > 0 else LEFT) and not expert.searching(1.0, 3.0, side * math.radians(25), 0)
+
+    wall = tuple(NavObject(c, "box", 3.5, z) for c, z in zip(("blue", "grey", "green"), (1.8, 3.0, 4.2), strict=True))
+    blocked_expert = Expert(open_room((goal, *wall)))
+    assert not blocked_expert.searching(1.0, 3.0, side * math.radians(90), 0)

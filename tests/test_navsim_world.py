@@ -72,7 +72,7 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (6, 168, 168, 3), dtype=np.uint8)
-    demos = Demonstrations([frames], [(0, 5, FORWARD)], [make_episode("train", 0).instruction])
+    demos = Demonstrations([frames], [(0, 5, FORWARD, 0)], [make_episode("train", 0).instruction])
     batches = Batches(demos, processor, TrainSettings())
     ours = batches.model_inputs(batches.make(demos.samples))
     theirs = step_inputs(processor, make_episode("train", 0), list(frames), NUM_HISTORY)
@@ -81,7 +81,7 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
         torch.testing.assert_close(value, theirs[name], atol=1e-5, rtol=0, check_dtype=False, msg=name)
 
 
-def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped(policy_model_dir):
+def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped_unless_it_searches(policy_model_dir):
     from transformers import AutoProcessor
 
     from freqcache_hf.navsim.policy import NUM_HISTORY, action_token_ids, step_inputs
@@ -89,14 +89,15 @@ def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped(policy_model
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     frames = np.random.default_rng(1).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
-    demos = Demonstrations([frames], [(0, 3, LEFT), (0, 3, FORWARD)], [make_episode("train", 0).instruction])
+    samples = [(0, 3, LEFT, 0), (0, 3, FORWARD, 0), (0, 3, LEFT, 1)]  # the last one a search turn
+    demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction])
     batches = Batches(demos, processor, TrainSettings())
-    batch = batches.make(demos.samples, mirrored=[True, True])
+    batch = batches.make(demos.samples, mirrored=[True, True, True])
     theirs = step_inputs(processor, make_episode("train", 0), list(frames[:, :, ::-1]), NUM_HISTORY)
     per_sample = theirs["pixel_values"].shape[0]
     torch.testing.assert_close(batch["pixel_values"][:per_sample], theirs["pixel_values"], atol=1e-5, rtol=0)
-    assert batch["label"].tolist() == [RIGHT, FORWARD]
-    assert batch["target"].tolist() == [action_token_ids(processor.tokenizer)[a] for a in (RIGHT, FORWARD)]
+    assert batch["label"].tolist() == [RIGHT, FORWARD, LEFT]
+    assert batch["target"].tolist() == [action_token_ids(processor.tokenizer)[a] for a in (RIGHT, FORWARD, LEFT)]
 
 
 def test_the_policy_answers_only_actions(policy_model_dir):

@@ -10,10 +10,14 @@ The last goal's region is ``STOP_DISTANCE`` from its surface (inside the 1 m suc
 there the expert turns to face the goal and stops. An earlier goal only has to be passed within
 ``PASS_DISTANCE``; the tracker in ``rollout.py`` then moves the target on.
 
-When the goal is in view and the straight line to it is clear, the expert servos on what it
-sees instead: forward while the goal lies within ``DEADBAND`` of the image centre, else a turn
-towards it. That costs a little path length (SPL 0.8-0.9 rather than the planner's own) but
-makes its actions a function of the view, which a policy cloned from it has to learn.
+When the straight line to the goal is clear, the expert acts on what it sees instead. With the
+goal in view it servos: forward while the goal lies within ``DEADBAND`` of the image centre, else
+a turn towards it. With the goal out of view it searches: it turns ``SEARCH_TURN`` until the goal
+comes into view, whichever way is shorter (the shorter way is not in the view, so a policy could
+only guess it; guesses that flip between left and right make a cloned policy turn back and
+forth for ever). Both cost path length (SPL below the planner's own) but make the actions a
+function of the view, which a policy cloned from the expert has to learn. The planner decides
+only where something stands in the way.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ PASS_DISTANCE = 0.9
 FACING = math.radians(10.0)
 DEADBAND = math.radians(16.0)
 IN_VIEW = math.radians(33.0)  # inside the 70 degree field of view, with a margin
+SEARCH_TURN = LEFT
 
 
 class Expert:
@@ -60,13 +65,24 @@ class Expert:
                 return STOP
             return LEFT if turn > 0 else RIGHT
         turn = bearing(x, z, direction, field.target)
-        if abs(turn) <= IN_VIEW and self._clear_line(x, z, field):
+        if self._clear_line(x, z, field):
+            if abs(turn) > IN_VIEW:
+                return SEARCH_TURN
             ahead = (x, z) + FORWARD_STEP * forward_vector(direction)
             if abs(turn) <= DEADBAND and not blocked(self.episode, *ahead):
                 return FORWARD
             if abs(turn) > DEADBAND:
                 return LEFT if turn > 0 else RIGHT
         return self._step_towards(field, x, z, direction, final=leg == len(self.fields) - 1)
+
+    def searching(self, x: float, z: float, direction: float, progress: int) -> bool:
+        """Whether ``act`` turns ``SEARCH_TURN`` here because the goal is out of view (its turn
+        then does not mirror with the room, as every other action of the expert does)."""
+        leg = min(progress, len(self.fields) - 1)
+        field = self.fields[leg]
+        if leg == len(self.fields) - 1 and field.surface(x, z) <= STOP_DISTANCE:
+            return False
+        return abs(bearing(x, z, direction, field.target)) > IN_VIEW and self._clear_line(x, z, field)
 
     def _clear_line(self, x: float, z: float, field: DistanceField) -> bool:
         """The straight path to the target is free for the agent's disc (up to its own disc)."""

@@ -55,7 +55,7 @@ class Demonstrations:
     """Every view of every collected episode, and one sample per decision."""
 
     frames: list[np.ndarray]  # per episode, (T, H, W, 3) uint8
-    samples: list[tuple[int, int, int]]  # (episode, step, expert action)
+    samples: list[tuple[int, int, int, int]]  # (episode, step, expert action, 1 if it was a search turn)
     instructions: list[str]
 
 
@@ -70,18 +70,18 @@ def collect(settings: TrainSettings, log: Callable[[str], None] = print) -> Demo
         episode = make_episode("train", index)
         fields = goal_fields(episode)
         expert = Expert(episode, fields)
-        labels: list[int] = []
+        labels: list[tuple[int, int]] = []
 
         def act(state, expert=expert, labels=labels) -> int:
             label = expert.act(*state.pose, state.progress)
-            labels.append(label)
+            labels.append((label, int(expert.searching(*state.pose, state.progress))))
             if label != STOP and rng.random() < settings.noise:
                 return rng.choice((FORWARD, LEFT, RIGHT))
             return label
 
         trajectory = run_episode(env, episode, act, settings.max_steps, fields)
         frames.append(np.stack(trajectory.frames))
-        samples += [(index, step, label) for step, label in enumerate(labels)]
+        samples += [(index, step, label, search) for step, (label, search) in enumerate(labels)]
         instructions.append(episode.instruction)
         if index % 50 == 0:
             log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
@@ -149,14 +149,15 @@ class Batches:
 
     def make(self, chosen: list[tuple[int, int, int]], mirrored: list[bool] | None = None) -> dict[str, torch.Tensor]:
         """A batch of ``chosen`` samples; a ``mirrored`` sample's views are flipped left-right and
-        its turn swapped (the mirror image of a room is another room the expert would solve so)."""
+        its turn swapped (the mirror image of a room is another room the expert would solve so),
+        except a search turn, which is the same in every room."""
         views, rows, targets, labels = [], [], [], []
-        for k, (episode, step, label) in enumerate(chosen):
+        for k, (episode, step, label, search) in enumerate(chosen):
             history = sample_history(step, self.settings.num_history)
             sample_views = [self.demos.frames[episode][i] for i in [*history, step]]
             if mirrored is not None and mirrored[k]:
                 sample_views = [np.ascontiguousarray(view[:, ::-1]) for view in sample_views]
-                label = MIRRORED.get(label, label)
+                label = label if search else MIRRORED.get(label, label)
             views += sample_views
             rows.append(self.prompt_ids(episode, len(history)))
             targets.append(self.targets[label])
