@@ -321,7 +321,7 @@ def eval_command(
     episodes: Annotated[int, typer.Option(min=1, metavar="N", help="Episodes per strategy.")] = 20,
     split: Annotated[Split, typer.Option(help="Episode split (disjoint seeds).")] = "test",
     seed: Annotated[int, typer.Option(min=0, metavar="S", help="Index of the first episode in the split.")] = 0,
-    max_steps: Annotated[int, typer.Option(min=1, metavar="N", help="Actions per episode before it ends.")] = 80,
+    max_steps: Annotated[int, typer.Option(min=1, metavar="N", help="Actions per episode before it ends.")] = 120,
     settings: Annotated[
         list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the FreqCache strategies.")
     ] = None,

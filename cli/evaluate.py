@@ -44,7 +44,7 @@ class EvalOptions:
     episodes: int = 20
     split: str = "test"
     seed: int = 0  # the first episode's index in the split; episodes seed .. seed + episodes - 1
-    max_steps: int = 80
+    max_steps: int = 120  # the expert needs up to 79 on 60 test episodes
     settings: dict[str, Any] = field(default_factory=dict)  # settings of the FreqCache family
     blank: bool = False
     json_file: Path | None = None
@@ -138,11 +138,14 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
         output, ms = timed_call(lambda: generate(**inputs, **gen), device)
         action = loaded.reader(output, length)
         if controller is None:
-            steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "agree": 1.0})
+            steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "agree": 1.0})
             return action
         stock, stock_ms = timed_call(lambda: controller.stock_generate(**inputs, **gen), device)
         agree = float(loaded.reader(stock, length) == action)
-        steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": controller.last_step.reuse_ratio, "agree": agree})
+        record = controller.last_step
+        current = record.images[-1]  # the current frame: the tokens the strategy plans
+        steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,
+                      "current_reuse": current.n_reused / current.n_tokens, "agree": agree})  # fmt: skip
         return action
 
     fields = goal_fields(episode)
@@ -154,6 +157,7 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
         "success": metrics["success"], "spl": metrics["spl"], "ne": metrics["ne"], "os": metrics["os"],
         "steps": metrics["steps"], "stopped": trajectory.stopped,
         "mean_reuse": statistics.mean(s["reuse"] for s in steps),
+        "current_reuse": statistics.mean(s["current_reuse"] for s in steps),
         "agreement": statistics.mean(s["agree"] for s in steps),
         "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
         "decisions": len(steps), "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
@@ -209,6 +213,7 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             "sr_single": statistics.mean(single) if single else None,
             "sr_two_step": statistics.mean(double) if double else None,
             "mean_reuse": sum(r["mean_reuse"] * r["decisions"] for r in rows) / decisions,
+            "current_reuse": sum(r["current_reuse"] * r["decisions"] for r in rows) / decisions,
             "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
             "latency_ratio": sum(r["step_ms"] for r in rows) / sum(r["stock_ms"] for r in rows),
             "delta_sr": statistics.mean(success) - statistics.mean(reference),
@@ -251,12 +256,13 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
 
     title = f"{options.episodes} {options.split} episodes from #{options.seed}, max {options.max_steps} steps"
     table = Table(title=title + (", blank frames" if options.blank else ""))
-    for column in ("strategy", "SR", "SPL", "NE m", "OS", "reuse", "latency", "agree", "ΔSR [95% CI]"):
+    for column in ("strategy", "SR", "SPL", "NE m", "OS", "reuse", "current", "latency", "agree", "ΔSR [95% CI]"):
         table.add_column(column, justify="left" if column == "strategy" else "right")
     for s in summaries:
         low, high = s["delta_sr_ci"]
         table.add_row(s["strategy"], f"{s['sr']:.2f}", f"{s['spl']:.2f}", f"{s['ne']:.2f}", f"{s['os']:.2f}",
-                      f"{s['mean_reuse']:.3f}", f"{s['latency_ratio']:.2f}x", f"{s['agreement']:.3f}",
+                      f"{s['mean_reuse']:.3f}", f"{s['current_reuse']:.3f}", f"{s['latency_ratio']:.2f}x",
+                      f"{s['agreement']:.3f}",
                       f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]")  # fmt: skip
     Console(width=120).print(table)
 

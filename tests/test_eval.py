@@ -18,10 +18,10 @@ from freqcache_hf.cli.app import app
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, reason="needs the sim extra")
 
 EPISODE_FIELDS = {"type", "strategy", "split", "index", "seed", "instruction", "two_step", "success", "spl", "ne",
-                  "os", "steps", "stopped", "mean_reuse", "agreement", "step_ms", "stock_ms", "decisions",
-                  "path"}  # fmt: skip
+                  "os", "steps", "stopped", "mean_reuse", "current_reuse", "agreement", "step_ms", "stock_ms",
+                  "decisions", "path"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
-                  "agreement", "latency_ratio", "delta_sr", "delta_sr_ci"}  # fmt: skip
+                  "current_reuse", "agreement", "latency_ratio", "delta_sr", "delta_sr_ci"}  # fmt: skip
 TIMINGS = {"step_ms", "stock_ms", "latency_ratio"}
 
 
@@ -43,7 +43,7 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path):
     assert all(set(r) == EPISODE_FIELDS for r in episodes) and all(set(r) == SUMMARY_FIELDS for r in summaries)
     for r in episodes:
         assert r["split"] == "val" and 1 <= r["decisions"] <= 3 and len(r["path"]) == r["steps"] + 1
-        assert 0.0 <= r["mean_reuse"] <= 1.0 and 0.0 <= r["agreement"] <= 1.0
+        assert 0.0 <= r["mean_reuse"] <= 1.0 and 0.0 <= r["current_reuse"] <= 1.0 and 0.0 <= r["agreement"] <= 1.0
     none, freqcache = summaries
     assert none["strategy"] == "none" and none["mean_reuse"] == 0.0 and none["delta_sr"] == 0.0
     assert none["latency_ratio"] == 1.0 and none["agreement"] == 1.0
