@@ -119,3 +119,11 @@ def test_a_tokenizer_without_the_actions_is_refused(processor):
 
     with pytest.raises(FreqCacheError, match="into 2 tokens: not a policy"):
         action_token_ids(processor.tokenizer)  # the tiny model's tokenizer never learnt "←" alone
+
+
+def test_spatial_samples_are_repeated_and_search_turns_are_not():
+    from freqcache_hf.navsim.training import TrainSettings, _copies
+
+    settings = TrainSettings(spatial_repeat=3)
+    copies = [_copies(s, settings) for s in [(0, 0, STOP, 0), (0, 1, RIGHT, 0), (0, 2, LEFT, 1), (0, 3, FORWARD, 0)]]
+    assert copies == [3, 3, 1, 1]

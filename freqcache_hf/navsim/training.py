@@ -48,6 +48,9 @@ class TrainSettings:
     seed: int = 0
     max_steps: int = 120
     mirror: float = 0.5  # share of samples shown left-right mirrored, their turns swapped
+    # Copies per epoch of each sample whose answer depends on where the goal lies in the view
+    # (STOP, and every turn but a search turn): a tenth of the data, and the slowest to learn.
+    spatial_repeat: int = 1
 
 
 @dataclass
@@ -202,7 +205,8 @@ def train(
     order_rng = random.Random(settings.seed)
     batches = Batches(demos, processor, settings)
     optimiser = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
-    per_epoch = math.ceil(len(demos.samples) / settings.batch_size)
+    epoch_samples = [s for s in demos.samples for _ in range(_copies(s, settings))]
+    per_epoch = math.ceil(len(epoch_samples) / settings.batch_size)
     total = per_epoch * settings.epochs
 
     def rate(i: int) -> float:
@@ -216,7 +220,7 @@ def train(
     history = []
     model.train()
     for epoch in range(settings.epochs):
-        samples = list(demos.samples)
+        samples = list(epoch_samples)
         order_rng.shuffle(samples)
         seen, correct, loss_sum, begin = 0, 0, 0.0, time.time()
         for start in range(0, len(samples), settings.batch_size):
@@ -244,6 +248,12 @@ def train(
             model.train()
     model.eval()
     return history
+
+
+def _copies(sample: tuple[int, int, int, int], settings: TrainSettings) -> int:
+    _, _, label, search = sample
+    spatial = label == STOP or (label in (LEFT, RIGHT) and not search)
+    return settings.spatial_repeat if spatial else 1
 
 
 def _answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tensor) -> torch.Tensor:
