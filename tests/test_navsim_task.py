@@ -163,10 +163,10 @@ def test_the_expert_searches_one_way_and_goes_round_what_blocks(side):
     expert = Expert(open_room((goal,)))
     facing_goal = 0.0  # heading +x from (1, 3): bearing 0
     assert expert.act(1.0, 3.0, facing_goal + side * math.radians(90), 0) == SEARCH_TURN
-    assert expert.searching(1.0, 3.0, facing_goal + side * math.radians(90), 0)
+    assert expert.regime(1.0, 3.0, facing_goal + side * math.radians(90), 0) == "search"
     in_view = expert.act(1.0, 3.0, facing_goal + side * math.radians(25), 0)
-    assert in_view == (RIGHT if side > 0 else LEFT) and not expert.searching(1.0, 3.0, side * math.radians(25), 0)
+    assert in_view == (RIGHT if side > 0 else LEFT) and expert.regime(1.0, 3.0, side * math.radians(25), 0) == "servo"
 
     wall = tuple(NavObject(c, "box", 3.5, z) for c, z in zip(("blue", "grey", "green"), (1.8, 3.0, 4.2), strict=True))
     blocked_expert = Expert(open_room((goal, *wall)))
-    assert not blocked_expert.searching(1.0, 3.0, side * math.radians(90), 0)
+    assert blocked_expert.regime(1.0, 3.0, side * math.radians(90), 0) == "planner"

@@ -55,34 +55,37 @@ class Expert:
         self.episode = episode
         self.fields = fields if fields is not None else [DistanceField(episode, g) for g in episode.goal_objects]
 
+    def regime(self, x: float, z: float, direction: float, progress: int) -> str:
+        """Which rule decides at this pose: ``"final"`` (inside the last goal's region: face it,
+        stop), ``"search"`` (goal out of view, nothing in the way), ``"servo"`` (goal in view,
+        nothing in the way) or ``"planner"`` (something stands in the way)."""
+        leg = min(progress, len(self.fields) - 1)
+        field = self.fields[leg]
+        if leg == len(self.fields) - 1 and field.surface(x, z) <= STOP_DISTANCE:
+            return "final"
+        if not self._clear_line(x, z, field):
+            return "planner"
+        return "search" if abs(bearing(x, z, direction, field.target)) > IN_VIEW else "servo"
+
     def act(self, x: float, z: float, direction: float, progress: int) -> int:
         """The action at pose (x, z, direction) with ``progress`` goals already visited."""
         leg = min(progress, len(self.fields) - 1)
         field = self.fields[leg]
-        if leg == len(self.fields) - 1 and field.surface(x, z) <= STOP_DISTANCE:
-            turn = bearing(x, z, direction, field.target)
+        regime = self.regime(x, z, direction, progress)
+        turn = bearing(x, z, direction, field.target)
+        if regime == "final":
             if abs(turn) <= FACING:
                 return STOP
             return LEFT if turn > 0 else RIGHT
-        turn = bearing(x, z, direction, field.target)
-        if self._clear_line(x, z, field):
-            if abs(turn) > IN_VIEW:
-                return SEARCH_TURN
+        if regime == "search":
+            return SEARCH_TURN
+        if regime == "servo":
             ahead = (x, z) + FORWARD_STEP * forward_vector(direction)
-            if abs(turn) <= DEADBAND and not blocked(self.episode, *ahead):
-                return FORWARD
             if abs(turn) > DEADBAND:
                 return LEFT if turn > 0 else RIGHT
+            if not blocked(self.episode, *ahead):
+                return FORWARD
         return self._step_towards(field, x, z, direction, final=leg == len(self.fields) - 1)
-
-    def searching(self, x: float, z: float, direction: float, progress: int) -> bool:
-        """Whether ``act`` turns ``SEARCH_TURN`` here because the goal is out of view (its turn
-        then does not mirror with the room, as every other action of the expert does)."""
-        leg = min(progress, len(self.fields) - 1)
-        field = self.fields[leg]
-        if leg == len(self.fields) - 1 and field.surface(x, z) <= STOP_DISTANCE:
-            return False
-        return abs(bearing(x, z, direction, field.target)) > IN_VIEW and self._clear_line(x, z, field)
 
     def _clear_line(self, x: float, z: float, field: DistanceField) -> bool:
         """The straight path to the target is free for the agent's disc (up to its own disc)."""

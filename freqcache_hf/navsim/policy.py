@@ -35,8 +35,8 @@ def action_token_ids(tokenizer: Any) -> dict[int, int]:
     return ids
 
 
-def step_messages(episode: Episode, n_history: int) -> list[dict]:
-    return navigation_messages(episode.instruction, TEMPLATE, n_history=n_history)
+def step_messages(instruction: str, n_history: int) -> list[dict]:
+    return navigation_messages(instruction, TEMPLATE, n_history=n_history)
 
 
 def step_images(frames: list[np.ndarray], num_history: int, blank: bool = False) -> list[Image.Image]:
@@ -54,7 +54,8 @@ def step_inputs(
 ) -> Any:
     """Processor inputs (batch of one) for the step whose current view is ``frames[-1]``."""
     images = step_images(frames, num_history, blank)
-    text = processor.apply_chat_template(step_messages(episode, len(images) - 1), add_generation_prompt=True)
+    messages = step_messages(episode.instruction, len(images) - 1)
+    text = processor.apply_chat_template(messages, add_generation_prompt=True)
     return processor(text=[text], images=images, return_tensors="pt")
 
 

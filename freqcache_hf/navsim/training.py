@@ -16,7 +16,7 @@ import math
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,35 +60,37 @@ class Demonstrations:
     frames: list[np.ndarray]  # per episode, (T, H, W, 3) uint8
     samples: list[tuple[int, int, int, int]]  # (episode, step, expert action, 1 if it was a search turn)
     instructions: list[str]
+    regimes: list[str] = field(default_factory=list)  # per sample, the expert's rule (not saved)
 
 
-def collect(settings: TrainSettings, log: Callable[[str], None] = print) -> Demonstrations:
-    """Roll the noisy expert out on the first ``settings.episodes`` train episodes."""
+def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: str = "train") -> Demonstrations:
+    """Roll the noisy expert out on the first ``settings.episodes`` episodes of ``split``."""
     from freqcache_hf.navsim.world import world
 
     rng = random.Random(settings.seed)
     env = world()
-    frames, samples, instructions = [], [], []
+    frames, samples, instructions, regimes = [], [], [], []
     for index in range(settings.episodes):
-        episode = make_episode("train", index)
+        episode = make_episode(split, index)
         fields = goal_fields(episode)
         expert = Expert(episode, fields)
-        labels: list[tuple[int, int]] = []
+        labels: list[tuple[int, str]] = []
 
         def act(state, expert=expert, labels=labels) -> int:
             label = expert.act(*state.pose, state.progress)
-            labels.append((label, int(expert.searching(*state.pose, state.progress))))
+            labels.append((label, expert.regime(*state.pose, state.progress)))
             if label != STOP and rng.random() < settings.noise:
                 return rng.choice((FORWARD, LEFT, RIGHT))
             return label
 
         trajectory = run_episode(env, episode, act, settings.max_steps, fields)
         frames.append(np.stack(trajectory.frames))
-        samples += [(index, step, label, search) for step, (label, search) in enumerate(labels)]
+        samples += [(index, step, label, int(regime == "search")) for step, (label, regime) in enumerate(labels)]
+        regimes += [regime for _, regime in labels]
         instructions.append(episode.instruction)
         if index % 50 == 0:
             log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
-    return Demonstrations(frames, samples, instructions)
+    return Demonstrations(frames, samples, instructions, regimes)
 
 
 def save_demonstrations(demos: Demonstrations, path: Path) -> None:
@@ -143,7 +145,7 @@ class Batches:
         depend on nothing else)."""
         key = (episode, n_history)
         if key not in self._ids:
-            messages = step_messages(make_episode("train", episode), n_history)
+            messages = step_messages(self.demos.instructions[episode], n_history)
             text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
             pad = self.processor.image_token * self.tokens_per_image
             ids = self.processor.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
@@ -226,7 +228,7 @@ def train(
         for start in range(0, len(samples), settings.batch_size):
             chosen = samples[start : start + settings.batch_size]
             batch = batches.make(chosen, [order_rng.random() < settings.mirror for _ in chosen])
-            logits = _answer_logits(model, batches.model_inputs(batch), batch["last"])
+            logits = answer_logits(model, batches.model_inputs(batch), batch["last"])
             loss = torch.nn.functional.cross_entropy(logits, batch["target"], weight=weights.to(logits.dtype))
             optimiser.zero_grad()
             loss.backward()
@@ -256,7 +258,7 @@ def _copies(sample: tuple[int, int, int, int], settings: TrainSettings) -> int:
     return settings.spatial_repeat if spatial else 1
 
 
-def _answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tensor) -> torch.Tensor:
+def answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tensor) -> torch.Tensor:
     """Logits of the first answer token: each prompt's last position."""
     logits = model(**inputs).logits
     return logits[torch.arange(logits.shape[0]), last]
