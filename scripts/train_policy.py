@@ -1,10 +1,18 @@
 """Train the navsim policy shipped in examples/navsim-policy (behaviour cloning of the expert).
 
-    .venv/bin/python scripts/train_policy.py [--out examples/navsim-policy] [--episodes 500] [--epochs 4]
+    .venv/bin/python scripts/train_policy.py [--out DIR] [--episodes 600] [--epochs 3] [--init DIR]
 
-Reproducible: the random initial weights (seed 0), the train episodes, the noise and the batch
-order are all seeded (the same Transformers line and torch build give the same policy). On the
-project's 2-core CPU the default run takes about an hour and a half. CI never runs it.
+Reproducible: the random initial weights (seed 0), the train episodes, the noise, the mirroring
+and the batch order are all seeded (the same Transformers line and torch build give the same
+policy). A checkpoint is kept after every epoch (``DIR-epochN``); ``--init`` goes on from one,
+and ``training.json`` then records the run it went on from. The shipped policy is two runs:
+
+    .venv/bin/python scripts/train_policy.py --episodes 600 --epochs 3 --demos demos.npz --out run8
+        (stopped after its second epoch: run8-epoch1)
+    .venv/bin/python scripts/train_policy.py --init run8-epoch1 --episodes 600 --epochs 1 --warmup 50 \
+        --lr 2.5e-4 --demos demos.npz --out examples/navsim-policy
+
+On the project's 2-core CPU an epoch of 600 episodes takes about 20 minutes. CI never trains.
 """
 
 from __future__ import annotations
@@ -59,10 +67,10 @@ def main() -> None:
         processor = AutoProcessor.from_pretrained(init)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init)
     earlier = json.loads((args.init / "training.json").read_text()) if args.init else None
-    history: list[dict] = []
 
-    def keep(epoch: int) -> None:  # a checkpoint per epoch, to evaluate while training goes on
-        save_policy(model, args.out.with_name(f"{args.out.name}-epoch{epoch}"), settings, history, earlier)
+    def keep(history: list[dict]) -> None:  # a checkpoint per epoch, to evaluate while training goes on
+        out = args.out.with_name(f"{args.out.name}-epoch{len(history) - 1}")
+        save_policy(model, out, settings, history, earlier)
 
     history = train(model, processor, demos, settings, log, after_epoch=keep)
     save_policy(model, args.out, settings, history, earlier)

@@ -198,11 +198,12 @@ def train(
     demos: Demonstrations,
     settings: TrainSettings,
     log: Callable[[str], None] = print,
-    after_epoch: Callable[[int], None] | None = None,
+    after_epoch: Callable[[list[dict]], None] | None = None,
 ) -> list[dict]:
     """Behaviour cloning: cross-entropy of the expert's answer token at each prompt's last
     position (STOP weighted ``stop_weight``), AdamW with linear warm-up and cosine decay.
-    ``after_epoch(epoch)`` runs after each epoch (the script keeps a checkpoint there)."""
+    ``after_epoch(history)`` runs after each epoch with the epochs so far (the script keeps a
+    checkpoint there)."""
     torch.manual_seed(settings.seed)
     order_rng = random.Random(settings.seed)
     batches = Batches(demos, processor, settings)
@@ -246,7 +247,7 @@ def train(
         log(json.dumps(history[-1]))
         if after_epoch is not None:
             model.eval()
-            after_epoch(epoch)
+            after_epoch(history)
             model.train()
     model.eval()
     return history
