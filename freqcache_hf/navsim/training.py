@@ -152,7 +152,9 @@ class Batches:
             self._ids[key] = ids
         return self._ids[key]
 
-    def make(self, chosen: list[tuple[int, int, int]], mirrored: list[bool] | None = None) -> dict[str, torch.Tensor]:
+    def make(
+        self, chosen: list[tuple[int, int, int, int]], mirrored: list[bool] | None = None
+    ) -> dict[str, torch.Tensor]:
         """A batch of ``chosen`` samples; a ``mirrored`` sample's views are flipped left-right and
         its turn swapped (the mirror image of a room is another room the expert would solve so),
         except a search turn, which is the same in every room."""
