@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from freqcache_hf.cli.evaluate import EvalOptions, load
+from freqcache_hf.navsim.expert import REGIMES
 from freqcache_hf.navsim.task import ACTION_WORDS
 from freqcache_hf.navsim.training import Batches, TrainSettings, answer_logits, collect
 
@@ -45,8 +46,8 @@ def main() -> None:
             answers += [actions[int(k)] for k in logits[:, allowed].argmax(-1)]
 
     counts: dict[str, Counter] = {}
-    for (_, _, expert, _), regime, policy in zip(demos.samples, demos.regimes, answers, strict=True):
-        counts.setdefault(regime, Counter())[(expert, policy)] += 1
+    for (_, _, expert, regime), policy in zip(demos.samples, answers, strict=True):
+        counts.setdefault(REGIMES[regime], Counter())[(expert, policy)] += 1
     correct = sum(expert == policy for (_, _, expert, _), policy in zip(demos.samples, answers, strict=True))
     print(f"{len(answers)} states of {args.episodes} {args.split} episodes: accuracy {correct / len(answers):.3f}")
     for regime, pairs in sorted(counts.items()):

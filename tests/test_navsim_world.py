@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.expert import Expert
+from freqcache_hf.navsim.expert import REGIMES, Expert
 from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
 from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
 
@@ -72,7 +72,7 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (6, 168, 168, 3), dtype=np.uint8)
-    demos = Demonstrations([frames], [(0, 5, FORWARD, 0)], [make_episode("train", 0).instruction])
+    demos = Demonstrations([frames], [(0, 5, FORWARD, REGIMES.index("servo"))], [make_episode("train", 0).instruction])
     batches = Batches(demos, processor, TrainSettings())
     ours = batches.model_inputs(batches.make(demos.samples))
     theirs = step_inputs(processor, make_episode("train", 0), list(frames), NUM_HISTORY)
@@ -89,7 +89,8 @@ def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped_unless_it_se
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     frames = np.random.default_rng(1).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
-    samples = [(0, 3, LEFT, 0), (0, 3, FORWARD, 0), (0, 3, LEFT, 1)]  # the last one a search turn
+    servo, search = REGIMES.index("servo"), REGIMES.index("search")
+    samples = [(0, 3, LEFT, servo), (0, 3, FORWARD, servo), (0, 3, LEFT, search)]
     demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction])
     batches = Batches(demos, processor, TrainSettings())
     batch = batches.make(demos.samples, mirrored=[True, True, True])
@@ -125,5 +126,7 @@ def test_spatial_samples_are_repeated_and_search_turns_are_not():
     from freqcache_hf.navsim.training import TrainSettings, _copies
 
     settings = TrainSettings(spatial_repeat=3)
-    copies = [_copies(s, settings) for s in [(0, 0, STOP, 0), (0, 1, RIGHT, 0), (0, 2, LEFT, 1), (0, 3, FORWARD, 0)]]
+    final, search, servo = (REGIMES.index(name) for name in ("final", "search", "servo"))
+    samples = [(0, 0, STOP, final), (0, 1, RIGHT, servo), (0, 2, LEFT, search), (0, 3, FORWARD, servo)]
+    copies = [_copies(s, settings) for s in samples]
     assert copies == [3, 3, 1, 1]

@@ -16,20 +16,21 @@ import math
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from freqcache_hf.navsim.expert import Expert
+from freqcache_hf.navsim.expert import REGIMES, Expert
 from freqcache_hf.navsim.policy import action_token_ids, step_messages
 from freqcache_hf.navsim.rollout import goal_fields, run_episode
 from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
 from freqcache_hf.prompts import sample_history
 
 MIRRORED = {LEFT: RIGHT, RIGHT: LEFT}
+SEARCH = REGIMES.index("search")
 
 
 @dataclass(frozen=True)
@@ -58,9 +59,8 @@ class Demonstrations:
     """Every view of every collected episode, and one sample per decision."""
 
     frames: list[np.ndarray]  # per episode, (T, H, W, 3) uint8
-    samples: list[tuple[int, int, int, int]]  # (episode, step, expert action, 1 if it was a search turn)
+    samples: list[tuple[int, int, int, int]]  # (episode, step, expert action, its rule: index in REGIMES)
     instructions: list[str]
-    regimes: list[str] = field(default_factory=list)  # per sample, the expert's rule (not saved)
 
 
 def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: str = "train") -> Demonstrations:
@@ -69,28 +69,27 @@ def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: 
 
     rng = random.Random(settings.seed)
     env = world()
-    frames, samples, instructions, regimes = [], [], [], []
+    frames, samples, instructions = [], [], []
     for index in range(settings.episodes):
         episode = make_episode(split, index)
         fields = goal_fields(episode)
         expert = Expert(episode, fields)
-        labels: list[tuple[int, str]] = []
+        labels: list[tuple[int, int]] = []
 
         def act(state, expert=expert, labels=labels) -> int:
             label = expert.act(*state.pose, state.progress)
-            labels.append((label, expert.regime(*state.pose, state.progress)))
+            labels.append((label, REGIMES.index(expert.regime(*state.pose, state.progress))))
             if label != STOP and rng.random() < settings.noise:
                 return rng.choice((FORWARD, LEFT, RIGHT))
             return label
 
         trajectory = run_episode(env, episode, act, settings.max_steps, fields)
         frames.append(np.stack(trajectory.frames))
-        samples += [(index, step, label, int(regime == "search")) for step, (label, regime) in enumerate(labels)]
-        regimes += [regime for _, regime in labels]
+        samples += [(index, step, label, regime) for step, (label, regime) in enumerate(labels)]
         instructions.append(episode.instruction)
         if index % 50 == 0:
             log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
-    return Demonstrations(frames, samples, instructions, regimes)
+    return Demonstrations(frames, samples, instructions)
 
 
 def save_demonstrations(demos: Demonstrations, path: Path) -> None:
@@ -159,12 +158,12 @@ class Batches:
         its turn swapped (the mirror image of a room is another room the expert would solve so),
         except a search turn, which is the same in every room."""
         views, rows, targets, labels = [], [], [], []
-        for k, (episode, step, label, search) in enumerate(chosen):
+        for k, (episode, step, label, regime) in enumerate(chosen):
             history = sample_history(step, self.settings.num_history)
             sample_views = [self.demos.frames[episode][i] for i in [*history, step]]
             if mirrored is not None and mirrored[k]:
                 sample_views = [np.ascontiguousarray(view[:, ::-1]) for view in sample_views]
-                label = label if search else MIRRORED.get(label, label)
+                label = label if regime == SEARCH else MIRRORED.get(label, label)
             views += sample_views
             rows.append(self.prompt_ids(episode, len(history)))
             targets.append(self.targets[label])
@@ -256,8 +255,8 @@ def train(
 
 
 def _copies(sample: tuple[int, int, int, int], settings: TrainSettings) -> int:
-    _, _, label, search = sample
-    spatial = label == STOP or (label in (LEFT, RIGHT) and not search)
+    _, _, label, regime = sample
+    spatial = label == STOP or (label in (LEFT, RIGHT) and regime != SEARCH)
     return settings.spatial_repeat if spatial else 1
 
 
