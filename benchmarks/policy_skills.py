@@ -46,9 +46,9 @@ def main() -> None:
             answers += [actions[int(k)] for k in logits[:, allowed].argmax(-1)]
 
     counts: dict[str, Counter] = {}
-    for (_, _, expert, regime), policy in zip(demos.samples, answers, strict=True):
+    for (_, _, _, expert, regime), policy in zip(demos.samples, answers, strict=True):
         counts.setdefault(REGIMES[regime], Counter())[(expert, policy)] += 1
-    correct = sum(expert == policy for (_, _, expert, _), policy in zip(demos.samples, answers, strict=True))
+    correct = sum(expert == policy for (_, _, _, expert, _), policy in zip(demos.samples, answers, strict=True))
     print(f"{len(answers)} states of {args.episodes} {args.split} episodes: accuracy {correct / len(answers):.3f}")
     for regime, pairs in sorted(counts.items()):
         total = sum(pairs.values())

@@ -69,8 +69,9 @@ def main() -> None:
     earlier = json.loads((args.init / "training.json").read_text()) if args.init else None
 
     def keep(history: list[dict]) -> None:  # a checkpoint per epoch, to evaluate while training goes on
-        out = args.out.with_name(f"{args.out.name}-epoch{len(history) - 1}")
-        save_policy(model, out, settings, history, earlier)
+        if len(history) < settings.epochs:  # the last epoch's is DIR itself
+            out = args.out.with_name(f"{args.out.name}-epoch{len(history) - 1}")
+            save_policy(model, out, settings, history, earlier)
 
     history = train(model, processor, demos, settings, log, after_epoch=keep)
     save_policy(model, args.out, settings, history, earlier)

@@ -72,7 +72,8 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (6, 168, 168, 3), dtype=np.uint8)
-    demos = Demonstrations([frames], [(0, 5, FORWARD, REGIMES.index("servo"))], [make_episode("train", 0).instruction])
+    sample = (0, 5, 5, FORWARD, REGIMES.index("servo"))
+    demos = Demonstrations([frames], [sample], [make_episode("train", 0).instruction])
     batches = Batches(demos, processor, TrainSettings())
     ours = batches.model_inputs(batches.make(demos.samples))
     theirs = step_inputs(processor, make_episode("train", 0), list(frames), NUM_HISTORY)
@@ -90,7 +91,7 @@ def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped_unless_it_se
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     frames = np.random.default_rng(1).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
     servo, search = REGIMES.index("servo"), REGIMES.index("search")
-    samples = [(0, 3, LEFT, servo), (0, 3, FORWARD, servo), (0, 3, LEFT, search)]
+    samples = [(0, 3, 3, LEFT, servo), (0, 3, 3, FORWARD, servo), (0, 3, 3, LEFT, search)]
     demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction])
     batches = Batches(demos, processor, TrainSettings())
     batch = batches.make(demos.samples, mirrored=[True, True, True])
@@ -122,11 +123,29 @@ def test_a_tokenizer_without_the_actions_is_refused(processor):
         action_token_ids(processor.tokenizer)  # the tiny model's tokenizer never learnt "←" alone
 
 
-def test_spatial_samples_are_repeated_and_search_turns_are_not():
-    from freqcache_hf.navsim.training import TrainSettings, _copies
+def test_turned_views_are_the_views_after_turning_with_the_experts_action_there(world):
+    """Turned samples are what the robot would see had it turned one step either way at a servo
+    or final state, with the history of that state, labelled with the expert's action there."""
+    from freqcache_hf.navsim.training import TrainSettings, collect
 
-    settings = TrainSettings(spatial_repeat=3)
-    final, search, servo = (REGIMES.index(name) for name in ("final", "search", "servo"))
-    samples = [(0, 0, STOP, final), (0, 1, RIGHT, servo), (0, 2, LEFT, search), (0, 3, FORWARD, servo)]
-    copies = [_copies(s, settings) for s in samples]
-    assert copies == [3, 3, 1, 1]
+    episode = make_episode("train", 0)  # single goal: progress stays 0
+    demos = collect(TrainSettings(episodes=1, noise=0.0, turned_views=1), log=lambda _: None)
+    visited = [s for s in demos.samples if s[1] == s[2]]
+    turned = [s for s in demos.samples if s[1] != s[2]]
+    assert len(turned) == 2 * sum(REGIMES[s[4]] in ("servo", "final") for s in visited) > 0
+    assert all(s[2] >= len(visited) for s in turned)  # turned views come after the visited ones
+    first = turned[0][1]
+    assert [s[1] for s in turned[:2]] == [first, first] and REGIMES[visited[first][4]] in ("servo", "final")
+
+    world.reset(episode)
+    for _, _, _, label, _ in visited[:first]:  # noise 0: the expert's actions are the ones taken
+        world.step(label)
+    expert = Expert(episode)
+    after_left = world.step(LEFT)
+    left_pose = world.pose
+    world.step(RIGHT)
+    after_right = world.step(RIGHT)
+    seen = [(after_left, left_pose), (after_right, world.pose)]
+    for (_, _, view, label, regime), (frame, pose) in zip(turned[:2], seen, strict=True):
+        assert np.abs(demos.frames[0][view].astype(int) - frame).max() <= 1
+        assert label == expert.act(*pose, 0) and REGIMES[regime] == expert.regime(*pose, 0)

@@ -3,10 +3,14 @@
 Data: the expert drives train-split episodes; with probability ``noise`` a step executes a random
 motion instead of the expert's action (DART-style perturbation, so the data holds the off-course
 states a learner drifts into), and every visited state is labelled with the expert's action
-there. Inputs are built exactly as ``policy.step_inputs`` builds them at evaluation time; the
-image patches are cut here in torch (``patchify``, checked against the processor by the tests)
-because running Transformers' image processor on every sample of every epoch costs more than
-the model.
+there. Where the expert acts on where the goal lies in the view (its ``servo`` and ``final``
+rules), the views ``turned_views`` turns either way are rendered too, with the expert's action at
+those headings: turns towards a goal in view are a tenth of the visited states, and the skill a
+cloned policy learnt last.
+
+Inputs are built exactly as ``policy.step_inputs`` builds them at evaluation time; the image
+patches are cut here in torch (``patchify``, checked against the processor by the tests) because
+running Transformers' image processor on every sample of every epoch costs more than the model.
 """
 
 from __future__ import annotations
@@ -23,10 +27,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.expert import REGIMES, Expert
 from freqcache_hf.navsim.policy import action_token_ids, step_messages
 from freqcache_hf.navsim.rollout import goal_fields, run_episode
-from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
+from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP, make_episode
 from freqcache_hf.prompts import sample_history
 
 MIRRORED = {LEFT: RIGHT, RIGHT: LEFT}
@@ -49,17 +54,17 @@ class TrainSettings:
     seed: int = 0
     max_steps: int = 120
     mirror: float = 0.5  # share of samples shown left-right mirrored, their turns swapped
-    # Copies per epoch of each sample whose answer depends on where the goal lies in the view
-    # (STOP, and every turn but a search turn): a tenth of the data, and the slowest to learn.
-    spatial_repeat: int = 1
+    turned_views: int = 0  # per servo or final state, the views 1..n turns either way (see above)
 
 
 @dataclass
 class Demonstrations:
     """Every view of every collected episode, and one sample per decision."""
 
-    frames: list[np.ndarray]  # per episode, (T, H, W, 3) uint8
-    samples: list[tuple[int, int, int, int]]  # (episode, step, expert action, its rule: index in REGIMES)
+    frames: list[np.ndarray]  # per episode, (V, H, W, 3) uint8: the visited views, then the turned ones
+    # (episode, step, view, expert action, its rule as an index in REGIMES): the history is that of
+    # ``step``, the current view is ``frames[episode][view]`` (``view == step`` for a visited state).
+    samples: list[tuple[int, int, int, int, int]]
     instructions: list[str]
 
 
@@ -74,22 +79,40 @@ def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: 
         episode = make_episode(split, index)
         fields = goal_fields(episode)
         expert = Expert(episode, fields)
-        labels: list[tuple[int, int]] = []
+        visited: list[tuple[int, int]] = []
+        turned: list[tuple[int, np.ndarray, int, int]] = []  # (step, view, label, rule)
 
-        def act(state, expert=expert, labels=labels) -> int:
+        def act(state, expert=expert, visited=visited, turned=turned) -> int:
             label = expert.act(*state.pose, state.progress)
-            labels.append((label, REGIMES.index(expert.regime(*state.pose, state.progress))))
+            regime = expert.regime(*state.pose, state.progress)
+            visited.append((label, REGIMES.index(regime)))
+            if regime in ("servo", "final"):
+                turned.extend(_turned_views(env, expert, state, settings.turned_views))
             if label != STOP and rng.random() < settings.noise:
                 return rng.choice((FORWARD, LEFT, RIGHT))
             return label
 
         trajectory = run_episode(env, episode, act, settings.max_steps, fields)
-        frames.append(np.stack(trajectory.frames))
-        samples += [(index, step, label, regime) for step, (label, regime) in enumerate(labels)]
+        count = len(trajectory.frames)
+        frames.append(np.stack(trajectory.frames + [view for _, view, _, _ in turned]))
+        samples += [(index, step, step, label, regime) for step, (label, regime) in enumerate(visited)]
+        samples += [(index, step, count + k, label, regime) for k, (step, _, label, regime) in enumerate(turned)]
         instructions.append(episode.instruction)
         if index % 50 == 0:
             log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
     return Demonstrations(frames, samples, instructions)
+
+
+def _turned_views(env: Any, expert: Expert, state: Any, turns: int) -> list[tuple[int, np.ndarray, int, int]]:
+    """(step, view, expert action, rule) at the headings 1..``turns`` turns either way of the state's."""
+    x, z, direction = state.pose
+    out = []
+    for k in [k for n in range(1, turns + 1) for k in (n, -n)]:
+        heading = direction + math.radians(TURN_STEP * k)
+        label = expert.act(x, z, heading, state.progress)
+        regime = REGIMES.index(expert.regime(x, z, heading, state.progress))
+        out.append((state.step, env.view_towards(heading), label, regime))
+    return out
 
 
 def save_demonstrations(demos: Demonstrations, path: Path) -> None:
@@ -100,6 +123,8 @@ def save_demonstrations(demos: Demonstrations, path: Path) -> None:
 
 def load_demonstrations(path: Path) -> Demonstrations:
     data = np.load(path)
+    if data["samples"].shape[1] != 5:  # (episode, step, label, flag) before the turned views
+        raise FreqCacheError(f"{path} holds demonstrations of an older layout; collect them again")
     count = len(data["instructions"])
     samples = [tuple(int(v) for v in row) for row in data["samples"]]
     return Demonstrations([data[f"frames_{i}"] for i in range(count)], samples, data["instructions"].tolist())
@@ -152,15 +177,15 @@ class Batches:
         return self._ids[key]
 
     def make(
-        self, chosen: list[tuple[int, int, int, int]], mirrored: list[bool] | None = None
+        self, chosen: list[tuple[int, int, int, int, int]], mirrored: list[bool] | None = None
     ) -> dict[str, torch.Tensor]:
         """A batch of ``chosen`` samples; a ``mirrored`` sample's views are flipped left-right and
         its turn swapped (the mirror image of a room is another room the expert would solve so),
         except a search turn, which is the same in every room."""
         views, rows, targets, labels = [], [], [], []
-        for k, (episode, step, label, regime) in enumerate(chosen):
+        for k, (episode, step, view, label, regime) in enumerate(chosen):
             history = sample_history(step, self.settings.num_history)
-            sample_views = [self.demos.frames[episode][i] for i in [*history, step]]
+            sample_views = [self.demos.frames[episode][i] for i in [*history, view]]
             if mirrored is not None and mirrored[k]:
                 sample_views = [np.ascontiguousarray(view[:, ::-1]) for view in sample_views]
                 label = label if regime == SEARCH else MIRRORED.get(label, label)
@@ -209,8 +234,7 @@ def train(
     order_rng = random.Random(settings.seed)
     batches = Batches(demos, processor, settings)
     optimiser = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
-    epoch_samples = [s for s in demos.samples for _ in range(_copies(s, settings))]
-    per_epoch = math.ceil(len(epoch_samples) / settings.batch_size)
+    per_epoch = math.ceil(len(demos.samples) / settings.batch_size)
     total = per_epoch * settings.epochs
 
     def rate(i: int) -> float:
@@ -224,7 +248,7 @@ def train(
     history = []
     model.train()
     for epoch in range(settings.epochs):
-        samples = list(epoch_samples)
+        samples = list(demos.samples)
         order_rng.shuffle(samples)
         seen, correct, loss_sum, begin = 0, 0, 0.0, time.time()
         for start in range(0, len(samples), settings.batch_size):
@@ -252,12 +276,6 @@ def train(
             model.train()
     model.eval()
     return history
-
-
-def _copies(sample: tuple[int, int, int, int], settings: TrainSettings) -> int:
-    _, _, label, regime = sample
-    spatial = label == STOP or (label in (LEFT, RIGHT) and regime != SEARCH)
-    return settings.spatial_repeat if spatial else 1
 
 
 def answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tensor) -> torch.Tensor:

@@ -117,6 +117,17 @@ class NavWorld:
             raise ValueError(f"not a motion action: {action}")
         return env.render_obs()
 
+    def view_towards(self, direction: float) -> np.ndarray:
+        """The view from the agent's position at heading ``direction`` (radians); the agent keeps
+        its own heading (training renders the turns the expert did not take)."""
+        agent = self.env.agent
+        own = agent.dir
+        agent.dir = direction
+        try:
+            return self.env.render_obs()
+        finally:
+            agent.dir = own
+
     @property
     def pose(self) -> tuple[float, float, float]:
         """The agent's (x, z, direction)."""
