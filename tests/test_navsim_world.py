@@ -72,7 +72,7 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (6, 168, 168, 3), dtype=np.uint8)
-    sample = (0, 5, 5, FORWARD, REGIMES.index("servo"))
+    sample = (0, 5, 5, 0, FORWARD, REGIMES.index("servo"))
     demos = Demonstrations([frames], [sample], [make_episode("train", 0).instruction])
     batches = Batches(demos, processor, TrainSettings())
     ours = batches.model_inputs(batches.make(demos.samples))
@@ -91,7 +91,7 @@ def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped_unless_it_se
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     frames = np.random.default_rng(1).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
     servo, search = REGIMES.index("servo"), REGIMES.index("search")
-    samples = [(0, 3, 3, LEFT, servo), (0, 3, 3, FORWARD, servo), (0, 3, 3, LEFT, search)]
+    samples = [(0, 3, 3, 0, LEFT, servo), (0, 3, 3, 0, FORWARD, servo), (0, 3, 3, 0, LEFT, search)]
     demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction])
     batches = Batches(demos, processor, TrainSettings())
     batch = batches.make(demos.samples, mirrored=[True, True, True])
@@ -132,13 +132,13 @@ def test_turned_views_are_the_views_after_turning_with_the_experts_action_there(
     demos = collect(TrainSettings(episodes=1, noise=0.0, turned_views=1), log=lambda _: None)
     visited = [s for s in demos.samples if s[1] == s[2]]
     turned = [s for s in demos.samples if s[1] != s[2]]
-    assert len(turned) == 2 * sum(REGIMES[s[4]] in ("servo", "final") for s in visited) > 0
+    assert len(turned) == 2 * sum(REGIMES[s[5]] in ("servo", "final") for s in visited) > 0
     assert all(s[2] >= len(visited) for s in turned)  # turned views come after the visited ones
     first = turned[0][1]
-    assert [s[1] for s in turned[:2]] == [first, first] and REGIMES[visited[first][4]] in ("servo", "final")
+    assert [s[1] for s in turned[:2]] == [first, first] and REGIMES[visited[first][5]] in ("servo", "final")
 
     world.reset(episode)
-    for _, _, _, label, _ in visited[:first]:  # noise 0: the expert's actions are the ones taken
+    for *_, label, _ in visited[:first]:  # noise 0: the expert's actions are the ones taken
         world.step(label)
     expert = Expert(episode)
     after_left = world.step(LEFT)
@@ -146,6 +146,30 @@ def test_turned_views_are_the_views_after_turning_with_the_experts_action_there(
     world.step(RIGHT)
     after_right = world.step(RIGHT)
     seen = [(after_left, left_pose), (after_right, world.pose)]
-    for (_, _, view, label, regime), (frame, pose) in zip(turned[:2], seen, strict=True):
+    for (_, _, view, _, label, regime), (frame, pose) in zip(turned[:2], seen, strict=True):
         assert np.abs(demos.frames[0][view].astype(int) - frame).max() <= 1
         assert label == expert.act(*pose, 0) and REGIMES[regime] == expert.regime(*pose, 0)
+
+
+def test_other_goals_ask_the_visited_views_about_another_object_with_the_experts_answer_for_it(world):
+    """The same views under an instruction naming another object of the room, labelled with the
+    expert's action for that object as the goal (the policy must read the instruction)."""
+    import dataclasses
+
+    from freqcache_hf.navsim.training import TrainSettings, collect
+
+    episodes = [make_episode("train", i) for i in range(2)]  # single goal each (checked below)
+    demos = collect(TrainSettings(episodes=2, noise=0.0, other_goals=2), log=lambda _: None)
+    assert demos.instructions[:3] == [episodes[0].instruction, "go to the " + episodes[0].objects[1].name,
+                                      "go to the " + episodes[0].objects[2].name]  # fmt: skip
+    assert demos.instructions[3] == episodes[1].instruction
+    own = [s for s in demos.samples if s[0] == 0 and s[3] == 0]
+    renamed = [s for s in demos.samples if s[0] == 0 and s[3] == 1]
+    assert [s[1:3] for s in renamed] == [s[1:3] for s in own]  # the same views, another name
+    world.reset(episodes[0])
+    expert = Expert(dataclasses.replace(episodes[0], goals=(1,)))
+    for (_, step, _, _, label, regime), (*_, own_label, _) in zip(renamed, own, strict=True):
+        assert label == expert.act(*world.pose, 0) and REGIMES[regime] == expert.regime(*world.pose, 0), step
+        if own_label != STOP:  # noise 0: the episode's own expert drove
+            world.step(own_label)
+    assert any(a[4] != b[4] for a, b in zip(renamed, own, strict=True))  # the name changes answers

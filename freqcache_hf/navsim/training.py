@@ -6,7 +6,10 @@ states a learner drifts into), and every visited state is labelled with the expe
 there. Where the expert acts on where the goal lies in the view (its ``servo`` and ``final``
 rules), the views ``turned_views`` turns either way are rendered too, with the expert's action at
 those headings: turns towards a goal in view are a tenth of the visited states, and the skill a
-cloned policy learnt last.
+cloned policy learnt last. In single-goal episodes the same visited views are also asked about
+``other_goals`` other objects of the room ("go to the red ball" where the goal is the red box),
+with the expert's action for that goal: the answer then depends on the instruction, which a
+policy cloned from one instruction per room can ignore (it stops at whatever stands close).
 
 Inputs are built exactly as ``policy.step_inputs`` builds them at evaluation time; the image
 patches are cut here in torch (``patchify``, checked against the processor by the tests) because
@@ -20,7 +23,7 @@ import math
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +34,7 @@ from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.expert import REGIMES, Expert
 from freqcache_hf.navsim.policy import action_token_ids, step_messages
 from freqcache_hf.navsim.rollout import goal_fields, run_episode
-from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP, make_episode
+from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP, Episode, make_episode
 from freqcache_hf.prompts import sample_history
 
 MIRRORED = {LEFT: RIGHT, RIGHT: LEFT}
@@ -55,6 +58,7 @@ class TrainSettings:
     max_steps: int = 120
     mirror: float = 0.5  # share of samples shown left-right mirrored, their turns swapped
     turned_views: int = 0  # per servo or final state, the views 1..n turns either way (see above)
+    other_goals: int = 0  # per state of a single-goal episode, instructions naming n other objects
 
 
 @dataclass
@@ -62,10 +66,11 @@ class Demonstrations:
     """Every view of every collected episode, and one sample per decision."""
 
     frames: list[np.ndarray]  # per episode, (V, H, W, 3) uint8: the visited views, then the turned ones
-    # (episode, step, view, expert action, its rule as an index in REGIMES): the history is that of
-    # ``step``, the current view is ``frames[episode][view]`` (``view == step`` for a visited state).
-    samples: list[tuple[int, int, int, int, int]]
-    instructions: list[str]
+    # (episode, step, view, instruction, expert action, its rule as an index in REGIMES): the history
+    # is that of ``step``, the current view is ``frames[episode][view]`` (``view == step`` for a
+    # visited state) and the prompt names ``instructions[instruction]``.
+    samples: list[tuple[int, int, int, int, int, int]]
+    instructions: list[str]  # the episodes' own, then the other goals' of each episode
 
 
 def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: str = "train") -> Demonstrations:
@@ -78,29 +83,48 @@ def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: 
     for index in range(settings.episodes):
         episode = make_episode(split, index)
         fields = goal_fields(episode)
-        expert = Expert(episode, fields)
-        visited: list[tuple[int, int]] = []
-        turned: list[tuple[int, np.ndarray, int, int]] = []  # (step, view, label, rule)
-
-        def act(state, expert=expert, visited=visited, turned=turned) -> int:
-            label = expert.act(*state.pose, state.progress)
-            regime = expert.regime(*state.pose, state.progress)
-            visited.append((label, REGIMES.index(regime)))
-            if regime in ("servo", "final"):
-                turned.extend(_turned_views(env, expert, state, settings.turned_views))
-            if label != STOP and rng.random() < settings.noise:
-                return rng.choice((FORWARD, LEFT, RIGHT))
-            return label
-
-        trajectory = run_episode(env, episode, act, settings.max_steps, fields)
-        count = len(trajectory.frames)
-        frames.append(np.stack(trajectory.frames + [view for _, view, _, _ in turned]))
-        samples += [(index, step, step, label, regime) for step, (label, regime) in enumerate(visited)]
-        samples += [(index, step, count + k, label, regime) for k, (step, _, label, regime) in enumerate(turned)]
-        instructions.append(episode.instruction)
+        driver = _NoisyExpert(env, Expert(episode, fields), _other_goal_experts(episode, settings.other_goals),
+                              settings, rng)  # fmt: skip
+        trajectory = run_episode(env, episode, driver, settings.max_steps, fields)
+        frames.append(np.stack(trajectory.frames + [view for _, view, _, _ in driver.turned]))
+        samples += driver.samples(index, len(trajectory.frames), own=len(instructions))
+        instructions += [episode.instruction] + [other.episode.instruction for other in driver.others]
         if index % 50 == 0:
             log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
     return Demonstrations(frames, samples, instructions)
+
+
+class _NoisyExpert:
+    """One episode's driver: the expert's action, or with probability ``noise`` a random motion;
+    it records the expert's label at every visited state, at the turned views and for the other
+    goals (see the module docstring)."""
+
+    def __init__(self, env: Any, expert: Expert, others: list[Expert], settings: TrainSettings,
+                 rng: random.Random) -> None:  # fmt: skip
+        self.env, self.expert, self.others, self.settings, self.rng = env, expert, others, settings, rng
+        self.visited: list[tuple[int, int]] = []  # (label, rule) per step
+        self.turned: list[tuple[int, np.ndarray, int, int]] = []  # (step, view, label, rule)
+        self.renamed: list[tuple[int, int, int, int]] = []  # (step, which other goal, label, rule)
+
+    def __call__(self, state: Any) -> int:
+        label = self.expert.act(*state.pose, state.progress)
+        regime = self.expert.regime(*state.pose, state.progress)
+        self.visited.append((label, REGIMES.index(regime)))
+        if regime in ("servo", "final"):
+            self.turned += _turned_views(self.env, self.expert, state, self.settings.turned_views)
+        for k, other in enumerate(self.others):  # single-goal episodes only: progress is 0
+            self.renamed.append((state.step, k, other.act(*state.pose, 0), REGIMES.index(other.regime(*state.pose, 0))))
+        if label != STOP and self.rng.random() < self.settings.noise:
+            return self.rng.choice((FORWARD, LEFT, RIGHT))
+        return label
+
+    def samples(self, episode: int, count: int, own: int) -> list[tuple[int, int, int, int, int, int]]:
+        """The recorded samples, for ``count`` visited views and the episode's own instruction at
+        index ``own`` (the other goals' follow it)."""
+        out = [(episode, step, step, own, label, regime) for step, (label, regime) in enumerate(self.visited)]
+        turned = enumerate(self.turned, start=count)  # the turned views follow the visited ones
+        out += [(episode, step, view, own, label, regime) for view, (step, _, label, regime) in turned]
+        return out + [(episode, step, step, own + 1 + k, label, regime) for step, k, label, regime in self.renamed]
 
 
 def _turned_views(env: Any, expert: Expert, state: Any, turns: int) -> list[tuple[int, np.ndarray, int, int]]:
@@ -115,6 +139,15 @@ def _turned_views(env: Any, expert: Expert, state: Any, turns: int) -> list[tupl
     return out
 
 
+def _other_goal_experts(episode: Episode, count: int) -> list[Expert]:
+    """Experts for the first ``count`` other objects of a single-goal episode's room as its goal
+    (the distractors sharing the goal's colour and kind come first)."""
+    if len(episode.goals) > 1:
+        return []
+    others = [k for k in range(len(episode.objects)) if k != episode.goals[0]][:count]
+    return [Expert(replace(episode, goals=(k,))) for k in others]
+
+
 def save_demonstrations(demos: Demonstrations, path: Path) -> None:
     """Keep collected demonstrations (a retrained policy then skips the collection)."""
     arrays = {f"frames_{i}": frames for i, frames in enumerate(demos.frames)}
@@ -123,9 +156,9 @@ def save_demonstrations(demos: Demonstrations, path: Path) -> None:
 
 def load_demonstrations(path: Path) -> Demonstrations:
     data = np.load(path)
-    if data["samples"].shape[1] != 5:  # (episode, step, label, flag) before the turned views
+    if data["samples"].shape[1] != 6:  # older layouts lacked the view and instruction columns
         raise FreqCacheError(f"{path} holds demonstrations of an older layout; collect them again")
-    count = len(data["instructions"])
+    count = sum(name.startswith("frames_") for name in data.files)
     samples = [tuple(int(v) for v in row) for row in data["samples"]]
     return Demonstrations([data[f"frames_{i}"] for i in range(count)], samples, data["instructions"].tolist())
 
@@ -164,12 +197,12 @@ class Batches:
         # image tokens; without mm_token_type_ids a forward silently falls back to 1-D positions.
         self.token_types = "mm_token_type_ids" in processor.model_input_names
 
-    def prompt_ids(self, episode: int, n_history: int) -> list[int]:
-        """Token ids of an episode's prompt with ``n_history`` history images (cached: they
-        depend on nothing else)."""
-        key = (episode, n_history)
+    def prompt_ids(self, instruction: int, n_history: int) -> list[int]:
+        """Token ids of the prompt naming ``instructions[instruction]`` with ``n_history`` history
+        images (cached: they depend on nothing else)."""
+        key = (instruction, n_history)
         if key not in self._ids:
-            messages = step_messages(self.demos.instructions[episode], n_history)
+            messages = step_messages(self.demos.instructions[instruction], n_history)
             text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
             pad = self.processor.image_token * self.tokens_per_image
             ids = self.processor.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
@@ -177,20 +210,20 @@ class Batches:
         return self._ids[key]
 
     def make(
-        self, chosen: list[tuple[int, int, int, int, int]], mirrored: list[bool] | None = None
+        self, chosen: list[tuple[int, int, int, int, int, int]], mirrored: list[bool] | None = None
     ) -> dict[str, torch.Tensor]:
         """A batch of ``chosen`` samples; a ``mirrored`` sample's views are flipped left-right and
         its turn swapped (the mirror image of a room is another room the expert would solve so),
         except a search turn, which is the same in every room."""
         views, rows, targets, labels = [], [], [], []
-        for k, (episode, step, view, label, regime) in enumerate(chosen):
+        for k, (episode, step, view, instruction, label, regime) in enumerate(chosen):
             history = sample_history(step, self.settings.num_history)
             sample_views = [self.demos.frames[episode][i] for i in [*history, view]]
             if mirrored is not None and mirrored[k]:
                 sample_views = [np.ascontiguousarray(view[:, ::-1]) for view in sample_views]
                 label = label if regime == SEARCH else MIRRORED.get(label, label)
             views += sample_views
-            rows.append(self.prompt_ids(episode, len(history)))
+            rows.append(self.prompt_ids(instruction, len(history)))
             targets.append(self.targets[label])
             labels.append(label)
         length = max(len(r) for r in rows)
