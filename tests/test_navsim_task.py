@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.geodesic import DistanceField, shortest_path_length
 from freqcache_hf.navsim.rollout import score, track_progress
 from freqcache_hf.navsim.stats import paired_bootstrap_ci
@@ -170,3 +171,13 @@ def test_the_expert_searches_one_way_and_goes_round_what_blocks(side):
     wall = tuple(NavObject(c, "box", 3.5, z) for c, z in zip(("blue", "grey", "green"), (1.8, 3.0, 4.2), strict=True))
     blocked_expert = Expert(open_room((goal, *wall)))
     assert blocked_expert.regime(1.0, 3.0, side * math.radians(90), 0) == "planner"
+
+
+def test_demonstrations_of_an_older_layout_are_refused(tmp_path):
+    from freqcache_hf.navsim.training import load_demonstrations
+
+    path = tmp_path / "old.npz"  # (episode, step, label, flag): before views and instructions
+    np.savez(path, samples=np.zeros((3, 4), dtype=int), instructions=np.array(["go to the red box"]),
+             frames_0=np.zeros((2, 4, 4, 3), dtype=np.uint8))  # fmt: skip
+    with pytest.raises(FreqCacheError, match="older layout; collect them again"):
+        load_demonstrations(path)

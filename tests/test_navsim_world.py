@@ -158,7 +158,7 @@ def test_other_goals_ask_the_visited_views_about_another_object_with_the_experts
 
     from freqcache_hf.navsim.training import TrainSettings, collect
 
-    episodes = [make_episode("train", i) for i in range(2)]  # single goal each (checked below)
+    episodes = [make_episode("train", i) for i in range(2)]  # episode 0 has one goal: it gets other goals
     demos = collect(TrainSettings(episodes=2, noise=0.0, other_goals=2), log=lambda _: None)
     assert demos.instructions[:3] == [episodes[0].instruction, "go to the " + episodes[0].objects[1].name,
                                       "go to the " + episodes[0].objects[2].name]  # fmt: skip

@@ -70,23 +70,25 @@ class Expert:
 
     def act(self, x: float, z: float, direction: float, progress: int) -> int:
         """The action at pose (x, z, direction) with ``progress`` goals already visited."""
+        return self.decide(x, z, direction, progress)[0]
+
+    def decide(self, x: float, z: float, direction: float, progress: int) -> tuple[int, str]:
+        """The action and the rule that chose it (``regime``), computed once."""
         leg = min(progress, len(self.fields) - 1)
         field = self.fields[leg]
         regime = self.regime(x, z, direction, progress)
         turn = bearing(x, z, direction, field.target)
         if regime == "final":
-            if abs(turn) <= FACING:
-                return STOP
-            return LEFT if turn > 0 else RIGHT
+            return (STOP if abs(turn) <= FACING else LEFT if turn > 0 else RIGHT), regime
         if regime == "search":
-            return SEARCH_TURN
+            return SEARCH_TURN, regime
         if regime == "servo":
             ahead = (x, z) + FORWARD_STEP * forward_vector(direction)
             if abs(turn) > DEADBAND:
-                return LEFT if turn > 0 else RIGHT
+                return (LEFT if turn > 0 else RIGHT), regime
             if not blocked(self.episode, *ahead):
-                return FORWARD
-        return self._step_towards(field, x, z, direction, final=leg == len(self.fields) - 1)
+                return FORWARD, regime
+        return self._step_towards(field, x, z, direction, final=leg == len(self.fields) - 1), regime
 
     def _clear_line(self, x: float, z: float, field: DistanceField) -> bool:
         """The straight path to the target is free for the agent's disc (up to its own disc)."""

@@ -107,13 +107,13 @@ class _NoisyExpert:
         self.renamed: list[tuple[int, int, int, int]] = []  # (step, which other goal, label, rule)
 
     def __call__(self, state: Any) -> int:
-        label = self.expert.act(*state.pose, state.progress)
-        regime = self.expert.regime(*state.pose, state.progress)
+        label, regime = self.expert.decide(*state.pose, state.progress)
         self.visited.append((label, REGIMES.index(regime)))
         if regime in ("servo", "final"):
             self.turned += _turned_views(self.env, self.expert, state, self.settings.turned_views)
         for k, other in enumerate(self.others):  # single-goal episodes only: progress is 0
-            self.renamed.append((state.step, k, other.act(*state.pose, 0), REGIMES.index(other.regime(*state.pose, 0))))
+            other_label, other_regime = other.decide(*state.pose, 0)
+            self.renamed.append((state.step, k, other_label, REGIMES.index(other_regime)))
         if label != STOP and self.rng.random() < self.settings.noise:
             return self.rng.choice((FORWARD, LEFT, RIGHT))
         return label
@@ -133,9 +133,8 @@ def _turned_views(env: Any, expert: Expert, state: Any, turns: int) -> list[tupl
     out = []
     for k in [k for n in range(1, turns + 1) for k in (n, -n)]:
         heading = direction + math.radians(TURN_STEP * k)
-        label = expert.act(x, z, heading, state.progress)
-        regime = REGIMES.index(expert.regime(x, z, heading, state.progress))
-        out.append((state.step, env.view_towards(heading), label, regime))
+        label, regime = expert.decide(x, z, heading, state.progress)
+        out.append((state.step, env.view_towards(heading), label, REGIMES.index(regime)))
     return out
 
 
