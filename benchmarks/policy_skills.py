@@ -46,7 +46,7 @@ def main() -> None:
     answers: list[int] = []
     with torch.no_grad():
         for start in range(0, len(demos.samples), 32):
-            batch = batches.make(demos.samples[start : start + 32])
+            batch = batches.make(list(range(start, min(start + 32, len(demos.samples)))))
             logits = answer_logits(loaded.model, batches.model_inputs(batch), batch["last"])
             answers += [actions[int(k)] for k in logits[:, allowed].argmax(-1)]
 

@@ -173,11 +173,25 @@ def test_the_expert_searches_one_way_and_goes_round_what_blocks(side):
     assert blocked_expert.regime(1.0, 3.0, side * math.radians(90), 0) == "planner"
 
 
-def test_demonstrations_of_an_older_layout_are_refused(tmp_path):
+@pytest.mark.parametrize("columns", [4, 6])  # (episode, step, label, flag); then without goal cells
+def test_demonstrations_of_an_older_layout_are_refused(tmp_path, columns):
     from freqcache_hf.navsim.training import load_demonstrations
 
-    path = tmp_path / "old.npz"  # (episode, step, label, flag): before views and instructions
-    np.savez(path, samples=np.zeros((3, 4), dtype=int), instructions=np.array(["go to the red box"]),
+    path = tmp_path / "old.npz"
+    np.savez(path, samples=np.zeros((3, columns), dtype=int), instructions=np.array(["go to the red box"]),
              frames_0=np.zeros((2, 4, 4, 3), dtype=np.uint8))  # fmt: skip
     with pytest.raises(FreqCacheError, match="older layout; collect them again"):
         load_demonstrations(path)
+
+
+def test_demonstrations_come_back_as_saved(tmp_path):
+    from freqcache_hf.navsim.training import Demonstrations, load_demonstrations, save_demonstrations
+
+    cells = np.zeros((2, 6, 6), bool)
+    cells[1, 2, 3] = True
+    demos = Demonstrations([np.ones((2, 4, 4, 3), np.uint8)], [(0, 1, 1, 0, 2, 1), (0, 1, 2, 1, 3, 2)],
+                           ["go to the red box", "go to the blue key"], cells)  # fmt: skip
+    save_demonstrations(demos, tmp_path / "demos.npz")
+    back = load_demonstrations(tmp_path / "demos.npz")
+    assert back.samples == demos.samples and back.instructions == demos.instructions
+    assert np.array_equal(back.goal_cells, cells) and np.array_equal(back.frames[0], demos.frames[0])

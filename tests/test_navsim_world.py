@@ -73,13 +73,15 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (6, 168, 168, 3), dtype=np.uint8)
     sample = (0, 5, 5, 0, FORWARD, REGIMES.index("servo"))
-    demos = Demonstrations([frames], [sample], [make_episode("train", 0).instruction])
+    demos = Demonstrations([frames], [sample], [make_episode("train", 0).instruction], np.zeros((1, 6, 6), bool))
     batches = Batches(demos, processor, TrainSettings())
-    ours = batches.model_inputs(batches.make(demos.samples))
+    ours = batches.model_inputs(batches.make([0]))
     theirs = step_inputs(processor, make_episode("train", 0), list(frames), NUM_HISTORY)
     assert set(theirs) == set(ours)
     for name, value in ours.items():
         torch.testing.assert_close(value, theirs[name], atol=1e-5, rtol=0, check_dtype=False, msg=name)
+    image_positions = torch.nonzero(theirs["input_ids"][0] == processor.image_token_id)[:, 0]
+    assert batches.make([0])["cell_positions"][0].tolist() == image_positions[-36:].tolist()  # the current view's
 
 
 def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped_unless_it_searches(policy_model_dir):
@@ -92,13 +94,16 @@ def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped_unless_it_se
     frames = np.random.default_rng(1).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
     servo, search = REGIMES.index("servo"), REGIMES.index("search")
     samples = [(0, 3, 3, 0, LEFT, servo), (0, 3, 3, 0, FORWARD, servo), (0, 3, 3, 0, LEFT, search)]
-    demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction])
+    cells = np.zeros((3, 6, 6), bool)
+    cells[:, 2, 1] = True  # a goal left of the centre
+    demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction], cells)
     batches = Batches(demos, processor, TrainSettings())
-    batch = batches.make(demos.samples, mirrored=[True, True, True])
+    batch = batches.make([0, 1, 2], mirrored=[True, True, True])
     theirs = step_inputs(processor, make_episode("train", 0), list(frames[:, :, ::-1]), NUM_HISTORY)
     per_sample = theirs["pixel_values"].shape[0]
     torch.testing.assert_close(batch["pixel_values"][:per_sample], theirs["pixel_values"], atol=1e-5, rtol=0)
     assert batch["label"].tolist() == [RIGHT, FORWARD, LEFT]
+    assert batch["goal_cells"].nonzero().tolist() == [[k, 2 * 6 + 4] for k in range(3)]  # now right of the centre
     assert batch["target"].tolist() == [action_token_ids(processor.tokenizer)[a] for a in (RIGHT, FORWARD, LEFT)]
 
 
@@ -173,3 +178,51 @@ def test_other_goals_ask_the_visited_views_about_another_object_with_the_experts
         if own_label != STOP:  # noise 0: the episode's own expert drove
             world.step(own_label)
     assert any(a[4] != b[4] for a, b in zip(renamed, own, strict=True))  # the name changes answers
+
+
+def test_goal_cells_are_the_tokens_showing_the_goal_and_nothing_else(world):
+    """Facing the goal, its tokens lie in the centre columns; facing away, no token shows it;
+    leaving it out changes nothing after."""
+    import math
+
+    from freqcache_hf.navsim.task import bearing
+    from freqcache_hf.navsim.training import goal_cells
+
+    episode = make_episode("train", 0)
+    first = world.reset(episode)
+    x, z, direction = world.pose
+    goal = episode.goals[0]
+    facing = direction + bearing(x, z, direction, episode.objects[goal])
+    view = world.view_towards(facing)
+    cells = goal_cells(view, world.view_without(goal, facing))
+    assert cells.any() and set(np.nonzero(cells)[1]) <= {1, 2, 3, 4} and cells[:, 2:4].any()
+    away = facing + math.pi
+    assert not goal_cells(world.view_towards(away), world.view_without(goal, away)).any()
+    assert np.array_equal(world.view_towards(direction), first)  # the object is back, the agent unmoved
+
+
+def test_the_grounding_loss_trains_the_model_below_its_last_layer(policy_model_dir):
+    """The probe reads the current view's tokens one layer below the last: its gradient reaches
+    the vision tower and the first layers, not the last layer."""
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_hf.navsim.training import Batches, Demonstrations, TrainSettings, grounding_loss
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
+    frames = np.random.default_rng(2).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
+    cells = np.zeros((1, 6, 6), bool)
+    cells[0, 3, 2:4] = True
+    sample = (0, 3, 3, 0, FORWARD, REGIMES.index("servo"))
+    demos = Demonstrations([frames], [sample], [make_episode("train", 0).instruction], cells)
+    batches = Batches(demos, processor, TrainSettings())
+    batch = batches.make([0])
+    outputs = model(**batches.model_inputs(batch), output_hidden_states=True)
+    probe = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
+    grounding_loss(probe, outputs.hidden_states, batch).backward()
+    layers = {int(n.split(".layers.")[1].split(".")[0]) for n, _ in model.named_parameters() if ".layers." in n}
+    grads = {n: p.grad for n, p in model.named_parameters()}
+    last = [g for n, g in grads.items() if f".layers.{max(layers)}." in n]
+    assert all(g is None or not g.any() for g in last)
+    assert any(g is not None and g.any() for n, g in grads.items() if ".layers.0." in n)
+    assert any(g is not None and g.any() for n, g in grads.items() if "visual" in n)

@@ -11,6 +11,14 @@ cloned policy learnt last. In single-goal episodes the same visited views are al
 with the expert's action for that goal: the answer then depends on the instruction, which a
 policy cloned from one instruction per room can ignore (it stops at whatever stands close).
 
+Grounding: every sample also records which merged tokens of its current view show the named goal
+(the pixels that change when MiniWorld renders the view without it). With ``grounding_weight``
+above 0, training adds a linear probe on the language model's image tokens, one layer below the
+last, that must tell those tokens from the rest (binary cross-entropy). The answer token alone
+gives one label per prompt; the probe gives one per token, on exactly the skill the policies
+lacked (which object in view is the one named). The probe is dropped after training: the
+checkpoint is the ordinary model.
+
 Inputs are built exactly as ``policy.step_inputs`` builds them at evaluation time; the image
 patches are cut here in torch (``patchify``, checked against the processor by the tests) because
 running Transformers' image processor on every sample of every epoch costs more than the model.
@@ -59,6 +67,7 @@ class TrainSettings:
     mirror: float = 0.5  # share of samples shown left-right mirrored, their turns swapped
     turned_views: int = 0  # per servo or final state, the views 1..n turns either way (see above)
     other_goals: int = 0  # per state of a single-goal episode, instructions naming n other objects
+    grounding_weight: float = 0.0  # weight of the grounding probe's loss (see above); 0: no probe
 
 
 @dataclass
@@ -71,6 +80,7 @@ class Demonstrations:
     # visited state) and the prompt names ``instructions[instruction]``.
     samples: list[tuple[int, int, int, int, int, int]]
     instructions: list[str]  # the episodes' own, then the other goals' of each episode
+    goal_cells: np.ndarray  # (samples, rows, cols) bool: the merged tokens of the current view showing the named goal
 
 
 def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: str = "train") -> Demonstrations:
@@ -79,62 +89,87 @@ def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: 
 
     rng = random.Random(settings.seed)
     env = world()
-    frames, samples, instructions = [], [], []
+    frames, samples, instructions, cells = [], [], [], []
     for index in range(settings.episodes):
         episode = make_episode(split, index)
         fields = goal_fields(episode)
         driver = _NoisyExpert(env, Expert(episode, fields), _other_goal_experts(episode, settings.other_goals),
                               settings, rng)  # fmt: skip
         trajectory = run_episode(env, episode, driver, settings.max_steps, fields)
-        frames.append(np.stack(trajectory.frames + [view for _, view, _, _ in driver.turned]))
-        samples += driver.samples(index, len(trajectory.frames), own=len(instructions))
+        frames.append(np.stack(trajectory.frames + [view for _, view, *_ in driver.turned]))
+        episode_samples, episode_cells = driver.samples(index, len(trajectory.frames), own=len(instructions))
+        samples += episode_samples
+        cells += episode_cells
         instructions += [episode.instruction] + [other.episode.instruction for other in driver.others]
         if index % 50 == 0:
             log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
-    return Demonstrations(frames, samples, instructions)
+    return Demonstrations(frames, samples, instructions, np.stack(cells))
+
+
+GROUNDING_PIXELS = 16  # pixels of the goal that make a token's 28 x 28 cell one showing it
+
+
+def goal_cells(view: np.ndarray, without: np.ndarray, cell: int = 28) -> np.ndarray:
+    """(rows, cols) bool: the merged tokens of ``view`` that show the object ``without`` lacks
+    (at least ``GROUNDING_PIXELS`` of the token's pixels differ)."""
+    shown = (view != without).any(-1)
+    height, width = shown.shape
+    counts = shown.reshape(height // cell, cell, width // cell, cell).sum((1, 3))
+    return counts >= GROUNDING_PIXELS
 
 
 class _NoisyExpert:
     """One episode's driver: the expert's action, or with probability ``noise`` a random motion;
     it records the expert's label at every visited state, at the turned views and for the other
-    goals (see the module docstring)."""
+    goals, each with the tokens of its view that show its goal (see the module docstring)."""
 
     def __init__(self, env: Any, expert: Expert, others: list[Expert], settings: TrainSettings,
                  rng: random.Random) -> None:  # fmt: skip
         self.env, self.expert, self.others, self.settings, self.rng = env, expert, others, settings, rng
-        self.visited: list[tuple[int, int]] = []  # (label, rule) per step
-        self.turned: list[tuple[int, np.ndarray, int, int]] = []  # (step, view, label, rule)
-        self.renamed: list[tuple[int, int, int, int]] = []  # (step, which other goal, label, rule)
+        self.visited: list[tuple[int, int, np.ndarray]] = []  # (label, rule, goal cells) per step
+        self.turned: list[tuple[int, np.ndarray, int, int, np.ndarray]] = []  # (step, view, label, rule, cells)
+        self.renamed: list[tuple[int, int, int, int, np.ndarray]] = []  # (step, which other, label, rule, cells)
 
     def __call__(self, state: Any) -> int:
         label, regime = self.expert.decide(*state.pose, state.progress)
-        self.visited.append((label, REGIMES.index(regime)))
+        goals, direction = self.expert.episode.goals, state.pose[2]
+        goal = goals[min(state.progress, len(goals) - 1)]
+        cells = goal_cells(state.frames[-1], self.env.view_without(goal, direction))
+        self.visited.append((label, REGIMES.index(regime), cells))
         if regime in ("servo", "final"):
-            self.turned += _turned_views(self.env, self.expert, state, self.settings.turned_views)
+            self.turned += _turned_views(self.env, self.expert, state, self.settings.turned_views, goal)
         for k, other in enumerate(self.others):  # single-goal episodes only: progress is 0
             other_label, other_regime = other.decide(*state.pose, 0)
-            self.renamed.append((state.step, k, other_label, REGIMES.index(other_regime)))
+            other_cells = goal_cells(state.frames[-1], self.env.view_without(other.episode.goals[0], direction))
+            self.renamed.append((state.step, k, other_label, REGIMES.index(other_regime), other_cells))
         if label != STOP and self.rng.random() < self.settings.noise:
             return self.rng.choice((FORWARD, LEFT, RIGHT))
         return label
 
-    def samples(self, episode: int, count: int, own: int) -> list[tuple[int, int, int, int, int, int]]:
-        """The recorded samples, for ``count`` visited views and the episode's own instruction at
-        index ``own`` (the other goals' follow it)."""
-        out = [(episode, step, step, own, label, regime) for step, (label, regime) in enumerate(self.visited)]
+    def samples(self, episode: int, count: int, own: int) -> tuple[list[tuple[int, ...]], list[np.ndarray]]:
+        """The recorded samples and their goal cells, for ``count`` visited views and the
+        episode's own instruction at index ``own`` (the other goals' follow it)."""
+        out = [(episode, step, step, own, label, regime) for step, (label, regime, _) in enumerate(self.visited)]
         turned = enumerate(self.turned, start=count)  # the turned views follow the visited ones
-        out += [(episode, step, view, own, label, regime) for view, (step, _, label, regime) in turned]
-        return out + [(episode, step, step, own + 1 + k, label, regime) for step, k, label, regime in self.renamed]
+        out += [(episode, step, view, own, label, regime) for view, (step, _, label, regime, _) in turned]
+        out += [(episode, step, step, own + 1 + k, label, regime) for step, k, label, regime, _ in self.renamed]
+        cells = [record[-1] for record in [*self.visited, *self.turned, *self.renamed]]
+        return out, cells
 
 
-def _turned_views(env: Any, expert: Expert, state: Any, turns: int) -> list[tuple[int, np.ndarray, int, int]]:
-    """(step, view, expert action, rule) at the headings 1..``turns`` turns either way of the state's."""
+def _turned_views(
+    env: Any, expert: Expert, state: Any, turns: int, goal: int
+) -> list[tuple[int, np.ndarray, int, int, np.ndarray]]:
+    """(step, view, expert action, rule, goal cells) at the headings 1..``turns`` turns either way
+    of the state's."""
     x, z, direction = state.pose
     out = []
     for k in [k for n in range(1, turns + 1) for k in (n, -n)]:
         heading = direction + math.radians(TURN_STEP * k)
         label, regime = expert.decide(x, z, heading, state.progress)
-        out.append((state.step, env.view_towards(heading), label, REGIMES.index(regime)))
+        view = env.view_towards(heading)
+        cells = goal_cells(view, env.view_without(goal, heading))
+        out.append((state.step, view, label, REGIMES.index(regime), cells))
     return out
 
 
@@ -150,16 +185,18 @@ def _other_goal_experts(episode: Episode, count: int) -> list[Expert]:
 def save_demonstrations(demos: Demonstrations, path: Path) -> None:
     """Keep collected demonstrations (a retrained policy then skips the collection)."""
     arrays = {f"frames_{i}": frames for i, frames in enumerate(demos.frames)}
-    np.savez(path, samples=np.array(demos.samples), instructions=np.array(demos.instructions), **arrays)
+    np.savez(path, samples=np.array(demos.samples), instructions=np.array(demos.instructions),
+             goal_cells=demos.goal_cells, **arrays)  # fmt: skip
 
 
 def load_demonstrations(path: Path) -> Demonstrations:
     data = np.load(path)
-    if data["samples"].shape[1] != 6:  # older layouts lacked the view and instruction columns
+    if data["samples"].shape[1] != 6 or "goal_cells" not in data.files:  # older layouts lacked these
         raise FreqCacheError(f"{path} holds demonstrations of an older layout; collect them again")
     count = sum(name.startswith("frames_") for name in data.files)
     samples = [tuple(int(v) for v in row) for row in data["samples"]]
-    return Demonstrations([data[f"frames_{i}"] for i in range(count)], samples, data["instructions"].tolist())
+    frames = [data[f"frames_{i}"] for i in range(count)]
+    return Demonstrations(frames, samples, data["instructions"].tolist(), data["goal_cells"])
 
 
 def patchify(frames: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ...], patch: int = 14,
@@ -179,7 +216,8 @@ def patchify(frames: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ..
 
 class Batches:
     """Training batches: token ids (right-padded), attention mask, pixel values, grids, the
-    position of each prompt's last token and the target token."""
+    position of each prompt's last token, the target token, and the grounding targets: the
+    positions of the current view's tokens and whether each shows the named goal."""
 
     def __init__(self, demos: Demonstrations, processor: Any, settings: TrainSettings) -> None:
         self.demos, self.settings = demos, settings
@@ -188,7 +226,7 @@ class Batches:
         self.targets = action_token_ids(processor.tokenizer)
         self.pad = processor.tokenizer.pad_token_id
         height, width = demos.frames[0].shape[1:3]
-        self.tokens_per_image = (height // 28) * (width // 28)
+        self.tokens_per_image = (height // 28) * (width // 28)  # row-major, as goal_cells' cells
         self.grid = [1, height // 14, width // 14]
         self._ids: dict[tuple[int, int], list[int]] = {}
         self.processor = processor
@@ -208,23 +246,26 @@ class Batches:
             self._ids[key] = ids
         return self._ids[key]
 
-    def make(
-        self, chosen: list[tuple[int, int, int, int, int, int]], mirrored: list[bool] | None = None
-    ) -> dict[str, torch.Tensor]:
-        """A batch of ``chosen`` samples; a ``mirrored`` sample's views are flipped left-right and
-        its turn swapped (the mirror image of a room is another room the expert would solve so),
-        except a search turn, which is the same in every room."""
-        views, rows, targets, labels = [], [], [], []
-        for k, (episode, step, view, instruction, label, regime) in enumerate(chosen):
+    def make(self, chosen: list[int], mirrored: list[bool] | None = None) -> dict[str, torch.Tensor]:
+        """A batch of the samples ``demos.samples[i]`` for ``i`` in ``chosen``; a ``mirrored``
+        sample's views and goal cells are flipped left-right and its turn swapped (the mirror image
+        of a room is another room the expert would solve so), except a search turn, which is the
+        same in every room."""
+        views, rows, targets, labels, cells = [], [], [], [], []
+        for k, index in enumerate(chosen):
+            episode, step, view, instruction, label, regime = self.demos.samples[index]
             history = sample_history(step, self.settings.num_history)
             sample_views = [self.demos.frames[episode][i] for i in [*history, view]]
+            sample_cells = self.demos.goal_cells[index]
             if mirrored is not None and mirrored[k]:
                 sample_views = [np.ascontiguousarray(view[:, ::-1]) for view in sample_views]
+                sample_cells = sample_cells[:, ::-1]
                 label = label if regime == SEARCH else MIRRORED.get(label, label)
             views += sample_views
             rows.append(self.prompt_ids(instruction, len(history)))
             targets.append(self.targets[label])
             labels.append(label)
+            cells.append(sample_cells.reshape(-1))
         length = max(len(r) for r in rows)
         input_ids = torch.full((len(rows), length), self.pad)
         attention = torch.zeros((len(rows), length), dtype=torch.long)
@@ -239,10 +280,17 @@ class Batches:
             "last": torch.tensor([len(r) - 1 for r in rows]),
             "target": torch.tensor(targets),
             "label": torch.tensor(labels),
+            "cell_positions": self.current_view_positions(input_ids),
+            "goal_cells": torch.from_numpy(np.stack(cells)).float(),
         }
         if self.token_types:
             batch["mm_token_type_ids"] = (input_ids == self.processor.image_token_id).long()
         return batch
+
+    def current_view_positions(self, input_ids: torch.Tensor) -> torch.Tensor:
+        """(batch, tokens per image): where each prompt holds its current view, its last image tokens."""
+        image = input_ids == self.processor.image_token_id
+        return torch.stack([torch.nonzero(row)[-self.tokens_per_image :, 0] for row in image])
 
     def model_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """What the model's forward takes, as the processor would have given it."""
@@ -259,48 +307,48 @@ def train(
     after_epoch: Callable[[list[dict]], None] | None = None,
 ) -> list[dict]:
     """Behaviour cloning: cross-entropy of the expert's answer token at each prompt's last
-    position (STOP weighted ``stop_weight``), AdamW with linear warm-up and cosine decay.
-    ``after_epoch(history)`` runs after each epoch with the epochs so far (the script keeps a
-    checkpoint there)."""
+    position (STOP weighted ``stop_weight``), plus ``grounding_weight`` times the grounding
+    probe's loss; AdamW with linear warm-up and cosine decay. ``after_epoch(history)`` runs after
+    each epoch with the epochs so far (the script keeps a checkpoint there)."""
     torch.manual_seed(settings.seed)
     order_rng = random.Random(settings.seed)
     batches = Batches(demos, processor, settings)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    probe = None
+    parameters = list(model.parameters())
+    if settings.grounding_weight > 0:  # trained beside the model, dropped afterwards
+        probe = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
+        parameters += list(probe.parameters())
     per_epoch = math.ceil(len(demos.samples) / settings.batch_size)
-    total = per_epoch * settings.epochs
-
-    def rate(i: int) -> float:
-        if i < settings.warmup:
-            return (i + 1) / settings.warmup
-        return 0.5 * (1 + math.cos(math.pi * (i - settings.warmup) / max(1, total - settings.warmup)))
-
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, rate)
+    optimiser, schedule = _optimiser(parameters, settings, per_epoch * settings.epochs)
     weights = torch.ones(model.lm_head.out_features)
     weights[batches.targets[STOP]] = settings.stop_weight
     history = []
     model.train()
     for epoch in range(settings.epochs):
-        samples = list(demos.samples)
+        samples = list(range(len(demos.samples)))
         order_rng.shuffle(samples)
-        seen, correct, loss_sum, begin = 0, 0, 0.0, time.time()
+        seen, correct, loss_sum, grounded, begin = 0, 0, 0.0, 0.0, time.time()
         for start in range(0, len(samples), settings.batch_size):
             chosen = samples[start : start + settings.batch_size]
             batch = batches.make(chosen, [order_rng.random() < settings.mirror for _ in chosen])
-            logits = answer_logits(model, batches.model_inputs(batch), batch["last"])
-            loss = torch.nn.functional.cross_entropy(logits, batch["target"], weight=weights.to(logits.dtype))
+            logits, answer, grounding = _losses(model, batches, batch, weights, probe)
+            loss = answer + settings.grounding_weight * grounding
             optimiser.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            torch.nn.utils.clip_grad_norm_(parameters, 1.0)
             optimiser.step()
             schedule.step()
-            seen += len(batch["target"])
+            seen += len(chosen)
             correct += int((logits.argmax(-1) == batch["target"]).sum())
-            loss_sum += loss.item() * len(batch["target"])
+            loss_sum += loss.item() * len(chosen)
+            grounded += grounding.item() * len(chosen)
             if (start // settings.batch_size) % 100 == 0:
-                log(f"epoch {epoch} batch {start // settings.batch_size}/{per_epoch} loss {loss_sum / seen:.3f} "
-                    f"acc {correct / seen:.3f} ({time.time() - begin:.0f} s)")  # fmt: skip
-        seconds = time.time() - begin
-        history.append({"epoch": epoch, "loss": loss_sum / seen, "accuracy": correct / seen, "seconds": seconds})
+                log(
+                    f"epoch {epoch} batch {start // settings.batch_size}/{per_epoch} loss {loss_sum / seen:.3f} "
+                    f"acc {correct / seen:.3f} grounding {grounded / seen:.3f} ({time.time() - begin:.0f} s)"
+                )
+        history.append({"epoch": epoch, "loss": loss_sum / seen, "accuracy": correct / seen,
+                        "grounding_loss": grounded / seen, "seconds": time.time() - begin})  # fmt: skip
         log(json.dumps(history[-1]))
         if after_epoch is not None:
             model.eval()
@@ -308,6 +356,40 @@ def train(
             model.train()
     model.eval()
     return history
+
+
+def _optimiser(parameters: list[torch.nn.Parameter], settings: TrainSettings, total: int) -> tuple[Any, Any]:
+    """AdamW and its schedule: ``warmup`` batches of linear warm-up, then cosine decay to 0 at ``total``."""
+    optimiser = torch.optim.AdamW(parameters, lr=settings.lr, weight_decay=settings.weight_decay)
+
+    def rate(i: int) -> float:
+        if i < settings.warmup:
+            return (i + 1) / settings.warmup
+        return 0.5 * (1 + math.cos(math.pi * (i - settings.warmup) / max(1, total - settings.warmup)))
+
+    return optimiser, torch.optim.lr_scheduler.LambdaLR(optimiser, rate)
+
+
+def _losses(
+    model: Any, batches: Batches, batch: dict, weights: torch.Tensor, probe: torch.nn.Linear | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The answer logits, the answer's cross-entropy and the grounding loss (0 without a probe)."""
+    outputs = model(**batches.model_inputs(batch), output_hidden_states=probe is not None)
+    logits = outputs.logits[torch.arange(len(batch["last"])), batch["last"]]
+    answer = torch.nn.functional.cross_entropy(logits, batch["target"], weight=weights.to(logits.dtype))
+    if probe is None:
+        return logits, answer, torch.zeros((), dtype=answer.dtype)
+    return logits, answer, grounding_loss(probe, outputs.hidden_states, batch)
+
+
+def grounding_loss(probe: torch.nn.Linear, hidden_states: tuple[torch.Tensor, ...], batch: dict) -> torch.Tensor:
+    """Binary cross-entropy of the probe telling the current view's goal tokens from the rest, on
+    the hidden states one layer below the last: the last layer's attention reads them, so the
+    answer can use what the probe asks for."""
+    states = hidden_states[-2]
+    rows = torch.arange(states.shape[0])[:, None]
+    scores = probe(states[rows, batch["cell_positions"]]).squeeze(-1)
+    return torch.nn.functional.binary_cross_entropy_with_logits(scores, batch["goal_cells"].to(scores.dtype))
 
 
 def answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tensor) -> torch.Tensor:

@@ -90,6 +90,7 @@ class NavWorld:
     def __init__(self, size: int = OBS_SIZE) -> None:
         mw = _miniworld()
         self.size = size
+        self.objects: list[Any] = []  # the episode's objects as MiniWorld entities, set by reset
         try:
             self.env = _env_class(mw)(
                 max_episode_steps=10**9, params=_params(mw), obs_width=size, obs_height=size, domain_rand=False
@@ -104,6 +105,8 @@ class NavWorld:
         """Build ``episode``'s room and return the first view, ``(size, size, 3)`` uint8."""
         self.env.episode = episode
         obs, _ = self.env.reset(seed=episode.seed)
+        self.objects = [ent for ent in self.env.entities if ent is not self.env.agent]  # episode.objects' order
+        assert len(self.objects) == len(episode.objects), "MiniWorld placed other entities than the episode's"
         return obs
 
     def step(self, action: int) -> np.ndarray:
@@ -127,6 +130,19 @@ class NavWorld:
             return self.env.render_obs()
         finally:
             agent.dir = own
+
+    def view_without(self, index: int, direction: float) -> np.ndarray:
+        """The view at heading ``direction`` with object ``index`` of the episode left out: the
+        pixels where it differs from the full view are the ones showing that object, occlusion
+        included (training's grounding targets)."""
+        entities = self.env.entities
+        hidden = self.objects[index]
+        place = entities.index(hidden)
+        entities.pop(place)
+        try:
+            return self.view_towards(direction)
+        finally:
+            entities.insert(place, hidden)
 
     @property
     def pose(self) -> tuple[float, float, float]:
