@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.navsim.policy import PolicyDriver
 from freqcache_hf.navsim.training import (
     TrainSettings,
     collect,
@@ -48,25 +49,28 @@ def main() -> None:
         parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
     args = parser.parse_args()
     settings = TrainSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainSettings)})
+    if settings.dagger > 0 and args.init is None:
+        parser.error("--dagger rolls out the policy training goes on from: give it with --init")
     torch.manual_seed(settings.seed)
 
     def log(message: str) -> None:
         print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
 
     log(f"settings: {settings}")
+    with tempfile.TemporaryDirectory() as tmp:
+        init = args.init or save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
+        processor = AutoProcessor.from_pretrained(init)
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init).eval()
+    earlier = json.loads((args.init / "training.json").read_text()) if args.init else None
     if args.demos is not None and args.demos.is_file():
         demos = load_demonstrations(args.demos)
         log(f"demonstrations from {args.demos}")
     else:
-        demos = collect(settings, log)
+        learner = PolicyDriver(model, processor, settings.num_history) if settings.dagger > 0 else None
+        demos = collect(settings, log, learner=learner)
         if args.demos is not None:
             save_demonstrations(demos, args.demos)
     log(f"{len(demos.samples)} samples from {settings.episodes} episodes")
-    with tempfile.TemporaryDirectory() as tmp:
-        init = args.init or save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
-        processor = AutoProcessor.from_pretrained(init)
-        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init)
-    earlier = json.loads((args.init / "training.json").read_text()) if args.init else None
 
     def keep(history: list[dict]) -> None:  # a checkpoint per epoch, to evaluate while training goes on
         if len(history) < settings.epochs:  # the last epoch's is DIR itself

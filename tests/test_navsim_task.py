@@ -195,3 +195,10 @@ def test_demonstrations_come_back_as_saved(tmp_path):
     back = load_demonstrations(tmp_path / "demos.npz")
     assert back.samples == demos.samples and back.instructions == demos.instructions
     assert np.array_equal(back.goal_cells, cells) and np.array_equal(back.frames[0], demos.frames[0])
+
+
+def test_dagger_without_a_policy_is_refused():
+    from freqcache_hf.navsim.training import TrainSettings, collect
+
+    with pytest.raises(FreqCacheError, match="DAgger collection needs a policy"):
+        collect(TrainSettings(episodes=1, dagger=0.5), log=lambda _: None)

@@ -226,3 +226,24 @@ def test_the_grounding_loss_trains_the_model_below_its_last_layer(policy_model_d
     assert all(g is None or not g.any() for g in last)
     assert any(g is not None and g.any() for n, g in grads.items() if ".layers.0." in n)
     assert any(g is not None and g.any() for n, g in grads.items() if "visual" in n)
+
+
+def test_dagger_drives_with_the_learner_and_labels_with_the_expert(world):
+    """With ``dagger`` 1 every step is the learner's (a STOP the expert would not make excepted),
+    and every visited state is labelled with the expert's action there."""
+    from freqcache_hf.navsim.training import TrainSettings, collect
+
+    episode = make_episode("train", 0)  # single goal: progress stays 0
+    asked = []
+
+    def learner(state):
+        asked.append(state.step)
+        return STOP if state.step == 0 else RIGHT
+
+    demos = collect(TrainSettings(episodes=1, dagger=1.0, max_steps=6), log=lambda _: None, learner=learner)
+    assert asked == list(range(6)) and [s[1] for s in demos.samples] == list(range(6))
+    world.reset(episode)
+    expert = Expert(episode)
+    for _, step, _, _, label, _ in demos.samples:
+        assert label == expert.act(*world.pose, 0) != STOP
+        world.step(label if step == 0 else RIGHT)  # the learner's STOP gave way to the expert's action

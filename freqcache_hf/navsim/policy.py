@@ -92,3 +92,20 @@ class ActionReader:
         if token not in self.by_token:
             raise FreqCacheError(f"the policy answered token {token}, which is no action; is this a navsim policy?")
         return self.by_token[token]
+
+
+class PolicyDriver:
+    """A policy checkpoint as a driver for ``rollout.run_episode``: its greedy answer to each
+    step's views, with full compute (training's DAgger rollouts; ``freqcache eval`` adds the cache
+    and the timing around the same call)."""
+
+    def __init__(self, model: Any, processor: Any, num_history: int) -> None:
+        self.model, self.processor, self.num_history = model, processor, num_history
+        self.generate = generate_kwargs(processor.tokenizer)
+        self.reader = ActionReader(processor.tokenizer)
+
+    def __call__(self, state: Any) -> int:
+        inputs = step_inputs(self.processor, state.episode, state.frames, self.num_history).to(self.model.device)
+        with torch.no_grad():
+            output = self.model.generate(**inputs, **self.generate)
+        return self.reader(output, inputs["input_ids"].shape[1])

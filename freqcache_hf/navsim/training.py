@@ -3,7 +3,11 @@
 Data: the expert drives train-split episodes; with probability ``noise`` a step executes a random
 motion instead of the expert's action (DART-style perturbation, so the data holds the off-course
 states a learner drifts into), and every visited state is labelled with the expert's action
-there. Where the expert acts on where the goal lies in the view (its ``servo`` and ``final``
+there. With ``dagger`` above 0 a policy (the one training goes on from) takes that share of the
+steps instead (DAgger): the data then holds the states that policy drives itself into — turning
+back and forth between two headings, walking into a wall — with the expert's way out. A STOP of
+the policy where the expert would not stop is replaced by the expert's action, so the episode
+goes on. Where the expert acts on where the goal lies in the view (its ``servo`` and ``final``
 rules), the views ``turned_views`` turns either way are rendered too, with the expert's action at
 those headings: turns towards a goal in view are a tenth of the visited states, and the skill a
 cloned policy learnt last. In single-goal episodes the same visited views are also asked about
@@ -68,6 +72,7 @@ class TrainSettings:
     turned_views: int = 0  # per servo or final state, the views 1..n turns either way (see above)
     other_goals: int = 0  # per state of a single-goal episode, instructions naming n other objects
     grounding_weight: float = 0.0  # weight of the grounding probe's loss (see above); 0: no probe
+    dagger: float = 0.0  # share of collection steps driven by the policy training goes on from (see above)
 
 
 @dataclass
@@ -83,10 +88,18 @@ class Demonstrations:
     goal_cells: np.ndarray  # (samples, rows, cols) bool: the merged tokens of the current view showing the named goal
 
 
-def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: str = "train") -> Demonstrations:
-    """Roll the noisy expert out on the first ``settings.episodes`` episodes of ``split``."""
+def collect(
+    settings: TrainSettings,
+    log: Callable[[str], None] = print,
+    split: str = "train",
+    learner: Callable[[Any], int] | None = None,
+) -> Demonstrations:
+    """Roll the noisy expert (and ``learner``, a ``PolicyDriver``, on a ``dagger`` share of the
+    steps) out on the first ``settings.episodes`` episodes of ``split``."""
     from freqcache_hf.navsim.world import world
 
+    if (settings.dagger > 0) != (learner is not None):
+        raise FreqCacheError("DAgger collection needs a policy to go on from (--init), and only DAgger uses one")
     rng = random.Random(settings.seed)
     env = world()
     frames, samples, instructions, cells = [], [], [], []
@@ -94,7 +107,7 @@ def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: 
         episode = make_episode(split, index)
         fields = goal_fields(episode)
         driver = _NoisyExpert(env, Expert(episode, fields), _other_goal_experts(episode, settings.other_goals),
-                              settings, rng)  # fmt: skip
+                              settings, rng, learner)  # fmt: skip
         trajectory = run_episode(env, episode, driver, settings.max_steps, fields)
         frames.append(np.stack(trajectory.frames + [view for _, view, *_ in driver.turned]))
         episode_samples, episode_cells = driver.samples(index, len(trajectory.frames), own=len(instructions))
@@ -124,8 +137,9 @@ class _NoisyExpert:
     goals, each with the tokens of its view that show its goal (see the module docstring)."""
 
     def __init__(self, env: Any, expert: Expert, others: list[Expert], settings: TrainSettings,
-                 rng: random.Random) -> None:  # fmt: skip
+                 rng: random.Random, learner: Callable[[Any], int] | None = None) -> None:  # fmt: skip
         self.env, self.expert, self.others, self.settings, self.rng = env, expert, others, settings, rng
+        self.learner = learner
         self.visited: list[tuple[int, int, np.ndarray]] = []  # (label, rule, goal cells) per step
         self.turned: list[tuple[int, np.ndarray, int, int, np.ndarray]] = []  # (step, view, label, rule, cells)
         self.renamed: list[tuple[int, int, int, int, np.ndarray]] = []  # (step, which other, label, rule, cells)
@@ -142,6 +156,9 @@ class _NoisyExpert:
             other_label, other_regime = other.decide(*state.pose, 0)
             other_cells = goal_cells(state.frames[-1], self.env.view_without(other.episode.goals[0], direction))
             self.renamed.append((state.step, k, other_label, REGIMES.index(other_regime), other_cells))
+        if self.learner is not None and self.rng.random() < self.settings.dagger:
+            action = self.learner(state)
+            return label if action == STOP and label != STOP else action
         if label != STOP and self.rng.random() < self.settings.noise:
             return self.rng.choice((FORWARD, LEFT, RIGHT))
         return label
