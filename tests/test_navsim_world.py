@@ -80,7 +80,7 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
     assert set(theirs) == set(ours)
     for name, value in ours.items():
         torch.testing.assert_close(value, theirs[name], atol=1e-5, rtol=0, check_dtype=False, msg=name)
-    image_positions = torch.nonzero(theirs["input_ids"][0] == processor.image_token_id)[:, 0]
+    image_positions = torch.nonzero(theirs["input_ids"][0] == batches.image_token_id)[:, 0]
     assert batches.make([0])["cell_positions"][0].tolist() == image_positions[-36:].tolist()  # the current view's
 
 

@@ -247,6 +247,7 @@ class Batches:
         self.grid = [1, height // 14, width // 14]
         self._ids: dict[tuple[int, int], list[int]] = {}
         self.processor = processor
+        self.image_token_id = processor.tokenizer.convert_tokens_to_ids(processor.image_token)  # 4.51's lacks the id
         # Transformers 5 computes M-RoPE's 2-D image positions only when told which tokens are
         # image tokens; without mm_token_type_ids a forward silently falls back to 1-D positions.
         self.token_types = "mm_token_type_ids" in processor.model_input_names
@@ -301,12 +302,12 @@ class Batches:
             "goal_cells": torch.from_numpy(np.stack(cells)).float(),
         }
         if self.token_types:
-            batch["mm_token_type_ids"] = (input_ids == self.processor.image_token_id).long()
+            batch["mm_token_type_ids"] = (input_ids == self.image_token_id).long()
         return batch
 
     def current_view_positions(self, input_ids: torch.Tensor) -> torch.Tensor:
         """(batch, tokens per image): where each prompt holds its current view, its last image tokens."""
-        image = input_ids == self.processor.image_token_id
+        image = input_ids == self.image_token_id
         return torch.stack([torch.nonzero(row)[-self.tokens_per_image :, 0] for row in image])
 
     def model_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
