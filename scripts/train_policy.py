@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.policy import PolicyDriver
 from freqcache_hf.navsim.training import (
     TrainSettings,
@@ -48,7 +49,10 @@ def main() -> None:
     for field in dataclasses.fields(TrainSettings):
         parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
     args = parser.parse_args()
-    settings = TrainSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainSettings)})
+    try:
+        settings = TrainSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainSettings)})
+    except FreqCacheError as error:
+        parser.error(str(error))
     if settings.dagger > 0 and args.init is None:
         parser.error("--dagger rolls out the policy training goes on from: give it with --init")
     torch.manual_seed(settings.seed)

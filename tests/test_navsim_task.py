@@ -202,3 +202,11 @@ def test_dagger_without_a_policy_is_refused():
 
     with pytest.raises(FreqCacheError, match="DAgger collection needs a policy"):
         collect(TrainSettings(episodes=1, dagger=0.5), log=lambda _: None)
+
+
+@pytest.mark.parametrize(("setting", "value"), [("dagger", 1.5), ("noise", -0.1), ("grounding_weight", -1.0)])
+def test_training_settings_out_of_range_are_refused(setting, value):
+    from freqcache_hf.navsim.training import TrainSettings
+
+    with pytest.raises(FreqCacheError, match=setting):
+        TrainSettings(**{setting: value})

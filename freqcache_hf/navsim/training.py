@@ -74,6 +74,13 @@ class TrainSettings:
     grounding_weight: float = 0.0  # weight of the grounding probe's loss (see above); 0: no probe
     dagger: float = 0.0  # share of collection steps driven by the policy training goes on from (see above)
 
+    def __post_init__(self) -> None:
+        for name in ("noise", "mirror", "dagger"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise FreqCacheError(f"{name} is a share of steps or samples, 0 to 1, not {getattr(self, name)}")
+        if self.grounding_weight < 0:
+            raise FreqCacheError(f"grounding_weight must be 0 or more, not {self.grounding_weight}")
+
 
 @dataclass
 class Demonstrations:
