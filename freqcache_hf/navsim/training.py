@@ -7,7 +7,9 @@ there. With ``dagger`` above 0 a policy (the one training goes on from) takes th
 steps instead (DAgger): the data then holds the states that policy drives itself into — turning
 back and forth between two headings, walking into a wall — with the expert's way out. A STOP of
 the policy where the expert would not stop is replaced by the expert's action, so the episode
-goes on. Where the expert acts on where the goal lies in the view (its ``servo`` and ``final``
+goes on (one round of it made run 15 worse, docs/default-preset.md section 7).
+
+Where the expert acts on where the goal lies in the view (its ``servo`` and ``final``
 rules), the views ``turned_views`` turns either way are rendered too, with the expert's action at
 those headings: turns towards a goal in view are a tenth of the visited states, and the skill a
 cloned policy learnt last. In single-goal episodes the same visited views are also asked about
