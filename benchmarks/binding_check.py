@@ -1,13 +1,16 @@
 """Can the `policy` architecture learn to bind the instruction to what it sees? A synthetic check.
 
-    .venv/bin/python benchmarks/binding_check.py [--theta 20] [--batches 300]
+    .venv/bin/python benchmarks/binding_check.py [--theta 20] [--batches 300] [--lr 5e-4]
+        [--grounding-weight 0] [--mrope 8,12,12]
 
 Two squares of different colours on grey; the instruction names one ("go to the red box") and
 the answer is the side it lies on (← or →). The other square is drawn at random, so an answer
-that ignores the instruction scores 0.5. A fresh `policy`-size model with rope θ ``--theta`` is
+that ignores the instruction scores 0.5. A fresh `policy`-size model with rope θ ``--theta``
+(and ``--mrope``'s split of the rotary frequencies between time, height and width, if given) is
 trained by the navsim training loop (no history frames, no mirroring) on ``--batches`` batches
-of 16 and tested on 400 new frames. The navsim policies need this binding to pick the goal
-among distractors of its colour or kind.
+of 16 and tested on 400 new frames; ``--grounding-weight`` adds training's grounding probe, whose
+targets are the tokens showing the named square. The navsim policies need this binding to pick
+the goal among distractors of its colour or kind.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 from freqcache_hf.navsim.expert import REGIMES
 from freqcache_hf.navsim.task import LEFT, RIGHT
-from freqcache_hf.navsim.training import Batches, Demonstrations, TrainSettings, answer_logits, train
+from freqcache_hf.navsim.training import Batches, Demonstrations, TrainSettings, answer_logits, goal_cells, train
 from freqcache_hf.testing import save_tiny_model
 
 RGB = {"red": (220, 30, 30), "blue": (30, 60, 220), "green": (30, 200, 40), "yellow": (230, 220, 30)}
@@ -35,27 +38,32 @@ SIZE, SQUARE = 168, 28
 def frames(count: int, rng: random.Random) -> Demonstrations:
     """``count`` one-frame samples: the named square's side is the answer."""
     names = list(RGB)
-    views, samples = [], []
+    views, samples, cells = [], [], []
     for index in range(count):
         view = np.full((SIZE, SIZE, 3), 128, np.uint8)
         named, other = rng.sample(names, 2)
         columns = rng.sample(range(0, SIZE - SQUARE, 14), 2)
         while abs(columns[0] - columns[1]) < SQUARE:
             columns = rng.sample(range(0, SIZE - SQUARE, 14), 2)
-        for colour, x in zip((named, other), columns, strict=True):
+        for colour, x in zip((other, named), columns[::-1], strict=True):
             y = rng.randrange(40, 120)
+            without = view.copy()  # the named square is drawn last: `without` then lacks it
             view[y : y + SQUARE, x : x + SQUARE] = RGB[colour]
+        cells.append(goal_cells(view, without))
         label = LEFT if columns[0] + SQUARE // 2 < SIZE // 2 else RIGHT
         views.append(view[None])
         samples.append((index, 0, 0, names.index(named), label, REGIMES.index("servo")))
     instructions = [f"go to the {colour} box" for colour in names]
-    return Demonstrations(views, samples, instructions, np.zeros((count, 6, 6), bool))
+    return Demonstrations(views, samples, instructions, np.stack(cells))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--theta", type=float, default=20.0)
     parser.add_argument("--batches", type=int, default=300)
+    parser.add_argument("--lr", type=float, default=5e-4)
+    parser.add_argument("--grounding-weight", type=float, default=0.0)
+    parser.add_argument("--mrope", default=None, help="mrope_section as t,h,w (the policy size's: 8,12,12)")
     args = parser.parse_args()
     rng = random.Random(0)
     train_set, test_set = frames(16 * args.batches, rng), frames(400, rng)
@@ -63,10 +71,13 @@ def main() -> None:
         path = save_tiny_model(Path(tmp) / "model", size="policy", seed=0)
         config = json.loads((path / "config.json").read_text())
         config["rope_theta"] = args.theta
+        if args.mrope:
+            config["rope_scaling"]["mrope_section"] = [int(n) for n in args.mrope.split(",")]
         (path / "config.json").write_text(json.dumps(config))
         processor = AutoProcessor.from_pretrained(path)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(path)
-    settings = TrainSettings(epochs=1, lr=5e-4, warmup=30, mirror=0.0, stop_weight=1.0, num_history=0)
+    settings = TrainSettings(epochs=1, lr=args.lr, warmup=30, mirror=0.0, stop_weight=1.0, num_history=0,
+                             grounding_weight=args.grounding_weight)  # fmt: skip
     begin = time.time()
     train(model, processor, train_set, settings, log=lambda message: print(message, flush=True))
     batches, correct = Batches(test_set, processor, settings), 0
