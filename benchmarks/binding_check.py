@@ -1,7 +1,7 @@
 """Can the `policy` architecture learn to bind the instruction to what it sees? A synthetic check.
 
     .venv/bin/python benchmarks/binding_check.py [--theta 20] [--batches 300] [--lr 5e-4]
-        [--grounding-weight 0] [--mrope 8,12,12]
+        [--grounding-weight 0] [--mrope 8,12,12] [--seed 0]
 
 Two squares of different colours on grey; the instruction names one ("go to the red box") and
 the answer is the side it lies on (← or →). The other square is drawn at random, so an answer
@@ -63,12 +63,13 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=300)
     parser.add_argument("--lr", type=float, default=5e-4)
     parser.add_argument("--grounding-weight", type=float, default=0.0)
+    parser.add_argument("--seed", type=int, default=0, help="Seeds the frames, the weights and the batch order.")
     parser.add_argument("--mrope", default=None, help="mrope_section as t,h,w (the policy size's: 8,12,12)")
     args = parser.parse_args()
-    rng = random.Random(0)
+    rng = random.Random(args.seed)
     train_set, test_set = frames(16 * args.batches, rng), frames(400, rng)
     with tempfile.TemporaryDirectory() as tmp:
-        path = save_tiny_model(Path(tmp) / "model", size="policy", seed=0)
+        path = save_tiny_model(Path(tmp) / "model", size="policy", seed=args.seed)
         config = json.loads((path / "config.json").read_text())
         config["rope_theta"] = args.theta
         if args.mrope:
@@ -77,7 +78,7 @@ def main() -> None:
         processor = AutoProcessor.from_pretrained(path)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(path)
     settings = TrainSettings(epochs=1, lr=args.lr, warmup=30, mirror=0.0, stop_weight=1.0, num_history=0,
-                             grounding_weight=args.grounding_weight)  # fmt: skip
+                             seed=args.seed, grounding_weight=args.grounding_weight)  # fmt: skip
     begin = time.time()
     train(model, processor, train_set, settings, log=lambda message: print(message, flush=True))
     batches, correct = Batches(test_set, processor, settings), 0
