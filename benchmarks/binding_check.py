@@ -57,6 +57,18 @@ def frames(count: int, rng: random.Random) -> Demonstrations:
     return Demonstrations(views, samples, instructions, np.stack(cells))
 
 
+def mrope_section(parser: argparse.ArgumentParser, text: str, config: dict) -> list[int]:
+    """``--mrope t,h,w`` as three counts of rotary frequencies, which must add up to half a head."""
+    half_head = config["hidden_size"] // config["num_attention_heads"] // 2
+    try:
+        section = [int(n) for n in text.split(",")]
+    except ValueError:
+        section = []
+    if len(section) != 3 or min(section) < 0 or sum(section) != half_head:
+        parser.error(f"--mrope takes three counts t,h,w adding up to {half_head}, not {text!r}")
+    return section
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--theta", type=float, default=20.0)
@@ -73,7 +85,7 @@ def main() -> None:
         config = json.loads((path / "config.json").read_text())
         config["rope_theta"] = args.theta
         if args.mrope:
-            config["rope_scaling"]["mrope_section"] = [int(n) for n in args.mrope.split(",")]
+            config["rope_scaling"]["mrope_section"] = mrope_section(parser, args.mrope, config)
         (path / "config.json").write_text(json.dumps(config))
         processor = AutoProcessor.from_pretrained(path)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(path)
