@@ -35,6 +35,11 @@ RGB = {"red": (220, 30, 30), "blue": (30, 60, 220), "green": (30, 200, 40), "yel
 SIZE, SQUARE = 168, 28
 
 
+def draw_square(view: np.ndarray, rgb: tuple[int, int, int], x: int, rng: random.Random) -> None:
+    y = rng.randrange(40, 120)
+    view[y : y + SQUARE, x : x + SQUARE] = rgb
+
+
 def frames(count: int, rng: random.Random) -> Demonstrations:
     """``count`` one-frame samples: the named square's side is the answer."""
     names = list(RGB)
@@ -45,10 +50,9 @@ def frames(count: int, rng: random.Random) -> Demonstrations:
         columns = rng.sample(range(0, SIZE - SQUARE, 14), 2)
         while abs(columns[0] - columns[1]) < SQUARE:
             columns = rng.sample(range(0, SIZE - SQUARE, 14), 2)
-        for colour, x in zip((other, named), columns[::-1], strict=True):
-            y = rng.randrange(40, 120)
-            without = view.copy()  # the named square is drawn last: `without` then lacks it
-            view[y : y + SQUARE, x : x + SQUARE] = RGB[colour]
+        draw_square(view, RGB[other], columns[1], rng)
+        without = view.copy()  # the view as it would be without the named square
+        draw_square(view, RGB[named], columns[0], rng)
         cells.append(goal_cells(view, without))
         label = LEFT if columns[0] + SQUARE // 2 < SIZE // 2 else RIGHT
         views.append(view[None])
