@@ -15,7 +15,6 @@ from pathlib import Path
 
 from freqcache_hf.cli.evaluate import EvalOptions, load
 from freqcache_hf.navsim.expert import Expert
-from freqcache_hf.navsim.policy import PolicyDriver
 from freqcache_hf.navsim.rollout import goal_fields, run_episode
 from freqcache_hf.navsim.task import ACTION_WORDS, make_episode
 from freqcache_hf.navsim.world import world
@@ -29,7 +28,7 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=120)
     args = parser.parse_args()
     loaded = load(EvalOptions(model=args.model, strategies=["none"]))
-    driver = PolicyDriver(loaded.model, loaded.processor, loaded.num_history)
+    driver = loaded.driver
     counts: Counter = Counter()
     for index in args.episodes:
         episode = make_episode(args.split, index)

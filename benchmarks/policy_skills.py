@@ -40,7 +40,7 @@ def main() -> None:
 
     loaded = load(EvalOptions(model=args.model, strategies=["none"]))
     demos = collect(TrainSettings(episodes=args.episodes, seed=1, other_goals=1), log=lambda _: None, split=args.split)
-    batches = Batches(demos, loaded.processor, TrainSettings(num_history=loaded.num_history))
+    batches = Batches(demos, loaded.processor, TrainSettings(num_history=loaded.driver.num_history))
     actions = sorted(batches.targets)
     allowed = torch.tensor([batches.targets[a] for a in actions])
     answers: list[int] = []

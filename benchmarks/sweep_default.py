@@ -118,7 +118,7 @@ def main() -> None:
     controllers = {
         lab: make_controller(base.model, "freqcache", s, options.model_dir) for lab, s in zip(labels, grid, strict=True)
     }
-    loaded = Loaded(base.model, base.processor, controllers, base.reader, base.num_history)
+    loaded = Loaded(base.model, base.processor, controllers, base.driver)
     names = ["none", *labels]
     records = []
     with torch.no_grad():

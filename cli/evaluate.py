@@ -82,13 +82,13 @@ def check_eval_options(options: EvalOptions) -> None:
 
 @dataclass
 class Loaded:
-    """The model, its processor, one controller per strategy and the policy's answer reader."""
+    """The model, its processor, one controller per strategy and the policy's driver (its
+    step inputs and its answer reader)."""
 
     model: Any
     processor: Any
     controllers: dict[str, Any]
-    reader: Any
-    num_history: int
+    driver: Any
 
 
 def load(options: EvalOptions) -> Loaded:
@@ -96,13 +96,12 @@ def load(options: EvalOptions) -> Loaded:
 
     from freqcache_hf.errors import FreqCacheError
     from freqcache_hf.models.qwen2_5_vl import make_controller
-    from freqcache_hf.navsim.policy import NUM_HISTORY, ActionReader
+    from freqcache_hf.navsim.policy import NUM_HISTORY, PolicyDriver
 
     path = options.model_dir
     try:
         model = AutoModelForImageTextToText.from_pretrained(path).to(options.device).eval()
         processor = AutoProcessor.from_pretrained(path)
-        reader = ActionReader(processor.tokenizer)
         controllers = {
             name: make_controller(model, name, options.settings_for(name), path) for name in options.names[1:]
         }
@@ -112,12 +111,11 @@ def load(options: EvalOptions) -> Loaded:
     num_history = NUM_HISTORY
     if training.is_file():
         num_history = int(json.loads(training.read_text())["settings"]["num_history"])
-    return Loaded(model, processor, controllers, reader, num_history)
+    return Loaded(model, processor, controllers, PolicyDriver(model, processor, num_history, options.blank))
 
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOptions) -> dict[str, Any]:
     """One episode driven by strategy ``name``: its record (see the README's "freqcache eval")."""
-    from freqcache_hf.navsim.policy import generate_kwargs, step_inputs
     from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
     from freqcache_hf.navsim.task import make_episode
     from freqcache_hf.navsim.world import world
@@ -127,21 +125,18 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
     controller = loaded.controllers.get(name)
     if controller is not None:
         controller.reset()
-    model, device = loaded.model, loaded.model.device
-    gen = generate_kwargs(loaded.processor.tokenizer)
+    driver, device = loaded.driver, loaded.model.device
     steps: list[dict[str, float]] = []
 
     def policy(state: Any) -> int:
-        inputs = step_inputs(loaded.processor, episode, state.frames, loaded.num_history, options.blank).to(device)
-        length = inputs["input_ids"].shape[1]
-        generate = controller.generate if controller is not None else model.generate
-        output, ms = timed_call(lambda: generate(**inputs, **gen), device)
-        action = loaded.reader(output, length)
+        inputs = driver.inputs(state)
+        generate = controller.generate if controller is not None else loaded.model.generate
+        action, ms = timed_call(lambda: driver.answer(generate, inputs), device)
         if controller is None:
             steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "agree": 1.0})
             return action
-        stock, stock_ms = timed_call(lambda: controller.stock_generate(**inputs, **gen), device)
-        agree = float(loaded.reader(stock, length) == action)
+        stock_action, stock_ms = timed_call(lambda: driver.answer(controller.stock_generate, inputs), device)
+        agree = float(stock_action == action)
         record = controller.last_step
         current = record.images[-1]  # the current frame: the tokens the strategy plans
         steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,

@@ -9,6 +9,7 @@ see the same text.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -96,16 +97,26 @@ class ActionReader:
 
 class PolicyDriver:
     """A policy checkpoint as a driver for ``rollout.run_episode``: its greedy answer to each
-    step's views, with full compute (training's DAgger rollouts; ``freqcache eval`` adds the cache
-    and the timing around the same call)."""
+    step's views. Called, it answers with full compute (training's DAgger rollouts, the trace
+    benchmark); ``freqcache eval`` calls ``inputs`` and ``answer`` itself, to time the answer and
+    to give it a cache controller's ``generate``. ``blank`` shows it grey views (see
+    ``step_images``)."""
 
-    def __init__(self, model: Any, processor: Any, num_history: int) -> None:
-        self.model, self.processor, self.num_history = model, processor, num_history
-        self.generate = generate_kwargs(processor.tokenizer)
+    def __init__(self, model: Any, processor: Any, num_history: int, blank: bool = False) -> None:
+        self.model, self.processor, self.num_history, self.blank = model, processor, num_history, blank
+        self.generate_kwargs = generate_kwargs(processor.tokenizer)
         self.reader = ActionReader(processor.tokenizer)
 
-    def __call__(self, state: Any) -> int:
-        inputs = step_inputs(self.processor, state.episode, state.frames, self.num_history).to(self.model.device)
-        with torch.no_grad():
-            output = self.model.generate(**inputs, **self.generate)
+    def inputs(self, state: Any) -> Any:
+        """The processor inputs of the step whose views are ``state.frames``, on the model's device."""
+        inputs = step_inputs(self.processor, state.episode, state.frames, self.num_history, self.blank)
+        return inputs.to(self.model.device)
+
+    def answer(self, generate: Callable[..., torch.Tensor], inputs: Any) -> int:
+        """The action that ``generate`` (``model.generate`` or a controller's) answers to ``inputs``."""
+        output = generate(**inputs, **self.generate_kwargs)
         return self.reader(output, inputs["input_ids"].shape[1])
+
+    def __call__(self, state: Any) -> int:
+        with torch.no_grad():
+            return self.answer(self.model.generate, self.inputs(state))
