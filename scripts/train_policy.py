@@ -32,6 +32,7 @@ from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.policy import PolicyDriver
 from freqcache_hf.navsim.training import (
     TrainSettings,
+    check_collected,
     collect,
     load_demonstrations,
     save_demonstrations,
@@ -61,15 +62,23 @@ def main() -> None:
         print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
 
     log(f"settings: {settings}")
+    demos = None
+    if args.demos is not None and args.demos.is_file():  # checked before anything is built
+        try:
+            demos = load_demonstrations(args.demos)
+        except FreqCacheError as error:
+            parser.error(str(error))
+        try:
+            check_collected(demos, settings)
+        except FreqCacheError as error:
+            parser.error(f"{args.demos}: {error}; give the same settings or another --demos")
+        log(f"demonstrations from {args.demos}")
     with tempfile.TemporaryDirectory() as tmp:
         init = args.init or save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
         processor = AutoProcessor.from_pretrained(init)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init).eval()
     earlier = json.loads((args.init / "training.json").read_text()) if args.init else None
-    if args.demos is not None and args.demos.is_file():
-        demos = load_demonstrations(args.demos)
-        log(f"demonstrations from {args.demos}")
-    else:
+    if demos is None:
         learner = PolicyDriver(model, processor, settings.num_history) if settings.dagger > 0 else None
         demos = collect(settings, log, learner=learner)
         if args.demos is not None:

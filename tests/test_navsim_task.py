@@ -173,28 +173,42 @@ def test_the_expert_searches_one_way_and_goes_round_what_blocks(side):
     assert blocked_expert.regime(1.0, 3.0, side * math.radians(90), 0) == "planner"
 
 
-@pytest.mark.parametrize("columns", [4, 6])  # (episode, step, label, flag); then without goal cells
-def test_demonstrations_of_an_older_layout_are_refused(tmp_path, columns):
+# (episode, step, label, flag); then without goal cells; then without the settings that collected them
+@pytest.mark.parametrize(("columns", "cells"), [(4, False), (6, False), (6, True)])
+def test_demonstrations_of_an_older_layout_are_refused(tmp_path, columns, cells):
     from freqcache_hf.navsim.training import load_demonstrations
 
     path = tmp_path / "old.npz"
+    extra = {"goal_cells": np.zeros((3, 6, 6), bool)} if cells else {}
     np.savez(path, samples=np.zeros((3, columns), dtype=int), instructions=np.array(["go to the red box"]),
-             frames_0=np.zeros((2, 4, 4, 3), dtype=np.uint8))  # fmt: skip
+             frames_0=np.zeros((2, 4, 4, 3), dtype=np.uint8), **extra)  # fmt: skip
     with pytest.raises(FreqCacheError, match="older layout; collect them again"):
         load_demonstrations(path)
 
 
 def test_demonstrations_come_back_as_saved(tmp_path):
-    from freqcache_hf.navsim.training import Demonstrations, load_demonstrations, save_demonstrations
+    from freqcache_hf.navsim.training import (
+        Demonstrations,
+        TrainSettings,
+        check_collected,
+        collection_settings,
+        load_demonstrations,
+        save_demonstrations,
+    )
 
     cells = np.zeros((2, 6, 6), bool)
     cells[1, 2, 3] = True
-    demos = Demonstrations([np.ones((2, 4, 4, 3), np.uint8)], [(0, 1, 1, 0, 2, 1), (0, 1, 2, 1, 3, 2)],
-                           ["go to the red box", "go to the blue key"], cells)  # fmt: skip
+    samples = [(0, 1, 1, 0, 2, 1), (0, 1, 2, 1, 3, 2)]
+    instructions = ["go to the red box", "go to the blue key"]
+    frames = [np.ones((2, 4, 4, 3), np.uint8)]
+    demos = Demonstrations(frames, samples, instructions, cells, collection_settings(TrainSettings()))
     save_demonstrations(demos, tmp_path / "demos.npz")
     back = load_demonstrations(tmp_path / "demos.npz")
     assert back.samples == demos.samples and back.instructions == demos.instructions
     assert np.array_equal(back.goal_cells, cells) and np.array_equal(back.frames[0], demos.frames[0])
+    check_collected(back, TrainSettings(lr=1e-3, epochs=5))  # training settings may differ
+    with pytest.raises(FreqCacheError, match=r"collected with episodes=400, seed=0, not episodes=200, seed=3"):
+        check_collected(back, TrainSettings(episodes=200, seed=3))
 
 
 def test_dagger_without_a_policy_is_refused():

@@ -37,7 +37,7 @@ import math
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +95,26 @@ class Demonstrations:
     samples: list[tuple[int, int, int, int, int, int]]
     instructions: list[str]  # the episodes' own, then the other goals' of each episode
     goal_cells: np.ndarray  # (samples, rows, cols) bool: the merged tokens of the current view showing the named goal
+    collected: dict[str, Any] = field(default_factory=dict)  # the settings that made them: ``collection_settings``
+
+
+COLLECTION = ("episodes", "noise", "seed", "max_steps", "turned_views", "other_goals", "dagger")  # what collect reads
+
+
+def collection_settings(settings: TrainSettings, split: str = "train") -> dict[str, Any]:
+    """The settings (and the split) that decide what ``collect`` gathers."""
+    return {"split": split} | {name: getattr(settings, name) for name in COLLECTION}
+
+
+def check_collected(demos: Demonstrations, settings: TrainSettings) -> None:
+    """Refuse demonstrations collected with other settings than ``settings``: training would
+    record settings its data was not made with."""
+    wanted = collection_settings(settings)
+    differ = [name for name in wanted if demos.collected.get(name) != wanted[name]]
+    if differ:
+        theirs = ", ".join(f"{name}={demos.collected.get(name)}" for name in differ)
+        ours = ", ".join(f"{name}={wanted[name]}" for name in differ)
+        raise FreqCacheError(f"they were collected with {theirs}, not {ours}")
 
 
 def collect(
@@ -125,7 +145,7 @@ def collect(
         instructions += [episode.instruction] + [other.episode.instruction for other in driver.others]
         if index % 50 == 0:
             log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
-    return Demonstrations(frames, samples, instructions, np.stack(cells))
+    return Demonstrations(frames, samples, instructions, np.stack(cells), collection_settings(settings, split))
 
 
 GROUNDING_PIXELS = 16  # pixels of the goal that make a token's 28 x 28 cell one showing it
@@ -212,17 +232,19 @@ def save_demonstrations(demos: Demonstrations, path: Path) -> None:
     """Keep collected demonstrations (a retrained policy then skips the collection)."""
     arrays = {f"frames_{i}": frames for i, frames in enumerate(demos.frames)}
     np.savez(path, samples=np.array(demos.samples), instructions=np.array(demos.instructions),
-             goal_cells=demos.goal_cells, **arrays)  # fmt: skip
+             goal_cells=demos.goal_cells, collected=json.dumps(demos.collected), **arrays)  # fmt: skip
 
 
 def load_demonstrations(path: Path) -> Demonstrations:
     data = np.load(path)
-    if data["samples"].shape[1] != 6 or "goal_cells" not in data.files:  # older layouts lacked these
+    older = data["samples"].shape[1] != 6 or not {"goal_cells", "collected"} <= set(data.files)  # lacked these
+    if older:
         raise FreqCacheError(f"{path} holds demonstrations of an older layout; collect them again")
     count = sum(name.startswith("frames_") for name in data.files)
     samples = [tuple(int(v) for v in row) for row in data["samples"]]
     frames = [data[f"frames_{i}"] for i in range(count)]
-    return Demonstrations(frames, samples, data["instructions"].tolist(), data["goal_cells"])
+    collected = json.loads(str(data["collected"]))
+    return Demonstrations(frames, samples, data["instructions"].tolist(), data["goal_cells"], collected)
 
 
 def patchify(frames: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ...], patch: int = 14,
