@@ -47,6 +47,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("examples/navsim-policy"))
     parser.add_argument("--demos", type=Path, default=None, help="Keep (or reuse) the collected data in this .npz.")
     parser.add_argument("--init", type=Path, default=None, help="Go on from this policy instead of random weights.")
+    parser.add_argument("--device", default="cpu", help="Train there: cpu, cuda, cuda:1 (MiniWorld renders on CPU).")
     for field in dataclasses.fields(TrainSettings):
         parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
     args = parser.parse_args()
@@ -54,6 +55,12 @@ def main() -> None:
         settings = TrainSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainSettings)})
     except FreqCacheError as error:
         parser.error(str(error))
+    try:
+        device = torch.device(args.device)
+    except RuntimeError:
+        parser.error(f"--device {args.device!r} is no torch device (cpu, cuda, cuda:1)")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: this torch sees no CUDA device")
     if settings.dagger > 0 and args.init is None:
         parser.error("--dagger rolls out the policy training goes on from: give it with --init")
     torch.manual_seed(settings.seed)
@@ -76,7 +83,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         init = args.init or save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
         processor = AutoProcessor.from_pretrained(init)
-        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init).eval()
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init).to(device).eval()
     earlier = json.loads((args.init / "training.json").read_text()) if args.init else None
     if demos is None:
         learner = PolicyDriver(model, processor, settings.num_history) if settings.dagger > 0 else None

@@ -247,3 +247,23 @@ def test_dagger_drives_with_the_learner_and_labels_with_the_expert(world):
     for _, step, _, _, label, _ in demos.samples:
         assert label == expert.act(*world.pose, 0) != STOP
         world.step(label if step == 0 else RIGHT)  # the learner's STOP gave way to the expert's action
+
+
+def test_training_lowers_the_loss_on_samples_it_sees_again(policy_model_dir):
+    """The whole ``train`` loop, answer and probe, on four samples for three epochs (on the CPU:
+    its moves to a CUDA model's device are not exercised here)."""
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_hf.navsim.training import Demonstrations, TrainSettings, train
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
+    frames = np.random.default_rng(3).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
+    samples = [(0, step, step, 0, action, REGIMES.index("servo")) for step, action in enumerate((0, 1, 2, 3))]
+    cells = np.zeros((4, 6, 6), bool)
+    cells[:, 2, 2] = True
+    demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction], cells)
+    settings = TrainSettings(epochs=3, batch_size=4, lr=1e-3, warmup=1, mirror=0.0, grounding_weight=1.0)
+    history = train(model, processor, demos, settings, log=lambda _: None)
+    assert [h["epoch"] for h in history] == [0, 1, 2]
+    assert history[-1]["loss"] < history[0]["loss"] and not model.training

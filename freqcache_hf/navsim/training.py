@@ -358,18 +358,20 @@ def train(
     """Behaviour cloning: cross-entropy of the expert's answer token at each prompt's last
     position (STOP weighted ``stop_weight``), plus ``grounding_weight`` times the grounding
     probe's loss; AdamW with linear warm-up and cosine decay. ``after_epoch(history)`` runs after
-    each epoch with the epochs so far (the script keeps a checkpoint there)."""
+    each epoch with the epochs so far (the script keeps a checkpoint there). Trains where the model
+    is (``model.device``); the batches are built on the CPU and moved there."""
     torch.manual_seed(settings.seed)
+    device = model.device
     order_rng = random.Random(settings.seed)
     batches = Batches(demos, processor, settings)
     probe = None
     parameters = list(model.parameters())
     if settings.grounding_weight > 0:  # trained beside the model, dropped afterwards
-        probe = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
+        probe = torch.nn.Linear(model.get_output_embeddings().in_features, 1).to(device)
         parameters += list(probe.parameters())
     per_epoch = math.ceil(len(demos.samples) / settings.batch_size)
     optimiser, schedule = _optimiser(parameters, settings, per_epoch * settings.epochs)
-    weights = torch.ones(model.lm_head.out_features)
+    weights = torch.ones(model.lm_head.out_features, device=device)
     weights[batches.targets[STOP]] = settings.stop_weight
     history = []
     model.train()
@@ -380,6 +382,7 @@ def train(
         for start in range(0, len(samples), settings.batch_size):
             chosen = samples[start : start + settings.batch_size]
             batch = batches.make(chosen, [order_rng.random() < settings.mirror for _ in chosen])
+            batch = {name: tensor.to(device) for name, tensor in batch.items()}
             logits, answer, grounding = _losses(model, batches, batch, weights, probe)
             loss = answer + settings.grounding_weight * grounding
             optimiser.zero_grad()
@@ -424,7 +427,7 @@ def _losses(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The answer logits, the answer's cross-entropy and the grounding loss (0 without a probe)."""
     outputs = model(**batches.model_inputs(batch), output_hidden_states=probe is not None)
-    logits = outputs.logits[torch.arange(len(batch["last"])), batch["last"]]
+    logits = outputs.logits[torch.arange(len(batch["last"]), device=batch["last"].device), batch["last"]]
     answer = torch.nn.functional.cross_entropy(logits, batch["target"], weight=weights.to(logits.dtype))
     if probe is None:
         return logits, answer, torch.zeros((), dtype=answer.dtype)
@@ -436,7 +439,7 @@ def grounding_loss(probe: torch.nn.Linear, hidden_states: tuple[torch.Tensor, ..
     the hidden states one layer below the last: the last layer's attention reads them, so the
     answer can use what the probe asks for."""
     states = hidden_states[-2]
-    rows = torch.arange(states.shape[0])[:, None]
+    rows = torch.arange(states.shape[0], device=states.device)[:, None]
     scores = probe(states[rows, batch["cell_positions"]]).squeeze(-1)
     return torch.nn.functional.binary_cross_entropy_with_logits(scores, batch["goal_cells"].to(scores.dtype))
 
