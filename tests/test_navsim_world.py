@@ -4,6 +4,7 @@ where MiniWorld or its headless EGL is missing."""
 from __future__ import annotations
 
 import importlib.util
+import json
 
 import numpy as np
 import pytest
@@ -249,12 +250,12 @@ def test_dagger_drives_with_the_learner_and_labels_with_the_expert(world):
         world.step(label if step == 0 else RIGHT)  # the learner's STOP gave way to the expert's action
 
 
-def test_training_lowers_the_loss_on_samples_it_sees_again(policy_model_dir):
+def test_training_lowers_the_loss_on_samples_it_sees_again(policy_model_dir, tmp_path):
     """The whole ``train`` loop, answer and probe, on four samples for three epochs (on the CPU:
     its moves to a CUDA model's device are not exercised here)."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_hf.navsim.training import Demonstrations, TrainSettings, train
+    from freqcache_hf.navsim.training import Demonstrations, TrainSettings, save_policy, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
@@ -267,3 +268,6 @@ def test_training_lowers_the_loss_on_samples_it_sees_again(policy_model_dir):
     history = train(model, processor, demos, settings, log=lambda _: None)
     assert [h["epoch"] for h in history] == [0, 1, 2]
     assert history[-1]["loss"] < history[0]["loss"] and not model.training
+    save_policy(model, tmp_path / "policy", settings, history)
+    record = json.loads((tmp_path / "policy" / "training.json").read_text())
+    assert record["device"] == "cpu" and record["settings"]["epochs"] == 3 and len(record["epochs"]) == 3

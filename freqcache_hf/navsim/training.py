@@ -456,5 +456,5 @@ def save_policy(model: Any, out: Path, settings: TrainSettings, history: list[di
     from freqcache_hf.testing.tiny_model import save_checkpoint
 
     save_checkpoint(model, out, "policy")
-    record = {"settings": asdict(settings), "epochs": history, "init": init}
+    record = {"settings": asdict(settings), "device": model.device.type, "epochs": history, "init": init}
     (out / "training.json").write_text(json.dumps(record, indent=2) + "\n")
