@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from freqcache_hf.kv.layout import PromptLayout
+from freqcache_hf.kv.store import FrameStore, StoreConfig
 
 
 @dataclass
@@ -18,8 +19,11 @@ class ImageRecord:
         role: ``"current"`` (the last image, planned by the strategy) or ``"history"``.
         n_tokens, n_reused: its visual tokens, and how many took K/V from the last step.
         source: ``"exact"`` (inside the exact prefix), ``"last prompt"`` (the same picture found
-            in the last prompt, all its K/V moved to the new position), ``"strategy"`` (the
+            in the last prompt, all its K/V moved to the new position), ``"store"`` (the same
+            picture found in the session's frame store, moved likewise), ``"strategy"`` (the
             current frame, planned against the last one), or ``None`` (recomputed).
+        depth: the deepest approximation among its tokens' K/V (0: what stock would compute;
+            see :mod:`freqcache_hf.kv.depth`).
         vision_cached: the vision tower did not run on it at this step (its features were in the
             session's cache, or every token reused its K/V).
         flushed, shift, sim_freq, entropy, alpha, n_candidates: the strategy's analysis
@@ -31,6 +35,7 @@ class ImageRecord:
     flushed: bool
     role: str = "current"
     source: str | None = None
+    depth: int = 0
     vision_cached: bool = False
     shift: tuple[int, int] | None = None
     sim_freq: float | None = None
@@ -59,6 +64,7 @@ class StepRecord:
         flushed: the strategy saw a scene cut (for the current frame).
         shift, sim_freq, entropy, alpha, n_candidates: the current frame's analysis (last image).
         images: one record per image.
+        store_images, store_bytes: what the session's frame store holds after the step.
         latency_ms: ``analysis`` (FreqCache's own work before the model runs: image identities,
             prompt matching, the strategy's plan), ``vision``, ``prefill``, ``decode``, ``total``.
     """
@@ -80,6 +86,8 @@ class StepRecord:
     alpha: float | None
     n_candidates: int | None
     images: list[ImageRecord]
+    store_images: int = 0
+    store_bytes: int = 0
     latency_ms: dict[str, float | None] = field(default_factory=dict)
 
     @classmethod
@@ -97,12 +105,25 @@ class StepRecord:
     def reuse_ratio(self) -> float:
         return self.n_reused / self.n_tokens if self.n_tokens else 0.0
 
+    @property
+    def image_sources(self) -> dict[str, int]:
+        """Images by where their K/V came from: ``last prompt`` (exact prefix or moved),
+        ``store``, ``strategy`` (the current frame, partly reused), ``recomputed``."""
+        counts = {"last prompt": 0, "store": 0, "strategy": 0, "recomputed": 0}
+        for image in self.images:
+            if image.n_reused == 0:
+                counts["recomputed"] += 1
+            else:
+                counts["last prompt" if image.source in ("exact", "last prompt") else image.source] += 1
+        return counts
+
     def to_dict(self) -> dict:
         """The record as JSON-ready values (the CLI's step records are this, plus the frame name,
         the answer and, with ``--compare``, the comparison)."""
         record = asdict(self)
         record["shift"] = list(self.shift) if self.shift is not None else None
         record["reuse_ratio"] = self.reuse_ratio
+        record["image_sources"] = self.image_sources
         return record
 
 
@@ -122,6 +143,10 @@ class Session:
             row (None: all computed), for the strategy's ``max_reuse_age``.
         current_frame: the last prompt's current frame as the model saw it.
         vision: vision features of the frames seen so far, by picture.
+        depth, origin: ``(cached.length,)`` how approximate each cached position's K/V are, and
+            the depth its numbers had when computed (see :mod:`freqcache_hf.kv.depth`).
+        sequence: the last ``generate``'s output ids ``(L,)`` (the prompt and its answer).
+        store: every image's K/V computed in this session, by picture.
     """
 
     name: str
@@ -134,13 +159,19 @@ class Session:
     base_ages: torch.Tensor | None = None
     current_frame: torch.Tensor | None = None
     vision: OrderedDict[tuple, torch.Tensor] = field(default_factory=OrderedDict)
+    depth: torch.Tensor | None = None
+    origin: torch.Tensor | None = None
+    sequence: torch.Tensor | None = None
+    store: FrameStore = field(default_factory=lambda: FrameStore(StoreConfig()))
     last_step: StepRecord | None = None
     last_plan: object | None = None  # the strategy's TokenPlan for the current frame, if one was made
 
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""
         self.cached = self.kv = self.base_frame = self.base_ages = self.current_frame = None
+        self.depth = self.origin = self.sequence = None
         self.prompt_length = self.base_length = 0
         self.vision = OrderedDict()
+        self.store = FrameStore(self.store.config)
         self.last_step = self.last_plan = None
         self.steps = 0

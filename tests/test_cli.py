@@ -70,7 +70,7 @@ def test_the_json_record_is_the_step_record(runner, tiny_model_dir, tmp_path):
 
     result = invoke(runner, tiny_model_dir, frames_folder(tmp_path, 2), "-i", "Go.", "--format", "json")
     step = json_records(result.stdout)[1]
-    fields = set(StepRecord.__dataclass_fields__) | {"reuse_ratio"}
+    fields = set(StepRecord.__dataclass_fields__) | {"reuse_ratio", "image_sources"}
     assert set(step) == fields | {"type", "frame", "output"}
 
 

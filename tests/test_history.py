@@ -79,10 +79,11 @@ def test_history_frames_reuse_their_kv_and_statistics_add_up(frames, processor, 
             assert record.full_recompute is None
             for frame, image in zip(history, record.images[:-1], strict=True):
                 # A history frame that was in the last prompt (history or current) keeps its K/V:
-                # exactly while everything before it is unchanged, else moved by re-rotation.
+                # exactly while everything before it is unchanged, else moved by re-rotation. One
+                # that was not comes from the session's frame store: every frame was computed once.
                 in_last = frame in shown_before
-                assert image.source in (("exact", "last prompt") if in_last else (None,))
-                assert image.n_reused == (196 if in_last else 0)
+                assert image.source in (("exact", "last prompt") if in_last else ("store",))
+                assert image.n_reused == 196
                 assert image.vision_cached  # every history frame was seen at an earlier step
             assert record.images[0].source == ("exact" if step >= 2 else "last prompt")
             assert not record.images[-1].vision_cached

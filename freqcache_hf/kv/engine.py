@@ -5,12 +5,17 @@ One step, for prompt positions 0 .. L-2 (the last prompt token is left to the st
 which computes its logits and decodes as usual from the cache this engine fills):
 
 1. ``gather_history``: every reused position takes its K/V from its source position in the
-   previous step's prompt, keys re-rotated by the change of M-RoPE position.
+   previous step's prompt, keys re-rotated by the change of M-RoPE position; then
+   ``place_stored`` writes the images taken from the session's frame store, keys rotated from
+   the positions they were computed at.
 2. ``partial_prefill``: the recomputed positions run through every decoder layer — layer norm,
    Q/K/V projections, RoPE, attention rows over the whole buffer under an explicit causal mask,
    o_proj and the MLP — and scatter their fresh K/V into the buffer. Reused positions cost
    nothing here. In the last layer only K/V are needed (nothing reads that layer's output for
    these positions), so its attention and MLP are skipped, for full and partial prefill alike.
+
+``run_layers`` is that layer loop; InternVLA-N1's latent pass calls it with the last layer in, on
+a few positions appended to a cached sequence.
 
 The attention is torch's SDPA with that mask, whatever the model's own attention (a
 FlashAttention kernel cannot express which rows see which positions); the stock decode keeps the
@@ -106,6 +111,22 @@ def attend(query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, allowe
     return output.transpose(1, 2).reshape(1, query.shape[2], -1)
 
 
+def place_stored(
+    buffers: KV, start: int, stored: KV, stored_positions: torch.Tensor, positions: torch.Tensor, rotary: Rotary
+) -> None:
+    """Write an image's stored K/V into ``buffers`` at ``start ..``, keys rotated from the
+    positions ``stored_positions`` ``(3, n)`` they were computed at to ``positions`` ``(3, n)``.
+
+    One rotation from where the keys were computed, however often the image moved since."""
+    n = stored_positions.shape[1]
+    delta = positions - stored_positions.to(positions.device)
+    moved = bool((delta != 0).any())
+    cos, sin = rotary(stored[0][0], delta) if moved else (None, None)
+    for (keys, values), (keys_stored, values_stored) in zip(buffers, stored, strict=True):
+        keys[:, :, start : start + n] = rotate(keys_stored, cos, sin) if moved else keys_stored
+        values[:, :, start : start + n] = values_stored
+
+
 def partial_prefill(
     text_model: torch.nn.Module,
     inputs_embeds: torch.Tensor,
@@ -128,21 +149,41 @@ def partial_prefill(
     """
     if recompute.numel() == 0:
         return
-    length = inputs_embeds.shape[1]
-    hidden = inputs_embeds[:, recompute]
-    cos, sin = rotary(hidden, positions[:, recompute])
-    mask = causal_mask(recompute, length)
+    run_layers(text_model, inputs_embeds[:, recompute], positions[:, recompute], recompute, buffers, rotary)
+
+
+def run_layers(
+    text_model: torch.nn.Module,
+    hidden: torch.Tensor,
+    positions: torch.Tensor,
+    rows: torch.Tensor,
+    buffers: KV,
+    rotary: Rotary,
+    last_layer: bool = False,
+) -> torch.Tensor:
+    """Positions ``rows`` ``(R,)`` (sorted) through every decoder layer over ``buffers``.
+
+    ``hidden`` ``(1, R, hidden)`` are their input embeddings and ``positions`` ``(3, R)`` their
+    M-RoPE positions; their K/V are written into ``buffers`` at ``rows``, and each attends to
+    every buffer index up to its own. Without ``last_layer`` the last layer stops after its K/V
+    (nothing reads its output for prefill positions) and the hidden states returned are the last
+    layer's input; with it, the final norm's output ``(1, R, hidden)`` is returned, as the
+    model's last hidden state."""
+    length = buffers[0][0].shape[2]
+    cos, sin = rotary(hidden, positions)
+    mask = causal_mask(rows, length)
     last = len(text_model.layers) - 1
 
     for index, layer in enumerate(text_model.layers):
         attn = layer.self_attn
         keys, values = buffers[index]
         normed = layer.input_layernorm(hidden)
-        shape = (1, recompute.numel(), -1, attn.head_dim)
-        keys[:, :, recompute] = rotate(attn.k_proj(normed).view(shape).transpose(1, 2), cos, sin)
-        values[:, :, recompute] = attn.v_proj(normed).view(shape).transpose(1, 2)
-        if index == last:
-            break  # only this layer's K/V are read later (by the last prompt token and the decode)
+        shape = (1, rows.numel(), -1, attn.head_dim)
+        keys[:, :, rows] = rotate(attn.k_proj(normed).view(shape).transpose(1, 2), cos, sin)
+        values[:, :, rows] = attn.v_proj(normed).view(shape).transpose(1, 2)
+        if index == last and not last_layer:
+            return hidden  # only this layer's K/V are read later (by the last prompt token and the decode)
         query_states = rotate(attn.q_proj(normed).view(shape).transpose(1, 2), cos, sin)
         hidden = hidden + attn.o_proj(attend(query_states, keys, values, mask))
         hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))
+    return text_model.norm(hidden)

@@ -22,9 +22,11 @@ pixels). The rules, in order:
    told from such a phrase: a new episode whose instruction differs only in its last words
    right before an image is caught only by the strategy's flush (call ``reset()`` between
    episodes).
-4. **Images by identity.** An image of the last prompt seen again (any slot) takes all its K/V
-   from there, moved to its new position by re-rotation (approximate: they were computed under
-   the text and images before it in the last prompt).
+4. **Images by identity.** An image of the last prompt seen again (any slot before the last)
+   takes all its K/V from there, moved to its new position by re-rotation (approximate: they
+   were computed under the text and images before it in the last prompt). An image that was not
+   in the last prompt but is in the session's frame store (``freqcache_hf.kv.store``) takes its
+   K/V from the store the same way.
 5. **The current frame** (the last image) is planned by the strategy against the base's current
    frame when both have the same grid; otherwise it is recomputed.
 6. Everything else — changed or new text, text after a change, tokens the strategy does not
@@ -33,6 +35,7 @@ pixels). The rules, in order:
 
 from __future__ import annotations
 
+from collections.abc import Container
 from dataclasses import dataclass, field
 from difflib import SequenceMatcher
 
@@ -53,6 +56,8 @@ class Match:
         follow_up: the prompt continues (or repeats) the last prompt (rule 2).
         restart: why nothing is reused (``first step``, ``text changed``), or None.
         carried: new image index -> the same picture in the cached sequence (rule 4).
+        stored: new image index -> its key in the frame store (rule 4, images not in the
+            cached sequence).
         current: the base's current image, which the strategy plans the new current image
             against (rule 5), or None.
     """
@@ -61,6 +66,7 @@ class Match:
     follow_up: bool = False
     restart: str | None = None
     carried: dict[int, ImageSpan] = field(default_factory=dict)
+    stored: dict[int, tuple] = field(default_factory=dict)
     current: ImageSpan | None = None
 
 
@@ -147,6 +153,7 @@ def match_prompt(
     markers: set[int],
     max_text_edit: int,
     reuse_history: bool = True,
+    stored_keys: Container[tuple] = (),
 ) -> Match:
     """Apply rules 1-5 to ``new`` (see the module docstring).
 
@@ -159,6 +166,7 @@ def match_prompt(
         markers: the vision start / end token ids.
         max_text_edit: rule 3's bound.
         reuse_history: rule 4 on (off: only the exact prefix and the current frame are reused).
+        stored_keys: the keys of the images in the session's frame store.
     """
     if cached is None:
         return Match(restart=FIRST_STEP)
@@ -174,9 +182,13 @@ def match_prompt(
     match = Match(n_exact=min(n_exact, base_length))
     by_key = {span.key: span for span in cached.images}
     for index, span in enumerate(new.images[:-1]):
+        if span.end <= match.n_exact or not reuse_history:
+            continue
         earlier = by_key.get(span.key)
-        if span.end > match.n_exact and reuse_history and earlier is not None and earlier.grid == span.grid:
+        if earlier is not None and earlier.grid == span.grid:
             match.carried[index] = earlier
+        elif earlier is None and span.key in stored_keys:
+            match.stored[index] = span.key
     current, reference = new.images[-1], base.images[-1] if base.images else None
     if current.end > match.n_exact and reference is not None and reference.grid == current.grid:
         match.current = reference

@@ -6,7 +6,8 @@
 1. **request**: the prompt's tensors are taken out of the keyword arguments and checked;
 2. **layout**: token ids, M-RoPE positions and image spans (each image identified by its pixels);
 3. **match** (``freqcache_hf.kv.matching``): the prompt against the session's cached sequence —
-   exact prefix, follow-up turn, local text edits, images by identity, or a restart;
+   exact prefix, follow-up turn, local text edits, images by identity (from the last prompt or
+   the session's frame store), or a restart; reuses past the depth bound are dropped;
 4. **plan**: the strategy decides the current frame's tokens against the base's current frame,
    and every prefill position gets its source (or "recompute"), checked against the plan's
    invariants;
@@ -14,13 +15,20 @@
 6. **prefill** (``freqcache_hf.kv.engine``): reused K/V gathered and re-rotated, the recomputed
    positions through the decoder layers;
 7. **decode**: the stock ``generate`` from that cache computes the last prompt token and the answer;
-8. **bookkeeping**: the K/V of the prompt and the answer are kept for the next step, and the
-   step's record is written.
+8. **bookkeeping**: the K/V of the prompt and the answer are kept for the next step, with each
+   position's depth (``freqcache_hf.kv.depth``); the images' K/V go to the frame store
+   (``freqcache_hf.kv.store``), and the step's record is written.
+
+A model class with InternVLA-N1's latent pass (``generate_latents``, ``get_n_query()``,
+``get_model().latent_queries``) also gets a ``generate_latents`` that computes only the latent
+queries (and the answer's last token) on top of the session's cached K/V, when given the last
+step's output ids and images; anything else runs the stock method.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import json
 import time
@@ -35,9 +43,11 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.kv import engine
+from freqcache_hf.kv.depth import fill_computed, reuse_allowed
 from freqcache_hf.kv.layout import PromptLayout, find_images
 from freqcache_hf.kv.matching import Match, build_sources, check_sources, match_prompt
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
+from freqcache_hf.kv.store import StoreConfig, StoredImage
 from freqcache_hf.models.backends import backend
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
 from freqcache_hf.selection.age import bound_reuse_age
@@ -59,7 +69,18 @@ def attach(
     controller = make_controller(model, strategy_name, config, checkpoint)
     model.freqcache = controller
     model.generate = controller.generate
+    if has_latent_pass(model):
+        model.generate_latents = controller.generate_latents
     return controller
+
+
+def has_latent_pass(model: torch.nn.Module) -> bool:
+    """Whether ``model`` has InternVLA-N1's latent pass: ``generate_latents``, ``get_n_query()``
+    and ``get_model().latent_queries`` (InternNav's ``InternVLAN1ForCausalLM``)."""
+    methods = ("generate_latents", "get_n_query", "get_model")
+    if not all(callable(getattr(type(model), name, None)) for name in methods):
+        return False
+    return isinstance(getattr(model.get_model(), "latent_queries", None), torch.Tensor)
 
 
 def make_controller(
@@ -180,6 +201,7 @@ class FreqCacheController:
         self.sessions: dict[str, Session] = {}
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
+        self._stock_generate_latents = getattr(type(model), "generate_latents", None)
         # Move images seen in the last prompt to their new position (off: only the exact prefix and
         # the current frame are reused).
         self.reuse_history = True
@@ -189,6 +211,24 @@ class FreqCacheController:
         self._markers = {config.vision_start_token_id, config.vision_end_token_id}
         # Vision features kept per session (a 7B model's 196-token frame is about 1.4 MB in bf16).
         self.max_vision_frames = 256
+        self.store_config = StoreConfig()
+
+    def configure_store(self, **settings: Any) -> StoreConfig:
+        """Change the frame store's settings (``max_bytes``, ``location``, ``max_depth``; see
+        :class:`~freqcache_hf.kv.store.StoreConfig`) for every session; a smaller budget evicts at
+        once. Entries already stored stay where they are."""
+        known = [f.name for f in dataclasses.fields(StoreConfig)]
+        for name in settings:
+            if name not in known:
+                raise FreqCacheError(f"unknown store setting {name!r}; known: {', '.join(known)}")
+        try:
+            self.store_config = dataclasses.replace(self.store_config, **settings)
+        except ValueError as error:
+            raise FreqCacheError(str(error)) from error
+        for session in self.sessions.values():
+            session.store.config = self.store_config
+            session.store.shrink()
+        return self.store_config
 
     # --- sessions -------------------------------------------------------------------------
 
@@ -204,6 +244,7 @@ class FreqCacheController:
     def _session(self, name: str) -> Session:
         if name not in self.sessions:
             self.sessions[name] = Session(name)
+            self.sessions[name].store.config = self.store_config
         return self.sessions[name]
 
     def reset(self, name: str | None = None) -> None:
@@ -252,30 +293,110 @@ class FreqCacheController:
             n_prefill = layout.length - 1  # the last prompt token goes with the decode
             match = match_prompt(
                 session.cached, session.prompt_length, session.base_length, layout, self._markers,
-                self.max_text_edit, self.reuse_history,
+                self.max_text_edit, self.reuse_history, session.store,
             )  # fmt: skip
+            stored = self._bound_image_depth(session, match)
             frame = self._current_frame(slices[-1])
             plan, ages = None, None
             if match.current is not None:
                 plan = self.strategy.plan(session.base_frame, frame)
                 plan, ages = bound_reuse_age(plan, session.base_ages, self.strategy.max_reuse_age)
+                plan, ages = self._bound_token_depth(session, match, plan, ages)
             current_sources = None if plan is None else torch.where(plan.reuse_mask, plan.source_index, -1).flatten()
             source = build_sources(match, layout, n_prefill, current_sources)
             check_sources(source, layout, session.cached, match.n_exact)
-        recompute = torch.nonzero(source < 0).flatten()
+            taken = source >= 0
+            for k in stored:
+                taken[layout.images[k].start : layout.images[k].end] = True
+        recompute = torch.nonzero(~taken).flatten()
 
         with clock.section("vision"):
             features, computed = self._vision_features(session, slices, layout, recompute)
         with clock.section("prefill"):
-            buffers = self._prefill(session, request, layout, features, source, recompute)
+            buffers = self._prefill(session, request, layout, features, source, stored, recompute)
         with clock.section("decode"):
             output, cache = self._decode(request, rope_deltas, buffers, kwargs)
 
-        records = _image_records(layout, match, plan, computed)
-        self._remember(session, layout, match, cache, output, frame, plan, ages)
+        self._remember(session, layout, match, cache, output, frame, plan, ages, source, stored)
+        records = _image_records(layout, match, plan, computed, session.depth)
         session.last_step = self._step_record(session, layout, match, records, recompute, clock)
         session.steps += 1
         return output
+
+    @torch.no_grad()
+    def generate_latents(
+        self, input_ids: torch.Tensor, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor
+    ) -> torch.Tensor:
+        """InternVLA-N1's latent pass: the last hidden states ``(1, n_query, hidden)`` of the latent
+        queries appended to ``input_ids``.
+
+        When ``input_ids`` are the current session's last ``generate`` output (prompt and answer)
+        and the images are that prompt's, the session holds the K/V of all of it but the answer's
+        last token: only that token and the latent queries go through the decoder, over the cached
+        K/V, and the vision encoder does not run. Anything else runs the model's own method."""
+        session = self._session(self._current)
+        if not self._continues_last_step(session, input_ids, pixel_values, image_grid_thw):
+            return self._stock_generate_latents(self.model, input_ids, pixel_values, image_grid_thw)
+        text_model = backend().text_model(self.model)
+        queries = self.model.get_model().latent_queries
+        n_cached = session.cached.length
+        ids = session.sequence[n_cached:]
+        embeds = torch.cat([text_model.embed_tokens(ids)[None], queries.to(session.kv[0][0].dtype)], dim=1)
+        n_new = embeds.shape[1]
+        # Latent queries are text positions: M-RoPE continues one by one after the answer.
+        positions = session.cached.extend(torch.zeros(n_new, dtype=ids.dtype, device=ids.device)).position_ids
+        buffers = [
+            (torch.cat([k, k.new_empty(*k.shape[:2], n_new, k.shape[3])], 2),
+             torch.cat([v, v.new_empty(*v.shape[:2], n_new, v.shape[3])], 2))
+            for k, v in session.kv
+        ]  # fmt: skip
+        rows = torch.arange(n_cached, n_cached + n_new, device=embeds.device)
+        rotary = functools.partial(backend().rotary, self.model)
+        hidden = engine.run_layers(text_model, embeds, positions[:, n_cached:], rows, buffers, rotary, last_layer=True)
+        return hidden[:, -queries.shape[1] :]
+
+    def _continues_last_step(
+        self, session: Session, input_ids: torch.Tensor, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor
+    ) -> bool:
+        """Whether a latent pass's inputs are the session's last output and that prompt's images."""
+        last = session.sequence
+        if last is None or input_ids.dim() != 2 or input_ids.shape != (1, last.shape[0]):
+            return False
+        if not torch.equal(input_ids[0].to(last.device), last) or pixel_values is None or image_grid_thw is None:
+            return False
+        keys = [image_key(pixels, grid) for pixels, grid in _image_slices(pixel_values, image_grid_thw)]
+        return keys == [span.key for span in session.cached.images]
+
+    def _bound_image_depth(self, session: Session, match: Match) -> dict[int, StoredImage]:
+        """Drop from ``match`` the moved images whose depth would pass the store's ``max_depth``
+        (they are recomputed), and return the store's entries of the images it still takes."""
+        max_depth = self.store_config.max_depth
+        for k, earlier in list(match.carried.items()):
+            if not bool(reuse_allowed(session.origin[earlier.start : earlier.end], max_depth).all()):
+                del match.carried[k]
+        stored = {}
+        for k, key in list(match.stored.items()):
+            entry = session.store.get(key)
+            if bool(reuse_allowed(entry.origin_depth, max_depth).all()):
+                stored[k] = entry
+            else:
+                del match.stored[k]
+        return stored
+
+    def _bound_token_depth(
+        self, session: Session, match: Match, plan: TokenPlan, ages: torch.Tensor
+    ) -> tuple[TokenPlan, torch.Tensor]:
+        """The plan without the current-frame reuses whose depth would pass ``max_depth``."""
+        max_depth = self.store_config.max_depth
+        if max_depth is None:
+            return plan, ages
+        span = match.current
+        allowed = reuse_allowed(session.origin[span.start : span.end], max_depth).to(plan.source_index.device)
+        keep = allowed[plan.source_index.clamp(min=0).flatten()].view(plan.reuse_mask.shape)
+        if bool((plan.reuse_mask & ~keep).any()):
+            stats = {**plan.stats, "too_deep": int((plan.reuse_mask & ~keep).sum())}
+            plan = dataclasses.replace(plan, reuse_mask=plan.reuse_mask & keep, stats=stats)
+        return plan, torch.where(plan.reuse_mask.to(ages.device), ages, 0)
 
     def _layout(self, request: _Request, keys: list[tuple]) -> tuple[PromptLayout, torch.Tensor]:
         """Token ids, M-RoPE positions (the model's own ``get_rope_index``) and image spans, and
@@ -340,10 +461,11 @@ class FreqCacheController:
         layout: PromptLayout,
         features: dict[int, torch.Tensor],
         source: torch.Tensor,
+        stored: dict[int, StoredImage],
         recompute: torch.Tensor,
     ) -> engine.KV:
-        """K/V of the prompt positions 0 .. L-2: reused ones gathered (keys re-rotated), the
-        rest through the decoder layers."""
+        """K/V of the prompt positions 0 .. L-2: reused ones gathered from the last prompt and
+        the frame store (keys re-rotated), the rest through the decoder layers."""
         text_model = backend().text_model(self.model)
         rotary = functools.partial(backend().rotary, self.model)
         n_prefill = source.shape[0]
@@ -356,6 +478,10 @@ class FreqCacheController:
             buffers = engine.gather_history(session.kv, session.cached.position_ids, positions, source, rotary)
         else:
             buffers = engine.empty_buffers(text_model, n_prefill, inputs_embeds)
+        for k, entry in stored.items():
+            span = layout.images[k]
+            kv = entry.kv_on(inputs_embeds.device)
+            engine.place_stored(buffers, span.start, kv, entry.positions, positions[:, span.start : span.end], rotary)
         engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, rotary)
         return buffers
 
@@ -382,18 +508,30 @@ class FreqCacheController:
         frame: torch.Tensor,
         plan: TokenPlan | None,
         ages: torch.Tensor | None,
+        source: torch.Tensor,
+        stored: dict[int, StoredImage],
     ) -> None:
-        """Keep this step's K/V (the prompt and the answer tokens the decode fed back) for the next,
-        and the reuse age of each current-frame token (None: all computed)."""
+        """Keep this step's K/V (the prompt and the answer tokens the decode fed back) for the next
+        with each position's depth, the reuse age of each current-frame token (None: all computed),
+        and the images' K/V in the frame store."""
         sequences = output if isinstance(output, torch.Tensor) else output.sequences
-        session.kv = backend().cache_kv(cache)
-        n_cached = session.kv[0][0].shape[2]
+        kv = backend().cache_kv(cache)
+        n_cached = kv[0][0].shape[2]
+        session.depth, session.origin = _depths(session, match, source, stored, layout, n_cached)
+        session.kv = kv
         session.cached = layout.extend(sequences[0, layout.length : n_cached])
+        session.sequence = sequences[0]
         session.prompt_length = layout.length
         if not match.follow_up:  # a follow-up turn keeps the base it continues
             session.base_length, session.base_frame, session.base_ages = layout.length, frame, ages
         session.current_frame = frame
         session.last_plan = plan
+        for index, span in enumerate(layout.images):
+            moved = index in match.carried or index in match.stored or span.end <= match.n_exact
+            if moved and session.store.get(span.key) is not None:
+                continue  # the same K/V as the stored ones (now the most recently used)
+            where = slice(span.start, span.end)
+            session.store.put(span.key, kv, where, layout.position_ids, session.origin, span.grid)
 
     def _step_record(
         self,
@@ -423,6 +561,8 @@ class FreqCacheController:
             alpha=current.alpha,
             n_candidates=current.n_candidates,
             images=images,
+            store_images=len(session.store),
+            store_bytes=session.store.nbytes,
             latency_ms=clock.total(),
         )
 
@@ -499,8 +639,40 @@ def _weights(length: int, device: str) -> torch.Tensor:
     return (torch.randint(0, 2**30, (length,), generator=generator, dtype=torch.int32) * 2 + 1).to(device)
 
 
+def _depths(
+    session: Session,
+    match: Match,
+    source: torch.Tensor,
+    stored: dict[int, StoredImage],
+    layout: PromptLayout,
+    n_cached: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth and origin depth ``(n_cached,)`` of this step's cached positions (see
+    :mod:`freqcache_hf.kv.depth`): the exact prefix keeps its own, moved K/V are one deeper than
+    their origin, computed positions (the last prompt token and the answer too) take the deepest
+    before them."""
+    device = source.device
+    depth = torch.zeros(n_cached, dtype=torch.long, device=device)
+    origin = torch.zeros_like(depth)
+    computed = torch.ones(n_cached, dtype=torch.bool, device=device)
+    n_exact = match.n_exact
+    if n_exact:
+        depth[:n_exact], origin[:n_exact] = session.depth[:n_exact], session.origin[:n_exact]
+        computed[:n_exact] = False
+    moved = n_exact + torch.nonzero(source[n_exact:] >= 0).flatten()
+    if moved.numel():
+        origin[moved] = session.origin[source[moved]]
+        depth[moved], computed[moved] = origin[moved] + 1, False
+    for k, entry in stored.items():
+        span = layout.images[k]
+        origin[span.start : span.end] = entry.origin_depth.to(device)
+        depth[span.start : span.end], computed[span.start : span.end] = origin[span.start : span.end] + 1, False
+    fill_computed(depth, origin, computed)
+    return depth, origin
+
+
 def _image_records(
-    layout: PromptLayout, match: Match, plan: TokenPlan | None, computed: list[bool]
+    layout: PromptLayout, match: Match, plan: TokenPlan | None, computed: list[bool], depth: torch.Tensor
 ) -> list[ImageRecord]:
     """One record per image: how many of its tokens reused K/V, and from where."""
     records = []
@@ -510,11 +682,14 @@ def _image_records(
             record = ImageRecord(n_tokens=span.length, n_reused=span.length, flushed=False, source="exact")
         elif index in match.carried:
             record = ImageRecord(n_tokens=span.length, n_reused=span.length, flushed=False, source="last prompt")
+        elif index in match.stored:
+            record = ImageRecord(n_tokens=span.length, n_reused=span.length, flushed=False, source="store")
         elif role == "current" and plan is not None:
             record = _strategy_record(plan, span.length)
         else:
             record = ImageRecord(n_tokens=span.length, n_reused=0, flushed=False)
         record.role = role
+        record.depth = int(depth[span.start : span.end].max())
         record.vision_cached = not computed[index]
         records.append(record)
     return records

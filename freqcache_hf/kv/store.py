@@ -1,0 +1,146 @@
+"""The episode's frame store: the K/V of every image a session computed, kept by picture.
+
+InternNav re-samples its history frames every step (``np.linspace`` over the steps so far), so
+about a third of a prompt's history frames were not in the last prompt, although each went
+through the model as the current frame of its own step. The store keeps each image's K/V (all
+layers) with the M-RoPE positions its keys were rotated for and the depth of each token (see
+:mod:`freqcache_hf.kv.depth`), so that any later prompt of the session can take them wherever
+the image sits, moved by re-rotation. It is bounded by bytes, least recently used out first.
+
+With ``location="host"`` the entries live in host memory (pinned when CUDA is there) and are
+copied to the model's device with ``non_blocking`` when used; ``"device"`` keeps them beside the
+model. Nothing here imports Transformers.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import torch
+
+from freqcache_hf.kv.engine import KV
+
+LOCATIONS = ("device", "host")
+# A 7B bf16 model's K/V are about 57 KB a token (28 layers x 4 KV heads x 128 x 2 x 2 bytes), 11 MB
+# for a 196-token frame: 4 GiB hold about 370 frames, and fit beside the 15 GB of weights on a 24 GB card.
+DEFAULT_MAX_BYTES = 4 * 2**30
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """Settings of a session's frame store (``model.freqcache.configure_store(...)``).
+
+    Attributes:
+        max_bytes: the store's budget; 0 turns it off (only images of the last prompt are then
+            carried, from the last prompt's K/V).
+        location: ``"device"`` (beside the model) or ``"host"`` (host memory, pinned on CUDA).
+        max_depth: the deepest approximation a reused image or token may reach (see
+            :mod:`freqcache_hf.kv.depth`); past it, it is recomputed. None: no bound.
+    """
+
+    max_bytes: int = DEFAULT_MAX_BYTES
+    location: str = "device"
+    max_depth: int | None = None
+
+    def __post_init__(self) -> None:
+        if not _is_int(self.max_bytes) or self.max_bytes < 0:
+            raise ValueError(f"store setting max_bytes must be an integer >= 0, got {self.max_bytes!r}")
+        if self.location not in LOCATIONS:
+            raise ValueError(f"store setting location must be one of {', '.join(LOCATIONS)}, got {self.location!r}")
+        if self.max_depth is not None and (not _is_int(self.max_depth) or self.max_depth < 0):
+            raise ValueError(f"store setting max_depth must be None or an integer >= 0, got {self.max_depth!r}")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+@dataclass
+class StoredImage:
+    """One image's K/V as some step computed them.
+
+    Attributes:
+        kv: per layer, keys and values ``(1, kv_heads, n, head_dim)``; keys rotated for
+            ``positions``.
+        positions: ``(3, n)`` M-RoPE positions the keys were computed at.
+        origin_depth: ``(n,)`` each token's origin depth (:mod:`freqcache_hf.kv.depth`).
+        grid: the image's token grid ``(h, w)``.
+    """
+
+    kv: KV
+    positions: torch.Tensor
+    origin_depth: torch.Tensor
+    grid: tuple[int, int]
+
+    @property
+    def nbytes(self) -> int:
+        tensors = [t for pair in self.kv for t in pair]
+        return sum(t.numel() * t.element_size() for t in tensors)
+
+    def kv_on(self, device: torch.device) -> KV:
+        """The K/V on ``device`` (a non-blocking copy from pinned host memory)."""
+        return [(k.to(device, non_blocking=True), v.to(device, non_blocking=True)) for k, v in self.kv]
+
+
+class FrameStore:
+    """Images' K/V by picture key, least recently used first, within ``config.max_bytes``."""
+
+    def __init__(self, config: StoreConfig) -> None:
+        self.config = config
+        self.entries: OrderedDict[tuple, StoredImage] = OrderedDict()
+        self.nbytes = 0
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __contains__(self, key: tuple) -> bool:
+        return key in self.entries
+
+    def get(self, key: tuple) -> StoredImage | None:
+        """The entry of ``key`` (now the most recently used), or None."""
+        entry = self.entries.get(key)
+        if entry is not None:
+            self.entries.move_to_end(key)
+        return entry
+
+    def put(
+        self,
+        key: tuple,
+        kv: KV,
+        span: slice,
+        positions: torch.Tensor,
+        origin_depth: torch.Tensor,
+        grid: tuple[int, int],
+    ) -> None:
+        """Keep a copy of positions ``span`` of ``kv`` as the image ``key`` (replacing an older
+        entry), then evict the least recently used entries beyond the budget."""
+        if self.config.max_bytes == 0:
+            return
+        self.drop(key)
+        entry = StoredImage(
+            kv=[(self._copy(k[:, :, span]), self._copy(v[:, :, span])) for k, v in kv],
+            positions=positions[:, span].clone(),
+            origin_depth=origin_depth[span].clone(),
+            grid=grid,
+        )
+        self.entries[key] = entry
+        self.nbytes += entry.nbytes
+        self.shrink()
+
+    def drop(self, key: tuple) -> None:
+        entry = self.entries.pop(key, None)
+        if entry is not None:
+            self.nbytes -= entry.nbytes
+
+    def shrink(self) -> None:
+        """Evict least recently used entries until the store fits its budget."""
+        while self.entries and self.nbytes > self.config.max_bytes:
+            _, entry = self.entries.popitem(last=False)
+            self.nbytes -= entry.nbytes
+
+    def _copy(self, tensor: torch.Tensor) -> torch.Tensor:
+        if self.config.location == "device" or tensor.device.type == "cpu":
+            return tensor.clone()
+        host = torch.empty(tensor.shape, dtype=tensor.dtype, pin_memory=torch.cuda.is_available())
+        return host.copy_(tensor, non_blocking=True)
