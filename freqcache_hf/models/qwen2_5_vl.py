@@ -47,7 +47,7 @@ from freqcache_hf.kv.depth import fill_computed, reuse_allowed
 from freqcache_hf.kv.layout import PromptLayout, find_images
 from freqcache_hf.kv.matching import Match, build_sources, check_sources, match_prompt
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
-from freqcache_hf.kv.store import StoreConfig, StoredImage
+from freqcache_hf.kv.store import FrameStore, StoreConfig, StoredImage
 from freqcache_hf.models.backends import backend
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
 from freqcache_hf.selection.age import bound_reuse_age
@@ -243,8 +243,7 @@ class FreqCacheController:
 
     def _session(self, name: str) -> Session:
         if name not in self.sessions:
-            self.sessions[name] = Session(name)
-            self.sessions[name].store.config = self.store_config
+            self.sessions[name] = Session(name, store=FrameStore(self.store_config))
         return self.sessions[name]
 
     def reset(self, name: str | None = None) -> None:
@@ -371,16 +370,15 @@ class FreqCacheController:
         """Drop from ``match`` the moved images whose depth would pass the store's ``max_depth``
         (they are recomputed), and return the store's entries of the images it still takes."""
         max_depth = self.store_config.max_depth
+        stored = {k: session.store.get(key) for k, key in match.stored.items()}
+        if max_depth is None:
+            return stored
         for k, earlier in list(match.carried.items()):
             if not bool(reuse_allowed(session.origin[earlier.start : earlier.end], max_depth).all()):
                 del match.carried[k]
-        stored = {}
-        for k, key in list(match.stored.items()):
-            entry = session.store.get(key)
-            if bool(reuse_allowed(entry.origin_depth, max_depth).all()):
-                stored[k] = entry
-            else:
-                del match.stored[k]
+        for k, entry in list(stored.items()):
+            if not bool(reuse_allowed(entry.origin_depth, max_depth).all()):
+                del match.stored[k], stored[k]
         return stored
 
     def _bound_token_depth(
