@@ -23,8 +23,9 @@ from torch.utils.flop_counter import FlopCounterMode
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
+from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.kv import engine
-from freqcache_hf.testing import OfficeWalk, save_tiny_model
+from freqcache_hf.testing import OfficeWalk
 from freqcache_hf.timing import timed_call
 
 # Shaped like InternVLA-N1's System-2 prompt (instruction, then the observation, then the question).

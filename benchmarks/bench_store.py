@@ -24,8 +24,9 @@ import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.prompts import InternNavPrompts
-from freqcache_hf.testing import OfficeWalk, save_tiny_model
+from freqcache_hf.testing import OfficeWalk
 
 INSTRUCTION = "Walk along the corridor, pass the sofa on your left and stop at the coffee machine in the kitchen."
 GEN = {"max_new_tokens": 4, "min_new_tokens": 4, "do_sample": False}

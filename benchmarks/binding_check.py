@@ -26,10 +26,10 @@ import numpy as np
 import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.navsim.expert import REGIMES
 from freqcache_hf.navsim.task import LEFT, RIGHT
 from freqcache_hf.navsim.training import Batches, Demonstrations, TrainSettings, answer_logits, goal_cells, train
-from freqcache_hf.testing import save_tiny_model
 
 RGB = {"red": (220, 30, 30), "blue": (30, 60, 220), "green": (30, 200, 40), "yellow": (230, 220, 30)}
 SIZE, SQUARE = 168, 28

@@ -9,12 +9,12 @@ Prints the plan and the token grid: R reused, E edge (refreshed), . recomputed, 
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
 
+from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.frequency import FrequencyConfig, analyze
 from freqcache_hf.testing import OfficeWalk
 
@@ -28,7 +28,7 @@ def main() -> None:
     if len(sys.argv) == 3:
         prev, cur = load(sys.argv[1]), load(sys.argv[2])
     else:
-        walk = OfficeWalk(Path(__file__).parent / "frames")  # the bundled frames 0, 3, ..., 33
+        walk = OfficeWalk(DEMO_FRAMES)  # the bundled frames 0, 3, ..., 33
         prev, cur = walk.frame(30), walk.frame(33)
     for preset in ("default", "paper"):
         plan = analyze(prev, cur, FrequencyConfig.preset(preset))

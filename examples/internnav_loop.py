@@ -10,7 +10,7 @@ the same conversation, its answer, and a new turn with one more image. The model
 called with InternNav's own arguments; the only change is `cache_strategy="freqcache"`.
 
 Without an argument the embedded tiny random checkpoint stands in for InternVLA-N1 (answers are
-noise); the frames are the bundled office walk (examples/frames), resized to 384x384 as
+noise); the frames are the bundled office walk (freqcache_hf/data/frames), resized to 384x384 as
 InternVLA-N1 does.
 """
 
@@ -26,10 +26,11 @@ from PIL import Image
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy on from_pretrained)
+from freqcache_hf.bundled import DEMO_FRAMES
+from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.prompts import InternNavPrompts
-from freqcache_hf.testing import save_tiny_model
 
-FRAMES = Path(__file__).parent / "frames"
+FRAMES = DEMO_FRAMES
 INSTRUCTION = "Walk along the corridor, pass the open door and stop at the second door on your left."
 
 

@@ -18,10 +18,11 @@ from PIL import Image
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy on from_pretrained)
+from freqcache_hf.bundled import DEMO_FRAMES
+from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.prompts import navigation_messages
-from freqcache_hf.testing import save_tiny_model
 
-FRAMES = Path(__file__).parent / "frames"
+FRAMES = DEMO_FRAMES
 
 
 def main() -> None:

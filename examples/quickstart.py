@@ -3,7 +3,7 @@
     python examples/quickstart.py [MODEL_DIR]
 
 Without an argument it builds the embedded `tiny` random Qwen2.5-VL checkpoint (no network) and
-walks the 12 bundled frames of a real office walk (examples/frames, every 3rd frame of it). The
+walks the 12 bundled frames of a real office walk (freqcache_hf/data/frames, every 3rd frame of it). The
 loop is the one a VLN evaluation already has: build the prompt, call `model.generate`, read the
 answer. The only change is `cache_strategy="freqcache"` in `from_pretrained`;
 `model.freqcache.last_step` tells what was reused.
@@ -18,9 +18,11 @@ from pathlib import Path
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy on from_pretrained)
-from freqcache_hf.testing import OfficeWalk, save_tiny_model
+from freqcache_hf.bundled import DEMO_FRAMES
+from freqcache_hf.checkpoints import save_tiny_model
+from freqcache_hf.testing import OfficeWalk
 
-FRAMES = Path(__file__).parent / "frames"
+FRAMES = DEMO_FRAMES
 
 
 def main() -> None:

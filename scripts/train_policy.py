@@ -1,4 +1,4 @@
-"""Train the navsim policy shipped in examples/navsim-policy (behaviour cloning of the expert).
+"""Train the navsim policy shipped in freqcache_hf/data/navsim-policy (behaviour cloning of the expert).
 
     .venv/bin/python scripts/train_policy.py [--out DIR] [--episodes 600] [--epochs 3] [--init DIR]
 
@@ -10,7 +10,7 @@ and ``training.json`` then records the run it went on from. The shipped policy i
     .venv/bin/python scripts/train_policy.py --episodes 600 --epochs 3 --demos demos.npz --out run8
         (stopped after its second epoch: run8-epoch1)
     .venv/bin/python scripts/train_policy.py --init run8-epoch1 --episodes 600 --epochs 1 --warmup 50 \
-        --lr 2.5e-4 --demos demos.npz --out examples/navsim-policy
+        --lr 2.5e-4 --demos demos.npz --out freqcache_hf/data/navsim-policy
 
 On the project's 2-core CPU an epoch of 600 episodes takes about 20 minutes. CI never trains.
 """
@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.policy import PolicyDriver
 from freqcache_hf.navsim.training import (
@@ -39,12 +40,11 @@ from freqcache_hf.navsim.training import (
     save_policy,
     train,
 )
-from freqcache_hf.testing import save_tiny_model
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", type=Path, default=Path("examples/navsim-policy"))
+    parser.add_argument("--out", type=Path, default=Path("freqcache_hf/data/navsim-policy"))
     parser.add_argument("--demos", type=Path, default=None, help="Keep (or reuse) the collected data in this .npz.")
     parser.add_argument("--init", type=Path, default=None, help="Go on from this policy instead of random weights.")
     parser.add_argument("--device", default="cpu", help="Train there: cpu, cuda, cuda:1 (MiniWorld renders on CPU).")

@@ -1,19 +1,18 @@
 """Shared fixtures: real office frames (see freqcache_hf.testing.office) and a tiny random model.
 
-``frames`` are the 12 frames bundled in examples/frames (frame numbers 0, 3, ..., 33): the model
+``frames`` are the 12 frames bundled in freqcache_hf/data/frames (frame numbers 0, 3, ..., 33): the model
 tests use them, so they run the same from a clean clone. ``office`` is the whole walk with its
 camera poses, from shared/data beside the checkout; tests that need it skip without it.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
+from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.testing import OfficeWalk, find_office_dir
 
-BUNDLED_FRAMES = Path(__file__).resolve().parents[1] / "examples" / "frames"
+BUNDLED_FRAMES = DEMO_FRAMES
 
 
 @pytest.fixture(scope="session")

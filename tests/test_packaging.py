@@ -21,3 +21,19 @@ def test_the_cli_is_imported_from_the_package_namespace():
     import freqcache_hf.cli.app
 
     assert Path(freqcache_hf.cli.app.__file__).resolve() == ROOT / "cli" / "app.py"
+
+
+def test_pip_can_only_install_the_transformers_lines_the_backends_support():
+    from packaging.requirements import Requirement
+
+    from freqcache_hf.models.backends import SUPPORTED_LINES
+
+    dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    (spec,) = [Requirement(d).specifier for d in dependencies if Requirement(d).name == "transformers"]
+    # Every minor line from 4.50 on, a few patch releases each: 4.x was published up to 4.57, and the two after it
+    # are excluded in case; anything from 5.28 on is above the bound.
+    releases = [f"4.{m}.{p}" for m in range(50, 60) for p in range(4)] + [
+        f"5.{m}.{p}" for m in range(0, 31) for p in range(3)
+    ]
+    admitted = {".".join(v.split(".")[:2]) for v in releases if spec.contains(v)}
+    assert admitted == set(SUPPORTED_LINES)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import pytest
@@ -12,17 +13,64 @@ from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import Qwen2_5_VLModel
 import freqcache_hf
 from freqcache_hf import FreqCacheError, FrequencyConfig
 from freqcache_hf.models.qwen2_5_vl import FreqCacheController
+from freqcache_hf.models.stock import StockController
 
 
 class NavigationModel(Qwen2_5_VLForConditionalGeneration):
     """A subclass as InternVLA-N1 defines one."""
 
 
-@pytest.mark.parametrize("strategy", [None, "none"])
-def test_no_strategy_leaves_the_model_stock(tiny_model_dir, strategy):
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy=strategy)
+def test_without_the_keyword_loading_is_untouched(tiny_model_dir):
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir)
     assert not hasattr(model, "freqcache")
     assert "generate" not in vars(model)
+
+
+@pytest.mark.parametrize("strategy", [None, "none"])
+def test_no_strategy_leaves_the_model_stock_with_a_do_nothing_controller(
+    tiny_model_dir, processor, frames, stock_model, strategy
+):
+    # An A/B loop written for FreqCache (reset per episode, sessions, last_step) runs on the stock arm.
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy=strategy)
+    assert "generate" not in vars(model)
+    assert isinstance(model.freqcache, StockController) and model.freqcache.strategy_name == "none"
+    model.freqcache.reset()
+    inputs = image_inputs(processor, frames.image(0))
+    with model.freqcache.session("robot-1"):
+        got = model.generate(**inputs, max_new_tokens=3, do_sample=False)
+    assert torch.equal(got, stock_model.generate(**inputs, max_new_tokens=3, do_sample=False))
+    assert model.freqcache.last_step is None
+
+
+def image_inputs(processor, frame, text="Walk to the door."):
+    messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": text}]}]
+    prompt = processor.apply_chat_template(messages, add_generation_prompt=True)
+    return processor(text=[prompt], images=[frame], return_tensors="pt")
+
+
+def test_a_text_only_generate_leaves_no_stale_record(tiny_model_dir, processor, frames):
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
+    model.generate(**image_inputs(processor, frames.image(0)), max_new_tokens=2)
+    assert model.freqcache.last_step is not None
+    messages = [{"role": "user", "content": [{"type": "text", "text": "Where now?"}]}]
+    text = processor(text=[processor.apply_chat_template(messages, add_generation_prompt=True)], return_tensors="pt")
+    model.generate(**text, max_new_tokens=2)
+    assert model.freqcache.last_step is None and model.freqcache.last_plan is None
+    model.generate(**image_inputs(processor, frames.image(3)), max_new_tokens=2)
+    assert model.freqcache.last_step.step == 1  # the session's history stayed for the next image step
+
+
+def test_importing_the_package_is_light_and_still_patches_loading(tiny_model_dir):
+    code = (
+        "import sys, freqcache_hf\n"
+        "assert 'torch' not in sys.modules and 'transformers' not in sys.modules, 'heavy import'\n"
+        "from transformers import Qwen2_5_VLForConditionalGeneration as M\n"
+        f"model = M.from_pretrained({tiny_model_dir!r}, cache_strategy='freqcache')\n"
+        "print(type(model.freqcache).__name__)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "FreqCacheController"
 
 
 @pytest.mark.parametrize("loader", [Qwen2_5_VLForConditionalGeneration, AutoModelForImageTextToText, NavigationModel])

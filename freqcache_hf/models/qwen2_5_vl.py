@@ -255,7 +255,8 @@ class FreqCacheController:
 
     @property
     def last_step(self) -> StepRecord | None:
-        """The record of the current session's latest step."""
+        """The record of the current session's latest ``generate`` (None before the first, and
+        after one that FreqCache did not plan: text only, or ``use_cache=False``)."""
         return self._session(self._current).last_step
 
     @property
@@ -281,7 +282,10 @@ class FreqCacheController:
         outputs as the stock method; batch size 1, images only (no video)."""
         request = _Request.pop_from(inputs, kwargs, self.model.config.image_token_id)
         if request.pixel_values is None or kwargs.get("use_cache") is False:
-            # Nothing to reuse: a text-only prompt, or caching switched off.
+            # Nothing to reuse: a text-only prompt, or caching switched off. The session's history
+            # stays for the next image step; its record says this call planned nothing.
+            session = self._session(self._current)
+            session.last_step = session.last_plan = None
             return self._stock_generate(**request.model_inputs(), **kwargs)
 
         session = self._session(self._current)

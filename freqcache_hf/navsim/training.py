@@ -453,7 +453,7 @@ def answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tenso
 def save_policy(model: Any, out: Path, settings: TrainSettings, history: list[dict], init: dict | None = None) -> None:
     """The trained policy as an ordinary checkpoint folder, with ``training.json`` beside it
     (``init``: the ``training.json`` of the policy this run went on from, if any)."""
-    from freqcache_hf.testing.tiny_model import save_checkpoint
+    from freqcache_hf.checkpoints import save_checkpoint
 
     save_checkpoint(model, out, "policy")
     record = {"settings": asdict(settings), "device": model.device.type, "epochs": history, "init": init}

@@ -8,12 +8,11 @@ from collections.abc import Mapping
 
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig, check_type
+from freqcache_hf.names import NO_STRATEGY
 from freqcache_hf.selection.ablations import FreqCacheFixedBudget, FreqCacheNoEdge, FreqCacheNoMigration
 from freqcache_hf.selection.base import ReuseStrategy
 from freqcache_hf.selection.baselines import NaiveFreqStrategy, VisualStrategy
 from freqcache_hf.selection.freqcache import FreqCachePaperStrategy, FreqCacheStrategy
-
-NO_STRATEGY = "none"
 
 STRATEGIES: dict[str, type[ReuseStrategy]] = {}
 

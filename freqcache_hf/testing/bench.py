@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from freqcache_hf.testing.tiny_model import save_tiny_model
+from freqcache_hf.checkpoints import save_tiny_model
 
 
 def benchmark_model(model_dir: Path | None, device: torch.device) -> tuple[Path, Any, Any]:

@@ -12,8 +12,8 @@ from pathlib import Path
 import torch
 from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.models.backends import backend
-from freqcache_hf.testing.tiny_model import save_tiny_model
 
 
 class InternVLAN1Shaped(Qwen2_5_VLForConditionalGeneration):

@@ -37,7 +37,7 @@ class OfficeWalk:
 
     Args:
         root: the dataset folder (``find_office_dir()`` when omitted), or a folder of frames
-            alone, such as the bundled ``examples/frames`` (frames 0, 3, ..., 33 under their
+            alone, such as the bundled ``freqcache_hf/data/frames`` (frames 0, 3, ..., 33 under their
             numbers, no poses). Frames are addressed by their number, the file name's stem.
     """
 

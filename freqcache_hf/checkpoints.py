@@ -206,7 +206,7 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
             "fullatt_block_indexes": [1, 3],
         },
     },
-    # The navsim policy shipped in examples/navsim-policy (about 4.5 M parameters, 18 MB in float32).
+    # The navsim policy shipped in freqcache_hf/data/navsim-policy (about 4.5 M parameters, 18 MB in float32).
     # M-RoPE gives the image's width axis the lowest frequencies; at theta 10,000 and 64-dim heads
     # a 6-token-wide frame spans under 0.02 rad there, too little to tell left from right when
     # learning from scratch, so this size rotates faster (theta 20: up to 0.15 rad per token).
