@@ -21,9 +21,9 @@ from transformers import (
 )
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
+from freqcache_hf.checkpoints import SIZES, SPECIAL_TOKENS, _build_tokenizer, _flat_config
 from freqcache_hf.models.backends import backend
 from freqcache_hf.testing import save_tiny_model
-from freqcache_hf.testing.tiny_model import SIZES, SPECIAL_TOKENS, _build_tokenizer, _flat_config
 
 MESSAGES = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Walk to the door."}]}]
 CROSS_CHECKPOINT = os.environ.get("FREQCACHE_CROSS_CHECKPOINT")
