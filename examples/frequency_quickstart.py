@@ -2,7 +2,7 @@
 
     python examples/frequency_quickstart.py [PREV.jpg CUR.jpg]
 
-Without arguments it takes two frames three apart from shared/data/hololens-office.
+Without arguments it takes two frames three apart from the office walk (data/hololens-office).
 Prints the plan and the token grid: R reused, E edge (refreshed), . recomputed, - no source.
 """
 

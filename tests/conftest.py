@@ -2,10 +2,12 @@
 
 ``frames`` are the 12 frames bundled in freqcache_hf/data/frames (frame numbers 0, 3, ..., 33): the model
 tests use them, so they run the same from a clean clone. ``office`` is the whole walk with its
-camera poses, from shared/data beside the checkout; tests that need it skip without it.
+camera poses (data/hololens-office in the repository); tests that need it skip without it.
 """
 
 from __future__ import annotations
+
+import os
 
 import pytest
 
@@ -18,8 +20,23 @@ BUNDLED_FRAMES = DEMO_FRAMES
 @pytest.fixture(scope="session")
 def office() -> OfficeWalk:
     if find_office_dir() is None:
-        pytest.skip("shared/data/hololens-office is not beside this checkout (set FREQCACHE_OFFICE_DIR)")
+        pytest.skip("the office walk (data/hololens-office in the repository) is not there (set FREQCACHE_OFFICE_DIR)")
     return OfficeWalk()
+
+
+@pytest.fixture(scope="session")
+def rendering() -> None:
+    """MiniWorld's headless rendering: skip (the reason names what is missing) where it cannot
+    start, or where FREQCACHE_NO_RENDER=1; fail instead where FREQCACHE_REQUIRE_RENDER=1 (CI)."""
+    from freqcache_hf.errors import FreqCacheError
+    from freqcache_hf.navsim.world import world
+
+    try:
+        world()  # the process's one environment, which the tests then share
+    except FreqCacheError as error:
+        if os.environ.get("FREQCACHE_REQUIRE_RENDER") == "1":
+            raise
+        pytest.skip(f"needs MiniWorld rendering: {error}")
 
 
 @pytest.fixture(scope="session")

@@ -1,9 +1,8 @@
 """The task in MiniWorld: seeded rendering, the expert's success, the policy's inputs; skipped
-where MiniWorld or its headless EGL is missing."""
+where MiniWorld or its headless EGL is missing (the ``rendering`` fixture, tests/conftest.py)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import numpy as np
@@ -17,12 +16,10 @@ from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
 
 
 @pytest.fixture(scope="module")
-def world():
-    if importlib.util.find_spec("miniworld") is None:  # not imported here: pyglet must start headless
-        pytest.skip("MiniWorld is not installed (pip install -e '.[sim]')")
+def world(rendering):
     from freqcache_hf.navsim.world import world
 
-    return world()  # installed but unable to render is a failure, not a skip
+    return world()
 
 
 def test_same_episode_same_pixels(world):

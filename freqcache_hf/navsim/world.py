@@ -16,7 +16,9 @@ task's step sizes and no randomisation.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 from typing import Any
 
 import numpy as np
@@ -30,7 +32,13 @@ OBJECT_SIZE = 0.6  # metres
 _WORLD: NavWorld | None = None
 
 
+# Set to 1 to make rendering unavailable (tests then skip what needs it; `freqcache eval` fails).
+NO_RENDER_VAR = "FREQCACHE_NO_RENDER"
+
+
 def _miniworld() -> Any:
+    if os.environ.get(NO_RENDER_VAR) == "1":
+        raise FreqCacheError(f"rendering is switched off ({NO_RENDER_VAR}=1)")
     os.environ.setdefault("PYGLET_HEADLESS", "True")  # read by pyglet when it is first imported
     try:
         import miniworld.entity
@@ -92,9 +100,11 @@ class NavWorld:
         self.size = size
         self.objects: list[Any] = []  # the episode's objects as MiniWorld entities, set by reset
         try:
-            self.env = _env_class(mw)(
-                max_episode_steps=10**9, params=_params(mw), obs_width=size, obs_height=size, domain_rand=False
-            )
+            # MiniWorld prints "Falling back to num_samples=..." on stdout, which belongs to the data.
+            with contextlib.redirect_stdout(sys.stderr):
+                self.env = _env_class(mw)(
+                    max_episode_steps=10**9, params=_params(mw), obs_width=size, obs_height=size, domain_rand=False
+                )
         except Exception as error:  # no EGL device, or pyglet imported before PYGLET_HEADLESS was set
             raise FreqCacheError(
                 f"MiniWorld could not open a headless OpenGL context ({type(error).__name__}: {error}); it needs "

@@ -1,4 +1,4 @@
-"""The HoloLens office walk of ``shared/data/hololens-office`` (DeepVideoMVS sample, MIT licence).
+"""The HoloLens office walk of ``data/hololens-office`` (DeepVideoMVS sample, MIT licence).
 
 373 real first-person frames (540x360) with camera-to-world poses and intrinsics. Frames are
 served resized as a model sees them, and the yaw-induced horizontal image shift between two
@@ -19,14 +19,14 @@ ENV_VAR = "FREQCACHE_OFFICE_DIR"
 
 
 def find_office_dir() -> Path | None:
-    """The office-walk folder: ``$FREQCACHE_OFFICE_DIR``, else ``shared/data/hololens-office``
-    found beside or above this checkout; ``None`` when absent."""
+    """The office-walk folder: ``$FREQCACHE_OFFICE_DIR``, else ``data/hololens-office`` of this
+    checkout (or ``shared/data/hololens-office`` beside or above it); ``None`` when absent."""
     if os.environ.get(ENV_VAR):
         path = Path(os.environ[ENV_VAR])
         return path if (path / "frames").is_dir() else None
     here = Path(__file__).resolve()
     for parent in here.parents:
-        for candidate in (parent / "shared" / "data" / "hololens-office", parent / "data" / "hololens-office"):
+        for candidate in (parent / "data" / "hololens-office", parent / "shared" / "data" / "hololens-office"):
             if (candidate / "frames").is_dir():
                 return candidate
     return None
