@@ -10,7 +10,7 @@ import freqcache_hf  # noqa: F401
 from freqcache_hf.models.backends import backend
 from freqcache_hf.models.qwen2_5_vl import has_latent_pass
 from freqcache_hf.prompts import InternNavPrompts
-from freqcache_hf.testing.internvla import InternVLAN1Shaped, save_tiny_internvla
+from freqcache_hf.testing.internvla import InternVLAN1Shaped, InternVLAN1ShapedStartToken, save_tiny_internvla
 
 INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 GEN = {"max_new_tokens": 3, "do_sample": False, "return_dict_in_generate": True}
@@ -71,9 +71,14 @@ def test_only_latent_pass_models_get_one(tiny_model_dir, internvla_dir):
     assert has_latent_pass(model) and model.generate_latents == model.freqcache.generate_latents
 
 
-def test_the_latent_pass_equals_stock_and_computes_only_the_queries(frames, internvla_dir, stock, monkeypatch):
-    model = load(internvla_dir, {"alpha_min": 0.0, "alpha_max": 0.0})
-    model.freqcache.reuse_history = False  # nothing approximated: the cache is what stock computes
+@pytest.mark.parametrize("cls", [InternVLAN1Shaped, InternVLAN1ShapedStartToken])
+def test_the_latent_pass_equals_stock_and_computes_only_the_queries(frames, internvla_dir, monkeypatch, cls):
+    # InternNav's current latent pass, and its 2025-08/09 one with a trajectory-start token.
+    stock = cls.from_pretrained(internvla_dir).eval()
+    model = cls.from_pretrained(internvla_dir, cache_strategy="freqcache").eval()
+    model.freqcache.configure_store(max_depth=0)  # nothing approximated: the cache is what stock computes
+    start = [7] if cls is InternVLAN1ShapedStartToken else []
+    assert model.freqcache.latent_start_ids == start
     counter = Counter(model, monkeypatch)
     for inputs in steps(internvla_dir, frames, 4):
         output = model.generate(**inputs, **GEN)
@@ -81,8 +86,9 @@ def test_the_latent_pass_equals_stock_and_computes_only_the_queries(frames, inte
         vision, counter.rows = counter.vision, []
         got = latents_of(model, output, inputs)
         assert counter.vision == vision  # the vision encoder did not run again
-        # The answer's last token (never fed back by the decode) and the latent queries, nothing else.
-        assert counter.rows == [1 + N_QUERY]
+        # The answer's last token (never fed back by the decode), the start token if any and the
+        # latent queries, nothing else.
+        assert counter.rows == [1 + len(start) + N_QUERY]
         expected = latents_of(stock, output, inputs)
         assert got.shape == expected.shape == (1, N_QUERY, hidden_size(stock))
         assert (got - expected).abs().max().item() < 1e-5

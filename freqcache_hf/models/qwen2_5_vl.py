@@ -30,7 +30,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import inspect
 import json
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -72,6 +74,19 @@ def attach(
     if has_latent_pass(model):
         model.generate_latents = controller.generate_latents
     return controller
+
+
+def latent_start_ids(model: torch.nn.Module) -> list[int]:
+    """The tokens InternVLA-N1's ``generate_latents`` puts between the answer and the latent
+    queries, read from the model's own code: InternNav's releases of August and September 2025
+    append ``TRAJ_START_TOKEN_INDEX`` (151665) there, later ones nothing."""
+    method = type(model).generate_latents
+    start = getattr(sys.modules.get(method.__module__), "TRAJ_START_TOKEN_INDEX", None)
+    try:
+        uses_start = "TRAJ_START_TOKEN_INDEX" in inspect.getsource(method)
+    except (OSError, TypeError):  # no source to read (a compiled or dynamically built class)
+        uses_start = False
+    return [int(start)] if uses_start and start is not None else []
 
 
 def has_latent_pass(model: torch.nn.Module) -> bool:
@@ -202,6 +217,9 @@ class FreqCacheController:
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
         self._stock_generate_latents = getattr(type(model), "generate_latents", None)
+        # Token ids the latent pass puts between the answer and the latent queries (InternNav's
+        # trajectory-start token in its 2025-08/09 releases); read from the model's code.
+        self.latent_start_ids = latent_start_ids(model) if has_latent_pass(model) else []
         # Move images seen in the last prompt to their new position (off: only the exact prefix and
         # the current frame are reused).
         self.reuse_history = True
@@ -299,6 +317,7 @@ class FreqCacheController:
                 self.max_text_edit, self.reuse_history, session.store,
             )  # fmt: skip
             stored = self._bound_image_depth(session, match)
+            moves = _moved_from_the_cache(match, stored)
             frame = self._current_frame(slices[-1])
             plan, ages = None, None
             if match.current is not None:
@@ -306,7 +325,7 @@ class FreqCacheController:
                 plan, ages = bound_reuse_age(plan, session.base_ages, self.strategy.max_reuse_age)
                 plan, ages = self._bound_token_depth(session, match, plan, ages)
             current_sources = None if plan is None else torch.where(plan.reuse_mask, plan.source_index, -1).flatten()
-            source = build_sources(match, layout, n_prefill, current_sources)
+            source = build_sources(moves, layout, n_prefill, current_sources)
             check_sources(source, layout, session.cached, match.n_exact)
             taken = source >= 0
             for k in stored:
@@ -335,15 +354,17 @@ class FreqCacheController:
 
         When ``input_ids`` are the current session's last ``generate`` output (prompt and answer)
         and the images are that prompt's, the session holds the K/V of all of it but the answer's
-        last token: only that token and the latent queries go through the decoder, over the cached
-        K/V, and the vision encoder does not run. Anything else runs the model's own method."""
+        last token: only that token (with ``latent_start_ids``, if the model's method appends
+        any) and the latent queries go through the decoder, over the cached K/V, and the vision
+        encoder does not run. Anything else runs the model's own method."""
         session = self._session(self._current)
         if not self._continues_last_step(session, input_ids, pixel_values, image_grid_thw):
             return self._stock_generate_latents(self.model, input_ids, pixel_values, image_grid_thw)
         text_model = backend().text_model(self.model)
         queries = self.model.get_model().latent_queries
         n_cached = session.cached.length
-        ids = session.sequence[n_cached:]
+        start = torch.tensor(self.latent_start_ids, dtype=session.sequence.dtype, device=session.sequence.device)
+        ids = torch.cat([session.sequence[n_cached:], start])
         embeds = torch.cat([text_model.embed_tokens(ids)[None], queries.to(session.kv[0][0].dtype)], dim=1)
         n_new = embeds.shape[1]
         # Latent queries are text positions: M-RoPE continues one by one after the answer.
@@ -372,9 +393,13 @@ class FreqCacheController:
 
     def _bound_image_depth(self, session: Session, match: Match) -> dict[int, StoredImage]:
         """Drop from ``match`` the moved images whose depth would pass the store's ``max_depth``
-        (they are recomputed), and return the store's entries of the images it still takes."""
+        (they are recomputed), and return the store's entries of the moved images it holds: those
+        of ``match.stored``, and those of the last prompt too (their keys are then rotated once
+        from where they were computed, not once per step: in bf16 a hundred moves drift 17 % of
+        a key, one move 1 %)."""
         max_depth = self.store_config.max_depth
-        stored = {k: session.store.get(key) for k, key in match.stored.items()}
+        keys = {**{k: span.key for k, span in match.carried.items()}, **match.stored}
+        stored = {k: entry for k, key in keys.items() if (entry := session.store.get(key)) is not None}
         if max_depth is None:
             return stored
         for k, earlier in list(match.carried.items()):
@@ -382,7 +407,9 @@ class FreqCacheController:
                 del match.carried[k]
         for k, entry in list(stored.items()):
             if not bool(reuse_allowed(entry.origin_depth, max_depth).all()):
-                del match.stored[k], stored[k]
+                del stored[k]
+                match.stored.pop(k, None)
+                match.carried.pop(k, None)
         return stored
 
     def _bound_token_depth(
@@ -639,6 +666,11 @@ def image_key(pixels: torch.Tensor, grid: torch.Tensor) -> tuple:
 def _weights(length: int, device: str) -> torch.Tensor:
     generator = torch.Generator().manual_seed(20251213)
     return (torch.randint(0, 2**30, (length,), generator=generator, dtype=torch.int32) * 2 + 1).to(device)
+
+
+def _moved_from_the_cache(match: Match, stored: dict[int, StoredImage]) -> Match:
+    """``match`` without the moved images whose K/V come from the frame store."""
+    return dataclasses.replace(match, carried={k: v for k, v in match.carried.items() if k not in stored})
 
 
 def _depths(

@@ -3,7 +3,11 @@ public source (``internnav/model/basemodel/internvla_n1/``): a Qwen2.5-VL subcla
 ``get_model()`` holds ``latent_queries`` ``(1, n_query, hidden)``, ``get_n_query()`` reads
 ``config.n_query``, and ``generate_latents(output_ids, pixel_values, image_grid_thw)`` runs the
 vision encoder over every image and a full forward over the ids followed by ``n_query`` latent
-tokens, returning their last hidden states. Only the latent pass is modelled (no System 1)."""
+tokens, returning their last hidden states. Only the latent pass is modelled (no System 1).
+
+InternNav's releases of August and September 2025 appended a trajectory-start token
+(``TRAJ_START_TOKEN_INDEX``) after the answer, before the latent queries; later ones do not.
+:class:`InternVLAN1ShapedStartToken` is that older variant."""
 
 from __future__ import annotations
 
@@ -14,6 +18,9 @@ from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
 from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.models.backends import backend
+
+# InternNav's is 151665 in Qwen's vocabulary; any text id of the tiny tokenizer stands in for it.
+TRAJ_START_TOKEN_INDEX = 7
 
 
 class InternVLAN1Shaped(Qwen2_5_VLForConditionalGeneration):
@@ -32,6 +39,11 @@ class InternVLAN1Shaped(Qwen2_5_VLForConditionalGeneration):
 
     @torch.no_grad()
     def generate_latents(
+        self, input_ids: torch.Tensor, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor
+    ) -> torch.Tensor:
+        return self.latent_pass(input_ids, pixel_values, image_grid_thw)
+
+    def latent_pass(
         self, input_ids: torch.Tensor, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor
     ) -> torch.Tensor:
         """InternNav's algorithm: image features scattered into the text embeddings, the latent
@@ -53,10 +65,21 @@ class InternVLAN1Shaped(Qwen2_5_VLForConditionalGeneration):
         return outputs.hidden_states[-1][:, -n_query:, :]
 
 
+class InternVLAN1ShapedStartToken(InternVLAN1Shaped):
+    """InternNav's releases of August and September 2025: a trajectory-start token after the answer."""
+
+    @torch.no_grad()
+    def generate_latents(
+        self, input_ids: torch.Tensor, pixel_values: torch.Tensor, image_grid_thw: torch.Tensor
+    ) -> torch.Tensor:
+        start = torch.full((1, 1), TRAJ_START_TOKEN_INDEX, dtype=input_ids.dtype, device=input_ids.device)
+        return self.latent_pass(torch.cat([input_ids, start], dim=1), pixel_values, image_grid_thw)
+
+
 def save_tiny_internvla(path: str | Path, size: str = "tiny", n_query: int = 4, seed: int = 0) -> Path:
     """A checkpoint folder of :class:`InternVLAN1Shaped`: the random Qwen2.5-VL checkpoint of
     ``size`` (:func:`save_tiny_model`) with seeded latent queries, loadable by that class under
-    the Transformers line that wrote it."""
+    the Transformers line that wrote it (and by :class:`InternVLAN1ShapedStartToken`)."""
     out = save_tiny_model(path, size=size, seed=seed)
     config = Qwen2_5_VLConfig.from_pretrained(out)
     config.n_query = n_query
