@@ -1,0 +1,78 @@
+"""The engine in bf16 and fp16 (InternNav loads every model in bf16): stock equality with nothing
+reused, moved keys within the dtype's rounding, and no drift over a hundred moves."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from transformers import Qwen2_5_VLForConditionalGeneration
+
+import freqcache_hf  # noqa: F401
+from freqcache_hf.models.backends import backend
+from freqcache_hf.prompts import InternNavPrompts
+from freqcache_hf.testing import stock_kv
+
+INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
+GEN = {"max_new_tokens": 3, "do_sample": False, "return_dict_in_generate": True, "output_logits": True}
+DTYPES = [torch.bfloat16, torch.float16]
+
+
+def load(tiny_model_dir, dtype, **kwargs):
+    return Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, **{backend().dtype_keyword: dtype}, **kwargs
+    ).eval()
+
+
+def inputs_for(processor, messages, images):
+    text = processor.apply_chat_template(messages, add_generation_prompt=True)
+    return processor(text=[text], images=images, return_tensors="pt")
+
+
+def relative_error(got: torch.Tensor, expected: torch.Tensor) -> float:
+    return float((got.detach().float() - expected.detach().float()).abs().max() / expected.detach().float().abs().max())
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_with_nothing_approximated_the_tokens_are_stocks(tiny_model_dir, processor, frames, dtype):
+    stock = load(tiny_model_dir, dtype)
+    model = load(tiny_model_dir, dtype, cache_strategy="freqcache")
+    model.freqcache.configure_store(max_depth=0)  # the exact prefix only
+    prompts = InternNavPrompts(INSTRUCTION, num_history=3, seed=0)
+    for t in range(5):
+        inputs = inputs_for(processor, *prompts.step(frames.image(3 * t)))
+        got, expected = model.generate(**inputs, **GEN), stock.generate(**inputs, **GEN)
+        assert torch.equal(got.sequences, expected.sequences)
+        # Same math, other kernels (the engine's SDPA over an explicit mask): the dtype's rounding apart.
+        assert max(relative_error(a, b) for a, b in zip(got.logits, expected.logits, strict=True)) < 0.05
+
+
+def messages_with_a_moving_image(step: int) -> list[dict]:
+    """A fixed image behind text whose length changes every step, then the current frame: the fixed
+    image moves at every step while its pixels stay the same."""
+    words = "go on " * (1 + step % 5)
+    content = [{"type": "text", "text": f"{INSTRUCTION} {words}"}, {"type": "image"},
+               {"type": "text", "text": "Now you see"}, {"type": "image"}]  # fmt: skip
+    return [{"role": "user", "content": content}]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_a_moved_image_keeps_its_keys_through_a_hundred_moves(tiny_model_dir, processor, frames, dtype):
+    # Layer 0's keys depend on nothing but the token and its position, so the moved image's keys
+    # can be compared with the stock model's at its new position, after one move and after 100.
+    stock = load(tiny_model_dir, dtype)
+    model = load(tiny_model_dir, dtype, cache_strategy="freqcache")
+    fixed = frames.image(33)
+    errors = []
+    for step in range(101):
+        inputs = inputs_for(processor, messages_with_a_moving_image(step), [fixed, frames.image(3 * (step % 11))])
+        model.generate(**inputs, max_new_tokens=1)
+        session = model.freqcache.sessions["default"]
+        if step in (1, 100):
+            assert session.last_step.images[0].source == "last prompt"
+            span = session.cached.images[0]
+            where = slice(span.start, span.end)
+            reference, _ = stock_kv(stock, inputs)
+            errors.append(relative_error(session.kv[0][0][:, :, where], reference[:, :, where]))
+    one_move, hundred_moves = errors
+    assert one_move < 0.02  # within the dtype's rounding of a rotation
+    assert hundred_moves <= 1.5 * one_move + 1e-3  # rotated once from where it was computed: no drift
