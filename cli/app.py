@@ -19,7 +19,9 @@ from typing import IO, Annotated, Any
 import typer
 from typer.exceptions import TyperException
 
+from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.cli.checks import RunError, parse_settings, parse_size
+from freqcache_hf.cli.table import SPEEDUP_NOTE
 
 app = typer.Typer(
     help="FreqCache for Qwen2.5-VL navigation models.", pretty_exceptions_enable=False,
@@ -27,6 +29,7 @@ app = typer.Typer(
 )  # fmt: skip
 
 USAGE_ERROR = 2
+DEMO_INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 RANDOM_WEIGHTS_NOTE = (
     "agree: the answer equals the stock model's on the same prompt; with random weights this says whether reuse "
     "flips an untrained network's greedy tokens, not whether a trained robot would still steer right"
@@ -85,26 +88,6 @@ def line_width() -> int:
     return int(columns) if columns.isdigit() else 100
 
 
-class JsonSink:
-    """``--json FILE``: opened when the first record is ready (an existing file is not truncated
-    by a run that fails before it starts), one record per line, flushed at each step."""
-
-    def __init__(self, path: Path | None) -> None:
-        self.path, self.handle = path, None
-
-    def write(self, record: dict[str, Any]) -> None:
-        if self.path is None:
-            return
-        if self.handle is None:
-            self.handle = self.path.open("w")
-        self.handle.write(json.dumps(record) + "\n")
-        self.handle.flush()
-
-    def close(self) -> None:
-        if self.handle is not None:
-            self.handle.close()
-
-
 def print_strategies(out: IO[str]) -> None:
     from freqcache_hf.selection import strategy_names
 
@@ -116,10 +99,18 @@ def print_strategies(out: IO[str]) -> None:
 def run(
     path: Annotated[
         Path | None,
-        typer.Argument(metavar="PATH", help="A folder of frames, a video file or a dataset saved with `datasets`."),
+        typer.Argument(
+            metavar="PATH", help="A folder of frames, a video file or a dataset saved with `datasets` (or --demo)."
+        ),
     ] = None,
+    demo: Annotated[
+        bool, typer.Option("--demo", help="Run on the 12 bundled demo frames of an office walk instead of a PATH.")
+    ] = False,
     instruction: Annotated[
-        str, typer.Option("--instruction", "-i", metavar="TEXT", help="The navigation instruction.")
+        str,
+        typer.Option(
+            "--instruction", "-i", metavar="TEXT", help="The navigation instruction (with --demo: a corridor walk)."
+        ),
     ] = "",
     model: Annotated[
         Path | None, typer.Option(metavar="DIR", help="Checkpoint folder (default: the embedded mini model).")
@@ -165,8 +156,14 @@ def run(
     if list_strategies:
         print_strategies(sys.stdout)
         return
-    if path is None:
-        fail("missing PATH: a folder of frames, a video file or a saved dataset")
+    if path is not None and demo:
+        fail("give PATH or --demo, not both")
+    if path is None and not demo:
+        fail("missing PATH: a folder of frames, a video file or a saved dataset (or --demo for the bundled frames)")
+    if demo:
+        path = DEMO_FRAMES
+        instruction = instruction or DEMO_INSTRUCTION
+    from freqcache_hf.cli.jsonl import JsonSink
     from freqcache_hf.cli.runner import RunOptions, prepare, summarise
     from freqcache_hf.cli.runner import run as run_steps
 
@@ -185,11 +182,15 @@ def run(
         fail(str(error))
     except OSError as error:  # the model cache folder, a checkpoint file that cannot be read, ...
         fail(f"{error.strerror or error} ({error.filename or ''})")
-    from freqcache_hf import FreqCacheError
     from freqcache_hf.cli.table import StepTable
+    from freqcache_hf.errors import FreqCacheError
 
     records: list[dict[str, Any]] = []
     sink = JsonSink(json_file)
+    try:
+        sink.acquire()  # held for the whole run: a second run on the same file is refused
+    except RunError as error:
+        fail(str(error))
     table = None
     if output_format == OutputFormat.table:
         random_weights = options.model is None
@@ -209,7 +210,7 @@ def run(
         sink.write(summary)
     except (RunError, FreqCacheError) as error:
         fail(str(error))
-    except OSError as error:  # a full disk, a folder that went away, ...
+    except OSError as error:  # a --save-masks folder that went away or filled up, ...
         fail(f"cannot write: {error.strerror or error} ({error.filename or ''})")
     finally:
         sink.close()
@@ -278,8 +279,9 @@ def bench(
         Path, typer.Option(metavar="DIR", help="Folder for bench.json, bench.csv, steps.csv, bench.png.")
     ] = Path("freqcache-bench"),
 ) -> None:
-    """Compare strategies against full compute: reuse, latency, FLOPs and fidelity per strategy."""
-    from freqcache_hf import FreqCacheError
+    """Compare strategies against full compute: reuse, speedup (none's step latency ÷ the strategy's,
+    higher is faster), prefill FLOPs and fidelity per strategy."""
+    from freqcache_hf.errors import FreqCacheError
 
     try:
         from freqcache_hf.cli.bench import BenchOptions, run_bench
@@ -297,12 +299,16 @@ def bench(
         fail(str(error))
     except OSError as error:
         fail(f"{error.strerror or error} ({error.filename or ''})")
-    columns = ("strategy", "reuse", "latency", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
-    print(f"freqcache bench: {results['steps']} steps (means over steps 1..N; latency: ratio to none, analysis: ms)")
+    from freqcache_hf.cli.bench import means_caption
+
+    columns = ("strategy", "reuse", "speedup", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
+    steps = results["steps"]
+    print(f"freqcache bench: {steps} step{'s' if steps != 1 else ''}, {means_caption(results)}")
+    print(f"({SPEEDUP_NOTE}, median over the steps; FLOPs: prefill FLOPs ÷ full compute's; analysis: ms)")
     print(" ".join(f"{name:>10}" if k else f"{name:<22}" for k, name in enumerate(columns)))
     for name, values in results["strategies"].items():
         cells = [
-            f"{values['mean_reuse']:.3f}", f"{values['latency_ratio']:.2f}x", f"{values['prefill_flops_ratio']:.3f}",
+            f"{values['mean_reuse']:.3f}", f"{values['speedup']:.2f}x", f"{values['prefill_flops_ratio']:.3f}",
             f"{values['kl_mean']:.2e}", f"{values['kl_max']:.2e}", f"{values['token_agreement']:.3f}",
             f"{values['hidden_cosine']:.4f}", f"{values['analysis_ms']:.2f}", str(values["flushes"]),
         ]  # fmt: skip
@@ -333,8 +339,9 @@ def eval_command(
     ] = None,
     out: Annotated[Path | None, typer.Option(metavar="DIR", help="Folder for eval.png and trajectory.png.")] = None,
 ) -> None:
-    """Closed-loop navigation episodes in MiniWorld per strategy: SR, SPL, NE, OS, reuse, latency
-    ratio, action agreement and ΔSR against none with a paired 95 % bootstrap interval."""
+    """Closed-loop navigation episodes in MiniWorld per strategy: SR, SPL, NE, OS, reuse, speedup
+    (stock generate time ÷ the strategy's, higher is faster), action agreement and ΔSR against none
+    with a paired 95 % bootstrap interval."""
     from freqcache_hf.cli.evaluate import EvalOptions, check_eval_options
 
     options = EvalOptions(
@@ -351,13 +358,15 @@ def eval_command(
         from freqcache_hf.cli.evaluate import relaunch
 
         raise typer.Exit(relaunch(processes, sys.argv[1:]))
-    from freqcache_hf import FreqCacheError
     from freqcache_hf.cli.evaluate import evaluate
+    from freqcache_hf.errors import FreqCacheError
 
     try:
         evaluate(options)
     except (RunError, FreqCacheError) as error:
         fail(str(error))
+    except OSError as error:  # an --out folder that went away or filled up, ...
+        fail(f"cannot write: {error.strerror or error} ({error.filename or ''})")
 
 
 @app.command("tiny-model")
@@ -375,7 +384,7 @@ def tiny_model(
         fail(str(error))
     if directory.exists() and any(directory.iterdir()):
         fail(f"{directory} exists and is not empty")
-    from freqcache_hf.testing import save_tiny_model
+    from freqcache_hf.checkpoints import save_tiny_model
 
     print(save_tiny_model(directory, size=size.value, seed=seed))
 

@@ -19,17 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
-from torch.utils.flop_counter import FlopCounterMode
-
 from freqcache_hf.cli.checks import RunError, check_output_dir, check_strategy
 from freqcache_hf.cli.runner import RunOptions, check_options, load_model, processor_inputs, select_frames
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.kv import engine
-from freqcache_hf.models.qwen2_5_vl import make_controller
-from freqcache_hf.prompts import step_prompts
-from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy
-from freqcache_hf.timing import timed_call
+
+NO_STRATEGY = "none"  # freqcache_hf.selection.NO_STRATEGY, without importing torch for it
 
 
 @dataclass
@@ -57,10 +51,14 @@ class BenchOptions:
                           history=self.history)  # fmt: skip
 
     def settings_for(self, name: str) -> dict[str, Any]:
+        from freqcache_hf.selection import STRATEGIES, FreqCacheStrategy
+
         return self.settings if issubclass(STRATEGIES[name], FreqCacheStrategy) else {}
 
     def check(self) -> RunOptions:
         """Every check that needs no model; returns the checked run options."""
+        from freqcache_hf.selection import STRATEGIES
+
         for name in self.strategies:
             if name != NO_STRATEGY:
                 check_strategy(name, None, self.settings_for(name) if name in STRATEGIES else {})
@@ -72,6 +70,8 @@ class BenchOptions:
 
 def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float]:
     """KL(reference || output) of the first generated token, token agreement, hidden cosine."""
+    import torch
+
     log_p = torch.log_softmax(reference.logits[0][0].double(), dim=-1)
     log_q = torch.log_softmax(output.logits[0][0].double(), dim=-1)
     kl = float((log_p.exp() * (log_p - log_q)).sum())
@@ -90,6 +90,9 @@ def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float
 def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, Any]:
     """Run the benchmark and write JSON, CSV and PNG into ``options.out_dir``; return the results."""
     from freqcache_hf.cli.frames import open_source
+    from freqcache_hf.models.qwen2_5_vl import make_controller
+    from freqcache_hf.prompts import step_prompts
+    from freqcache_hf.timing import timed_call
 
     run_options = options.check()
     names = [NO_STRATEGY] + [name for name in dict.fromkeys(options.strategies) if name != NO_STRATEGY]
@@ -138,7 +141,7 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
             log(f"step {step} ({frames[step][0]}) done")
 
     replay = {name: make_controller(model, name, options.settings_for(name), checkpoint) for name in names[1:]}
-    flops = count_prefill_flops(model, checkpoint, replay, inputs_per_step[: options.flops_steps], gen)
+    flops = count_prefill_flops(model, checkpoint, replay, inputs_per_step[: options.flops_steps], gen, log)
     for row in rows:
         row["latency_ms"] = statistics.median(latency[row["strategy"]][row["step"]])
     results = summarise_bench(names, rows, flops)
@@ -147,10 +150,21 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
 
 
 def count_prefill_flops(
-    model: Any, checkpoint: Path, replay: dict[str, Any], steps: list[Any], gen: dict
+    model: Any,
+    checkpoint: Path,
+    replay: dict[str, Any],
+    steps: list[Any],
+    gen: dict,
+    log: Callable[[str], None] = lambda _: None,
 ) -> dict[str, float]:
     """Mean over ``steps`` (the first, a full recompute, left out) of each strategy's prefill
-    FLOPs divided by a full prefill's; ``replay`` holds a fresh controller per strategy."""
+    FLOPs divided by a full prefill's; ``replay`` holds a fresh controller per strategy. The
+    counter makes a step several times slower, so each replayed step is logged."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from freqcache_hf.kv import engine
+    from freqcache_hf.models.qwen2_5_vl import make_controller
+
     counts: list[int] = []
     original = engine.partial_prefill
 
@@ -162,14 +176,16 @@ def count_prefill_flops(
     full = make_controller(model, "freqcache", None, checkpoint)
     ratios: dict[str, list[float]] = {name: [] for name in replay}
     engine.partial_prefill = counted
+    log(f"counting prefill FLOPs: replaying {len(steps)} step(s) for {len(replay) + 1} runs each (untimed)")
     try:
-        for inputs in steps:
+        for step, inputs in enumerate(steps):
             full.reset()
             full.generate(**inputs, **gen)
             full_flops = counts[-1]
             for name, controller in replay.items():
                 controller.generate(**inputs, **gen)
                 ratios[name].append(counts[-1] / full_flops)
+            log(f"FLOPs replay: step {step + 1}/{len(steps)} done")
     finally:
         engine.partial_prefill = original
     # The stock prefill is the full one (the engine's full prefill is the reference of the ratio).
@@ -181,16 +197,16 @@ def summarise_bench(names: list[str], rows: list[dict[str, Any]], flops: dict[st
     Step 0 (a full recompute for every strategy) is left out of the means."""
     by_step = {(row["strategy"], row["step"]): row for row in rows}
     steps = sorted({row["step"] for row in rows})
-    measured = steps[1:] or steps
-    summary: dict[str, Any] = {"steps": len(steps), "strategies": {}}
+    measured = steps[1:] or steps  # one step only: step 0 is all there is
+    summary: dict[str, Any] = {"steps": len(steps), "measured_steps": [measured[0], measured[-1]], "strategies": {}}
     for name in names:
         mine = [by_step[(name, step)] for step in measured]
         none = [by_step[(NO_STRATEGY, step)] for step in measured]
+        speedup = statistics.median(n["latency_ms"] / r["latency_ms"] for n, r in zip(none, mine, strict=True))
         summary["strategies"][name] = {
             "mean_reuse": statistics.mean(r["reuse_ratio"] for r in mine),
-            "latency_ratio": statistics.median(
-                n["latency_ms"] / r["latency_ms"] for n, r in zip(none, mine, strict=True)
-            ),
+            "speedup": speedup,  # none's latency ÷ the strategy's, as eval's and run --compare's speedup
+            "latency_ratio": speedup,  # the same value under its earlier name (kept for readers of bench.json)
             "median_latency_ms": statistics.median(r["latency_ms"] for r in mine),
             "prefill_flops_ratio": flops[name],
             "kl_mean": statistics.mean(r["kl"] for r in mine),
@@ -201,6 +217,20 @@ def summarise_bench(names: list[str], rows: list[dict[str, Any]], flops: dict[st
             "flushes": sum(1 for r in mine if r["flushed"]),
         }
     return summary
+
+
+def means_caption(results: dict[str, Any]) -> str:
+    """Which steps the means are over: steps 1..N-1 (step 0, a full recompute for every
+    strategy, left out), or step 0 itself when it is the only one."""
+    if results["measured_steps"][0] == 0:
+        return "step 0 only (a full recompute for every strategy: nothing to reuse, no speedup to expect)"
+    return f"means over {step_span(results)} (step 0, a full recompute for every strategy, left out)"
+
+
+def step_span(results: dict[str, Any]) -> str:
+    """``steps 1..N`` or ``step K``: the steps the means are over."""
+    first, last = results["measured_steps"]
+    return f"steps {first}..{last}" if last > first else f"step {first}"
 
 
 def write_outputs(out_dir: Path, results: dict[str, Any], rows: list[dict[str, Any]]) -> None:

@@ -2,8 +2,8 @@
 
 Each check raises ``RunError`` with one line; the app prints it as ``error: …`` with exit code 2.
 Output paths are checked by writing to them for real (and a missing output folder is created).
-Cheap checks (paths, sizes, settings) come first, before any model is built or loaded (the
-import of ``freqcache_hf`` itself, which patches Transformers, takes a few seconds).
+Cheap checks (paths, sizes, settings) come first, before any model is built or loaded, and
+before torch is imported where they can (a missing path is answered without it).
 """
 
 from __future__ import annotations
@@ -11,7 +11,12 @@ from __future__ import annotations
 import json
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no advisory locks, the check is skipped
+    fcntl = None  # type: ignore[assignment]
 
 MAX_SIDE = 4096  # --resize bound per side: 4096x4096 is already 21,000 visual tokens a frame
 MIN_PIXELS, MAX_PIXELS = 28 * 28, 28 * 28 * 16384  # the processor's pixel bounds: 1 .. 16,384 tokens
@@ -25,6 +30,25 @@ TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json")
 
 class RunError(ValueError):
     """Bad input to the command line: reported as one line, exit code 2."""
+
+
+def try_lock(handle: IO[Any]) -> bool:
+    """Take an exclusive advisory lock on an open file without waiting: False when another open
+    file (another freqcache process, or another handle in this one) holds it. The lock goes with
+    the handle when it is closed."""
+    if fcntl is None:
+        return True
+    try:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    except OSError:  # a filesystem without locks: nothing to check against
+        return True
+    return True
+
+
+def busy_message(option: str, path: Path) -> str:
+    return f"{option} {path} is being written by another freqcache process"
 
 
 def parse_size(value: str | None) -> tuple[int, int] | None:
@@ -92,7 +116,8 @@ def parse_settings(values: list[str]) -> dict[str, Any]:
 def check_output_file(path: Path | None, option: str) -> None:
     """``path`` can be written as a file: not a folder, in a folder that exists and takes a new
     file (tried for real: as root, permission bits say nothing about a read-only filesystem).
-    An existing file is opened for appending, never truncated here."""
+    An existing file is opened for appending, never truncated here, and must not be locked by
+    another freqcache process writing it."""
     if path is None:
         return
     if path.is_dir():
@@ -104,7 +129,9 @@ def check_output_file(path: Path | None, option: str) -> None:
         with tempfile.TemporaryFile(dir=parent):
             pass
         if path.exists():
-            path.open("a").close()
+            with path.open("a") as handle:
+                if not try_lock(handle):
+                    raise RunError(busy_message(option, path))
     except OSError as error:
         raise RunError(f"{option} {path} is not writable ({error.strerror or error})") from error
 

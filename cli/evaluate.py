@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from freqcache_hf.bundled import DEFAULT_POLICY
 from freqcache_hf.cli.checks import (
     RunError,
     check_checkpoint,
@@ -25,14 +26,14 @@ from freqcache_hf.cli.checks import (
     check_strategy,
     parse_device,
 )
-from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy
 
 SPLITS = ("train", "val", "test")
+NO_STRATEGY = "none"  # freqcache_hf.selection.NO_STRATEGY, without importing torch for it
 
 
 def default_policy_dir() -> Path:
-    """The policy trained by ``scripts/train_policy.py``, shipped in the repository."""
-    return Path(__file__).resolve().parents[1] / "examples" / "navsim-policy"
+    """The policy trained by ``scripts/train_policy.py``, shipped in the package."""
+    return DEFAULT_POLICY
 
 
 @dataclass
@@ -57,6 +58,8 @@ class EvalOptions:
         return [NO_STRATEGY] + [name for name in dict.fromkeys(self.strategies) if name != NO_STRATEGY]
 
     def settings_for(self, name: str) -> dict[str, Any]:
+        from freqcache_hf.selection import STRATEGIES, FreqCacheStrategy
+
         return self.settings if issubclass(STRATEGIES[name], FreqCacheStrategy) else {}
 
     @property
@@ -66,16 +69,27 @@ class EvalOptions:
 
 def check_eval_options(options: EvalOptions) -> None:
     """Every check that needs neither the model nor MiniWorld."""
+    from freqcache_hf.navsim.task import SPLIT_SIZES
+    from freqcache_hf.selection import STRATEGIES
+
     if options.split not in SPLITS:
         raise RunError(f"unknown --split {options.split!r}; choose one of: {', '.join(SPLITS)}")
     if options.episodes < 1 or options.max_steps < 1 or options.seed < 0:
         raise RunError("--episodes and --max-steps must be at least 1, --seed at least 0")
+    size = SPLIT_SIZES[options.split]
+    if options.seed + options.episodes > size:  # make_episode refuses an index past the split's end
+        last = options.seed + options.episodes - 1
+        raise RunError(
+            f"--seed {options.seed} --episodes {options.episodes} asks for episodes {options.seed}..{last}, but "
+            f"split {options.split!r} has episodes 0..{size - 1}"
+        )
     for name in options.names[1:]:
         check_strategy(name, None, options.settings_for(name) if name in STRATEGIES else {})
     if options.model is None and not (default_policy_dir() / "config.json").is_file():
         raise RunError(f"the shipped policy is missing ({default_policy_dir()}); pass --model DIR")
     check_checkpoint(options.model_dir)
-    check_output_file(options.json_file, "--json")
+    if is_main_process():  # the only process that writes it (under accelerate, rank 0 holds its lock)
+        check_output_file(options.json_file, "--json")
     check_output_dir(options.out_dir, "--out")
     options.device = parse_device(options.device)
 
@@ -210,6 +224,9 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             "mean_reuse": sum(r["mean_reuse"] * r["decisions"] for r in rows) / decisions,
             "current_reuse": sum(r["current_reuse"] * r["decisions"] for r in rows) / decisions,
             "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
+            # speedup: stock time ÷ the strategy's (higher is faster), as bench's and run --compare's;
+            # latency_ratio: its inverse, the strategy's time ÷ stock's (lower is faster), kept as it was.
+            "speedup": sum(r["stock_ms"] for r in rows) / sum(r["step_ms"] for r in rows),
             "latency_ratio": sum(r["step_ms"] for r in rows) / sum(r["stock_ms"] for r in rows),
             "delta_sr": statistics.mean(success) - statistics.mean(reference),
             "delta_sr_ci": list(paired_bootstrap_ci(success, reference)),
@@ -218,45 +235,62 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
 
 
 def evaluate(options: EvalOptions) -> list[dict[str, Any]] | None:
-    """Run, then (main process only) print the table and write the JSON lines and figures."""
+    """Run, then (main process only) print the table and write the JSON lines and figures.
+    The ``--json`` file is locked from the start (a second eval on it is refused) and written
+    at the end."""
     from rich.console import Console
     from rich.progress import Progress
 
+    from freqcache_hf.cli.jsonl import JsonSink
     from freqcache_hf.navsim.world import world
 
     world()  # MiniWorld's start-up errors before the model loads
-    with Progress(console=Console(stderr=True), transient=True) as bar:
-        task = bar.add_task("episodes", total=None)
+    sink = JsonSink(options.json_file)
+    try:
+        if is_main_process():
+            sink.acquire()
+        with Progress(console=Console(stderr=True), transient=True) as bar:
+            task = bar.add_task("episodes", total=None)
 
-        def progress(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total)
+            def progress(done: int, total: int) -> None:
+                bar.update(task, completed=done, total=total)
 
-        records = run_episodes(options, progress)
-    if records is None:
-        return None
-    summaries = summarise(records, options.names)
-    print_table(summaries, options)
-    if options.json_file is not None:
-        with options.json_file.open("w") as handle:
-            for record in [*records, *summaries]:
-                handle.write(json.dumps(record) + "\n")
+            records = run_episodes(options, progress)
+        if records is None:
+            return None
+        summaries = summarise(records, options.names)
+        print_table(summaries, options)
+        for record in [*records, *summaries]:
+            sink.write(record)
+    finally:
+        sink.close()
     if options.out_dir is not None:
         write_figures(records, summaries, options)
     return summaries
+
+
+def is_main_process() -> bool:
+    """Rank 0 of an ``accelerate launch`` (torchrun sets ``RANK``), or a single process."""
+    import os
+
+    return os.environ.get("RANK", "0") == "0"
 
 
 def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from freqcache_hf.cli.table import SPEEDUP_NOTE
+
     title = f"{options.episodes} {options.split} episodes from #{options.seed}, max {options.max_steps} steps"
-    table = Table(title=title + (", blank frames" if options.blank else ""))
-    for column in ("strategy", "SR", "SPL", "NE m", "OS", "reuse", "current", "latency", "agree", "ΔSR [95% CI]"):
+    caption = f"{SPEEDUP_NOTE} (generate time, summed over the decisions)"
+    table = Table(title=title + (", blank frames" if options.blank else ""), caption=caption)
+    for column in ("strategy", "SR", "SPL", "NE m", "OS", "reuse", "current", "speedup", "agree", "ΔSR [95% CI]"):
         table.add_column(column, justify="left" if column == "strategy" else "right")
     for s in summaries:
         low, high = s["delta_sr_ci"]
         table.add_row(s["strategy"], f"{s['sr']:.2f}", f"{s['spl']:.2f}", f"{s['ne']:.2f}", f"{s['os']:.2f}",
-                      f"{s['mean_reuse']:.3f}", f"{s['current_reuse']:.3f}", f"{s['latency_ratio']:.2f}x",
+                      f"{s['mean_reuse']:.3f}", f"{s['current_reuse']:.3f}", f"{s['speedup']:.2f}x",
                       f"{s['agreement']:.3f}",
                       f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]")  # fmt: skip
     Console(width=120).print(table)

@@ -13,11 +13,12 @@ import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
-from PIL import Image, UnidentifiedImageError
+from typing import TYPE_CHECKING
 
 from freqcache_hf.cli.checks import RunError
+
+if TYPE_CHECKING:  # PIL and numpy load when frames are read, not when the CLI starts
+    from PIL import Image
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp", ".bmp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".webm", ".mkv")
@@ -57,7 +58,10 @@ def open_source(path: Path, warn: Callable[[str], None]) -> FrameSource:
 
 
 def _folder_source(path: Path, warn: Callable[[str], None]) -> FrameSource:
-    files = sorted((p for p in path.iterdir() if p.is_file()), key=lambda p: natural_key(p.name))
+    # A symlink that dangles or loops is neither a file nor a folder; it is kept, so that it gets
+    # the broken image's warning instead of vanishing.
+    entries = (p for p in path.iterdir() if p.is_file() or (p.is_symlink() and not p.is_dir()))
+    files = sorted(entries, key=lambda p: natural_key(p.name))
     images = [p for p in files if p.suffix.lower() in IMAGE_EXTENSIONS]
     ignored = len(files) - len(images)
     if not images:
@@ -66,7 +70,12 @@ def _folder_source(path: Path, warn: Callable[[str], None]) -> FrameSource:
         warn(f"note: ignoring {ignored} file(s) in {path} without an image extension")
 
     def frames() -> Iterator[tuple[str, Image.Image]]:
+        from PIL import Image, UnidentifiedImageError
+
         for file in images:
+            if not file.exists():  # follows the link: False for one that dangles or loops
+                warn(f"warning: skipping {file.name}: not a readable image (broken symlink)")
+                continue
             try:
                 with Image.open(file) as image:
                     image.load()
@@ -136,6 +145,9 @@ def to_rgb(image: Image.Image) -> Image.Image:
     high-bit-depth grayscale scaled to 8 bits — 16-bit (``I;16``) by its full range, 32-bit
     integer (``I``) as 16-bit when a value exceeds 255, float (``F``) as [0, 1] when no value
     exceeds 1, else as [0, 255]."""
+    import numpy as np
+    from PIL import Image
+
     if image.mode == "RGB":
         return image.copy()
     if image.mode.startswith("I") or image.mode == "F":

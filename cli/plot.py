@@ -1,47 +1,111 @@
-"""The bench figure, drawn with PIL (no plotting library needed): reuse against fidelity per
-strategy, and latency per step."""
+"""The bench and eval figures, drawn with PIL (no plotting library needed): reuse against
+fidelity per strategy, and latency per step; success rate and reuse per strategy; a trajectory."""
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
-from PIL import Image, ImageDraw, ImageFont
+if TYPE_CHECKING:  # PIL loads when a figure is drawn
+    from PIL import Image, ImageDraw
 
 COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]  # fmt: skip
 WIDTH, HEIGHT, MARGIN = 640, 420, 60
-KL_FLOOR = 1e-12  # where an exact match (KL 0) is drawn on the log axis
+Box = tuple[float, float, float, float]
+Ticks = Sequence[tuple[float, str]]
+
+
+def linear_ticks(low: float, high: float, fmt: Callable[[float], str] = lambda v: f"{v:.3g}") -> list:
+    """Five evenly spaced ticks from ``low`` to ``high``."""
+    return [(low + k / 4 * (high - low), fmt(low + k / 4 * (high - low))) for k in range(5)]
+
+
+def integer_ticks(low: int, high: int, most: int = 6) -> list[tuple[float, str]]:
+    """Whole numbers from ``low`` to ``high``, at most ``most`` of them (every n-th)."""
+    every = max(1, math.ceil((high - low) / (most - 1)))
+    return [(float(v), str(v)) for v in range(low, high + 1, every)]
+
+
+def log_kl_axis(values: Sequence[float]) -> tuple[list[float], tuple[float, float], list[tuple[float, str]]]:
+    """Where each KL value sits on a log10 axis, the axis range and its ticks: whole decades
+    (``1e-4``), at most six; an exact match (KL 0) sits one decade under the smallest positive
+    value, on the axis's floor, ticked ``0``."""
+    positive = [v for v in values if v > 0]
+    floor = math.floor(math.log10(min(positive))) - 1 if positive else -12
+    logs = [math.log10(v) if v > 0 else float(floor) for v in values]
+    low, high = math.floor(min(logs)), max(math.ceil(max(logs)), math.floor(min(logs)) + 1)
+    ticks = [(v, f"1e{int(v)}") for v, _ in integer_ticks(low, high)]
+    if any(v <= 0 for v in values):
+        ticks = [(float(floor), "0"), *((v, label) for v, label in ticks if v > floor)]
+    return logs, (float(low), float(high)), ticks
 
 
 def _axes(draw: ImageDraw.ImageDraw, box: tuple[int, int, int, int], title: str, xlabel: str, ylabel: str,
           xrange: tuple[float, float], yrange: tuple[float, float], font: Any,
-          ytick: Any = lambda v: f"{v:.3g}", xtick: Any = lambda v: f"{v:.2g}") -> Any:  # fmt: skip
+          yticks: Ticks | None = None, xticks: Ticks | None = None) -> Any:  # fmt: skip
     left, top, right, bottom = box
     draw.rectangle(box, outline=(0, 0, 0))
     draw.text((left, top - 18), title, fill=(0, 0, 0), font=font)
     draw.text(((left + right) // 2 - 40, bottom + 22), xlabel, fill=(0, 0, 0), font=font)
     draw.text((left - MARGIN + 4, top - 32), ylabel, fill=(0, 0, 0), font=font)
-    for k in range(5):
-        fx, fy = k / 4, k / 4
-        x = left + fx * (right - left)
-        y = bottom - fy * (bottom - top)
-        draw.line([(x, bottom), (x, bottom + 4)], fill=(0, 0, 0))
-        draw.text((x - 12, bottom + 6), xtick(xrange[0] + fx * (xrange[1] - xrange[0])), fill=(0, 0, 0), font=font)
-        draw.line([(left - 4, y), (left, y)], fill=(0, 0, 0))
-        draw.text((left - 52, y - 6), ytick(yrange[0] + fy * (yrange[1] - yrange[0])), fill=(0, 0, 0), font=font)
 
     def to_pixel(x: float, y: float) -> tuple[float, float]:
         span_x = (xrange[1] - xrange[0]) or 1.0
         span_y = (yrange[1] - yrange[0]) or 1.0
         return left + (x - xrange[0]) / span_x * (right - left), bottom - (y - yrange[0]) / span_y * (bottom - top)
 
+    for value, label in xticks if xticks is not None else linear_ticks(*xrange, fmt=lambda v: f"{v:.2g}"):
+        x, _ = to_pixel(value, yrange[0])
+        draw.line([(x, bottom), (x, bottom + 4)], fill=(0, 0, 0))
+        width = draw.textlength(label, font=font)
+        draw.text((x - width / 2, bottom + 6), label, fill=(0, 0, 0), font=font)
+    for value, label in yticks if yticks is not None else linear_ticks(*yrange):
+        _, y = to_pixel(xrange[0], value)
+        draw.line([(left - 4, y), (left, y)], fill=(0, 0, 0))
+        width = draw.textlength(label, font=font)
+        draw.text((left - 7 - width, y - 6), label, fill=(0, 0, 0), font=font)
     return to_pixel
+
+
+def _overlaps(a: Box, b: Box) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def place_labels(
+    draw: ImageDraw.ImageDraw, points: Sequence[tuple[float, float]], labels: Sequence[str], font: Any, bounds: Box
+) -> list[Box]:
+    """A box for each label near its point, none overlapping another or any point's marker, all
+    inside ``bounds``: tried at the point's right, then its left, then further up and down in
+    steps of a line (greedy, in order)."""
+    markers = [(x - 5, y - 5, x + 5, y + 5) for x, y in points]
+    placed: list[Box] = []
+    for (x, y), label in zip(points, labels, strict=True):
+        width, height = draw.textlength(label, font=font), 11.0
+        candidates = []
+        for shift in range(0, 60):
+            dy = (shift + 1) // 2 * (height + 2) * (1 if shift % 2 else -1)
+            candidates += [(x + 8, y - height / 2 + dy), (x - 8 - width, y - height / 2 + dy)]
+        chosen = None
+        for cx, cy in candidates:
+            box = (cx, cy, cx + width, cy + height)
+            inside = bounds[0] <= box[0] and box[2] <= bounds[2] and bounds[1] <= box[1] and box[3] <= bounds[3]
+            if inside and not any(_overlaps(box, other) for other in [*placed, *markers]):
+                chosen = box
+                break
+        placed.append(chosen or (x + 8, y - height / 2, x + 8 + width, y + height / 2))
+    return placed
 
 
 def bench_figure(results: dict[str, Any], rows: list[dict[str, Any]]) -> Image.Image:
     """Left: mean reuse (x) against the mean KL divergence from full compute (y, log scale), one
-    point per strategy. Right: step latency (ms) per step, one line per strategy."""
+    point per strategy, each named (names moved apart where points coincide, with a line back to
+    the point). Right: step latency (ms) per step, one line per strategy."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    from freqcache_hf.cli.bench import step_span
+
     font = ImageFont.load_default()
     image = Image.new("RGB", (2 * WIDTH, HEIGHT), "white")
     draw = ImageDraw.Draw(image)
@@ -49,26 +113,35 @@ def bench_figure(results: dict[str, Any], rows: list[dict[str, Any]]) -> Image.I
     colour = {name: COLOURS[i % len(COLOURS)] for i, name in enumerate(names)}
 
     summary = results["strategies"]
-    log_kl = {name: math.log10(max(summary[name]["kl_mean"], KL_FLOOR)) for name in names}
-    low, high = math.floor(min(log_kl.values())), math.ceil(max(log_kl.values()))
-    to_pixel = _axes(draw, (MARGIN + 20, 48, WIDTH - 20, HEIGHT - MARGIN), "reuse vs fidelity (steps 1..N)",
-                     "mean reuse of visual tokens", "KL to full compute (log)", (0.0, 1.0),
-                     (float(low), float(max(high, low + 1))), font, ytick=lambda v: f"1e{v:.1f}")  # fmt: skip
-    for index, name in enumerate(names):
-        x, y = to_pixel(summary[name]["mean_reuse"], log_kl[name])
+    logs, yrange, yticks = log_kl_axis([summary[name]["kl_mean"] for name in names])
+    box = (MARGIN + 20, 48, WIDTH - 20, HEIGHT - MARGIN)
+    span = step_span(results) if "measured_steps" in results else "steps 1..N"
+    to_pixel = _axes(draw, box, f"reuse vs fidelity ({span})", "mean reuse of visual tokens",
+                     "KL to full compute (log)", (0.0, 1.0), yrange, font, yticks=yticks)  # fmt: skip
+    points = [to_pixel(summary[name]["mean_reuse"], log_kl) for name, log_kl in zip(names, logs, strict=True)]
+    for name, (x, y) in zip(names, points, strict=True):
         draw.ellipse([x - 5, y - 5, x + 5, y + 5], fill=colour[name])
-        draw.text((x + 7, y - 6 + 10 * (index % 2)), name, fill=colour[name], font=font)
+    inner = (box[0] + 2, box[1] + 2, box[2] - 2, box[3] - 2)
+    for name, (x, y), label in zip(names, points, place_labels(draw, points, names, font, inner), strict=True):
+        middle = (label[1] + label[3]) / 2
+        if abs(middle - y) > 8:  # moved away from its point: a leader line back to it
+            draw.line([(x, y), (label[0] if label[0] > x else label[2], middle)], fill=colour[name])
+        draw.text((label[0], label[1] - 1), name, fill=colour[name], font=font)
 
     steps = sorted({row["step"] for row in rows})
     latencies = [row["latency_ms"] for row in rows]
     xrange = (float(steps[0]), float(max(steps[-1], 1)))
     to_pixel = _axes(draw, (WIDTH + MARGIN + 20, 48, 2 * WIDTH - 20, HEIGHT - MARGIN), "latency per step",
-                     "step", "ms", xrange, (0.0, max(latencies) * 1.05), font)  # fmt: skip
+                     "step", "ms", xrange, (0.0, max(latencies) * 1.05), font,
+                     xticks=integer_ticks(int(xrange[0]), int(xrange[1])))  # fmt: skip
     for index, name in enumerate(names):
         points = [to_pixel(row["step"], row["latency_ms"]) for row in rows if row["strategy"] == name]
         points.sort()
         if len(points) > 1:
             draw.line(points, fill=colour[name], width=2)
+        else:
+            x, y = points[0]
+            draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=colour[name])
         draw.text((2 * WIDTH - 170, 48 + 14 * index), name, fill=colour[name], font=font)
     return image
 
@@ -76,6 +149,8 @@ def bench_figure(results: dict[str, Any], rows: list[dict[str, Any]]) -> Image.I
 def eval_figure(summaries: list[dict[str, Any]]) -> Image.Image:
     """``freqcache eval``: success rate per strategy (whiskers: none's SR + the 95 % interval of
     ΔSR) and mean reuse of visual tokens per strategy."""
+    from PIL import Image, ImageDraw, ImageFont
+
     font = ImageFont.load_default()
     image = Image.new("RGB", (2 * WIDTH, HEIGHT), "white")
     draw = ImageDraw.Draw(image)
@@ -83,7 +158,7 @@ def eval_figure(summaries: list[dict[str, Any]]) -> Image.Image:
     panels = (("success rate (whiskers: none + 95% CI of dSR)", "sr"), ("mean reuse of visual tokens", "mean_reuse"))
     for panel, (title, key) in enumerate(panels):
         box = (panel * WIDTH + MARGIN + 20, 48, (panel + 1) * WIDTH - 20, HEIGHT - MARGIN)
-        to_pixel = _axes(draw, box, title, "", "", (0.0, float(len(summaries))), (0.0, 1.0), font, xtick=lambda v: "")
+        to_pixel = _axes(draw, box, title, "", "", (0.0, float(len(summaries))), (0.0, 1.0), font, xticks=[])
         for index, summary in enumerate(summaries):
             colour = COLOURS[index % len(COLOURS)]
             x0, y0 = to_pixel(index + 0.2, 0.0)
@@ -104,6 +179,8 @@ def eval_figure(summaries: list[dict[str, Any]]) -> Image.Image:
 def trajectory_figure(episode: Any, paths: dict[str, list[list[float]]], scale: float = 70.0) -> Image.Image:
     """One episode from above: the room, its objects (goals ringed, numbered in order) and each
     strategy's path (start: the square)."""
+    from PIL import Image, ImageDraw, ImageFont
+
     font = ImageFont.load_default()
     pad = 30
     width, height = int(episode.width * scale) + 2 * pad, int(episode.depth * scale) + 2 * pad + 16 * len(paths)

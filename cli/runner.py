@@ -12,9 +12,7 @@ import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-from PIL import Image, ImageDraw
+from typing import TYPE_CHECKING, Any
 
 from freqcache_hf.cli.checks import (
     RunError,
@@ -27,6 +25,9 @@ from freqcache_hf.cli.checks import (
 )
 from freqcache_hf.cli.frames import open_source
 
+if TYPE_CHECKING:  # PIL, torch and Transformers load when a run starts, not when the CLI does
+    from PIL import Image
+
 DTYPES = ("float32", "bfloat16", "float16")
 DEFAULT_SIZE = "mini"  # the embedded default: a language model that dominates the step, as in real checkpoints
 
@@ -34,7 +35,7 @@ DEFAULT_SIZE = "mini"  # the embedded default: a language model that dominates t
 def default_model_dir(size: str = DEFAULT_SIZE) -> Path:
     """The embedded random checkpoint, built on first use into ``$FREQCACHE_HOME`` (default
     ``~/.cache/freqcache-hf``) without any network."""
-    from freqcache_hf.testing import save_tiny_model
+    from freqcache_hf.checkpoints import save_tiny_model
 
     home = Path(os.environ.get("FREQCACHE_HOME", Path.home() / ".cache" / "freqcache-hf"))
     target = home / f"{size}-seed0"
@@ -104,7 +105,7 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     import torch
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    from freqcache_hf import FreqCacheError
+    from freqcache_hf.errors import FreqCacheError
     from freqcache_hf.models.backends import backend
 
     if options.model is None:
@@ -127,12 +128,20 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
 
 def mask_overlay(image: Image.Image, plan: Any, block: int = 28) -> Image.Image:
     """The frame with its token grid coloured: reused green, edge (refreshed) yellow, other
-    recomputed red, as in the paper's Fig. 7."""
+    recomputed red, as in the paper's Fig. 7. ``plan`` None (step 0, or any step the strategy
+    made no plan for: a full recompute): every token recomputed."""
+    from PIL import Image, ImageDraw
+
     overlay = Image.new("RGBA", image.size, (0, 0, 0, 0))
     draw = ImageDraw.Draw(overlay)
-    h, w = plan.reuse_mask.shape
-    reuse = plan.reuse_mask.tolist()
-    edges = plan.details.edge_mask.tolist() if plan.details is not None else [[False] * w for _ in range(h)]
+    if plan is None:
+        h, w = max(1, image.height // block), max(1, image.width // block)
+        reuse = [[False] * w for _ in range(h)]
+    else:
+        h, w = plan.reuse_mask.shape
+        reuse = plan.reuse_mask.tolist()
+    details = getattr(plan, "details", None)
+    edges = details.edge_mask.tolist() if details is not None else [[False] * w for _ in range(h)]
     for i in range(h):
         for j in range(w):
             if reuse[i][j]:
@@ -159,6 +168,8 @@ def select_frames(
     source: Any, stride: int, max_steps: int | None, resize: tuple[int, int] | None
 ) -> Iterator[tuple[str, Image.Image]]:
     """Every ``stride``-th frame of ``source``, at most ``max_steps`` of them, resized if asked."""
+    from PIL import Image
+
     taken = 0
     for index, (name, image) in enumerate(source.frames()):
         if index % stride:
@@ -228,7 +239,8 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
                 "agree": bool(torch.equal(stock, output)),
                 "stock_output": processor.decode(stock[0, prompt_length:], skip_special_tokens=True),
             }
-        if options.save_masks is not None and controller.last_plan is not None:
+        if options.save_masks is not None and controller.last_frame is not None:
+            # One PNG per step: without a plan (step 0, a full recompute) every token is red.
             image = _as_image(controller.last_frame)
             mask_overlay(image, controller.last_plan).save(options.save_masks / f"step{step:04d}.png")
         produced = True
@@ -239,6 +251,8 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
 
 def _as_image(frame: Any) -> Image.Image:
     """A ``(3, H, W)`` frame in [0, 1] as a PIL image."""
+    from PIL import Image
+
     array = (frame.permute(1, 2, 0).float().cpu().numpy() * 255).round().astype("uint8")
     return Image.fromarray(array)
 

@@ -18,6 +18,8 @@ COLUMNS = [
 ]  # fmt: skip
 COMPARE_COLUMNS = [("speedup", 7, ">"), ("agree", 5, ">")]
 MIN_OUTPUT = 8
+# run --compare, bench and eval print the same quantity under this name.
+SPEEDUP_NOTE = "speedup: stock latency ÷ the strategy's, higher is faster"
 
 
 def _number(value: Any, spec: str) -> str:

@@ -10,10 +10,11 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
+from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.cli.app import app
 from freqcache_hf.cli.bench import BenchOptions, run_bench
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "frames"
+EXAMPLES = DEMO_FRAMES
 
 
 def repeated_frame(tmp_path: Path, count: int = 3) -> Path:
@@ -36,11 +37,13 @@ def test_bench_writes_its_outputs_for_every_strategy(tiny_model_dir, tmp_path):
             "--flops-steps", "3", "--out", str(tmp_path / "out")]  # fmt: skip
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.stderr
-    assert "freqcache bench" in result.stdout
+    assert "freqcache bench" in result.stdout and "means over steps 1..2" in result.stdout
+    assert "speedup" in result.stdout.splitlines()[2] and "higher is faster" in result.stdout
     data = json.loads((tmp_path / "out" / "bench.json").read_text())
     names = set(data["summary"]["strategies"])
     assert {"none", "freqcache", "freqcache-paper", "visual", "naive-freq", "freqcache-no-edge"} <= names
     for values in data["summary"]["strategies"].values():
+        assert values["speedup"] == values["latency_ratio"] > 0.0  # latency_ratio: the earlier name
         assert 0.0 <= values["mean_reuse"] <= 1.0 and 0.0 < values["prefill_flops_ratio"] <= 1.0
         assert values["kl_mean"] >= 0.0 and 0.0 <= values["token_agreement"] <= 1.0
     with (tmp_path / "out" / "bench.csv").open() as handle:

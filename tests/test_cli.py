@@ -11,9 +11,10 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
+from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.cli.app import app
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "frames"
+EXAMPLES = DEMO_FRAMES
 STEP_FIELDS = {"type", "step", "frame", "session", "strategy", "flushed", "shift", "sim_freq", "entropy", "alpha",
                "n_tokens", "n_candidates", "n_reused", "reuse_ratio", "n_recomputed", "n_prefix_reused", "n_prompt",
                "full_recompute", "follow_up", "images", "latency_ms", "output"}  # fmt: skip
@@ -59,7 +60,7 @@ def test_happy_path_on_the_example_folder(runner, tiny_model_dir, tmp_path):
     # The default prompt is InternNav's: 384x384 frames (196 tokens), history frames from step 1.
     assert [len(r["images"]) for r in records[:-1]] == [1, 2, 3] and records[0]["n_tokens"] == 196
     assert records[1]["shift"] is not None and len(records[1]["shift"]) == 2
-    assert sorted(p.name for p in (tmp_path / "masks").iterdir()) == ["step0001.png", "step0002.png"]
+    assert sorted(p.name for p in (tmp_path / "masks").iterdir()) == ["step0000.png", "step0001.png", "step0002.png"]
     summary = records[-1]
     assert summary["steps"] == 3 and "median_speedup" in summary["compare"] and summary["restarts"] == 0
 

@@ -176,6 +176,7 @@ def live_tensor_bytes() -> tuple[int, int]:
     return len(tensors), sum(t.untyped_storage().nbytes() for t in tensors)
 
 
+@pytest.mark.slow
 def test_a_long_episode_does_not_grow_memory(frames, processor, tiny_model_dir):
     model = load(tiny_model_dir, {"alpha_max": 0.9})
     frames = [prompt(processor, frames.image(i)) for i in range(0, 30, 3)]

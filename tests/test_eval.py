@@ -21,15 +21,15 @@ EPISODE_FIELDS = {"type", "strategy", "split", "index", "seed", "instruction", "
                   "os", "steps", "stopped", "mean_reuse", "current_reuse", "agreement", "step_ms", "stock_ms",
                   "decisions", "path"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
-                  "current_reuse", "agreement", "latency_ratio", "delta_sr", "delta_sr_ci"}  # fmt: skip
-TIMINGS = {"step_ms", "stock_ms", "latency_ratio"}
+                  "current_reuse", "agreement", "speedup", "latency_ratio", "delta_sr", "delta_sr_ci"}  # fmt: skip
+TIMINGS = {"step_ms", "stock_ms", "speedup", "latency_ratio"}
 
 
 def records(path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path):
+def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, rendering):
     out = tmp_path / "figures"
     result = CliRunner().invoke(app, ["eval", "--model", policy_model_dir, "--episodes", "2", "--max-steps", "3",
                                       "--split", "val", "--seed", "5", "--json", str(tmp_path / "eval.jsonl"),
@@ -46,12 +46,13 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path):
         assert 0.0 <= r["mean_reuse"] <= 1.0 and 0.0 <= r["current_reuse"] <= 1.0 and 0.0 <= r["agreement"] <= 1.0
     none, freqcache = summaries
     assert none["strategy"] == "none" and none["mean_reuse"] == 0.0 and none["delta_sr"] == 0.0
-    assert none["latency_ratio"] == 1.0 and none["agreement"] == 1.0
+    assert none["latency_ratio"] == 1.0 and none["speedup"] == 1.0 and none["agreement"] == 1.0
+    assert freqcache["speedup"] == pytest.approx(1 / freqcache["latency_ratio"])
     assert freqcache["mean_reuse"] > 0.0  # the second step onwards reuses the last frame
     low, high = freqcache["delta_sr_ci"]
     assert low <= freqcache["delta_sr"] <= high
     assert (out / "eval.png").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
-    assert "freqcache" in result.stdout and "ΔSR" in result.stdout
+    assert "freqcache" in result.stdout and "ΔSR" in result.stdout and "speedup" in result.stdout
 
 
 def one_line_error(result, fragment: str) -> None:
@@ -80,7 +81,7 @@ def test_usage_errors_are_one_line(args, fragment):
     assert done.returncode == 2 and done.stderr.count("error:") == 1 and fragment in done.stderr, done.stderr
 
 
-def test_a_model_that_is_not_a_policy_is_refused(tiny_model_dir):
+def test_a_model_that_is_not_a_policy_is_refused(tiny_model_dir, rendering):
     one_line_error(CliRunner().invoke(app, ["eval", "--model", tiny_model_dir, "--episodes", "1"]), "not a policy")
 
 
@@ -92,7 +93,7 @@ def test_blank_frames_are_grey():
     assert len(images) == 4 and all(np.all(np.asarray(image) == 128) for image in images)
 
 
-def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path):
+def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, rendering):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same arithmetic in both runs
     base = [sys.executable, "-m", "freqcache_hf.cli.app", "eval", "--model", policy_model_dir, "--episodes", "3",
             "--max-steps", "3", "--strategies", "none,freqcache"]  # fmt: skip

@@ -247,6 +247,7 @@ def test_dagger_drives_with_the_learner_and_labels_with_the_expert(world):
         world.step(label if step == 0 else RIGHT)  # the learner's STOP gave way to the expert's action
 
 
+@pytest.mark.slow
 def test_training_lowers_the_loss_on_samples_it_sees_again(policy_model_dir, tmp_path):
     """The whole ``train`` loop, answer and probe, on four samples for three epochs (on the CPU:
     its moves to a CUDA model's device are not exercised here)."""

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from freqcache_hf.errors import FreqCacheError
+
 # VLN-CE's discrete actions (Habitat's ids) and the word the policy answers for each.
 STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
 ACTION_WORDS = {STOP: "STOP", FORWARD: "↑", LEFT: "←", RIGHT: "→"}
@@ -79,9 +81,9 @@ class Episode:
 def episode_seed(split: str, index: int) -> int:
     """The seed of episode ``index`` of ``split``; the splits' ranges never overlap."""
     if split not in SPLIT_SEEDS:
-        raise ValueError(f"unknown split {split!r}; choose one of: {', '.join(SPLIT_SEEDS)}")
+        raise FreqCacheError(f"unknown split {split!r}; choose one of: {', '.join(SPLIT_SEEDS)}")
     if not 0 <= index < SPLIT_SIZES[split]:
-        raise ValueError(f"episode index {index} is outside split {split!r}")
+        raise FreqCacheError(f"episode index {index} is outside split {split!r} (0 .. {SPLIT_SIZES[split] - 1})")
     return SPLIT_SEEDS[split] + index
 
 

@@ -17,6 +17,7 @@ task's step sizes and no randomisation.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import os
 import sys
 from typing import Any
@@ -40,6 +41,7 @@ def _miniworld() -> Any:
     if os.environ.get(NO_RENDER_VAR) == "1":
         raise FreqCacheError(f"rendering is switched off ({NO_RENDER_VAR}=1)")
     os.environ.setdefault("PYGLET_HEADLESS", "True")  # read by pyglet when it is first imported
+    _load_triton_first()
     try:
         import miniworld.entity
         import miniworld.miniworld
@@ -52,6 +54,14 @@ def _miniworld() -> Any:
             f"libgles2 ({type(error).__name__}: {error})"
         ) from error
     return miniworld
+
+
+def _load_triton_first() -> None:
+    """Load triton's native library (where it is installed) before MiniWorld opens Mesa's EGL:
+    loaded after it, libtriton crashes the process (SIGSEGV) when torch imports it as a model
+    loads. ``import freqcache_hf`` no longer imports torch first, so the order is kept here."""
+    if importlib.util.find_spec("triton") is not None:
+        import triton._C.libtriton  # noqa: F401
 
 
 def _params(mw: Any) -> Any:

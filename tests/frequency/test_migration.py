@@ -113,6 +113,7 @@ def test_unrelated_frames_flush(office):
     assert not plan.reuse_mask.any()
 
 
+@pytest.mark.slow
 def test_flush_rates_on_the_walk(office):
     # Measured rates of the default preset (docs/default-preset.md): frames 150 apart, in other
     # parts of the office, nearly always flush; consecutive steps (every 3rd frame) rarely do.
