@@ -333,7 +333,9 @@ def eval_command(
     ] = None,
     blank: Annotated[bool, typer.Option(help="Show the policy grey frames (the control: vision must matter).")] = False,
     processes: Annotated[int, typer.Option(min=1, metavar="K", help="Split episodes across K processes.")] = 1,
-    device: Annotated[str, typer.Option(metavar="DEVICE", help="cpu, cuda or cuda:N (auto: cuda if any).")] = "cpu",
+    device: Annotated[
+        str, typer.Option(metavar="DEVICE", help="cpu (default), auto (cuda if any), cuda or cuda:N.")
+    ] = "cpu",
     json_file: Annotated[
         Path | None, typer.Option("--json", metavar="FILE", help="JSON lines: per episode, then per strategy.")
     ] = None,
@@ -372,7 +374,7 @@ def eval_command(
 @app.command("tiny-model")
 def tiny_model(
     directory: Annotated[Path, typer.Argument(help="Where to write the checkpoint folder.")],
-    size: Annotated[Size, typer.Option(help="tiny (tests), mini (the default), policy (untrained).")] = Size.tiny,
+    size: Annotated[Size, typer.Option(help="tiny (tests), mini (run's model), policy (untrained).")] = Size.tiny,
     seed: Annotated[int, typer.Option(help="Weight seed.")] = 0,
 ) -> None:
     """Write an embedded random Qwen2.5-VL checkpoint (config, weights, tokenizer, processor)."""

@@ -108,6 +108,7 @@ class Loaded:
 def load(options: EvalOptions) -> Loaded:
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
+    from freqcache_hf.cli.runner import load_error
     from freqcache_hf.errors import FreqCacheError
     from freqcache_hf.models.qwen2_5_vl import make_controller
     from freqcache_hf.navsim.policy import NUM_HISTORY, PolicyDriver
@@ -121,6 +122,8 @@ def load(options: EvalOptions) -> Loaded:
         }
     except FreqCacheError as error:
         raise RunError(str(error)) from error
+    except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
+        raise RunError(load_error(path, error)) from error
     training = path / "training.json"
     num_history = NUM_HISTORY
     if training.is_file():

@@ -119,11 +119,19 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     try:
         dtype = {backend().dtype_keyword: getattr(torch, options.dtype)}  # torch_dtype= in 4.51, dtype= in 5.27
         model = AutoModelForImageTextToText.from_pretrained(path, **dtype, **strategy)
+        processor = AutoProcessor.from_pretrained(path)
     except FreqCacheError as error:
         raise RunError(str(error)) from error
+    except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
+        raise RunError(load_error(path, error)) from error
     model = model.to(options.device).eval()
-    processor = AutoProcessor.from_pretrained(path)
     return model, processor, path
+
+
+def load_error(path: Path, error: Exception) -> str:
+    """One line for a checkpoint that passed the file checks but does not load."""
+    lines = str(error).strip().splitlines() or [""]
+    return f"cannot load the checkpoint {path}: {type(error).__name__}: {lines[0]}"
 
 
 def mask_overlay(image: Image.Image, plan: Any, block: int = 28) -> Image.Image:

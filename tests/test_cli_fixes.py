@@ -342,3 +342,17 @@ def test_save_masks_writes_step_0_all_recomputed(runner, tiny_model_dir, tmp_pat
     plain = Image.new("RGB", (56, 28), (100, 100, 100))
     red = np.asarray(mask_overlay(plain, None), dtype=int)
     assert (red[..., 0] > red[..., 1]).all() and (red[..., 0] > red[..., 2]).all()  # every token red
+
+
+# --- a checkpoint whose files are there but damaged -----------------------------------------------
+
+
+def test_a_damaged_checkpoint_is_one_line(runner, tiny_model_dir, tmp_path):
+    import shutil
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(tiny_model_dir, damaged)
+    weights = damaged / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])  # truncated
+    result = runner.invoke(app, ["run", "--demo", "--model", str(damaged), "--max-steps", "1"])
+    one_line_error(result, f"cannot load the checkpoint {damaged}")
