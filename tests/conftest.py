@@ -24,6 +24,18 @@ def office() -> OfficeWalk:
     return OfficeWalk()
 
 
+@pytest.fixture()
+def no_model_loading(monkeypatch):
+    """Fail the test if the CLI loads a model: the error must come first."""
+    import freqcache_hf.cli.runner as runner_module
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the model was loaded before the error")
+
+    monkeypatch.setattr(runner_module, "load_model", refuse)
+    monkeypatch.setattr(runner_module, "default_model_dir", refuse)
+
+
 @pytest.fixture(scope="session")
 def rendering() -> None:
     """MiniWorld's headless rendering: skip (the reason names what is missing) where it cannot

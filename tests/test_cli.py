@@ -267,18 +267,6 @@ def test_default_model_is_built_once_without_network(runner, tmp_path, monkeypat
 # --- bad input: one line, exit code 2, before the model loads ----------------------------------
 
 
-@pytest.fixture()
-def no_model_loading(monkeypatch):
-    """Fail the test if a model is loaded: the error must come first."""
-    import freqcache_hf.cli.runner as runner_module
-
-    def refuse(*args, **kwargs):
-        raise AssertionError("the model was loaded before the error")
-
-    monkeypatch.setattr(runner_module, "load_model", refuse)
-    monkeypatch.setattr(runner_module, "default_model_dir", refuse)
-
-
 def checkpoint_without(tiny_model_dir, tmp_path, *patterns) -> Path:
     copy = tmp_path / "checkpoint"
     shutil.copytree(tiny_model_dir, copy)

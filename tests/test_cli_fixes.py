@@ -45,17 +45,6 @@ def frames_folder(tmp_path: Path, count: int, name: str = "frames") -> Path:
     return folder
 
 
-@pytest.fixture()
-def no_model_loading(monkeypatch):
-    import freqcache_hf.cli.runner as runner_module
-
-    def refuse(*args, **kwargs):
-        raise AssertionError("the model was loaded before the error")
-
-    monkeypatch.setattr(runner_module, "load_model", refuse)
-    monkeypatch.setattr(runner_module, "default_model_dir", refuse)
-
-
 # --- 1. run --demo ------------------------------------------------------------------------------
 
 
