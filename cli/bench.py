@@ -22,8 +22,7 @@ from typing import Any
 from freqcache_hf.cli.checks import RunError, check_output_dir, check_strategy
 from freqcache_hf.cli.runner import RunOptions, check_options, load_model, processor_inputs, select_frames
 from freqcache_hf.errors import FreqCacheError
-
-NO_STRATEGY = "none"  # freqcache_hf.selection.NO_STRATEGY, without importing torch for it
+from freqcache_hf.names import NO_STRATEGY
 
 
 @dataclass

@@ -26,9 +26,9 @@ from freqcache_hf.cli.checks import (
     check_strategy,
     parse_device,
 )
+from freqcache_hf.names import NO_STRATEGY
 
 SPLITS = ("train", "val", "test")
-NO_STRATEGY = "none"  # freqcache_hf.selection.NO_STRATEGY, without importing torch for it
 
 
 def default_policy_dir() -> Path:

@@ -107,8 +107,10 @@ class StepRecord:
 
     @property
     def image_sources(self) -> dict[str, int]:
-        """Images by where their K/V came from: ``last prompt`` (exact prefix or moved),
-        ``store``, ``strategy`` (the current frame, partly reused), ``recomputed``."""
+        """Images by where they were seen: ``last prompt`` (the exact prefix, or moved from the
+        last prompt; the K/V read from the frame store when it holds them), ``store`` (seen
+        earlier in the session, not in the last prompt), ``strategy`` (the current frame, partly
+        reused), ``recomputed``."""
         counts = {"last prompt": 0, "store": 0, "strategy": 0, "recomputed": 0}
         for image in self.images:
             if image.n_reused == 0:

@@ -60,6 +60,25 @@ def test_a_text_only_generate_leaves_no_stale_record(tiny_model_dir, processor, 
     assert model.freqcache.last_step.step == 1  # the session's history stayed for the next image step
 
 
+@pytest.mark.parametrize(
+    "before",
+    ["", "import transformers", "import transformers.modeling_utils",
+     "import importlib.util; importlib.util.find_spec('transformers.modeling_utils')"],
+)  # fmt: skip
+def test_the_patch_goes_in_whatever_was_imported_first(before):
+    code = (
+        f"{before}\n"
+        "import importlib, freqcache_hf, freqcache_hf.models.patch as patch\n"
+        "from transformers import PreTrainedModel\n"
+        "assert PreTrainedModel.from_pretrained.__func__.freqcache_patch\n"
+        "importlib.reload(patch); patch.enable()  # a second install leaves one patch\n"
+        "patch.disable()\n"
+        "assert not hasattr(PreTrainedModel.from_pretrained.__func__, 'freqcache_patch')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
 def test_importing_the_package_is_light_and_still_patches_loading(tiny_model_dir):
     code = (
         "import sys, freqcache_hf\n"
@@ -96,7 +115,9 @@ def test_a_config_of_another_preset_is_refused_before_loading(tiny_model_dir, mo
     def no_loading(*args, **kwargs):
         raise AssertionError("the weights were loaded")
 
-    monkeypatch.setattr(freqcache_hf.models.patch, "_original_from_pretrained", no_loading)
+    from transformers import PreTrainedModel
+
+    monkeypatch.setattr(PreTrainedModel, freqcache_hf.models.patch._ORIGINAL, no_loading)
     with pytest.raises(FreqCacheError, match="strategy 'freqcache-paper' uses the 'paper' preset"):
         Qwen2_5_VLForConditionalGeneration.from_pretrained(
             tiny_model_dir, cache_strategy="freqcache-paper", freqcache_config=FrequencyConfig.default(alpha_max=0.3)

@@ -164,7 +164,9 @@ def test_the_store_keeps_to_its_budget_and_0_turns_it_off(frames, processor, tin
     assert [image.source for image in off.freqcache.last_step.images[:-1]] == ["exact", None, "last prompt"]
 
 
-def test_host_memory_store_gives_the_same_answers(frames, processor, tiny_model_dir):
+def test_the_host_location_runs_on_cpu(frames, processor, tiny_model_dir):
+    # On a CPU both locations are the same memory, so this checks the setting's plumbing and its
+    # answers only; the pinned copies and non-blocking transfers need CUDA (not tested here).
     device, host = load(tiny_model_dir), load(tiny_model_dir, location="host")
     for inputs in episode(processor, frames, 6):
         a, b = device.generate(**inputs, **GEN), host.generate(**inputs, **GEN)

@@ -8,16 +8,18 @@ family, then attaches a :class:`~freqcache_hf.models.qwen2_5_vl.FreqCacheControl
 
 ``import freqcache_hf`` calls :func:`enable_on_import`: if Transformers' model code is loaded
 already the patch goes in at once, otherwise an import hook puts it in right after
-``transformers.modeling_utils`` has loaded, so that importing the package costs no torch or
-Transformers import. :func:`enable` installs it at once. This module imports no Transformers
+``transformers.modeling_utils`` has run, so that importing the package costs no torch or
+Transformers import. :func:`enable` installs it at once. The stock method is kept on the class
+and the patch is recognised there (not by a flag here), so installing twice, reloading either
+module or installing from two threads leaves one patch. This module imports no Transformers
 internals at import time, so importing freqcache_hf works on any version.
 """
 
 from __future__ import annotations
 
 import importlib.abc
-import importlib.util
 import sys
+import threading
 from typing import Any
 
 from freqcache_hf.errors import FreqCacheError
@@ -27,14 +29,17 @@ from freqcache_hf.names import NO_STRATEGY
 MODELING_UTILS = "transformers.modeling_utils"
 _ABSENT = object()  # no cache_strategy keyword at all: loading is left entirely alone
 
-_original_from_pretrained: Any = None
+_ORIGINAL = "_freqcache_stock_from_pretrained"  # where the stock method is kept, on PreTrainedModel
+_LOCK = threading.RLock()
+_hook_wanted = False  # the import hook patches only while this is set (enable_on_import, not disable)
 
 
 def _from_pretrained(cls, *args: Any, cache_strategy: Any = _ABSENT, freqcache_config: Any = None, **kwargs: Any):
+    stock = getattr(cls, _ORIGINAL)
     if cache_strategy is _ABSENT or cache_strategy is None or cache_strategy == NO_STRATEGY:
         if freqcache_config is not None:
             raise FreqCacheError("freqcache_config was given without a cache_strategy")
-        model = _original_from_pretrained(cls, *args, **kwargs)
+        model = stock(cls, *args, **kwargs)
         if cache_strategy is not _ABSENT:
             model.freqcache = StockController(model)
         return model
@@ -53,10 +58,17 @@ def _from_pretrained(cls, *args: Any, cache_strategy: Any = _ABSENT, freqcache_c
         )
     from freqcache_hf.models.qwen2_5_vl import attach
 
-    model = _original_from_pretrained(cls, *args, **kwargs)
+    model = stock(cls, *args, **kwargs)
     source = args[0] if args else kwargs.get("pretrained_model_name_or_path")
     attach(model, cache_strategy, freqcache_config, checkpoint=source)
     return model
+
+
+_from_pretrained.freqcache_patch = True
+
+
+def _is_patched(pretrained_model: type) -> bool:
+    return getattr(pretrained_model.__dict__["from_pretrained"].__func__, "freqcache_patch", False)
 
 
 def enable() -> None:
@@ -68,56 +80,77 @@ def enable() -> None:
 
 
 def _install(pretrained_model: type) -> None:
-    global _original_from_pretrained
-    _PatchOnImport.remove()
-    if _original_from_pretrained is not None:
-        return
-    _original_from_pretrained = pretrained_model.__dict__["from_pretrained"].__func__
-    pretrained_model.from_pretrained = classmethod(_from_pretrained)
+    with _LOCK:
+        if _is_patched(pretrained_model):
+            return
+        setattr(pretrained_model, _ORIGINAL, pretrained_model.__dict__["from_pretrained"].__func__)
+        pretrained_model.from_pretrained = classmethod(_from_pretrained)
 
 
 def enable_on_import() -> None:
     """Install the patch as soon as Transformers' model code is loaded: now if it is, else from an
     import hook (what ``import freqcache_hf`` does)."""
-    if MODELING_UTILS in sys.modules:
-        _install(sys.modules[MODELING_UTILS].PreTrainedModel)
-    elif _original_from_pretrained is None and not any(isinstance(f, _PatchOnImport) for f in sys.meta_path):
-        sys.meta_path.insert(0, _PatchOnImport())
+    global _hook_wanted
+    module = sys.modules.get(MODELING_UTILS)
+    if getattr(module, "PreTrainedModel", None) is not None:
+        _install(module.PreTrainedModel)
+    elif module is not None:  # being imported (another thread): wait for it, then patch
+        enable()
+    else:
+        with _LOCK:
+            _hook_wanted = True
+            if not any(isinstance(finder, _PatchOnImport) for finder in sys.meta_path):
+                sys.meta_path.insert(0, _PatchOnImport())
 
 
 class _PatchOnImport(importlib.abc.MetaPathFinder):
-    """Finds ``transformers.modeling_utils`` through the other finders and wraps its loader so that
-    the patch goes in once the module has run; then leaves ``sys.meta_path``."""
+    """Finds ``transformers.modeling_utils`` through the finders after it and hands out its spec
+    with a loader that installs the patch once the module has run. It stays in ``sys.meta_path``
+    (never edited while an import may walk it) and does nothing once the patch is in or
+    :func:`disable` was called."""
+
+    def __init__(self) -> None:
+        self._busy = threading.local()
 
     def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
-        if name != MODELING_UTILS:
+        if name != MODELING_UTILS or not _hook_wanted or getattr(self._busy, "on", False):
             return None
-        self.remove()
-        spec = importlib.util.find_spec(name)
-        if spec is None or spec.loader is None:
-            return spec
-        run = spec.loader.exec_module
-
-        def exec_module(module: Any) -> None:
-            run(module)
-            _install(module.PreTrainedModel)
-
-        spec.loader.exec_module = exec_module
+        self._busy.on = True  # the finders below may ask the meta path again
+        try:
+            finders = [f for f in list(sys.meta_path) if f is not self and hasattr(f, "find_spec")]
+            spec = next((s for f in finders if (s := f.find_spec(name, path, target)) is not None), None)
+        finally:
+            self._busy.on = False
+        if spec is not None and spec.loader is not None:
+            spec.loader = _PatchAfterRun(spec.loader)
         return spec
 
-    @staticmethod
-    def remove() -> None:
-        sys.meta_path[:] = [f for f in sys.meta_path if not isinstance(f, _PatchOnImport)]
+
+class _PatchAfterRun(importlib.abc.Loader):
+    """Runs a module with its own loader, then installs the patch on the ``PreTrainedModel`` it
+    defined. A proxy, so that a loader shared with other modules (a zip archive's) is left alone."""
+
+    def __init__(self, loader: Any) -> None:
+        self.loader = loader
+
+    def create_module(self, spec: Any) -> Any:
+        return self.loader.create_module(spec)
+
+    def exec_module(self, module: Any) -> None:
+        self.loader.exec_module(module)
+        if _hook_wanted:
+            _install(module.PreTrainedModel)
+
+    def __getattr__(self, name: str) -> Any:  # get_source, get_resource_reader, ...: the loader's own
+        return getattr(self.loader, name)
 
 
 def disable() -> None:
-    """Restore the stock ``from_pretrained`` (or drop the pending import hook). Models already
-    loaded keep their controller."""
-    global _original_from_pretrained
-    _PatchOnImport.remove()
-    if _original_from_pretrained is None:
-        return
-    from transformers import PreTrainedModel
-
-    PreTrainedModel.from_pretrained = classmethod(_original_from_pretrained)
-    _original_from_pretrained = None
+    """Restore the stock ``from_pretrained`` and stop the import hook. Models already loaded keep
+    their controller."""
+    global _hook_wanted
+    with _LOCK:
+        _hook_wanted = False
+        pretrained_model = getattr(sys.modules.get(MODELING_UTILS), "PreTrainedModel", None)
+        if pretrained_model is not None and _is_patched(pretrained_model):
+            pretrained_model.from_pretrained = classmethod(getattr(pretrained_model, _ORIGINAL))

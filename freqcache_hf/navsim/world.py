@@ -61,7 +61,8 @@ def _load_triton_first() -> None:
     loaded after it, libtriton crashes the process (SIGSEGV) when torch imports it as a model
     loads. ``import freqcache_hf`` no longer imports torch first, so the order is kept here."""
     if importlib.util.find_spec("triton") is not None:
-        import triton._C.libtriton  # noqa: F401
+        with contextlib.suppress(ImportError, OSError):  # a triton without its library: nothing to order
+            import triton._C.libtriton  # noqa: F401
 
 
 def _params(mw: Any) -> Any:
