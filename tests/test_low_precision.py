@@ -15,6 +15,7 @@ from freqcache_hf.testing import stock_kv
 INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 GEN = {"max_new_tokens": 3, "do_sample": False, "return_dict_in_generate": True, "output_logits": True}
 DTYPES = [torch.bfloat16, torch.float16]
+LAST_MOVE = 98  # 98 % 5 == 3: see messages_with_a_moving_image
 
 
 def load(tiny_model_dir, dtype, **kwargs):
@@ -58,21 +59,23 @@ def messages_with_a_moving_image(step: int) -> list[dict]:
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_a_moved_image_keeps_its_keys_through_a_hundred_moves(tiny_model_dir, processor, frames, dtype):
     # Layer 0's keys depend on nothing but the token and its position, so the moved image's keys
-    # can be compared with the stock model's at its new position, after one move and after 100.
+    # can be compared with the stock model's at its new position, after one move and after 98
+    # (where the image sits 2 words' tokens further than where its K/V were computed, not 1 as
+    # after the first move: another rotation, not a repeat of a position seen before).
     stock = load(tiny_model_dir, dtype)
     model = load(tiny_model_dir, dtype, cache_strategy="freqcache")
     fixed = frames.image(33)
     errors = []
-    for step in range(101):
+    for step in range(LAST_MOVE + 1):
         inputs = inputs_for(processor, messages_with_a_moving_image(step), [fixed, frames.image(3 * (step % 11))])
         model.generate(**inputs, max_new_tokens=1)
         session = model.freqcache.sessions["default"]
-        if step in (1, 100):
+        if step in (1, LAST_MOVE):
             assert session.last_step.images[0].source == "last prompt"
             span = session.cached.images[0]
             where = slice(span.start, span.end)
             reference, _ = stock_kv(stock, inputs)
             errors.append(relative_error(session.kv[0][0][:, :, where], reference[:, :, where]))
-    one_move, hundred_moves = errors
-    assert one_move < 0.02  # within the dtype's rounding of a rotation
-    assert hundred_moves <= 1.5 * one_move + 1e-3  # rotated once from where it was computed: no drift
+    one_move, many_moves = errors
+    assert 0 < one_move < 0.02  # within the dtype's rounding of a rotation
+    assert 0 < many_moves <= 1.5 * one_move + 1e-3  # rotated once from where it was computed: no drift

@@ -395,8 +395,8 @@ class FreqCacheController:
         """Drop from ``match`` the moved images whose depth would pass the store's ``max_depth``
         (they are recomputed), and return the store's entries of the moved images it holds: those
         of ``match.stored``, and those of the last prompt too (their keys are then rotated once
-        from where they were computed, not once per step: in bf16 a hundred moves drift 17-18 %
-        of a key, one move 1 %)."""
+        from where they were computed, not once per step: in bf16, 98 step-by-step moves drift
+        20 % of a key, one move 0.8 %)."""
         max_depth = self.store_config.max_depth
         keys = {**{k: span.key for k, span in match.carried.items()}, **match.stored}
         stored = {k: entry for k, key in keys.items() if (entry := session.store.get(key)) is not None}
