@@ -16,6 +16,9 @@ INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 GEN = {"max_new_tokens": 3, "do_sample": False, "return_dict_in_generate": True, "output_logits": True}
 DTYPES = [torch.bfloat16, torch.float16]
 LAST_MOVE = 98  # 98 % 5 == 3: see messages_with_a_moving_image
+# The largest relative error of a key after one rotation in the dtype (measured: bf16 0.6-1.3 %,
+# fp16 0.1-0.2 %); moved step by step from the last prompt, 98 moves reach 20 % and 2.4 %.
+ONE_ROTATION = {torch.bfloat16: 0.02, torch.float16: 0.005}
 
 
 def load(tiny_model_dir, dtype, **kwargs):
@@ -77,5 +80,5 @@ def test_a_moved_image_keeps_its_keys_through_a_hundred_moves(tiny_model_dir, pr
             reference, _ = stock_kv(stock, inputs)
             errors.append(relative_error(session.kv[0][0][:, :, where], reference[:, :, where]))
     one_move, many_moves = errors
-    assert 0 < one_move < 0.02  # within the dtype's rounding of a rotation
-    assert 0 < many_moves <= 1.5 * one_move + 1e-3  # rotated once from where it was computed: no drift
+    assert 0 < one_move < ONE_ROTATION[dtype]  # within the dtype's rounding of a rotation
+    assert 0 < many_moves < ONE_ROTATION[dtype]  # rotated once from where it was computed: no drift
