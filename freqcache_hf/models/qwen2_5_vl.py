@@ -402,12 +402,12 @@ class FreqCacheController:
         stored = {k: entry for k, key in keys.items() if (entry := session.store.get(key)) is not None}
         if max_depth is None:
             return stored
-        for k, earlier in list(match.carried.items()):
-            if not bool(reuse_allowed(session.origin[earlier.start : earlier.end], max_depth).all()):
-                del match.carried[k]
-        for k, entry in list(stored.items()):
-            if not bool(reuse_allowed(entry.origin_depth, max_depth).all()):
-                del stored[k]
+        for k in keys:
+            # The same numbers either way: the store's entry, else the last prompt's positions.
+            span = match.carried.get(k)
+            origin = stored[k].origin_depth if k in stored else session.origin[span.start : span.end]
+            if not bool(reuse_allowed(origin, max_depth).all()):
+                stored.pop(k, None)
                 match.stored.pop(k, None)
                 match.carried.pop(k, None)
         return stored
