@@ -173,15 +173,12 @@ def test_the_expert_searches_one_way_and_goes_round_what_blocks(side):
     assert blocked_expert.regime(1.0, 3.0, side * math.radians(90), 0) == "planner"
 
 
-# (episode, step, label, flag); then without goal cells; then without the settings that collected them
-@pytest.mark.parametrize(("columns", "cells"), [(4, False), (6, False), (6, True)])
-def test_demonstrations_of_an_older_layout_are_refused(tmp_path, columns, cells):
+def test_demonstrations_of_an_older_layout_are_refused(tmp_path):
     from freqcache_hf.navsim.training import load_demonstrations
 
-    path = tmp_path / "old.npz"
-    extra = {"goal_cells": np.zeros((3, 6, 6), bool)} if cells else {}
-    np.savez(path, samples=np.zeros((3, columns), dtype=int), instructions=np.array(["go to the red box"]),
-             frames_0=np.zeros((2, 4, 4, 3), dtype=np.uint8), **extra)  # fmt: skip
+    path = tmp_path / "old.npz"  # the action-answer layout of the policies before System 2
+    np.savez(path, samples=np.zeros((3, 6), dtype=int), instructions=np.array(["go to the red box"]),
+             goal_cells=np.zeros((3, 6, 6), bool), frames_0=np.zeros((2, 4, 4, 3), dtype=np.uint8))  # fmt: skip
     with pytest.raises(FreqCacheError, match="older layout; collect them again"):
         load_demonstrations(path)
 
@@ -196,31 +193,33 @@ def test_demonstrations_come_back_as_saved(tmp_path):
         save_demonstrations,
     )
 
-    cells = np.zeros((2, 6, 6), bool)
-    cells[1, 2, 3] = True
-    samples = [(0, 1, 1, 0, 2, 1), (0, 1, 2, 1, 3, 2)]
-    instructions = ["go to the red box", "go to the blue key"]
+    maps = np.zeros((2, 6, 6), bool)
+    maps[1, 2, 3] = True
+    samples = [(0, 1, "red box"), (0, 1, "blue key")]
     frames = [np.ones((2, 4, 4, 3), np.uint8)]
-    demos = Demonstrations(frames, samples, instructions, cells, collection_settings(TrainSettings()))
+    demos = Demonstrations(frames, samples, maps, collection_settings(TrainSettings()))
     save_demonstrations(demos, tmp_path / "demos.npz")
     back = load_demonstrations(tmp_path / "demos.npz")
-    assert back.samples == demos.samples and back.instructions == demos.instructions
-    assert np.array_equal(back.goal_cells, cells) and np.array_equal(back.frames[0], demos.frames[0])
-    check_collected(back, TrainSettings(lr=1e-3, epochs=5))  # training settings may differ
-    with pytest.raises(FreqCacheError, match=r"collected with episodes=400, seed=0, not episodes=200, seed=3"):
+    assert back.samples == demos.samples and back.collected == demos.collected
+    assert np.array_equal(back.goal_maps, maps) and np.array_equal(back.frames[0], demos.frames[0])
+    check_collected(back, TrainSettings(lr=1e-3, batches=5))  # training settings may differ
+    with pytest.raises(FreqCacheError, match=r"collected with episodes=600, seed=0, not episodes=200, seed=3"):
         check_collected(back, TrainSettings(episodes=200, seed=3))
 
 
-def test_dagger_without_a_policy_is_refused():
-    from freqcache_hf.navsim.training import TrainSettings, collect
-
-    with pytest.raises(FreqCacheError, match="DAgger collection needs a policy"):
-        collect(TrainSettings(episodes=1, dagger=0.5), log=lambda _: None)
-
-
-@pytest.mark.parametrize(("setting", "value"), [("dagger", 1.5), ("noise", -0.1), ("grounding_weight", -1.0)])
+@pytest.mark.parametrize(("setting", "value"), [("mirror", 1.5), ("noise", -0.1), ("map_weight", -1.0), ("batches", 0)])
 def test_training_settings_out_of_range_are_refused(setting, value):
     from freqcache_hf.navsim.training import TrainSettings
 
     with pytest.raises(FreqCacheError, match=setting):
         TrainSettings(**{setting: value})
+
+
+def test_a_batch_is_a_function_of_the_seed_and_its_index_alone():
+    from freqcache_hf.navsim.training import TrainSettings, batch_plan
+
+    settings = TrainSettings(batch_size=4)
+    plans = [batch_plan(settings, 10, k) for k in range(6)]
+    assert plans == [batch_plan(settings, 10, k) for k in range(6)]
+    epoch = sorted(i for chosen, _ in plans[:3] for i in chosen)
+    assert epoch == list(range(10)) and plans[3] != plans[0]  # each epoch every sample once, in a new order

@@ -1,9 +1,13 @@
 """The navigation task, without a renderer: seeded episodes, the action set and the geometry.
 
-An episode is one rectangular room with 3-5 objects (box, ball or key, in MiniWorld's colours),
-an instruction naming one goal object ("go to the red box") or two in turn ("go to the red box,
-then the blue ball"), and the agent's start pose. Every object is unique by (colour, kind) and the
-rooms are built so that a goal always has distractors sharing its colour or its kind.
+An episode is one rectangular room with objects (box, ball or key, in MiniWorld's colours), an
+instruction naming one goal object ("go to the red box") or two in turn ("go to the red box,
+then the blue ball"), and the agent's start pose. Every object is unique by (colour, kind). The
+``level`` decides the distractors:
+
+- 0: the goal alone (a two-step episode's second goal is its only other object);
+- 1: 3-5 objects, none of the distractors sharing the goal's colour or its kind;
+- 2: 3-5 objects, among them a distractor of the goal's colour and one of its kind.
 
 Everything here is pure numpy and deterministic in (split, index), so the layouts, the expert and
 the metrics are tested without OpenGL; ``world.py`` renders the same episode in MiniWorld.
@@ -38,6 +42,7 @@ KINDS = ("box", "ball", "key")
 SPLIT_SEEDS = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
 SPLIT_SIZES = {"train": 1_000_000, "val": 1_000_000, "test": 1_000_000}
 TWO_STEP_SHARE = 0.25
+LEVELS = (0, 1, 2)
 
 
 @dataclass(frozen=True)
@@ -67,11 +72,16 @@ class Episode:
     objects: tuple[NavObject, ...]
     goals: tuple[int, ...]
     start: tuple[float, float, float]  # x, z, dir
+    level: int = 2
+
+    @property
+    def goal_names(self) -> list[str]:
+        """The goals' names in the order they are to be visited."""
+        return [self.objects[g].name for g in self.goals]
 
     @property
     def instruction(self) -> str:
-        names = [self.objects[g].name for g in self.goals]
-        return "go to the " + ", then the ".join(names)
+        return "go to the " + ", then the ".join(self.goal_names)
 
     @property
     def goal_objects(self) -> list[NavObject]:
@@ -87,31 +97,41 @@ def episode_seed(split: str, index: int) -> int:
     return SPLIT_SEEDS[split] + index
 
 
-def make_episode(split: str, index: int) -> Episode:
-    """Episode ``index`` of ``split``: the same arguments always give the same episode."""
+def make_episode(split: str, index: int, level: int = 2) -> Episode:
+    """Episode ``index`` of ``split`` at ``level`` (see the module docstring): the same arguments
+    always give the same episode."""
+    if level not in LEVELS:
+        raise FreqCacheError(f"unknown level {level!r}; choose one of: {', '.join(map(str, LEVELS))}")
     seed = episode_seed(split, index)
     rng = np.random.default_rng(seed)
     width, depth = (float(v) for v in rng.uniform(5.0, 8.0, size=2))
     goal_colour, goal_kind = str(rng.choice(COLOURS)), str(rng.choice(KINDS))
-    names = _object_names(rng, goal_colour, goal_kind, int(rng.integers(3, 6)))
+    names = _object_names(rng, goal_colour, goal_kind, int(rng.integers(3, 6)), level)
     positions = _place_objects(rng, width, depth, len(names))
     objects = tuple(NavObject(c, k, x, z) for (c, k), (x, z) in zip(names, positions, strict=True))
     goals: tuple[int, ...] = (0,)
     if rng.random() < TWO_STEP_SHARE:
         goals = (0, int(rng.integers(1, len(objects))))
+    if level == 0:  # the goals alone
+        objects, goals = tuple(objects[g] for g in goals), tuple(range(len(goals)))
     start = _place_agent(rng, width, depth, objects, objects[0])
-    return Episode(split, index, seed, width, depth, objects, goals, start)
+    return Episode(split, index, seed, width, depth, objects, goals, start, level)
 
 
-def _object_names(rng: np.random.Generator, colour: str, kind: str, count: int) -> list[tuple[str, str]]:
-    """The goal first, then a distractor of the goal's colour, one of its kind, and random others;
-    no (colour, kind) twice, so every instruction names exactly one object."""
-    other_kinds = [k for k in KINDS if k != kind]
-    other_colours = [c for c in COLOURS if c != colour]
-    names = [(colour, kind), (colour, str(rng.choice(other_kinds))), (str(rng.choice(other_colours)), kind)]
+def _object_names(rng: np.random.Generator, colour: str, kind: str, count: int, level: int) -> list[tuple[str, str]]:
+    """The goal first, then (level 2) a distractor of the goal's colour, one of its kind, and
+    random others, or (levels 0 and 1) others sharing neither; no (colour, kind) twice, so every
+    instruction names exactly one object. Level 0 keeps only the goals of these (``make_episode``)."""
+    if level == 2:
+        other_kinds = [k for k in KINDS if k != kind]
+        other_colours = [c for c in COLOURS if c != colour]
+        names = [(colour, kind), (colour, str(rng.choice(other_kinds))), (str(rng.choice(other_colours)), kind)]
+    else:
+        names = [(colour, kind)]
     while len(names) < count:
         name = (str(rng.choice(COLOURS)), str(rng.choice(KINDS)))
-        if name not in names:
+        shares = name[0] == colour or name[1] == kind
+        if name not in names and (level == 2 or not shares):
             names.append(name)
     return names[:count]
 
