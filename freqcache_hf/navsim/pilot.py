@@ -1,0 +1,109 @@
+"""System 1: a scripted controller that drives from System 2's sightings, as InternVLA-N1's
+System 1 drives from its System 2's pixel goal.
+
+Each step it gets the sighting of the goal it is after (``sighting.py``) and the current view:
+
+- blocked: the last action was ``↑`` and the view did not change (MiniWorld refused the move):
+  step aside (``aside_turns`` turns right, ``aside_steps`` steps forward), then search left, where
+  the goal was;
+- search: the goal is not in view: turn, the way of the last turn (left at first), so a search
+  never undoes the turn before it; after a whole turn without a sighting (the goal hidden behind
+  something), walk ``explore_steps`` forward and search again;
+- close: the goal's lowest token sits at row ``close_row`` or below; after ``approach`` such
+  sightings the goal counts as reached: STOP at the last goal, else the next goal is asked for;
+- servo: turn towards the goal's column when it is more than ``deadband`` columns off the centre,
+  unless that turn would undo the last one (then ``↑``); else ``↑``.
+
+The instruction is split into its goals here ("go to the red box, then the blue ball"), so
+System 2 is always asked about one object. Settings are chosen on the val split only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.navsim.sighting import Sighting
+from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP
+
+UNDOES = {LEFT: RIGHT, RIGHT: LEFT}
+FULL_TURN = round(360 / TURN_STEP)
+
+
+@dataclass(frozen=True)
+class PilotSettings:
+    """System 1's settings (see the module docstring)."""
+
+    deadband: float = 1.0  # columns off the centre before a servo turn
+    close_row: int = 5  # the goal's lowest row at which it counts as close (5: the bottom of 6)
+    approach: int = 2  # close sightings before the goal counts as reached
+    aside_turns: int = 3
+    aside_steps: int = 2
+    explore_steps: int = 4
+
+    def __post_init__(self) -> None:
+        for item in fields(self):
+            if getattr(self, item.name) < 0:
+                raise FreqCacheError(f"pilot setting {item.name} must be 0 or more, not {getattr(self, item.name)}")
+        if self.approach < 1:
+            raise FreqCacheError(f"pilot setting approach must be at least 1, not {self.approach}")
+
+
+class Pilot:
+    """One episode's System 1 (see the module docstring)."""
+
+    def __init__(self, goal_names: list[str], grid: tuple[int, int], settings: PilotSettings | None = None) -> None:
+        self.goal_names, self.grid = goal_names, grid
+        self.settings = settings or PilotSettings()
+        self.leg = 0  # which goal is being asked for
+        self.close_seen = 0
+        self.queue: list[int] = []  # the rest of a step-aside manoeuvre
+        self.last_action: int | None = None
+        self.last_turn = LEFT
+        self.last_view: np.ndarray | None = None
+        self.search_turns = 0  # search turns since the goal was last in view
+
+    @property
+    def goal_name(self) -> str:
+        """The object System 2 is asked about at this step."""
+        return self.goal_names[self.leg]
+
+    def act(self, sighting: Sighting, view: np.ndarray) -> int:
+        """The action for this step's sighting and view."""
+        blocked = self.last_action == FORWARD and self.last_view is not None and np.array_equal(view, self.last_view)
+        self.last_view = view
+        if blocked:  # also in the middle of a manoeuvre: step aside from here
+            self.queue = [RIGHT] * self.settings.aside_turns + [FORWARD] * self.settings.aside_steps
+            self.last_turn = LEFT  # once aside, the goal lies to the left
+        if self.queue:  # a manoeuvre's turns leave the search's way as it is
+            action = self.queue.pop(0)
+        else:
+            action = self._decide(sighting)
+            self.last_turn = action if action in UNDOES else self.last_turn
+        self.last_action = action
+        return action
+
+    def _decide(self, sighting: Sighting) -> int:
+        if sighting is None:
+            self.search_turns += 1
+            if self.search_turns > FULL_TURN:
+                self.search_turns = 0
+                self.queue = [FORWARD] * (self.settings.explore_steps - 1)
+                return FORWARD
+            return self.last_turn
+        self.search_turns = 0
+        row, col = sighting
+        if row >= self.settings.close_row:
+            self.close_seen += 1
+            if self.close_seen >= self.settings.approach:
+                if self.leg == len(self.goal_names) - 1:
+                    return STOP
+                self.leg, self.close_seen = self.leg + 1, 0
+                return self.last_turn  # the next goal is looked for from the next view on
+        offset = col - (self.grid[1] - 1) / 2
+        if abs(offset) <= self.settings.deadband:
+            return FORWARD
+        turn = LEFT if offset < 0 else RIGHT
+        return FORWARD if self.last_action == UNDOES[turn] else turn

@@ -1,0 +1,99 @@
+"""System 2's answer format, System 1's rules and the task's levels, without a renderer or a model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.navsim.pilot import Pilot, PilotSettings
+from freqcache_hf.navsim.sighting import answer_text, parse_answer, sighting_from_map
+from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
+
+GRID = (6, 6)
+
+
+def goal_map(*cells: tuple[int, int]) -> np.ndarray:
+    out = np.zeros(GRID, bool)
+    for row, col in cells:
+        out[row, col] = True
+    return out
+
+
+def test_the_sighting_is_the_lowest_row_and_its_most_central_column():
+    assert sighting_from_map(goal_map()) is None
+    assert sighting_from_map(goal_map((1, 0), (3, 0), (3, 4), (3, 5))) == (3, 4)  # row 3; 4 is nearer 2.5
+    assert sighting_from_map(goal_map((5, 2), (5, 3))) == (5, 2)  # a tie: the left one
+    assert sighting_from_map(goal_map((0, 5))) == (0, 5)
+
+
+@pytest.mark.parametrize("sighting", [None, (0, 0), (5, 2), (3, 5)])
+def test_an_answer_names_its_sighting(sighting):
+    assert parse_answer(answer_text(sighting), GRID) == sighting
+
+
+@pytest.mark.parametrize("text", ["", "6 1", "61", "16", "5", "nothing", "ab"])
+def test_an_answer_outside_the_grammar_is_an_error(text):
+    with pytest.raises(FreqCacheError, match="names no cell"):
+        parse_answer(text, GRID)
+
+
+def view(value: int) -> np.ndarray:
+    return np.full((4, 4, 3), value, np.uint8)
+
+
+def drive(pilot: Pilot, sightings: list, views: list[int] | None = None) -> list[int]:
+    views = views if views is not None else list(range(len(sightings)))  # a new view every step
+    return [pilot.act(s, view(v)) for s, v in zip(sightings, views, strict=True)]
+
+
+def test_it_searches_left_and_servos_on_the_goals_column():
+    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=1.0))
+    assert drive(pilot, [None, None, (2, 0), (2, 3), (2, 2)]) == [LEFT, LEFT, LEFT, FORWARD, FORWARD]
+    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=1.0))
+    assert drive(pilot, [(2, 5), (2, 4)]) == [RIGHT, RIGHT]
+
+
+def test_no_turn_undoes_the_last_one_and_a_search_keeps_its_way():
+    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=0.5))
+    # right, then a goal left of the centre: forward, not back left; lost: search on to the right
+    assert drive(pilot, [(2, 5), (2, 1), None, None]) == [RIGHT, FORWARD, RIGHT, RIGHT]
+
+
+def test_it_stops_after_enough_close_sightings_and_asks_for_the_next_goal_first():
+    pilot = Pilot(["red box", "blue key"], GRID, PilotSettings(approach=2))
+    assert pilot.goal_name == "red box"
+    assert drive(pilot, [(5, 2), (5, 2)]) == [FORWARD, LEFT]  # reached: the next goal is looked for
+    assert pilot.goal_name == "blue key"
+    assert drive(pilot, [(5, 3), (5, 3)], views=[7, 8]) == [FORWARD, STOP]
+
+
+def test_a_forward_step_that_left_the_view_unchanged_is_stepped_around():
+    pilot = Pilot(["red box"], GRID, PilotSettings(aside_turns=2, aside_steps=1))
+    actions = drive(pilot, [(2, 2)] * 6, views=[0, 0, 1, 2, 3, 4])
+    assert actions == [FORWARD, RIGHT, RIGHT, FORWARD, FORWARD, FORWARD]
+
+
+@pytest.mark.parametrize(("setting", "value"), [("deadband", -1.0), ("approach", 0), ("close_row", -1)])
+def test_pilot_settings_out_of_range_are_refused(setting, value):
+    with pytest.raises(FreqCacheError, match=setting):
+        PilotSettings(**{setting: value})
+
+
+@pytest.mark.parametrize("index", range(20))
+def test_the_levels_choose_the_distractors(index):
+    alone, apart, alike = (make_episode("val", index, level) for level in (0, 1, 2))
+    assert [o.name for o in alone.objects] == alone.goal_names
+    goal = apart.objects[apart.goals[0]]
+    others = [o for k, o in enumerate(apart.objects) if k not in apart.goals]
+    assert others and all(o.colour != goal.colour and o.kind != goal.kind for o in others)
+    first = alike.objects[alike.goals[0]]
+    assert any(o.colour == first.colour for o in alike.objects[1:]) and any(
+        o.kind == first.kind for o in alike.objects[1:]
+    )
+    assert alone.goal_names[0] == apart.goal_names[0] == alike.goal_names[0]  # the same goal at every level
+
+
+def test_an_unknown_level_is_refused():
+    with pytest.raises(FreqCacheError, match="unknown level 3"):
+        make_episode("val", 0, 3)
