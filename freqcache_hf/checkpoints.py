@@ -135,23 +135,13 @@ def _corpus() -> list[str]:
 
 
 def _navigation_corpus() -> list[str]:
-    """The navsim task's instructions and answers (the ``policy`` size's tokenizer learns them as
-    words, and each action as one token)."""
-    from freqcache_hf.navsim.task import ACTION_WORDS, COLOURS, KINDS
-    from freqcache_hf.prompts import (
-        INTERNVLA_N1_CURRENT,
-        INTERNVLA_N1_HISTORY,
-        INTERNVLA_N1_QUESTION,
-        INTERNVLA_N1_TASK,
-    )
+    """The navsim task's goal names and System 2's answers (the ``policy`` size's tokenizer learns
+    each name's words and ``none`` as whole tokens; the cells are digits, one token each)."""
+    from freqcache_hf.navsim.sighting import NONE_WORD
+    from freqcache_hf.navsim.task import COLOURS, KINDS
 
-    names = [f"the {colour} {kind}" for colour in COLOURS for kind in KINDS]
-    pairs = zip(names, names[1:] + names[:1], strict=True)
-    lines = [f"go to {a}" for a in names] + [f"go to {a}, then {b}" for a, b in pairs]
-    # The prompt's fixed words as whole tokens: a policy step is then ~105 text tokens, not ~160.
-    task = INTERNVLA_N1_TASK.format(instruction="")
-    template = [task, INTERNVLA_N1_HISTORY, INTERNVLA_N1_CURRENT, INTERNVLA_N1_QUESTION]
-    return lines * 4 + template * 20 + list(ACTION_WORDS.values()) * 50  # answers alone, as after "assistant\n"
+    names = [f"go to the {colour} {kind}" for colour in COLOURS for kind in KINDS]
+    return names * 20 + [NONE_WORD] * 50  # the answer alone, as after "assistant\n"
 
 
 _VISION_COMMON: dict[str, Any] = {

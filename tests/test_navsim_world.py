@@ -4,15 +4,18 @@ where MiniWorld or its headless EGL is missing (the ``rendering`` fixture, tests
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.expert import REGIMES, Expert
+from freqcache_hf.navsim.expert import Expert
 from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
 from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
+
+ON_CPU = SimpleNamespace(device=torch.device("cpu"))  # what System2.inputs asks of a model
 
 
 @pytest.fixture(scope="module")
@@ -60,122 +63,83 @@ def test_the_expert_succeeds(world, split, index):
 
 
 def test_training_batches_are_what_the_processor_gives(policy_model_dir):
-    """Every model input of a training batch equals the processor's for the same step (a missing
-    mm_token_type_ids once trained a policy on 1-D positions that it never saw again)."""
+    """Every model input of a training batch equals the processor's for the same step, the answer
+    following the prompt (a missing mm_token_type_ids once trained a policy on 1-D positions that
+    it never saw again)."""
     from transformers import AutoProcessor
 
-    from freqcache_hf.navsim.policy import NUM_HISTORY, step_inputs
-    from freqcache_hf.navsim.training import Batches, Demonstrations, TrainSettings
+    from freqcache_hf.navsim.policy import System2
+    from freqcache_hf.navsim.training import Batches, Demonstrations
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
-    rng = np.random.default_rng(0)
-    frames = rng.integers(0, 256, (6, 168, 168, 3), dtype=np.uint8)
-    sample = (0, 5, 5, 0, FORWARD, REGIMES.index("servo"))
-    demos = Demonstrations([frames], [sample], [make_episode("train", 0).instruction], np.zeros((1, 6, 6), bool))
-    batches = Batches(demos, processor, TrainSettings())
-    ours = batches.model_inputs(batches.make([0]))
-    theirs = step_inputs(processor, make_episode("train", 0), list(frames), NUM_HISTORY)
-    assert set(theirs) == set(ours)
-    for name, value in ours.items():
+    frames = np.random.default_rng(0).integers(0, 256, (2, 168, 168, 3), dtype=np.uint8)
+    maps = np.zeros((1, 6, 6), bool)
+    maps[0, 4, 1] = True
+    batches = Batches(Demonstrations([frames], [(0, 1, "red box")], maps), processor)
+    batch = batches.make([0], [False])
+    theirs = System2(ON_CPU, processor).inputs(frames[1], "red box")
+    prompt = theirs["input_ids"].shape[1]
+    assert set(theirs) == set(batches.model_inputs(batch))
+    for name, value in batches.model_inputs(batch).items():
+        value = value[:, :prompt] if value.dim() == 2 and name != "pixel_values" else value
         torch.testing.assert_close(value, theirs[name], atol=1e-5, rtol=0, check_dtype=False, msg=name)
+    answer = processor.tokenizer.decode(batch["input_ids"][0, prompt:])
+    assert answer == "41<|im_end|>"
+    assert batch["targets"][0, prompt - 1 : -1].tolist() == batch["input_ids"][0, prompt:].tolist()
+    assert batch["targets"][0, -1] == -100
+    assert (batch["targets"][0, : prompt - 1] == -100).all()
     image_positions = torch.nonzero(theirs["input_ids"][0] == batches.image_token_id)[:, 0]
-    assert batches.make([0])["cell_positions"][0].tolist() == image_positions[-36:].tolist()  # the current view's
+    assert batch["cell_positions"][0].tolist() == image_positions.tolist()
 
 
-def test_a_mirrored_sample_is_the_mirror_room_with_its_turn_swapped_unless_it_searches(policy_model_dir):
+def test_a_mirrored_sample_is_the_mirror_view_with_the_mirror_maps_answer(policy_model_dir):
     from transformers import AutoProcessor
 
-    from freqcache_hf.navsim.policy import NUM_HISTORY, action_token_ids, step_inputs
-    from freqcache_hf.navsim.training import Batches, Demonstrations, TrainSettings
+    from freqcache_hf.navsim.training import Batches, Demonstrations, patchify
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
-    frames = np.random.default_rng(1).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
-    servo, search = REGIMES.index("servo"), REGIMES.index("search")
-    samples = [(0, 3, 3, 0, LEFT, servo), (0, 3, 3, 0, FORWARD, servo), (0, 3, 3, 0, LEFT, search)]
-    cells = np.zeros((3, 6, 6), bool)
-    cells[:, 2, 1] = True  # a goal left of the centre
-    demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction], cells)
-    batches = Batches(demos, processor, TrainSettings())
-    batch = batches.make([0, 1, 2], mirrored=[True, True, True])
-    theirs = step_inputs(processor, make_episode("train", 0), list(frames[:, :, ::-1]), NUM_HISTORY)
-    per_sample = theirs["pixel_values"].shape[0]
-    torch.testing.assert_close(batch["pixel_values"][:per_sample], theirs["pixel_values"], atol=1e-5, rtol=0)
-    assert batch["label"].tolist() == [RIGHT, FORWARD, LEFT]
-    assert batch["goal_cells"].nonzero().tolist() == [[k, 2 * 6 + 4] for k in range(3)]  # now right of the centre
-    assert batch["target"].tolist() == [action_token_ids(processor.tokenizer)[a] for a in (RIGHT, FORWARD, LEFT)]
+    frames = np.random.default_rng(1).integers(0, 256, (1, 168, 168, 3), dtype=np.uint8)
+    maps = np.zeros((1, 6, 6), bool)
+    maps[0, 3, 1:3] = True  # lowest row 3, columns 1 and 2: the sighting is 32; mirrored 33 (columns 3, 4)
+    batches = Batches(Demonstrations([frames], [(0, 0, "red box")], maps), processor)
+    batch = batches.make([0], [True])
+    flipped = np.ascontiguousarray(frames[:, :, ::-1])
+    torch.testing.assert_close(batch["pixel_values"], patchify(torch.from_numpy(flipped), batches.mean, batches.std))
+    assert batch["goal_maps"][0].reshape(6, 6).nonzero().tolist() == [[3, 3], [3, 4]]
+    assert processor.tokenizer.decode(batch["input_ids"][0, batch["attention_mask"][0].bool()][-3:]) == "33<|im_end|>"
 
 
-def test_the_policy_answers_only_actions(policy_model_dir):
+def test_system2_answers_only_in_its_grammar(policy_model_dir):
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    from freqcache_hf.navsim.policy import ActionReader, action_token_ids, generate_kwargs, step_inputs
+    from freqcache_hf.navsim.policy import System2
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = AutoModelForImageTextToText.from_pretrained(policy_model_dir).eval()
-    assert len(set(action_token_ids(processor.tokenizer).values())) == 4
-    frames = [np.full((168, 168, 3), v, dtype=np.uint8) for v in (10, 90, 200)]
-    inputs = step_inputs(processor, make_episode("train", 1), frames, 3)
-    output = model.generate(**inputs, **generate_kwargs(processor.tokenizer))
-    assert ActionReader(processor.tokenizer)(output, inputs["input_ids"].shape[1]) in (STOP, FORWARD, LEFT, RIGHT)
+    system2 = System2(model, processor)
+    for value in (10, 90, 200):
+        inputs = system2.inputs(np.full((168, 168, 3), value, dtype=np.uint8), "red box")
+        sighting = system2.answer(model.generate, inputs)
+        assert sighting is None or (0 <= sighting[0] < 6 and 0 <= sighting[1] < 6)
 
 
-def test_a_tokenizer_without_the_actions_is_refused(processor):
-    from freqcache_hf.navsim.policy import action_token_ids
+def test_blank_views_are_grey(policy_model_dir):
+    from transformers import AutoProcessor
 
-    with pytest.raises(FreqCacheError, match="into 2 tokens: not a policy"):
-        action_token_ids(processor.tokenizer)  # the tiny model's tokenizer never learnt "←" alone
+    from freqcache_hf.navsim.policy import System2
 
-
-def test_turned_views_are_the_views_after_turning_with_the_experts_action_there(world):
-    """Turned samples are what the robot would see had it turned one step either way at a servo
-    or final state, with the history of that state, labelled with the expert's action there."""
-    from freqcache_hf.navsim.training import TrainSettings, collect
-
-    episode = make_episode("train", 0)  # single goal: progress stays 0
-    demos = collect(TrainSettings(episodes=1, noise=0.0, turned_views=1), log=lambda _: None)
-    visited = [s for s in demos.samples if s[1] == s[2]]
-    turned = [s for s in demos.samples if s[1] != s[2]]
-    assert len(turned) == 2 * sum(REGIMES[s[5]] in ("servo", "final") for s in visited) > 0
-    assert all(s[2] >= len(visited) for s in turned)  # turned views come after the visited ones
-    first = turned[0][1]
-    assert [s[1] for s in turned[:2]] == [first, first] and REGIMES[visited[first][5]] in ("servo", "final")
-
-    world.reset(episode)
-    for *_, label, _ in visited[:first]:  # noise 0: the expert's actions are the ones taken
-        world.step(label)
-    expert = Expert(episode)
-    after_left = world.step(LEFT)
-    left_pose = world.pose
-    world.step(RIGHT)
-    after_right = world.step(RIGHT)
-    seen = [(after_left, left_pose), (after_right, world.pose)]
-    for (_, _, view, _, label, regime), (frame, pose) in zip(turned[:2], seen, strict=True):
-        assert np.abs(demos.frames[0][view].astype(int) - frame).max() <= 1
-        assert label == expert.act(*pose, 0) and REGIMES[regime] == expert.regime(*pose, 0)
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    grey = System2(ON_CPU, processor).inputs(np.full((168, 168, 3), 128, np.uint8), "red box")
+    noise = np.random.default_rng(0).integers(0, 256, (168, 168, 3), dtype=np.uint8)
+    blank = System2(ON_CPU, processor, blank=True).inputs(noise, "red box")
+    torch.testing.assert_close(blank["pixel_values"], grey["pixel_values"])
 
 
-def test_other_goals_ask_the_visited_views_about_another_object_with_the_experts_answer_for_it(world):
-    """The same views under an instruction naming another object of the room, labelled with the
-    expert's action for that object as the goal (the policy must read the instruction)."""
-    import dataclasses
+def test_a_tokenizer_without_the_answer_words_is_refused(processor):
+    from freqcache_hf.navsim.policy import answer_token_ids
 
-    from freqcache_hf.navsim.training import TrainSettings, collect
-
-    episodes = [make_episode("train", i) for i in range(2)]  # episode 0 has one goal: it gets other goals
-    demos = collect(TrainSettings(episodes=2, noise=0.0, other_goals=2), log=lambda _: None)
-    assert demos.instructions[:3] == [episodes[0].instruction, "go to the " + episodes[0].objects[1].name,
-                                      "go to the " + episodes[0].objects[2].name]  # fmt: skip
-    assert demos.instructions[3] == episodes[1].instruction
-    own = [s for s in demos.samples if s[0] == 0 and s[3] == 0]
-    renamed = [s for s in demos.samples if s[0] == 0 and s[3] == 1]
-    assert [s[1:3] for s in renamed] == [s[1:3] for s in own]  # the same views, another name
-    world.reset(episodes[0])
-    expert = Expert(dataclasses.replace(episodes[0], goals=(1,)))
-    for (_, step, _, _, label, regime), (*_, own_label, _) in zip(renamed, own, strict=True):
-        assert label == expert.act(*world.pose, 0) and REGIMES[regime] == expert.regime(*world.pose, 0), step
-        if own_label != STOP:  # noise 0: the episode's own expert drove
-            world.step(own_label)
-    assert any(a[4] != b[4] for a, b in zip(renamed, own, strict=True))  # the name changes answers
+    with pytest.raises(FreqCacheError, match=r"into \d+ tokens: no policy"):
+        answer_token_ids(processor.tokenizer, (6, 6))  # the tiny model's tokenizer never learnt "none" alone
 
 
 def test_goal_cells_are_the_tokens_showing_the_goal_and_nothing_else(world):
@@ -199,73 +163,94 @@ def test_goal_cells_are_the_tokens_showing_the_goal_and_nothing_else(world):
     assert np.array_equal(world.view_towards(direction), first)  # the object is back, the agent unmoved
 
 
-def test_the_grounding_loss_trains_the_model_below_its_last_layer(policy_model_dir):
-    """The probe reads the current view's tokens one layer below the last: its gradient reaches
-    the vision tower and the first layers, not the last layer."""
-    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+def test_collection_names_every_object_over_every_visited_view(world):
+    """Each visited view is a sample under every object's name, labelled with that object's goal
+    map; the expert (noise 0) drives."""
+    from freqcache_hf.navsim.training import TrainSettings, collect, goal_cells
 
-    from freqcache_hf.navsim.training import Batches, Demonstrations, TrainSettings, grounding_loss
-
-    processor = AutoProcessor.from_pretrained(policy_model_dir)
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
-    frames = np.random.default_rng(2).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
-    cells = np.zeros((1, 6, 6), bool)
-    cells[0, 3, 2:4] = True
-    sample = (0, 3, 3, 0, FORWARD, REGIMES.index("servo"))
-    demos = Demonstrations([frames], [sample], [make_episode("train", 0).instruction], cells)
-    batches = Batches(demos, processor, TrainSettings())
-    batch = batches.make([0])
-    outputs = model(**batches.model_inputs(batch), output_hidden_states=True)
-    probe = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
-    grounding_loss(probe, outputs.hidden_states, batch).backward()
-    layers = {int(n.split(".layers.")[1].split(".")[0]) for n, _ in model.named_parameters() if ".layers." in n}
-    grads = {n: p.grad for n, p in model.named_parameters()}
-    last = [g for n, g in grads.items() if f".layers.{max(layers)}." in n]
-    assert all(g is None or not g.any() for g in last)
-    assert any(g is not None and g.any() for n, g in grads.items() if ".layers.0." in n)
-    assert any(g is not None and g.any() for n, g in grads.items() if "visual" in n)
-
-
-def test_dagger_drives_with_the_learner_and_labels_with_the_expert(world):
-    """With ``dagger`` 1 every step is the learner's (a STOP the expert would not make excepted),
-    and every visited state is labelled with the expert's action there."""
-    from freqcache_hf.navsim.training import TrainSettings, collect
-
-    episode = make_episode("train", 0)  # single goal: progress stays 0
-    asked = []
-
-    def learner(state):
-        asked.append(state.step)
-        return STOP if state.step == 0 else RIGHT
-
-    demos = collect(TrainSettings(episodes=1, dagger=1.0, max_steps=6), log=lambda _: None, learner=learner)
-    assert asked == list(range(6)) and [s[1] for s in demos.samples] == list(range(6))
-    world.reset(episode)
+    demos = collect(TrainSettings(episodes=1, noise=0.0, max_steps=6), log=lambda _: None)
+    episode = make_episode("train", 0)
+    frames = demos.frames[0]
+    names = [o.name for o in episode.objects]
+    assert demos.samples == [(0, view, name) for view in range(len(frames) - 1) for name in names][: len(demos.samples)]
+    assert len(demos.samples) == len(names) * min(6, len(frames))
     expert = Expert(episode)
-    for _, step, _, _, label, _ in demos.samples:
-        assert label == expert.act(*world.pose, 0) != STOP
-        world.step(label if step == 0 else RIGHT)  # the learner's STOP gave way to the expert's action
+    world.reset(episode)
+    for view in range(3):
+        for k in range(len(names)):
+            expected = goal_cells(frames[view], world.view_without(k, world.pose[2]))
+            assert np.array_equal(demos.goal_maps[view * len(names) + k], expected), (view, k)
+        world.step(expert.act(*world.pose, 0))
+    assert demos.goal_maps.any() and not demos.goal_maps.all()
 
 
-@pytest.mark.slow
-def test_training_lowers_the_loss_on_samples_it_sees_again(policy_model_dir, tmp_path):
-    """The whole ``train`` loop, answer and probe, on four samples for three epochs (on the CPU:
-    its moves to a CUDA model's device are not exercised here)."""
+def synthetic_demos() -> object:
+    """Four views with a bright square somewhere: the goal map is the square's tokens."""
+    from freqcache_hf.navsim.training import Demonstrations
+
+    frames = np.zeros((4, 168, 168, 3), np.uint8)
+    maps = np.zeros((8, 6, 6), bool)
+    samples = []
+    for k in range(4):
+        row, col = k + 1, (3 * k) % 6
+        frames[k, row * 28 : (row + 1) * 28, col * 28 : (col + 1) * 28] = (255, 0, 0)
+        samples += [(0, k, "red box"), (0, k, "blue key")]
+        maps[2 * k, row, col] = True  # the blue key is nowhere
+    return Demonstrations([frames], samples, maps)
+
+
+def test_a_resumed_run_trains_the_weights_an_unbroken_one_does(policy_model_dir, tmp_path):
+    """Stopped after 2 batches and resumed from accelerate's state, training ends with the same
+    weights, map head and history as 4 batches in one go."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_hf.navsim.training import Demonstrations, TrainSettings, save_policy, train
+    from freqcache_hf.navsim.training import TrainSettings, train
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    settings = TrainSettings(batches=4, batch_size=4, warmup=2, save_every=2)
+    runs = {}
+    for name, stops in (("unbroken", [4]), ("resumed", [2, 4])):
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
+        for k, stop in enumerate(stops):
+            head, history = train(model, processor, synthetic_demos(), settings, tmp_path / name, resume=k > 0,
+                                  log=lambda _: None, until=stop)  # fmt: skip
+        runs[name] = (model.state_dict(), head.state_dict(), history)
+    (weights, head, history), (weights2, head2, history2) = runs["unbroken"], runs["resumed"]
+    for name in weights:
+        torch.testing.assert_close(weights[name], weights2[name], rtol=0, atol=0, msg=name)
+    torch.testing.assert_close(head["weight"], head2["weight"], rtol=0, atol=0)
+    assert [h["batch"] for h in history2] == [2, 4] and history2[-1]["answer_loss"] == history[-1]["answer_loss"]
+
+
+def test_resuming_without_a_state_is_refused(policy_model_dir, tmp_path):
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_hf.navsim.training import TrainSettings, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
-    frames = np.random.default_rng(3).integers(0, 256, (4, 168, 168, 3), dtype=np.uint8)
-    samples = [(0, step, step, 0, action, REGIMES.index("servo")) for step, action in enumerate((0, 1, 2, 3))]
-    cells = np.zeros((4, 6, 6), bool)
-    cells[:, 2, 2] = True
-    demos = Demonstrations([frames], samples, [make_episode("train", 0).instruction], cells)
-    settings = TrainSettings(epochs=3, batch_size=4, lr=1e-3, warmup=1, mirror=0.0, grounding_weight=1.0)
-    history = train(model, processor, demos, settings, log=lambda _: None)
-    assert [h["epoch"] for h in history] == [0, 1, 2]
-    assert history[-1]["loss"] < history[0]["loss"] and not model.training
-    save_policy(model, tmp_path / "policy", settings, history)
+    with pytest.raises(FreqCacheError, match="nothing to resume"):
+        train(model, processor, synthetic_demos(), TrainSettings(), tmp_path / "none", resume=True)
+
+
+def test_training_lowers_both_losses_and_saves_an_ordinary_checkpoint(policy_model_dir, tmp_path):
+    from transformers import AutoModelForImageTextToText, AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_hf.navsim.policy import MAP_HEAD_FILE, load_map_head
+    from freqcache_hf.navsim.training import TrainSettings, save_policy, train
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
+    settings = TrainSettings(batches=30, batch_size=8, warmup=3, save_every=10, lr=2e-3)
+    head, history = train(model, processor, synthetic_demos(), settings, log=lambda _: None)
+    assert (
+        history[-1]["answer_loss"] < history[0]["answer_loss"] / 2 and history[-1]["map_loss"] < history[0]["map_loss"]
+    )
+    assert not model.training
+    save_policy(model, head, tmp_path / "policy", settings, history)
     record = json.loads((tmp_path / "policy" / "training.json").read_text())
-    assert record["device"] == "cpu" and record["settings"]["epochs"] == 3 and len(record["epochs"]) == 3
+    assert record["settings"]["batches"] == 30 and len(record["history"]) == 3
+    assert (tmp_path / "policy" / MAP_HEAD_FILE).is_file()
+    AutoModelForImageTextToText.from_pretrained(tmp_path / "policy")
+    loaded = load_map_head(tmp_path / "policy", model.config.get_text_config().hidden_size)
+    torch.testing.assert_close(loaded.weight, head.weight)

@@ -193,7 +193,7 @@ def test_the_policy_architecture_fits_its_budget() -> None:
     config = _flat_config("policy", {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS})
     head_dim = config["hidden_size"] // config["num_attention_heads"]
     assert sum(config["rope_scaling"]["mrope_section"]) == head_dim // 2
-    for word in ("STOP", "↑", "←", "→"):  # each answer is one token
+    for word in ("none", "0", "5"):  # each word of System 2's answer is one token
         assert len(tokenizer.encode(word).ids) == 1
 
 

@@ -1,15 +1,20 @@
-"""A Qwen2.5-VL model as the robot's policy: InternVLA-N1's prompt shape, the action as the answer.
+"""System 2: a Qwen2.5-VL checkpoint that answers, as generated text, where the named goal is in
+the current view (``sighting.py``), built the way InternVLA-N1's System 2 answers its pixel goal.
 
-Each step the model sees the instruction, up to ``num_history`` earlier views (sampled as
-InternNav samples them, ``np.linspace`` over the steps so far) and the current view, and answers
-one token: ``STOP``, ``↑`` (forward 0.25 m), ``←`` or ``→`` (turn 15 degrees). The prompt is built by
-``freqcache_hf.prompts.TemplatePrompts`` (template ``internvla-n1``), so training and evaluation
-see the same text.
+The prompt is the goal ("go to the red box"), then the current view; no history frames (the
+task needs none: System 1 keeps what state there is). The answer is decoded greedily and
+constrained to the answer's grammar (a row digit then a column digit, or ``none``), as a robot's
+controller parses its model's output; an untrained model then still drives, which the tests need.
+
+``map_head.safetensors`` beside the weights (written by training) is the per-token goal map's
+linear head on the last hidden state of each current-view token: the auxiliary loss of training,
+and at evaluation the upper bound of what the answer can know (``MapHeadReader``, full compute).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -17,106 +22,114 @@ import torch
 from PIL import Image
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.task import ACTION_WORDS, Episode
-from freqcache_hf.prompts import navigation_messages, sample_history
+from freqcache_hf.navsim.sighting import NONE_WORD, Sighting, parse_answer, sighting_from_map
 
-NUM_HISTORY = 2
-TEMPLATE = "internvla-n1"
+MAP_HEAD_FILE = "map_head.safetensors"
+MAX_ANSWER_TOKENS = 2
 
 
-def action_token_ids(tokenizer: Any) -> dict[int, int]:
-    """Token id of each action's answer; every answer must be one token of the checkpoint's
-    tokenizer (the policy decodes one token per step)."""
+def goal_messages(goal_name: str) -> list[dict]:
+    """System 2's prompt: the goal, then the current view."""
+    return [{"role": "user", "content": [{"type": "text", "text": f"go to the {goal_name}"}, {"type": "image"}]}]
+
+
+def answer_token_ids(tokenizer: Any, grid: tuple[int, int]) -> dict[str, int]:
+    """Token id of every word of the answer's grammar (the digits of the grid and ``none``); each
+    must be one token of the checkpoint's tokenizer."""
     ids = {}
-    for action, word in ACTION_WORDS.items():
+    for word in [NONE_WORD, *(str(k) for k in range(max(grid)))]:
         tokens = tokenizer.encode(word, add_special_tokens=False)
         if len(tokens) != 1:
-            raise FreqCacheError(f"the tokenizer splits the answer {word!r} into {len(tokens)} tokens: not a policy")
-        ids[action] = tokens[0]
+            raise FreqCacheError(f"the tokenizer splits the answer word {word!r} into {len(tokens)} tokens: no policy")
+        ids[word] = tokens[0]
     return ids
 
 
-def step_messages(instruction: str, n_history: int) -> list[dict]:
-    return navigation_messages(instruction, TEMPLATE, n_history=n_history)
+class AnswerGrammar:
+    """A logits processor for ``generate``: the first answer token is a row digit or ``none``,
+    the second a column digit, or the end of the turn after ``none``."""
 
-
-def step_images(frames: list[np.ndarray], num_history: int, blank: bool = False) -> list[Image.Image]:
-    """The history views and the current one (the last of ``frames``) as PIL images; ``blank``
-    replaces every view by a grey one of the same size (the control that shows vision is used)."""
-    step = len(frames) - 1
-    chosen = [frames[i] for i in sample_history(step, num_history)] + [frames[step]]
-    if blank:
-        chosen = [np.full_like(frame, 128) for frame in chosen]
-    return [Image.fromarray(frame) for frame in chosen]
-
-
-def step_inputs(
-    processor: Any, episode: Episode, frames: list[np.ndarray], num_history: int, blank: bool = False
-) -> Any:
-    """Processor inputs (batch of one) for the step whose current view is ``frames[-1]``."""
-    images = step_images(frames, num_history, blank)
-    messages = step_messages(episode.instruction, len(images) - 1)
-    text = processor.apply_chat_template(messages, add_generation_prompt=True)
-    return processor(text=[text], images=images, return_tensors="pt")
-
-
-class ActionsOnly:
-    """A logits processor for ``generate``: every token but the actions' gets -inf, so the
-    answer is always an action (a robot's controller parses its model's output the same way;
-    an untrained model then still drives, which the tests need)."""
-
-    def __init__(self, tokenizer: Any) -> None:
-        self.allowed = torch.tensor(sorted(action_token_ids(tokenizer).values()))
+    def __init__(self, tokenizer: Any, grid: tuple[int, int]) -> None:
+        ids = answer_token_ids(tokenizer, grid)
+        self.none, self.end = ids[NONE_WORD], tokenizer.convert_tokens_to_ids("<|im_end|>")
+        self.rows = torch.tensor([ids[str(r)] for r in range(grid[0])] + [self.none])
+        self.cols = torch.tensor([ids[str(c)] for c in range(grid[1])])
+        self.row_ids = set(self.rows.tolist()) - {self.none}
 
     def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+        last = int(input_ids[0, -1])
+        allowed = self.cols if last in self.row_ids else torch.tensor([self.end]) if last == self.none else self.rows
         masked = torch.full_like(scores, float("-inf"))
-        allowed = self.allowed.to(scores.device)
+        allowed = allowed.to(scores.device)
         masked[:, allowed] = scores[:, allowed]
         return masked
 
 
-def generate_kwargs(tokenizer: Any) -> dict[str, Any]:
-    """The ``generate`` arguments of one policy step: one greedy token, actions only."""
-    from transformers import LogitsProcessorList
-
-    return {"max_new_tokens": 1, "do_sample": False, "logits_processor": LogitsProcessorList([ActionsOnly(tokenizer)])}
-
-
-class ActionReader:
-    """The action a generated answer names; an answer that is no action is an error, not a guess."""
-
-    def __init__(self, tokenizer: Any) -> None:
-        self.by_token = {token: action for action, token in action_token_ids(tokenizer).items()}
-
-    def __call__(self, sequences: torch.Tensor, prompt_length: int) -> int:
-        token = int(sequences[0, prompt_length])
-        if token not in self.by_token:
-            raise FreqCacheError(f"the policy answered token {token}, which is no action; is this a navsim policy?")
-        return self.by_token[token]
+def view_grid(inputs: Any) -> tuple[int, int]:
+    """(rows, cols) of the current view's merged tokens."""
+    _, height, width = (int(v) for v in inputs["image_grid_thw"][-1])
+    return height // 2, width // 2
 
 
-class PolicyDriver:
-    """A policy checkpoint as a driver for ``rollout.run_episode``: its greedy answer to each
-    step's views. Called, it answers with full compute (training's DAgger rollouts, the trace
-    benchmark); ``freqcache eval`` calls ``inputs`` and ``answer`` itself, to time the answer and
-    to give it a cache controller's ``generate``. ``blank`` shows it grey views (see
-    ``step_images``)."""
+class System2:
+    """The policy checkpoint as System 2: its inputs for a step and its answer (a sighting).
+    ``blank`` shows it grey views of the same size (the control that shows vision is used)."""
 
-    def __init__(self, model: Any, processor: Any, num_history: int, blank: bool = False) -> None:
-        self.model, self.processor, self.num_history, self.blank = model, processor, num_history, blank
-        self.generate_kwargs = generate_kwargs(processor.tokenizer)
-        self.reader = ActionReader(processor.tokenizer)
+    def __init__(self, model: Any, processor: Any, blank: bool = False) -> None:
+        self.model, self.processor, self.blank = model, processor, blank
+        self.tokenizer = processor.tokenizer
 
-    def inputs(self, state: Any) -> Any:
-        """The processor inputs of the step whose views are ``state.frames``, on the model's device."""
-        inputs = step_inputs(self.processor, state.episode, state.frames, self.num_history, self.blank)
+    def inputs(self, view: np.ndarray, goal_name: str) -> Any:
+        """Processor inputs (batch of one) asking where ``goal_name`` is in ``view``, on the model's device."""
+        view = np.full_like(view, 128) if self.blank else view
+        text = self.processor.apply_chat_template(goal_messages(goal_name), add_generation_prompt=True)
+        inputs = self.processor(text=[text], images=[Image.fromarray(view)], return_tensors="pt")
         return inputs.to(self.model.device)
 
-    def answer(self, generate: Callable[..., torch.Tensor], inputs: Any) -> int:
-        """The action that ``generate`` (``model.generate`` or a controller's) answers to ``inputs``."""
-        output = generate(**inputs, **self.generate_kwargs)
-        return self.reader(output, inputs["input_ids"].shape[1])
+    def generate_kwargs(self, inputs: Any) -> dict[str, Any]:
+        from transformers import LogitsProcessorList
 
-    def __call__(self, state: Any) -> int:
-        with torch.no_grad():
-            return self.answer(self.model.generate, self.inputs(state))
+        grammar = AnswerGrammar(self.tokenizer, view_grid(inputs))
+        return {"max_new_tokens": MAX_ANSWER_TOKENS, "do_sample": False,
+                "logits_processor": LogitsProcessorList([grammar])}  # fmt: skip
+
+    def answer(self, generate: Callable[..., torch.Tensor], inputs: Any) -> Sighting:
+        """The sighting that ``generate`` (``model.generate`` or a cache controller's) answers."""
+        output = generate(**inputs, **self.generate_kwargs(inputs))
+        text = self.tokenizer.decode(output[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True)
+        return parse_answer(text, view_grid(inputs))
+
+
+def load_map_head(model_dir: Path, hidden_size: int) -> torch.nn.Linear:
+    """The goal map's head saved beside a policy's weights."""
+    from safetensors.torch import load_file
+
+    path = Path(model_dir) / MAP_HEAD_FILE
+    if not path.is_file():
+        raise FreqCacheError(f"{model_dir} has no {MAP_HEAD_FILE}: it is no policy trained with a goal map")
+    head = torch.nn.Linear(hidden_size, 1)
+    head.load_state_dict(load_file(str(path)))
+    return head.eval()
+
+
+class MapHeadReader:
+    """The upper bound of System 2's answer: the sighting of the map head's goal map, read from the
+    last hidden state of every current-view token under full compute."""
+
+    def __init__(self, model: Any, head: torch.nn.Linear, image_token_id: int, threshold: float = 0.5) -> None:
+        self.model, self.head, self.image_token_id, self.threshold = (
+            model,
+            head.to(model.device),
+            image_token_id,
+            threshold,
+        )
+
+    def goal_map(self, inputs: Any) -> np.ndarray:
+        """(rows, cols) bool: the current view's tokens the head scores above ``threshold``."""
+        outputs = self.model(**inputs, output_hidden_states=True)
+        positions = torch.nonzero(inputs["input_ids"][0] == self.image_token_id)[:, 0]
+        scores = torch.sigmoid(self.head(outputs.hidden_states[-1][0, positions]).squeeze(-1))
+        return (scores > self.threshold).reshape(view_grid(inputs)).cpu().numpy()
+
+    def answer(self, inputs: Any) -> Sighting:
+        return sighting_from_map(self.goal_map(inputs))

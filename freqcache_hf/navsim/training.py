@@ -1,33 +1,26 @@
-"""Behaviour cloning of the expert: the data, the batches and the loop that made the shipped policy.
+"""Training System 2 from random weights: the data, the batches and the loop that made the shipped policy.
 
 Data: the expert drives train-split episodes; with probability ``noise`` a step executes a random
-motion instead of the expert's action (DART-style perturbation, so the data holds the off-course
-states a learner drifts into), and every visited state is labelled with the expert's action
-there. With ``dagger`` above 0 a policy (the one training goes on from) takes that share of the
-steps instead (DAgger): the data then holds the states that policy drives itself into — turning
-back and forth between two headings, walking into a wall — with the expert's way out. A STOP of
-the policy where the expert would not stop is replaced by the expert's action, so the episode
-goes on (one round of it made run 15 worse, docs/default-preset.md section 7).
+motion instead (DART-style, so the views include the off-course ones a scripted System 1 drifts
+into). At every visited view *every* object of the room is named in turn, and each (view, name)
+is a sample labelled with its goal map: which merged tokens of the view show that object (the
+pixels that change when MiniWorld renders the view without it). Naming the distractors over the
+same view is what makes the answer depend on the instruction.
 
-Where the expert acts on where the goal lies in the view (its ``servo`` and ``final``
-rules), the views ``turned_views`` turns either way are rendered too, with the expert's action at
-those headings: turns towards a goal in view are a tenth of the visited states, and the skill a
-cloned policy learnt last. In single-goal episodes the same visited views are also asked about
-``other_goals`` other objects of the room ("go to the red ball" where the goal is the red box),
-with the expert's action for that goal: the answer then depends on the instruction, which a
-policy cloned from one instruction per room can ignore (it stops at whatever stands close).
+Loss: the cross-entropy of the answer's tokens (``sighting.answer_text`` of the map, then the
+end of the turn), plus ``map_weight`` times the per-token binary cross-entropy of a linear map
+head on the last hidden state of every current-view token. The map gives one label per token,
+the answer one per prompt; the head is saved beside the weights (``policy.MAP_HEAD_FILE``) and
+measured at evaluation as the answer's upper bound.
 
-Grounding: every sample also records which merged tokens of its current view show the named goal
-(the pixels that change when MiniWorld renders the view without it). With ``grounding_weight``
-above 0, training adds a linear probe on the language model's image tokens, one layer below the
-last, that must tell those tokens from the rest (binary cross-entropy). The answer token alone
-gives one label per prompt; the probe gives one per token, on exactly the skill the policies
-lacked (which object in view is the one named). The probe is dropped after training: the
-checkpoint is the ordinary model.
+Reproducible and resumable: the initial weights, the episodes, the noise, the batch order and
+the mirroring are seeded, batch ``b`` is a function of ``(seed, b)`` alone, and the model, map
+head, optimiser and schedule are kept every ``save_every`` batches with accelerate's
+``save_state``; ``train(resume=...)`` loads them (``load_state``) and goes on at the next batch.
 
-Inputs are built exactly as ``policy.step_inputs`` builds them at evaluation time; the image
-patches are cut here in torch (``patchify``, checked against the processor by the tests) because
-running Transformers' image processor on every sample of every epoch costs more than the model.
+Inputs are built as ``policy.System2.inputs`` builds them at evaluation; the image patches are cut
+here in torch (``patchify``, checked against the processor by the tests) because running
+Transformers' image processor on every sample costs more than the model.
 """
 
 from __future__ import annotations
@@ -37,7 +30,7 @@ import math
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,60 +38,53 @@ import numpy as np
 import torch
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.expert import REGIMES, Expert
-from freqcache_hf.navsim.policy import action_token_ids, step_messages
+from freqcache_hf.navsim.expert import Expert
+from freqcache_hf.navsim.policy import MAP_HEAD_FILE, goal_messages
 from freqcache_hf.navsim.rollout import goal_fields, run_episode
-from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP, Episode, make_episode
-from freqcache_hf.prompts import sample_history
-
-MIRRORED = {LEFT: RIGHT, RIGHT: LEFT}
-SEARCH = REGIMES.index("search")
+from freqcache_hf.navsim.sighting import answer_text, sighting_from_map
+from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
 
 
 @dataclass(frozen=True)
 class TrainSettings:
     """Everything that decides the shipped policy (saved beside it as ``training.json``)."""
 
-    episodes: int = 400
+    episodes: int = 600
     noise: float = 0.2
-    epochs: int = 2
-    batch_size: int = 16
-    lr: float = 5e-4
-    warmup: int = 150  # batches of linear warm-up before the cosine decay
-    weight_decay: float = 0.01
-    stop_weight: float = 4.0
-    num_history: int = 2
-    seed: int = 0
+    level: int = 2
     max_steps: int = 120
-    mirror: float = 0.5  # share of samples shown left-right mirrored, their turns swapped
-    turned_views: int = 0  # per servo or final state, the views 1..n turns either way (see above)
-    other_goals: int = 0  # per state of a single-goal episode, instructions naming n other objects
-    grounding_weight: float = 0.0  # weight of the grounding probe's loss (see above); 0: no probe
-    dagger: float = 0.0  # share of collection steps driven by the policy training goes on from (see above)
+    seed: int = 0
+    batches: int = 3500  # the whole run, in batches (the schedule's length)
+    batch_size: int = 32
+    lr: float = 1e-3
+    warmup: int = 200  # batches of linear warm-up before the cosine decay
+    weight_decay: float = 0.01
+    map_weight: float = 1.0
+    mirror: float = 0.5  # share of samples shown left-right mirrored
+    save_every: int = 250  # batches between resumable states
 
     def __post_init__(self) -> None:
-        for name in ("noise", "mirror", "dagger"):
+        for name in ("noise", "mirror"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise FreqCacheError(f"{name} is a share of steps or samples, 0 to 1, not {getattr(self, name)}")
-        if self.grounding_weight < 0:
-            raise FreqCacheError(f"grounding_weight must be 0 or more, not {self.grounding_weight}")
+        for name in ("episodes", "batches", "batch_size", "save_every"):
+            if getattr(self, name) < 1:
+                raise FreqCacheError(f"{name} must be at least 1, not {getattr(self, name)}")
+        if self.map_weight < 0:
+            raise FreqCacheError(f"map_weight must be 0 or more, not {self.map_weight}")
+
+
+COLLECTION = ("episodes", "noise", "level", "max_steps", "seed")  # what collect reads
 
 
 @dataclass
 class Demonstrations:
-    """Every view of every collected episode, and one sample per decision."""
+    """Every visited view of every collected episode, and one sample per (view, object named)."""
 
-    frames: list[np.ndarray]  # per episode, (V, H, W, 3) uint8: the visited views, then the turned ones
-    # (episode, step, view, instruction, expert action, its rule as an index in REGIMES): the history
-    # is that of ``step``, the current view is ``frames[episode][view]`` (``view == step`` for a
-    # visited state) and the prompt names ``instructions[instruction]``.
-    samples: list[tuple[int, int, int, int, int, int]]
-    instructions: list[str]  # the episodes' own, then the other goals' of each episode
-    goal_cells: np.ndarray  # (samples, rows, cols) bool: the merged tokens of the current view showing the named goal
-    collected: dict[str, Any] = field(default_factory=dict)  # the settings that made them: ``collection_settings``
-
-
-COLLECTION = ("episodes", "noise", "seed", "max_steps", "turned_views", "other_goals", "dagger")  # what collect reads
+    frames: list[np.ndarray]  # per episode, (V, H, W, 3) uint8: the visited views
+    samples: list[tuple[int, int, str]]  # (episode, view, the named object's name)
+    goal_maps: np.ndarray  # (samples, rows, cols) bool: the view's tokens showing the named object
+    collected: dict[str, Any] = field(default_factory=dict)  # ``collection_settings`` of the run
 
 
 def collection_settings(settings: TrainSettings, split: str = "train") -> dict[str, Any]:
@@ -117,38 +103,7 @@ def check_collected(demos: Demonstrations, settings: TrainSettings) -> None:
         raise FreqCacheError(f"they were collected with {theirs}, not {ours}")
 
 
-def collect(
-    settings: TrainSettings,
-    log: Callable[[str], None] = print,
-    split: str = "train",
-    learner: Callable[[Any], int] | None = None,
-) -> Demonstrations:
-    """Roll the noisy expert (and ``learner``, a ``PolicyDriver``, on a ``dagger`` share of the
-    steps) out on the first ``settings.episodes`` episodes of ``split``."""
-    from freqcache_hf.navsim.world import world
-
-    if (settings.dagger > 0) != (learner is not None):
-        raise FreqCacheError("DAgger collection needs a policy to go on from (--init), and only DAgger uses one")
-    rng = random.Random(settings.seed)
-    env = world()
-    frames, samples, instructions, cells = [], [], [], []
-    for index in range(settings.episodes):
-        episode = make_episode(split, index)
-        fields = goal_fields(episode)
-        driver = _NoisyExpert(env, Expert(episode, fields), _other_goal_experts(episode, settings.other_goals),
-                              settings, rng, learner)  # fmt: skip
-        trajectory = run_episode(env, episode, driver, settings.max_steps, fields)
-        frames.append(np.stack(trajectory.frames + [view for _, view, *_ in driver.turned]))
-        episode_samples, episode_cells = driver.samples(index, len(trajectory.frames), own=len(instructions))
-        samples += episode_samples
-        cells += episode_cells
-        instructions += [episode.instruction] + [other.episode.instruction for other in driver.others]
-        if index % 50 == 0:
-            log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
-    return Demonstrations(frames, samples, instructions, np.stack(cells), collection_settings(settings, split))
-
-
-GROUNDING_PIXELS = 16  # pixels of the goal that make a token's 28 x 28 cell one showing it
+GROUNDING_PIXELS = 16  # pixels of the object that make a token's 28 x 28 cell one showing it
 
 
 def goal_cells(view: np.ndarray, without: np.ndarray, cell: int = 28) -> np.ndarray:
@@ -160,91 +115,54 @@ def goal_cells(view: np.ndarray, without: np.ndarray, cell: int = 28) -> np.ndar
     return counts >= GROUNDING_PIXELS
 
 
-class _NoisyExpert:
-    """One episode's driver: the expert's action, or with probability ``noise`` a random motion;
-    it records the expert's label at every visited state, at the turned views and for the other
-    goals, each with the tokens of its view that show its goal (see the module docstring)."""
+def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: str = "train") -> Demonstrations:
+    """Roll the noisy expert out on the first ``settings.episodes`` episodes of ``split`` and
+    label every visited view under every object's name (see the module docstring)."""
+    from freqcache_hf.navsim.world import world
 
-    def __init__(self, env: Any, expert: Expert, others: list[Expert], settings: TrainSettings,
-                 rng: random.Random, learner: Callable[[Any], int] | None = None) -> None:  # fmt: skip
-        self.env, self.expert, self.others, self.settings, self.rng = env, expert, others, settings, rng
-        self.learner = learner
-        self.visited: list[tuple[int, int, np.ndarray]] = []  # (label, rule, goal cells) per step
-        self.turned: list[tuple[int, np.ndarray, int, int, np.ndarray]] = []  # (step, view, label, rule, cells)
-        self.renamed: list[tuple[int, int, int, int, np.ndarray]] = []  # (step, which other, label, rule, cells)
+    rng = random.Random(settings.seed)
+    env = world()
+    frames, samples, maps = [], [], []
+    for index in range(settings.episodes):
+        episode = make_episode(split, index, settings.level)
+        fields = goal_fields(episode)
+        expert = Expert(episode, fields)
+        labelled: list[tuple[int, str, np.ndarray]] = []
 
-    def __call__(self, state: Any) -> int:
-        label, regime = self.expert.decide(*state.pose, state.progress)
-        goals, direction = self.expert.episode.goals, state.pose[2]
-        goal = goals[min(state.progress, len(goals) - 1)]
-        cells = goal_cells(state.frames[-1], self.env.view_without(goal, direction))
-        self.visited.append((label, REGIMES.index(regime), cells))
-        if regime in ("servo", "final"):
-            self.turned += _turned_views(self.env, self.expert, state, self.settings.turned_views, goal)
-        for k, other in enumerate(self.others):  # single-goal episodes only: progress is 0
-            other_label, other_regime = other.decide(*state.pose, 0)
-            other_cells = goal_cells(state.frames[-1], self.env.view_without(other.episode.goals[0], direction))
-            self.renamed.append((state.step, k, other_label, REGIMES.index(other_regime), other_cells))
-        if self.learner is not None and self.rng.random() < self.settings.dagger:
-            action = self.learner(state)
-            return label if action == STOP and label != STOP else action
-        if label != STOP and self.rng.random() < self.settings.noise:
-            return self.rng.choice((FORWARD, LEFT, RIGHT))
-        return label
+        def drive(state: Any, expert: Expert = expert, episode: Any = episode, labelled: list = labelled) -> int:
+            for k, obj in enumerate(episode.objects):
+                cells = goal_cells(state.frames[-1], env.view_without(k, state.pose[2]))
+                labelled.append((state.step, obj.name, cells))
+            action = expert.act(*state.pose, state.progress)
+            if action != STOP and rng.random() < settings.noise:
+                return rng.choice((FORWARD, LEFT, RIGHT))
+            return action
 
-    def samples(self, episode: int, count: int, own: int) -> tuple[list[tuple[int, ...]], list[np.ndarray]]:
-        """The recorded samples and their goal cells, for ``count`` visited views and the
-        episode's own instruction at index ``own`` (the other goals' follow it)."""
-        out = [(episode, step, step, own, label, regime) for step, (label, regime, _) in enumerate(self.visited)]
-        turned = enumerate(self.turned, start=count)  # the turned views follow the visited ones
-        out += [(episode, step, view, own, label, regime) for view, (step, _, label, regime, _) in turned]
-        out += [(episode, step, step, own + 1 + k, label, regime) for step, k, label, regime, _ in self.renamed]
-        cells = [record[-1] for record in [*self.visited, *self.turned, *self.renamed]]
-        return out, cells
-
-
-def _turned_views(
-    env: Any, expert: Expert, state: Any, turns: int, goal: int
-) -> list[tuple[int, np.ndarray, int, int, np.ndarray]]:
-    """(step, view, expert action, rule, goal cells) at the headings 1..``turns`` turns either way
-    of the state's."""
-    x, z, direction = state.pose
-    out = []
-    for k in [k for n in range(1, turns + 1) for k in (n, -n)]:
-        heading = direction + math.radians(TURN_STEP * k)
-        label, regime = expert.decide(x, z, heading, state.progress)
-        view = env.view_towards(heading)
-        cells = goal_cells(view, env.view_without(goal, heading))
-        out.append((state.step, view, label, REGIMES.index(regime), cells))
-    return out
-
-
-def _other_goal_experts(episode: Episode, count: int) -> list[Expert]:
-    """Experts for the first ``count`` other objects of a single-goal episode's room as its goal
-    (the distractors sharing the goal's colour and kind come first)."""
-    if len(episode.goals) > 1:
-        return []
-    others = [k for k in range(len(episode.objects)) if k != episode.goals[0]][:count]
-    return [Expert(replace(episode, goals=(k,))) for k in others]
+        trajectory = run_episode(env, episode, drive, settings.max_steps, fields)
+        frames.append(np.stack(trajectory.frames))
+        samples += [(index, step, name) for step, name, _ in labelled]
+        maps += [cells for *_, cells in labelled]
+        if index % 25 == 0:
+            log(f"collected {index + 1}/{settings.episodes} episodes, {len(samples)} samples")
+    return Demonstrations(frames, samples, np.stack(maps), collection_settings(settings, split))
 
 
 def save_demonstrations(demos: Demonstrations, path: Path) -> None:
     """Keep collected demonstrations (a retrained policy then skips the collection)."""
     arrays = {f"frames_{i}": frames for i, frames in enumerate(demos.frames)}
-    np.savez(path, samples=np.array(demos.samples), instructions=np.array(demos.instructions),
-             goal_cells=demos.goal_cells, collected=json.dumps(demos.collected), **arrays)  # fmt: skip
+    episodes, views, names = zip(*demos.samples, strict=True)
+    np.savez(path, episodes=np.array(episodes), views=np.array(views), names=np.array(names),
+             goal_maps=demos.goal_maps, collected=json.dumps(demos.collected), **arrays)  # fmt: skip
 
 
 def load_demonstrations(path: Path) -> Demonstrations:
     data = np.load(path)
-    older = data["samples"].shape[1] != 6 or not {"goal_cells", "collected"} <= set(data.files)  # lacked these
-    if older:
+    if not {"episodes", "views", "names", "goal_maps", "collected"} <= set(data.files):
         raise FreqCacheError(f"{path} holds demonstrations of an older layout; collect them again")
     count = sum(name.startswith("frames_") for name in data.files)
-    samples = [tuple(int(v) for v in row) for row in data["samples"]]
+    samples = [(int(e), int(v), str(n)) for e, v, n in zip(data["episodes"], data["views"], data["names"], strict=True)]
     frames = [data[f"frames_{i}"] for i in range(count)]
-    collected = json.loads(str(data["collected"]))
-    return Demonstrations(frames, samples, data["instructions"].tolist(), data["goal_cells"], collected)
+    return Demonstrations(frames, samples, data["goal_maps"], json.loads(str(data["collected"])))
 
 
 def patchify(frames: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ...], patch: int = 14,
@@ -263,83 +181,73 @@ def patchify(frames: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ..
 
 
 class Batches:
-    """Training batches: token ids (right-padded), attention mask, pixel values, grids, the
-    position of each prompt's last token, the target token, and the grounding targets: the
-    positions of the current view's tokens and whether each shows the named goal."""
+    """Training batches: prompt plus answer ids (right-padded), attention mask, pixel values,
+    grids, the answer's targets (``-100`` where no answer token is predicted), the positions of
+    each prompt's current-view tokens and their goal map."""
 
-    def __init__(self, demos: Demonstrations, processor: Any, settings: TrainSettings) -> None:
-        self.demos, self.settings = demos, settings
+    def __init__(self, demos: Demonstrations, processor: Any) -> None:
+        self.demos, self.processor, self.tokenizer = demos, processor, processor.tokenizer
         self.mean = tuple(processor.image_processor.image_mean)
         self.std = tuple(processor.image_processor.image_std)
-        self.targets = action_token_ids(processor.tokenizer)
-        self.pad = processor.tokenizer.pad_token_id
+        self.pad = self.tokenizer.pad_token_id
+        self.end = self.tokenizer.convert_tokens_to_ids("<|im_end|>")
         height, width = demos.frames[0].shape[1:3]
-        self.tokens_per_image = (height // 28) * (width // 28)  # row-major, as goal_cells' cells
+        self.rows, self.cols = height // 28, width // 28
         self.grid = [1, height // 14, width // 14]
-        self._ids: dict[tuple[int, int], list[int]] = {}
-        self.processor = processor
-        self.image_token_id = processor.tokenizer.convert_tokens_to_ids(processor.image_token)  # 4.51's lacks the id
+        self.image_token_id = self.tokenizer.convert_tokens_to_ids(processor.image_token)  # 4.51's lacks the id
         # Transformers 5 computes M-RoPE's 2-D image positions only when told which tokens are
         # image tokens; without mm_token_type_ids a forward silently falls back to 1-D positions.
         self.token_types = "mm_token_type_ids" in processor.model_input_names
+        self._prompts: dict[str, list[int]] = {}
 
-    def prompt_ids(self, instruction: int, n_history: int) -> list[int]:
-        """Token ids of the prompt naming ``instructions[instruction]`` with ``n_history`` history
-        images (cached: they depend on nothing else)."""
-        key = (instruction, n_history)
-        if key not in self._ids:
-            messages = step_messages(self.demos.instructions[instruction], n_history)
-            text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
-            pad = self.processor.image_token * self.tokens_per_image
-            ids = self.processor.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
-            self._ids[key] = ids
-        return self._ids[key]
+    def prompt_ids(self, name: str) -> list[int]:
+        """Token ids of the prompt asking for ``name`` (cached: they depend on nothing else)."""
+        if name not in self._prompts:
+            text = self.processor.apply_chat_template(goal_messages(name), add_generation_prompt=True)
+            pad = self.processor.image_token * (self.rows * self.cols)
+            self._prompts[name] = self.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
+        return self._prompts[name]
 
-    def make(self, chosen: list[int], mirrored: list[bool] | None = None) -> dict[str, torch.Tensor]:
+    def answer_ids(self, goal_map: np.ndarray) -> list[int]:
+        """The answer's tokens for ``goal_map``, then the end of the turn."""
+        return [*self.tokenizer.encode(answer_text(sighting_from_map(goal_map)), add_special_tokens=False), self.end]
+
+    def make(self, chosen: list[int], mirrored: list[bool]) -> dict[str, torch.Tensor]:
         """A batch of the samples ``demos.samples[i]`` for ``i`` in ``chosen``; a ``mirrored``
-        sample's views and goal cells are flipped left-right and its turn swapped (the mirror image
-        of a room is another room the expert would solve so), except a search turn, which is the
-        same in every room."""
-        views, rows, targets, labels, cells = [], [], [], [], []
-        for k, index in enumerate(chosen):
-            episode, step, view, instruction, label, regime = self.demos.samples[index]
-            history = sample_history(step, self.settings.num_history)
-            sample_views = [self.demos.frames[episode][i] for i in [*history, view]]
-            sample_cells = self.demos.goal_cells[index]
-            if mirrored is not None and mirrored[k]:
-                sample_views = [np.ascontiguousarray(view[:, ::-1]) for view in sample_views]
-                sample_cells = sample_cells[:, ::-1]
-                label = label if regime == SEARCH else MIRRORED.get(label, label)
-            views += sample_views
-            rows.append(self.prompt_ids(instruction, len(history)))
-            targets.append(self.targets[label])
-            labels.append(label)
-            cells.append(sample_cells.reshape(-1))
-        length = max(len(r) for r in rows)
+        sample's view and goal map are flipped left-right (its answer follows from the map)."""
+        views, rows, maps, answers = [], [], [], []
+        for index, flip in zip(chosen, mirrored, strict=True):
+            episode, view_index, name = self.demos.samples[index]
+            view, goal_map = self.demos.frames[episode][view_index], self.demos.goal_maps[index]
+            if flip:
+                view, goal_map = np.ascontiguousarray(view[:, ::-1]), np.ascontiguousarray(goal_map[:, ::-1])
+            prompt, answer = self.prompt_ids(name), self.answer_ids(goal_map)
+            views.append(view)
+            rows.append((prompt, answer))
+            maps.append(goal_map.reshape(-1))
+            answers.append(answer)
+        length = max(len(p) + len(a) for p, a in rows)
         input_ids = torch.full((len(rows), length), self.pad)
         attention = torch.zeros((len(rows), length), dtype=torch.long)
-        for i, row in enumerate(rows):
-            input_ids[i, : len(row)] = torch.tensor(row)
-            attention[i, : len(row)] = 1
+        targets = torch.full((len(rows), length), -100)
+        for i, (prompt, answer) in enumerate(rows):
+            ids = prompt + answer
+            input_ids[i, : len(ids)] = torch.tensor(ids)
+            attention[i, : len(ids)] = 1
+            targets[i, len(prompt) - 1 : len(ids) - 1] = torch.tensor(answer)  # position t predicts token t + 1
+        image = input_ids == self.image_token_id
         batch = {
             "input_ids": input_ids,
             "attention_mask": attention,
             "pixel_values": patchify(torch.from_numpy(np.stack(views)), self.mean, self.std),
             "image_grid_thw": torch.tensor([self.grid] * len(views)),
-            "last": torch.tensor([len(r) - 1 for r in rows]),
-            "target": torch.tensor(targets),
-            "label": torch.tensor(labels),
-            "cell_positions": self.current_view_positions(input_ids),
-            "goal_cells": torch.from_numpy(np.stack(cells)).float(),
+            "targets": targets,
+            "cell_positions": torch.stack([torch.nonzero(row)[:, 0] for row in image]),
+            "goal_maps": torch.from_numpy(np.stack(maps)).float(),
         }
         if self.token_types:
-            batch["mm_token_type_ids"] = (input_ids == self.image_token_id).long()
+            batch["mm_token_type_ids"] = image.long()
         return batch
-
-    def current_view_positions(self, input_ids: torch.Tensor) -> torch.Tensor:
-        """(batch, tokens per image): where each prompt holds its current view, its last image tokens."""
-        image = input_ids == self.image_token_id
-        return torch.stack([torch.nonzero(row)[-self.tokens_per_image :, 0] for row in image])
 
     def model_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """What the model's forward takes, as the processor would have given it."""
@@ -347,114 +255,131 @@ class Batches:
         return {name: batch[name] for name in names + (["mm_token_type_ids"] if self.token_types else [])}
 
 
+def batch_plan(settings: TrainSettings, count: int, index: int) -> tuple[list[int], list[bool]]:
+    """The samples and mirror flags of batch ``index`` out of ``count`` samples: a function of
+    ``(seed, index)`` alone, so a resumed run sees the batches an unbroken one would."""
+    per_epoch = math.ceil(count / settings.batch_size)
+    epoch, offset = divmod(index, per_epoch)
+    order = list(range(count))
+    random.Random(settings.seed * 1_000_003 + epoch).shuffle(order)
+    chosen = order[offset * settings.batch_size : (offset + 1) * settings.batch_size]
+    flips = random.Random(settings.seed * 1_000_003 + 7_919 * (index + 1))
+    return chosen, [flips.random() < settings.mirror for _ in chosen]
+
+
+class _Progress:
+    """The batches done and the history, saved and loaded with accelerate's state; a state saved
+    under other settings is refused (the batches and schedule would not be the ones resumed)."""
+
+    def __init__(self, settings: dict) -> None:
+        self.settings, self.done = settings, 0
+        self.history: list[dict] = []
+
+    def state_dict(self) -> dict:
+        return {"settings": self.settings, "done": self.done, "history": self.history}
+
+    def load_state_dict(self, state: dict) -> None:
+        differ = [k for k in self.settings if state["settings"].get(k) != self.settings[k]]
+        if differ:
+            theirs = ", ".join(f"{k}={state['settings'].get(k)}" for k in differ)
+            raise FreqCacheError(f"the training state was saved with {theirs}; resume with the same settings")
+        self.done, self.history = int(state["done"]), list(state["history"])
+
+
 def train(
     model: Any,
     processor: Any,
     demos: Demonstrations,
     settings: TrainSettings,
+    state_dir: Path | None = None,
+    resume: bool = False,
     log: Callable[[str], None] = print,
-    after_epoch: Callable[[list[dict]], None] | None = None,
-) -> list[dict]:
-    """Behaviour cloning: cross-entropy of the expert's answer token at each prompt's last
-    position (STOP weighted ``stop_weight``), plus ``grounding_weight`` times the grounding
-    probe's loss; AdamW with linear warm-up and cosine decay. ``after_epoch(history)`` runs after
-    each epoch with the epochs so far (the script keeps a checkpoint there). Trains where the model
-    is (``model.device``); the batches are built on the CPU and moved there."""
+    until: int | None = None,
+) -> tuple[torch.nn.Linear, list[dict]]:
+    """Train ``model`` and a new map head (see the module docstring); AdamW with linear warm-up
+    and cosine decay over ``settings.batches``. With ``state_dir`` the state is kept there every
+    ``save_every`` batches; ``resume`` loads it first. ``until`` stops after that many batches
+    (of the whole run), as a stopped run would. Returns the map head and the logged history (one
+    record per ``save_every`` batches)."""
+    from accelerate import Accelerator
+
+    accelerator = Accelerator(cpu=model.device.type == "cpu")
     torch.manual_seed(settings.seed)
-    device = model.device
-    order_rng = random.Random(settings.seed)
-    batches = Batches(demos, processor, settings)
-    probe = None
-    parameters = list(model.parameters())
-    if settings.grounding_weight > 0:  # trained beside the model, dropped afterwards
-        probe = torch.nn.Linear(model.get_output_embeddings().in_features, 1).to(device)
-        parameters += list(probe.parameters())
-    per_epoch = math.ceil(len(demos.samples) / settings.batch_size)
-    optimiser, schedule = _optimiser(parameters, settings, per_epoch * settings.epochs)
-    weights = torch.ones(model.lm_head.out_features, device=device)
-    weights[batches.targets[STOP]] = settings.stop_weight
-    history = []
-    model.train()
-    for epoch in range(settings.epochs):
-        samples = list(range(len(demos.samples)))
-        order_rng.shuffle(samples)
-        seen, correct, loss_sum, grounded, begin = 0, 0, 0.0, 0.0, time.time()
-        for start in range(0, len(samples), settings.batch_size):
-            chosen = samples[start : start + settings.batch_size]
-            batch = batches.make(chosen, [order_rng.random() < settings.mirror for _ in chosen])
-            batch = {name: tensor.to(device) for name, tensor in batch.items()}
-            logits, answer, grounding = _losses(model, batches, batch, weights, probe)
-            loss = answer + settings.grounding_weight * grounding
-            optimiser.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(parameters, 1.0)
-            optimiser.step()
-            schedule.step()
-            seen += len(chosen)
-            correct += int((logits.argmax(-1) == batch["target"]).sum())
-            loss_sum += loss.item() * len(chosen)
-            grounded += grounding.item() * len(chosen)
-            if (start // settings.batch_size) % 100 == 0:
-                log(
-                    f"epoch {epoch} batch {start // settings.batch_size}/{per_epoch} loss {loss_sum / seen:.3f} "
-                    f"acc {correct / seen:.3f} grounding {grounded / seen:.3f} ({time.time() - begin:.0f} s)"
-                )
-        history.append({"epoch": epoch, "loss": loss_sum / seen, "accuracy": correct / seen,
-                        "grounding_loss": grounded / seen, "seconds": time.time() - begin})  # fmt: skip
-        log(json.dumps(history[-1]))
-        if after_epoch is not None:
-            model.eval()
-            after_epoch(history)
-            model.train()
-    model.eval()
-    return history
-
-
-def _optimiser(parameters: list[torch.nn.Parameter], settings: TrainSettings, total: int) -> tuple[Any, Any]:
-    """AdamW and its schedule: ``warmup`` batches of linear warm-up, then cosine decay to 0 at ``total``."""
+    head = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
+    parameters = list(model.parameters()) + list(head.parameters())
     optimiser = torch.optim.AdamW(parameters, lr=settings.lr, weight_decay=settings.weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: _rate(i, settings))
+    model, head, optimiser, schedule = accelerator.prepare(model, head, optimiser, schedule)
+    progress = _Progress(asdict(settings))
+    accelerator.register_for_checkpointing(progress)
+    if resume:
+        if state_dir is None or not (state_dir / "optimizer.bin").is_file():
+            raise FreqCacheError(f"nothing to resume: {state_dir} holds no training state")
+        accelerator.load_state(str(state_dir))
+        log(f"resumed at batch {progress.done} from {state_dir}")
+    batches = Batches(demos, processor)
+    model.train()
+    sums, begin = {"answer": 0.0, "map": 0.0, "exact": 0.0, "n": 0}, time.time()
+    while progress.done < min(settings.batches, until or settings.batches):
+        chosen, flips = batch_plan(settings, len(demos.samples), progress.done)
+        batch = {name: tensor.to(accelerator.device) for name, tensor in batches.make(chosen, flips).items()}
+        answer, goal_map, exact = losses(model, head, batches, batch)
+        loss = answer + settings.map_weight * goal_map
+        optimiser.zero_grad()
+        accelerator.backward(loss)
+        torch.nn.utils.clip_grad_norm_(parameters, 1.0)
+        optimiser.step()
+        schedule.step()
+        progress.done += 1
+        for name, value in (("answer", answer.item()), ("map", goal_map.item()), ("exact", exact)):
+            sums[name] += value
+        sums["n"] += 1
+        if progress.done % settings.save_every == 0 or progress.done == settings.batches:
+            n = sums["n"]
+            progress.history.append({"batch": progress.done, "answer_loss": sums["answer"] / n,
+                                     "map_loss": sums["map"] / n, "answer_exact": sums["exact"] / n,
+                                     "seconds": time.time() - begin})  # fmt: skip
+            log(json.dumps(progress.history[-1]))
+            sums, begin = {"answer": 0.0, "map": 0.0, "exact": 0.0, "n": 0}, time.time()
+            if state_dir is not None:
+                accelerator.save_state(str(state_dir))
+    model.eval()
+    return accelerator.unwrap_model(head).eval(), progress.history
 
-    def rate(i: int) -> float:
-        if i < settings.warmup:
-            return (i + 1) / settings.warmup
-        return 0.5 * (1 + math.cos(math.pi * (i - settings.warmup) / max(1, total - settings.warmup)))
 
-    return optimiser, torch.optim.lr_scheduler.LambdaLR(optimiser, rate)
-
-
-def _losses(
-    model: Any, batches: Batches, batch: dict, weights: torch.Tensor, probe: torch.nn.Linear | None
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The answer logits, the answer's cross-entropy and the grounding loss (0 without a probe)."""
-    outputs = model(**batches.model_inputs(batch), output_hidden_states=probe is not None)
-    logits = outputs.logits[torch.arange(len(batch["last"]), device=batch["last"].device), batch["last"]]
-    answer = torch.nn.functional.cross_entropy(logits, batch["target"], weight=weights.to(logits.dtype))
-    if probe is None:
-        return logits, answer, torch.zeros((), dtype=answer.dtype)
-    return logits, answer, grounding_loss(probe, outputs.hidden_states, batch)
+def _rate(i: int, settings: TrainSettings) -> float:
+    """``warmup`` batches of linear warm-up, then cosine decay to 0 at ``settings.batches``."""
+    if i < settings.warmup:
+        return (i + 1) / settings.warmup
+    return 0.5 * (1 + math.cos(math.pi * (i - settings.warmup) / max(1, settings.batches - settings.warmup)))
 
 
-def grounding_loss(probe: torch.nn.Linear, hidden_states: tuple[torch.Tensor, ...], batch: dict) -> torch.Tensor:
-    """Binary cross-entropy of the probe telling the current view's goal tokens from the rest, on
-    the hidden states one layer below the last: the last layer's attention reads them, so the
-    answer can use what the probe asks for."""
-    states = hidden_states[-2]
-    rows = torch.arange(states.shape[0], device=states.device)[:, None]
-    scores = probe(states[rows, batch["cell_positions"]]).squeeze(-1)
-    return torch.nn.functional.binary_cross_entropy_with_logits(scores, batch["goal_cells"].to(scores.dtype))
+def losses(
+    model: Any, head: torch.nn.Module, batches: Batches, batch: dict
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The answer's cross-entropy, the map head's BCE and the share of answers exactly right
+    under teacher forcing."""
+    outputs = model(**batches.model_inputs(batch), output_hidden_states=True)
+    targets = batch["targets"]
+    answer = torch.nn.functional.cross_entropy(outputs.logits.flatten(0, 1), targets.flatten(), ignore_index=-100)
+    rows = torch.arange(targets.shape[0], device=targets.device)[:, None]
+    states = outputs.hidden_states[-1][rows, batch["cell_positions"]]
+    scores = head(states).squeeze(-1)
+    goal_map = torch.nn.functional.binary_cross_entropy_with_logits(scores, batch["goal_maps"].to(scores.dtype))
+    predicted = outputs.logits.argmax(-1)
+    wrong = ((predicted != targets) & (targets != -100)).any(-1)
+    return answer, goal_map, float((~wrong).float().mean())
 
 
-def answer_logits(model: Any, inputs: dict[str, torch.Tensor], last: torch.Tensor) -> torch.Tensor:
-    """Logits of the first answer token: each prompt's last position."""
-    logits = model(**inputs).logits
-    return logits[torch.arange(logits.shape[0]), last]
+def save_policy(model: Any, head: torch.nn.Linear, out: Path, settings: TrainSettings, history: list[dict]) -> None:
+    """The trained policy as an ordinary checkpoint folder, with the map head and
+    ``training.json`` beside it."""
+    from safetensors.torch import save_file
 
-
-def save_policy(model: Any, out: Path, settings: TrainSettings, history: list[dict], init: dict | None = None) -> None:
-    """The trained policy as an ordinary checkpoint folder, with ``training.json`` beside it
-    (``init``: the ``training.json`` of the policy this run went on from, if any)."""
     from freqcache_hf.checkpoints import save_checkpoint
 
     save_checkpoint(model, out, "policy")
-    record = {"settings": asdict(settings), "device": model.device.type, "epochs": history, "init": init}
+    save_file({name: tensor.detach().cpu().contiguous() for name, tensor in head.state_dict().items()},
+              str(out / MAP_HEAD_FILE))  # fmt: skip
+    record = {"settings": asdict(settings), "device": model.device.type, "history": history}
     (out / "training.json").write_text(json.dumps(record, indent=2) + "\n")
