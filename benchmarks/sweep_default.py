@@ -4,11 +4,11 @@
 
 Each point is a FreqCache setting of ``token_change_max`` (the token gate), ``alpha_max`` (the
 budget's ceiling) and ``max_reuse_age``; every point drives the same val episodes as ``none``
-with the shipped policy (``freqcache eval``'s machinery: SR, reuse, action agreement, ΔSR with
+with the shipped policy (``freqcache eval``'s machinery: SR, reuse, System 2's answer agreement, ΔSR with
 its paired 95 % interval). Beside it, each point's flush rate on unrelated office frames (60 and
 150 apart, docs/default-preset.md section 2) and on consecutive ones (every 3rd frame).
 
-The rule (issue 11): the highest-reuse point whose ΔSR interval includes 0, whose action
+The rule (issue 11): the highest-reuse point whose ΔSR interval includes 0, whose answer
 agreement is at least 0.98 and whose unrelated-frame flush rate stays within 0.02 of the current
 default's. Writes sweep.jsonl (episode and summary records, one summary per point) and
 sweep.png (reuse against SR and against agreement).
@@ -80,7 +80,7 @@ def figure(summaries: list[dict[str, Any]]) -> Image.Image:
     image = Image.new("RGB", (2 * WIDTH, HEIGHT), "white")  # two panels, as the bench figure
     draw = ImageDraw.Draw(image)
     points = [s for s in summaries if s["strategy"] != "none"]
-    for panel, (key, title) in enumerate((("sr", "SR against reuse (val)"), ("agreement", "action agreement"))):
+    for panel, (key, title) in enumerate((("sr", "SR against reuse (val)"), ("agreement", "answer agreement"))):
         box = (panel * WIDTH + MARGIN + 20, 48, (panel + 1) * WIDTH - 20, HEIGHT - MARGIN)
         low = min(0.9, min(s[key] for s in summaries)) if key == "agreement" else 0.0
         to_pixel = _axes(draw, box, title, "mean reuse of visual tokens", key, (0.0, 1.0), (low, 1.0), font)
@@ -104,21 +104,25 @@ def figure(summaries: list[dict[str, Any]]) -> Image.Image:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=30)
-    parser.add_argument("--max-steps", type=int, default=80)
+    parser.add_argument("--max-steps", type=int, default=120)
+    parser.add_argument("--level", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/sweep"))
     parser.add_argument("--model", type=Path, default=None, help="Policy checkpoint (default: the shipped one).")
     parser.add_argument("--points", type=int, default=len(GRID), help="Only the first N points of the grid.")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
 
-    options = EvalOptions(model=args.model, split="val", episodes=args.episodes, max_steps=args.max_steps)
+    options = EvalOptions(
+        model=args.model, split="val", episodes=args.episodes, max_steps=args.max_steps, level=args.level
+    )
     grid = GRID[: args.points]
     base = load(EvalOptions(model=args.model, strategies=["none"]))
     labels = [label(s) for s in grid]
     controllers = {
         lab: make_controller(base.model, "freqcache", s, options.model_dir) for lab, s in zip(labels, grid, strict=True)
     }
-    loaded = Loaded(base.model, base.processor, controllers, base.driver)
+    loaded = Loaded(base.model, base.processor, controllers, base.system2)
+    torch.set_num_threads(1)
     names = ["none", *labels]
     records = []
     with torch.no_grad():

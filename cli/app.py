@@ -332,6 +332,16 @@ def eval_command(
         list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the FreqCache strategies.")
     ] = None,
     blank: Annotated[bool, typer.Option(help="Show the policy grey frames (the control: vision must matter).")] = False,
+    level: Annotated[
+        int, typer.Option(metavar="L", help="0: goal alone; 1: distractors sharing neither colour nor kind; 2: both.")
+    ] = 2,
+    system2: Annotated[
+        str, typer.Option(metavar="READER", help="answer (generated) or map (the map head: upper bound, none only).")
+    ] = "answer",
+    pilot: Annotated[
+        list[str] | None, typer.Option("--pilot", metavar="KEY=VALUE", help="A setting of System 1 (see README).")
+    ] = None,
+    threads: Annotated[int, typer.Option(min=1, metavar="N", help="torch threads per process on a CPU.")] = 1,
     processes: Annotated[int, typer.Option(min=1, metavar="K", help="Split episodes across K processes.")] = 1,
     device: Annotated[
         str, typer.Option(metavar="DEVICE", help="cpu (default), auto (cuda if any), cuda or cuda:N.")
@@ -342,17 +352,18 @@ def eval_command(
     out: Annotated[Path | None, typer.Option(metavar="DIR", help="Folder for eval.png and trajectory.png.")] = None,
 ) -> None:
     """Closed-loop navigation episodes in MiniWorld per strategy: SR, SPL, NE, OS, reuse, speedup
-    (stock generate time ÷ the strategy's, higher is faster), action agreement and ΔSR against none
-    with a paired 95 % bootstrap interval."""
+    (stock generate time ÷ the strategy's, higher is faster), System 2's answer agreement with full
+    compute and ΔSR against none with a paired 95 % bootstrap interval."""
     from freqcache_hf.cli.evaluate import EvalOptions, check_eval_options
 
     options = EvalOptions(
         model=model, strategies=[s.strip() for s in strategies.split(",") if s.strip()], episodes=episodes,
-        split=str(getattr(split, "value", split)), seed=seed, max_steps=max_steps, blank=blank,
-        json_file=json_file, out_dir=out, device=device,
+        split=str(getattr(split, "value", split)), seed=seed, max_steps=max_steps, blank=blank, level=level,
+        system2=system2, threads=threads, json_file=json_file, out_dir=out, device=device,
     )  # fmt: skip
     try:
         options.settings = parse_settings(settings or [])
+        options.pilot = parse_settings(pilot or [], "--pilot")
         check_eval_options(options)
     except RunError as error:
         fail(str(error))

@@ -98,14 +98,14 @@ def parse_device(device: str) -> str:
     return device
 
 
-def parse_settings(values: list[str]) -> dict[str, Any]:
-    """``--set key=value`` pairs, values read as JSON where they parse (numbers, true, null),
-    else kept as text; the strategy checks names and types."""
+def parse_settings(values: list[str], option: str = "--set") -> dict[str, Any]:
+    """``option key=value`` pairs, values read as JSON where they parse (numbers, true, null),
+    else kept as text; their consumer checks names and types."""
     settings: dict[str, Any] = {}
     for item in values:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            raise RunError(f"--set expects key=value, got {item!r}")
+            raise RunError(f"{option} expects key=value, got {item!r}")
         try:
             settings[key] = json.loads(raw)
         except json.JSONDecodeError:

@@ -2,15 +2,17 @@
 
 Every strategy drives the same episodes of a split (MiniWorld, ``freqcache_hf.navsim``) with the
 same policy weights, one controller per strategy on one model (as ``freqcache bench`` does).
-At each step of a strategy other than ``none`` the stock model also answers the strategy's own
-observation: that gives the action agreement and, timed around both calls in the same step, the
-latency ratio. Episodes are split across processes with accelerate (``split_between_processes``,
+The policy is System 2 (``navsim.policy``: where the goal is in the view, generated under the
+strategy) and a scripted System 1 (``navsim.pilot``: the action from that answer). At each step
+of a strategy other than ``none`` the stock model also answers the strategy's own observation:
+that gives the answer agreement and, timed around both calls in the same step, the latency
+ratio. ``--system2 map`` reads the goal map's head instead of the generated answer (full compute
+only: the upper bound of the answer). Episodes are split across processes with accelerate (``split_between_processes``,
 ``gather_object``); each process has its own MiniWorld, as MiniWorld allows one per process.
 """
 
 from __future__ import annotations
 
-import json
 import statistics
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -29,6 +31,7 @@ from freqcache_hf.cli.checks import (
 from freqcache_hf.names import NO_STRATEGY
 
 SPLITS = ("train", "val", "test")
+READERS = ("answer", "map")  # System 2's generated answer, or its goal map's head (the upper bound)
 
 
 def default_policy_dir() -> Path:
@@ -48,6 +51,10 @@ class EvalOptions:
     max_steps: int = 120  # the expert needs up to 79 on 60 test episodes
     settings: dict[str, Any] = field(default_factory=dict)  # settings of the FreqCache family
     blank: bool = False
+    level: int = 2
+    system2: str = "answer"
+    pilot: dict[str, Any] = field(default_factory=dict)  # System 1's settings (PilotSettings)
+    threads: int = 1  # torch threads per process on a CPU
     json_file: Path | None = None
     out_dir: Path | None = None
     device: str = "cpu"
@@ -69,11 +76,31 @@ class EvalOptions:
 
 def check_eval_options(options: EvalOptions) -> None:
     """Every check that needs neither the model nor MiniWorld."""
-    from freqcache_hf.navsim.task import SPLIT_SIZES
+    from freqcache_hf.errors import FreqCacheError
+    from freqcache_hf.navsim.pilot import PilotSettings
+    from freqcache_hf.navsim.task import LEVELS, SPLIT_SIZES
     from freqcache_hf.selection import STRATEGIES
 
     if options.split not in SPLITS:
         raise RunError(f"unknown --split {options.split!r}; choose one of: {', '.join(SPLITS)}")
+    if options.level not in LEVELS:
+        raise RunError(f"unknown --level {options.level}; choose one of: {', '.join(map(str, LEVELS))}")
+    if options.system2 not in READERS:
+        raise RunError(f"unknown --system2 {options.system2!r}; choose one of: {', '.join(READERS)}")
+    if options.system2 == "map" and len(options.names) > 1:
+        raise RunError(
+            "--system2 map reads hidden states that reused tokens do not have: run it with --strategies none"
+        )
+    if options.threads < 1:
+        raise RunError(f"--threads must be at least 1, not {options.threads}")
+    try:
+        PilotSettings(**options.pilot)
+    except TypeError:
+        raise RunError(
+            f"unknown --pilot setting in {options.pilot}; known: {', '.join(PilotSettings.__annotations__)}"
+        ) from None
+    except FreqCacheError as error:
+        raise RunError(str(error)) from None
     if options.episodes < 1 or options.max_steps < 1 or options.seed < 0:
         raise RunError("--episodes and --max-steps must be at least 1, --seed at least 0")
     size = SPLIT_SIZES[options.split]
@@ -96,13 +123,14 @@ def check_eval_options(options: EvalOptions) -> None:
 
 @dataclass
 class Loaded:
-    """The model, its processor, one controller per strategy and the policy's driver (its
-    step inputs and its answer reader)."""
+    """The model, its processor, one controller per strategy, System 2 (its step inputs and its
+    answer) and, for ``--system2 map``, the map head's reader."""
 
     model: Any
     processor: Any
     controllers: dict[str, Any]
-    driver: Any
+    system2: Any
+    map_reader: Any = None
 
 
 def load(options: EvalOptions) -> Loaded:
@@ -111,61 +139,71 @@ def load(options: EvalOptions) -> Loaded:
     from freqcache_hf.cli.runner import load_error
     from freqcache_hf.errors import FreqCacheError
     from freqcache_hf.models.qwen2_5_vl import make_controller
-    from freqcache_hf.navsim.policy import NUM_HISTORY, PolicyDriver
+    from freqcache_hf.navsim.policy import MapHeadReader, System2, answer_token_ids, load_map_head
+    from freqcache_hf.navsim.world import OBS_SIZE
 
     path = options.model_dir
     try:
         model = AutoModelForImageTextToText.from_pretrained(path).to(options.device).eval()
         processor = AutoProcessor.from_pretrained(path)
+        answer_token_ids(processor.tokenizer, (OBS_SIZE // 28, OBS_SIZE // 28))  # a policy's answers, before any step
         controllers = {
             name: make_controller(model, name, options.settings_for(name), path) for name in options.names[1:]
         }
+        map_reader = None
+        if options.system2 == "map":
+            head = load_map_head(path, model.config.get_text_config().hidden_size)
+            image_token = processor.tokenizer.convert_tokens_to_ids(processor.image_token)
+            map_reader = MapHeadReader(model, head, image_token)
     except FreqCacheError as error:
         raise RunError(str(error)) from error
     except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
         raise RunError(load_error(path, error)) from error
-    training = path / "training.json"
-    num_history = NUM_HISTORY
-    if training.is_file():
-        num_history = int(json.loads(training.read_text())["settings"]["num_history"])
-    return Loaded(model, processor, controllers, PolicyDriver(model, processor, num_history, options.blank))
+    return Loaded(model, processor, controllers, System2(model, processor, options.blank), map_reader)
 
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOptions) -> dict[str, Any]:
     """One episode driven by strategy ``name``: its record (see the README's "freqcache eval")."""
+    from freqcache_hf.navsim.pilot import Pilot, PilotSettings
     from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
     from freqcache_hf.navsim.task import make_episode
-    from freqcache_hf.navsim.world import world
+    from freqcache_hf.navsim.world import OBS_SIZE, world
     from freqcache_hf.timing import timed_call
 
-    episode = make_episode(options.split, index)
+    episode = make_episode(options.split, index, options.level)
     controller = loaded.controllers.get(name)
     if controller is not None:
         controller.reset()
-    driver, device = loaded.driver, loaded.model.device
+    pilot = Pilot(episode.goal_names, (OBS_SIZE // 28, OBS_SIZE // 28), PilotSettings(**options.pilot))
+    system2, device = loaded.system2, loaded.model.device
     steps: list[dict[str, float]] = []
 
+    def answer(generate: Any, inputs: Any) -> Any:
+        if loaded.map_reader is not None:
+            return loaded.map_reader.answer(inputs)
+        return system2.answer(generate, inputs)
+
     def policy(state: Any) -> int:
-        inputs = driver.inputs(state)
+        inputs = system2.inputs(state.frames[-1], pilot.goal_name)
         generate = controller.generate if controller is not None else loaded.model.generate
-        action, ms = timed_call(lambda: driver.answer(generate, inputs), device)
+        sighting, ms = timed_call(lambda: answer(generate, inputs), device)
         if controller is None:
             steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "agree": 1.0})
-            return action
-        stock_action, stock_ms = timed_call(lambda: driver.answer(controller.stock_generate, inputs), device)
-        agree = float(stock_action == action)
+            return pilot.act(sighting, state.frames[-1])
+        stock_sighting, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
         record = controller.last_step
         current = record.images[-1]  # the current frame: the tokens the strategy plans
         steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,
-                      "current_reuse": current.n_reused / current.n_tokens, "agree": agree})  # fmt: skip
-        return action
+                      "current_reuse": current.n_reused / current.n_tokens,
+                      "agree": float(sighting == stock_sighting)})  # fmt: skip
+        return pilot.act(sighting, state.frames[-1])
 
     fields = goal_fields(episode)
     trajectory = run_episode(world(), episode, policy, options.max_steps, fields)
     metrics = score(episode, trajectory.poses, trajectory.stopped, fields)
     return {
-        "type": "episode", "strategy": name, "split": options.split, "index": index, "seed": episode.seed,
-        "instruction": episode.instruction, "two_step": len(episode.goals) > 1,
+        "type": "episode", "strategy": name, "split": options.split, "level": options.level, "index": index,
+        "seed": episode.seed, "instruction": episode.instruction, "two_step": len(episode.goals) > 1,
         "success": metrics["success"], "spl": metrics["spl"], "ne": metrics["ne"], "os": metrics["os"],
         "steps": metrics["steps"], "stopped": trajectory.stopped,
         "mean_reuse": statistics.mean(s["reuse"] for s in steps),
@@ -188,6 +226,8 @@ def run_episodes(
     state = PartialState(cpu=options.device == "cpu")
     if state.num_processes > 1 and options.device != "cpu":
         options.device = str(state.device)  # one accelerator per process
+    if options.device == "cpu":
+        torch.set_num_threads(options.threads)  # one per process ran 3-5x faster on a 2-core machine
     loaded = load(options)
     records = []
     indices = list(range(options.seed, options.seed + options.episodes))
@@ -285,7 +325,8 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
 
     from freqcache_hf.cli.table import SPEEDUP_NOTE
 
-    title = f"{options.episodes} {options.split} episodes from #{options.seed}, max {options.max_steps} steps"
+    title = (f"{options.episodes} {options.split} episodes from #{options.seed} at level {options.level}, "
+             f"max {options.max_steps} steps, System 2: {options.system2}")  # fmt: skip
     caption = f"{SPEEDUP_NOTE} (generate time, summed over the decisions)"
     table = Table(title=title + (", blank frames" if options.blank else ""), caption=caption)
     for column in ("strategy", "SR", "SPL", "NE m", "OS", "reuse", "current", "speedup", "agree", "ΔSR [95% CI]"):

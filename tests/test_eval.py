@@ -9,7 +9,6 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -17,8 +16,8 @@ from freqcache_hf.cli.app import app
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, reason="needs the sim extra")
 
-EPISODE_FIELDS = {"type", "strategy", "split", "index", "seed", "instruction", "two_step", "success", "spl", "ne",
-                  "os", "steps", "stopped", "mean_reuse", "current_reuse", "agreement", "step_ms", "stock_ms",
+EPISODE_FIELDS = {"type", "strategy", "split", "level", "index", "seed", "instruction", "two_step", "success", "spl",
+                  "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "agreement", "step_ms", "stock_ms",
                   "decisions", "path"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
                   "current_reuse", "agreement", "speedup", "latency_ratio", "delta_sr", "delta_sr_ci"}  # fmt: skip
@@ -68,6 +67,12 @@ def one_line_error(result, fragment: str) -> None:
         (["--strategies", "none,fast"], "unknown strategy 'fast'"),
         (["--set", "max_reuse_age=0"], "max_reuse_age must be at least 1"),
         (["--json", "/nonexistent/folder/eval.jsonl"], "does not exist"),
+        (["--level", "3"], "unknown --level 3"),
+        (["--system2", "probe"], "unknown --system2 'probe'"),
+        (["--system2", "map"], "run it with --strategies none"),
+        (["--pilot", "approach=0"], "approach must be at least 1"),
+        (["--pilot", "speed=2"], "unknown --pilot setting"),
+        (["--pilot", "approach"], "--pilot expects key=value"),
     ],
 )
 def test_bad_input_is_one_line(policy_model_dir, args, fragment):
@@ -82,15 +87,31 @@ def test_usage_errors_are_one_line(args, fragment):
 
 
 def test_a_model_that_is_not_a_policy_is_refused(tiny_model_dir, rendering):
-    one_line_error(CliRunner().invoke(app, ["eval", "--model", tiny_model_dir, "--episodes", "1"]), "not a policy")
+    one_line_error(CliRunner().invoke(app, ["eval", "--model", tiny_model_dir, "--episodes", "1"]), "no policy")
 
 
-def test_blank_frames_are_grey():
-    from freqcache_hf.navsim.policy import step_images
+def test_the_map_head_drives_at_every_level(policy_model_dir, tmp_path, rendering):
+    """``--system2 map`` reads the head saved beside the weights; a policy without one is refused."""
+    import shutil
 
-    frames = [np.random.default_rng(0).integers(0, 256, (168, 168, 3), dtype=np.uint8) for _ in range(5)]
-    images = step_images(frames, 3, blank=True)
-    assert len(images) == 4 and all(np.all(np.asarray(image) == 128) for image in images)
+    import torch
+    from safetensors.torch import save_file
+
+    from freqcache_hf.navsim.policy import MAP_HEAD_FILE
+
+    one_line_error(CliRunner().invoke(app, ["eval", "--model", policy_model_dir, "--system2", "map",
+                                            "--strategies", "none", "--episodes", "1"]), MAP_HEAD_FILE)  # fmt: skip
+    model = tmp_path / "policy"
+    shutil.copytree(policy_model_dir, model)
+    head = torch.nn.Linear(256, 1)
+    save_file({k: v.contiguous() for k, v in head.state_dict().items()}, str(model / MAP_HEAD_FILE))
+    for level in ("0", "1"):
+        result = CliRunner().invoke(app, ["eval", "--model", str(model), "--system2", "map", "--strategies", "none",
+                                          "--episodes", "1", "--max-steps", "2", "--level", level,
+                                          "--json", str(tmp_path / f"{level}.jsonl")])  # fmt: skip
+        assert result.exit_code == 0, result.stderr
+        (episode,) = [r for r in records(tmp_path / f"{level}.jsonl") if r["type"] == "episode"]
+        assert episode["level"] == int(level) and 1 <= episode["decisions"] <= 2
 
 
 def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, rendering):
