@@ -254,3 +254,22 @@ def test_training_lowers_both_losses_and_saves_an_ordinary_checkpoint(policy_mod
     AutoModelForImageTextToText.from_pretrained(tmp_path / "policy")
     loaded = load_map_head(tmp_path / "policy", model.config.get_text_config().hidden_size)
     torch.testing.assert_close(loaded.weight, head.weight)
+
+
+def test_none_weight_scales_the_answers_where_the_goal_is_not_in_view(policy_model_dir):
+    """With ``none_weight`` 0 the answer's loss is the loss of the samples that see their goal."""
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_hf.navsim.training import Batches, losses
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir).eval()
+    demos = synthetic_demos()
+    batches = Batches(demos, processor)
+    head = torch.nn.Linear(256, 1)
+    with torch.no_grad():
+        seen_only, _, _ = losses(model, head, batches, batches.make([0, 2], [False, False]))
+        mixed, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4), none_weight=0.0)
+        unweighted, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4))
+    torch.testing.assert_close(mixed, seen_only)
+    assert not torch.isclose(unweighted, seen_only)

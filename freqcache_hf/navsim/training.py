@@ -60,6 +60,7 @@ class TrainSettings:
     warmup: int = 200  # batches of linear warm-up before the cosine decay
     weight_decay: float = 0.01
     map_weight: float = 1.0
+    none_weight: float = 1.0  # weight of the answer's loss where the goal is not in view (two thirds of the samples)
     mirror: float = 0.5  # share of samples shown left-right mirrored
     save_every: int = 250  # batches between resumable states
 
@@ -70,8 +71,9 @@ class TrainSettings:
         for name in ("episodes", "batches", "batch_size", "save_every"):
             if getattr(self, name) < 1:
                 raise FreqCacheError(f"{name} must be at least 1, not {getattr(self, name)}")
-        if self.map_weight < 0:
-            raise FreqCacheError(f"map_weight must be 0 or more, not {self.map_weight}")
+        for name in ("map_weight", "none_weight"):
+            if getattr(self, name) < 0:
+                raise FreqCacheError(f"{name} must be 0 or more, not {getattr(self, name)}")
 
 
 COLLECTION = ("episodes", "noise", "level", "max_steps", "seed")  # what collect reads
@@ -323,7 +325,7 @@ def train(
     while progress.done < min(settings.batches, until or settings.batches):
         chosen, flips = batch_plan(settings, len(demos.samples), progress.done)
         batch = {name: tensor.to(accelerator.device) for name, tensor in batches.make(chosen, flips).items()}
-        answer, goal_map, exact = losses(model, head, batches, batch)
+        answer, goal_map, exact = losses(model, head, batches, batch, settings.none_weight)
         loss = answer + settings.map_weight * goal_map
         optimiser.zero_grad()
         accelerator.backward(loss)
@@ -355,13 +357,18 @@ def _rate(i: int, settings: TrainSettings) -> float:
 
 
 def losses(
-    model: Any, head: torch.nn.Module, batches: Batches, batch: dict
+    model: Any, head: torch.nn.Module, batches: Batches, batch: dict, none_weight: float = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """The answer's cross-entropy, the map head's BCE and the share of answers exactly right
-    under teacher forcing."""
+    """The answer's cross-entropy (the tokens of a ``none`` answer weighted ``none_weight``), the
+    map head's BCE and the share of answers exactly right under teacher forcing."""
     outputs = model(**batches.model_inputs(batch), output_hidden_states=True)
     targets = batch["targets"]
-    answer = torch.nn.functional.cross_entropy(outputs.logits.flatten(0, 1), targets.flatten(), ignore_index=-100)
+    per_token = torch.nn.functional.cross_entropy(
+        outputs.logits.flatten(0, 1), targets.flatten(), ignore_index=-100, reduction="none"
+    ).view_as(targets)
+    unseen = ~batch["goal_maps"].bool().any(-1)
+    weights = (targets != -100) * torch.where(unseen, none_weight, 1.0)[:, None]
+    answer = (per_token * weights).sum() / weights.sum().clamp_min(1e-9)
     rows = torch.arange(targets.shape[0], device=targets.device)[:, None]
     states = outputs.hidden_states[-1][rows, batch["cell_positions"]]
     scores = head(states).squeeze(-1)
