@@ -30,17 +30,19 @@ from freqcache_hf.frequency import FrequencyConfig, analyze
 from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.testing import OfficeWalk, find_office_dir
 
+# token_change_max, alpha_max and max_reuse_age as issue 11 named them; entropy_ref and alpha_min
+# because on the task's 168 px MiniWorld views (flat walls, a checkered floor) the normalised
+# entropy is 0.71-0.75, far above the office-calibrated 0.40, so the budget sits at alpha_min
+# (2-3 of 36 tokens) whatever alpha_max or the gate say.
 GRID: list[dict[str, Any]] = [
     {},  # the current default
-    {"alpha_max": 0.7},
     {"alpha_max": 0.9},
-    {"token_change_max": 0.10, "alpha_max": 0.7},
-    {"token_change_max": 0.10, "alpha_max": 0.9},
-    {"token_change_max": 0.12, "alpha_max": 0.9},
     {"token_change_max": 0.16, "alpha_max": 0.9},
-    {"token_change_max": 0.12, "alpha_max": 0.9, "max_reuse_age": 2},
-    {"token_change_max": 0.16, "alpha_max": 0.9, "max_reuse_age": 2},
-    {"token_change_max": 0.16, "alpha_max": 0.9, "max_reuse_age": 4},
+    {"entropy_ref": 0.75},
+    {"entropy_ref": 0.75, "alpha_max": 0.9},
+    {"entropy_ref": 0.75, "alpha_max": 0.9, "token_change_max": 0.16},
+    {"entropy_ref": 0.75, "alpha_max": 0.9, "max_reuse_age": 2},
+    {"alpha_min": 0.5, "alpha_max": 0.9},
 ]
 
 

@@ -329,15 +329,18 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
              f"max {options.max_steps} steps, System 2: {options.system2}")  # fmt: skip
     caption = f"{SPEEDUP_NOTE} (generate time, summed over the decisions)"
     table = Table(title=title + (", blank frames" if options.blank else ""), caption=caption)
-    for column in ("strategy", "SR", "SPL", "NE m", "OS", "reuse", "current", "speedup", "agree", "ΔSR [95% CI]"):
+    columns = ("strategy", "SR", "1-goal", "2-step", "SPL", "NE m", "OS", "reuse", "current", "speedup", "agree",
+               "ΔSR [95% CI]")  # fmt: skip
+    for column in columns:
         table.add_column(column, justify="left" if column == "strategy" else "right")
     for s in summaries:
         low, high = s["delta_sr_ci"]
-        table.add_row(s["strategy"], f"{s['sr']:.2f}", f"{s['spl']:.2f}", f"{s['ne']:.2f}", f"{s['os']:.2f}",
+        by_kind = [f"{s[key]:.2f}" if s[key] is not None else "-" for key in ("sr_single", "sr_two_step")]
+        table.add_row(s["strategy"], f"{s['sr']:.2f}", *by_kind, f"{s['spl']:.2f}", f"{s['ne']:.2f}", f"{s['os']:.2f}",
                       f"{s['mean_reuse']:.3f}", f"{s['current_reuse']:.3f}", f"{s['speedup']:.2f}x",
                       f"{s['agreement']:.3f}",
                       f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]")  # fmt: skip
-    Console(width=120).print(table)
+    Console(width=140).print(table)
 
 
 def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]], options: EvalOptions) -> None:
