@@ -97,3 +97,15 @@ def test_the_levels_choose_the_distractors(index):
 def test_an_unknown_level_is_refused():
     with pytest.raises(FreqCacheError, match="unknown level 3"):
         make_episode("val", 0, 3)
+
+
+def test_close_sightings_must_come_in_a_row():
+    pilot = Pilot(["red box"], GRID, PilotSettings(approach=2))
+    assert drive(pilot, [(5, 2), (3, 2), (5, 2), (5, 2)]) == [FORWARD, FORWARD, FORWARD, STOP]
+
+
+def test_memory_keeps_a_lost_sighting_for_its_steps_then_searches():
+    pilot = Pilot(["red box"], GRID, PilotSettings(memory=2, deadband=0.5))
+    assert drive(pilot, [(2, 5), None, None, None]) == [RIGHT, RIGHT, RIGHT, RIGHT]
+    pilot = Pilot(["red box"], GRID, PilotSettings(memory=2, deadband=0.5))
+    assert drive(pilot, [(2, 2), None, None, None, None]) == [FORWARD, FORWARD, FORWARD, LEFT, LEFT]

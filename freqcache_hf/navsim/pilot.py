@@ -10,7 +10,11 @@ Each step it gets the sighting of the goal it is after (``sighting.py``) and the
   never undoes the turn before it; after a whole turn without a sighting (the goal hidden behind
   something), walk ``explore_steps`` forward and search again;
 - close: the goal's lowest token sits at row ``close_row`` or below; after ``approach`` such
-  sightings the goal counts as reached: STOP at the last goal, else the next goal is asked for;
+  sightings in a row the goal counts as reached: STOP at the last goal, else the next goal is
+  asked for;
+- memory: when System 2 loses a goal it saw at the last step, its sighting is kept for up to
+  ``memory`` steps (System 1 follows the last goal between System 2's answers, as InternVLA-N1's
+  does), so one missed answer does not start a search;
 - servo: turn towards the goal's column when it is more than ``deadband`` columns off the centre,
   unless that turn would undo the last one (then ``↑``); else ``↑``.
 
@@ -42,6 +46,7 @@ class PilotSettings:
     aside_turns: int = 3
     aside_steps: int = 2
     explore_steps: int = 4
+    memory: int = 0  # steps a lost sighting is kept
 
     def __post_init__(self) -> None:
         for item in fields(self):
@@ -64,6 +69,8 @@ class Pilot:
         self.last_turn = LEFT
         self.last_view: np.ndarray | None = None
         self.search_turns = 0  # search turns since the goal was last in view
+        self.remembered: Sighting = None
+        self.kept = 0  # steps the remembered sighting has stood in for System 2's
 
     @property
     def goal_name(self) -> str:
@@ -86,6 +93,7 @@ class Pilot:
         return action
 
     def _decide(self, sighting: Sighting) -> int:
+        sighting = self._recall(sighting)
         if sighting is None:
             self.search_turns += 1
             if self.search_turns > FULL_TURN:
@@ -95,15 +103,26 @@ class Pilot:
             return self.last_turn
         self.search_turns = 0
         row, col = sighting
-        if row >= self.settings.close_row:
-            self.close_seen += 1
-            if self.close_seen >= self.settings.approach:
-                if self.leg == len(self.goal_names) - 1:
-                    return STOP
-                self.leg, self.close_seen = self.leg + 1, 0
-                return self.last_turn  # the next goal is looked for from the next view on
+        self.close_seen = self.close_seen + 1 if row >= self.settings.close_row else 0
+        if self.close_seen >= self.settings.approach:
+            if self.leg == len(self.goal_names) - 1:
+                return STOP
+            self.leg, self.close_seen, self.remembered = self.leg + 1, 0, None
+            return self.last_turn  # the next goal is looked for from the next view on
         offset = col - (self.grid[1] - 1) / 2
         if abs(offset) <= self.settings.deadband:
             return FORWARD
         turn = LEFT if offset < 0 else RIGHT
         return FORWARD if self.last_action == UNDOES[turn] else turn
+
+    def _recall(self, sighting: Sighting) -> Sighting:
+        """This step's sighting, or the remembered one while System 2 has lost it for at most
+        ``memory`` steps."""
+        if sighting is not None:
+            self.remembered, self.kept = sighting, 0
+            return sighting
+        if self.remembered is not None and self.kept < self.settings.memory:
+            self.kept += 1
+            return self.remembered
+        self.remembered = None
+        return None

@@ -155,7 +155,7 @@ class NavWorld:
     def view_without(self, index: int, direction: float) -> np.ndarray:
         """The view at heading ``direction`` with object ``index`` of the episode left out: the
         pixels where it differs from the full view are the ones showing that object, occlusion
-        included (training's grounding targets)."""
+        included (training's goal maps)."""
         entities = self.env.entities
         hidden = self.objects[index]
         place = entities.index(hidden)
