@@ -36,7 +36,6 @@ from freqcache_hf.testing import OfficeWalk, find_office_dir
 # (2-3 of 36 tokens) whatever alpha_max or the gate say.
 GRID: list[dict[str, Any]] = [
     {},  # the current default
-    {"alpha_max": 0.9},
     {"token_change_max": 0.16, "alpha_max": 0.9},
     {"entropy_ref": 0.75},
     {"entropy_ref": 0.75, "alpha_max": 0.9},

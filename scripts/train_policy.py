@@ -8,7 +8,8 @@ same policy). The model, map head, optimiser and schedule are kept in ``DIR-stat
 ``--save-every`` batches (accelerate's ``save_state``); ``--resume`` goes on from there, so a run
 may be stopped and continued. ``--demos`` keeps the collected data (or reuses it). One torch
 thread (``--threads``): on the project's 2-core CPU that ran 3-5x faster than the default.
-CI never trains.
+The shipped policy is the defaults: about 7 minutes of collection and 59 minutes for the 3,000
+batches on that CPU (beside a second run on the other core). CI never trains.
 """
 
 from __future__ import annotations

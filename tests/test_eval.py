@@ -126,3 +126,18 @@ def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, 
     strip = [{k: v for k, v in r.items() if k not in TIMINGS} for r in one]
     assert strip == [{k: v for k, v in r.items() if k not in TIMINGS} for r in two]
     assert len(one) == 3 * 2 + 2
+
+
+def test_the_shipped_policy_is_what_train_policy_makes_by_default():
+    """The bundled System 2 fits its budget, carries its map head, and was trained with the
+    script's default settings (so ``scripts/train_policy.py`` alone reproduces it)."""
+    import dataclasses
+
+    from freqcache_hf.bundled import DEFAULT_POLICY
+    from freqcache_hf.navsim.policy import MAP_HEAD_FILE
+    from freqcache_hf.navsim.training import TrainSettings
+
+    assert sum(f.stat().st_size for f in DEFAULT_POLICY.iterdir()) <= 25 * 2**20
+    assert (DEFAULT_POLICY / MAP_HEAD_FILE).is_file()
+    record = json.loads((DEFAULT_POLICY / "training.json").read_text())
+    assert record["settings"] == dataclasses.asdict(TrainSettings())

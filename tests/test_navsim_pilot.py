@@ -48,14 +48,14 @@ def drive(pilot: Pilot, sightings: list, views: list[int] | None = None) -> list
 
 
 def test_it_searches_left_and_servos_on_the_goals_column():
-    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=1.0))
+    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=1.0, memory=0))
     assert drive(pilot, [None, None, (2, 0), (2, 3), (2, 2)]) == [LEFT, LEFT, LEFT, FORWARD, FORWARD]
     pilot = Pilot(["red box"], GRID, PilotSettings(deadband=1.0))
     assert drive(pilot, [(2, 5), (2, 4)]) == [RIGHT, RIGHT]
 
 
 def test_no_turn_undoes_the_last_one_and_a_search_keeps_its_way():
-    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=0.5))
+    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=0.5, memory=0))
     # right, then a goal left of the centre: forward, not back left; lost: search on to the right
     assert drive(pilot, [(2, 5), (2, 1), None, None]) == [RIGHT, FORWARD, RIGHT, RIGHT]
 

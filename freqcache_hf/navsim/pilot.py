@@ -42,11 +42,11 @@ class PilotSettings:
 
     deadband: float = 1.0  # columns off the centre before a servo turn
     close_row: int = 5  # the goal's lowest row at which it counts as close (5: the bottom of 6)
-    approach: int = 2  # close sightings before the goal counts as reached
+    approach: int = 3  # close sightings in a row before the goal counts as reached
     aside_turns: int = 3
     aside_steps: int = 2
     explore_steps: int = 4
-    memory: int = 0  # steps a lost sighting is kept
+    memory: int = 3  # steps a lost sighting is kept
 
     def __post_init__(self) -> None:
         for item in fields(self):

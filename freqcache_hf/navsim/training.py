@@ -54,13 +54,13 @@ class TrainSettings:
     level: int = 2
     max_steps: int = 120
     seed: int = 0
-    batches: int = 3500  # the whole run, in batches (the schedule's length)
+    batches: int = 3000  # the whole run, in batches (the schedule's length)
     batch_size: int = 32
     lr: float = 1e-3
     warmup: int = 200  # batches of linear warm-up before the cosine decay
     weight_decay: float = 0.01
-    map_weight: float = 1.0
-    none_weight: float = 1.0  # weight of the answer's loss where the goal is not in view (two thirds of the samples)
+    map_weight: float = 3.0
+    none_weight: float = 0.3  # weight of the answer's loss where the goal is not in view (two thirds of the samples)
     mirror: float = 0.5  # share of samples shown left-right mirrored
     save_every: int = 250  # batches between resumable states
 
