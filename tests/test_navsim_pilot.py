@@ -74,7 +74,9 @@ def test_a_forward_step_that_left_the_view_unchanged_is_stepped_around():
     assert actions == [FORWARD, RIGHT, RIGHT, FORWARD, FORWARD, FORWARD]
 
 
-@pytest.mark.parametrize(("setting", "value"), [("deadband", -1.0), ("approach", 0), ("close_row", -1)])
+@pytest.mark.parametrize(
+    ("setting", "value"), [("deadband", -1.0), ("approach", 0), ("close_row", -1), ("explore_steps", 0)]
+)
 def test_pilot_settings_out_of_range_are_refused(setting, value):
     with pytest.raises(FreqCacheError, match=setting):
         PilotSettings(**{setting: value})

@@ -52,8 +52,9 @@ class PilotSettings:
         for item in fields(self):
             if getattr(self, item.name) < 0:
                 raise FreqCacheError(f"pilot setting {item.name} must be 0 or more, not {getattr(self, item.name)}")
-        if self.approach < 1:
-            raise FreqCacheError(f"pilot setting approach must be at least 1, not {self.approach}")
+        for name in ("approach", "explore_steps"):
+            if getattr(self, name) < 1:
+                raise FreqCacheError(f"pilot setting {name} must be at least 1, not {getattr(self, name)}")
 
 
 class Pilot:
@@ -64,7 +65,7 @@ class Pilot:
         self.settings = settings or PilotSettings()
         self.leg = 0  # which goal is being asked for
         self.close_seen = 0
-        self.queue: list[int] = []  # the rest of a step-aside manoeuvre
+        self.queue: list[int] = []  # the rest of a manoeuvre (stepping aside, exploring)
         self.last_action: int | None = None
         self.last_turn = LEFT
         self.last_view: np.ndarray | None = None
