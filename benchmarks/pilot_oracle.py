@@ -19,7 +19,7 @@ from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
 from freqcache_hf.navsim.sighting import sighting_from_map
 from freqcache_hf.navsim.task import make_episode
 from freqcache_hf.navsim.training import goal_cells
-from freqcache_hf.navsim.world import OBS_SIZE, world
+from freqcache_hf.navsim.world import TOKEN_GRID, world
 
 
 def main() -> None:
@@ -33,7 +33,7 @@ def main() -> None:
         parser.add_argument(f"--{item.name.replace('_', '-')}", type=type(item.default), default=item.default)
     args = parser.parse_args()
     settings = PilotSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(PilotSettings)})
-    env, grid = world(), (OBS_SIZE // 28, OBS_SIZE // 28)
+    env, grid = world(), TOKEN_GRID
     for level in args.levels:
         rows = []
         for index in range(args.first, args.first + args.episodes):

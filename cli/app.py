@@ -336,7 +336,7 @@ def eval_command(
         int, typer.Option(metavar="L", help="0: goal alone; 1: distractors sharing neither colour nor kind; 2: both.")
     ] = 2,
     system2: Annotated[
-        str, typer.Option(metavar="READER", help="answer (generated) or map (the map head: upper bound, none only).")
+        str, typer.Option(metavar="READER", help="answer (generated) or map (the map head; --strategies none only).")
     ] = "answer",
     pilot: Annotated[
         list[str] | None, typer.Option("--pilot", metavar="KEY=VALUE", help="A setting of System 1 (see README).")

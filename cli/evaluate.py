@@ -7,8 +7,9 @@ strategy) and a scripted System 1 (``navsim.pilot``: the action from that answer
 of a strategy other than ``none`` the stock model also answers the strategy's own observation:
 that gives the answer agreement and, timed around both calls in the same step, the latency
 ratio. ``--system2 map`` reads the goal map's head instead of the generated answer (full compute
-only: the upper bound of the answer). Episodes are split across processes with accelerate (``split_between_processes``,
-``gather_object``); each process has its own MiniWorld, as MiniWorld allows one per process.
+only: reused tokens have no hidden state). Episodes are split across processes with accelerate
+(``split_between_processes``, ``gather_object``); each process has its own MiniWorld, as
+MiniWorld allows one per process.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from freqcache_hf.cli.checks import (
 from freqcache_hf.names import NO_STRATEGY
 
 SPLITS = ("train", "val", "test")
-READERS = ("answer", "map")  # System 2's generated answer, or its goal map's head (the upper bound)
+READERS = ("answer", "map")  # System 2's generated answer, or its goal map's head
 
 
 def default_policy_dir() -> Path:
@@ -140,13 +141,13 @@ def load(options: EvalOptions) -> Loaded:
     from freqcache_hf.errors import FreqCacheError
     from freqcache_hf.models.qwen2_5_vl import make_controller
     from freqcache_hf.navsim.policy import MapHeadReader, System2, answer_token_ids, load_map_head
-    from freqcache_hf.navsim.world import OBS_SIZE
+    from freqcache_hf.navsim.world import TOKEN_GRID
 
     path = options.model_dir
     try:
         model = AutoModelForImageTextToText.from_pretrained(path).to(options.device).eval()
         processor = AutoProcessor.from_pretrained(path)
-        answer_token_ids(processor.tokenizer, (OBS_SIZE // 28, OBS_SIZE // 28))  # a policy's answers, before any step
+        answer_token_ids(processor.tokenizer, TOKEN_GRID)  # a policy's answers, before any step
         controllers = {
             name: make_controller(model, name, options.settings_for(name), path) for name in options.names[1:]
         }
@@ -167,14 +168,14 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
     from freqcache_hf.navsim.pilot import Pilot, PilotSettings
     from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
     from freqcache_hf.navsim.task import make_episode
-    from freqcache_hf.navsim.world import OBS_SIZE, world
+    from freqcache_hf.navsim.world import TOKEN_GRID, world
     from freqcache_hf.timing import timed_call
 
     episode = make_episode(options.split, index, options.level)
     controller = loaded.controllers.get(name)
     if controller is not None:
         controller.reset()
-    pilot = Pilot(episode.goal_names, (OBS_SIZE // 28, OBS_SIZE // 28), PilotSettings(**options.pilot))
+    pilot = Pilot(episode.goal_names, TOKEN_GRID, PilotSettings(**options.pilot))
     system2, device = loaded.system2, loaded.model.device
     steps: list[dict[str, float]] = []
 

@@ -8,7 +8,9 @@ controller parses its model's output; an untrained model then still drives, whic
 
 ``map_head.safetensors`` beside the weights (written by training) is the per-token goal map's
 linear head on the last hidden state of each current-view token: the auxiliary loss of training,
-and at evaluation the upper bound of what the answer can know (``MapHeadReader``, full compute).
+and at evaluation a second reading of the view beside the answer (``MapHeadReader``, full compute
+only). It was meant as the answer's upper bound; at its 0.5 threshold the shipped one sees less
+than the answer does (README, "Closed loop").
 """
 
 from __future__ import annotations
@@ -78,6 +80,7 @@ class System2:
     def __init__(self, model: Any, processor: Any, blank: bool = False) -> None:
         self.model, self.processor, self.blank = model, processor, blank
         self.tokenizer = processor.tokenizer
+        self._generate_kwargs: dict[tuple[int, int], dict[str, Any]] = {}  # per grid, built once
 
     def inputs(self, view: np.ndarray, goal_name: str) -> Any:
         """Processor inputs (batch of one) asking where ``goal_name`` is in ``view``, on the model's device."""
@@ -87,11 +90,15 @@ class System2:
         return inputs.to(self.model.device)
 
     def generate_kwargs(self, inputs: Any) -> dict[str, Any]:
+        """``generate``'s arguments for an answer on ``inputs``' grid (the grammar is built once a grid)."""
         from transformers import LogitsProcessorList
 
-        grammar = AnswerGrammar(self.tokenizer, view_grid(inputs))
-        return {"max_new_tokens": MAX_ANSWER_TOKENS, "do_sample": False,
-                "logits_processor": LogitsProcessorList([grammar])}  # fmt: skip
+        grid = view_grid(inputs)
+        if grid not in self._generate_kwargs:
+            grammar = AnswerGrammar(self.tokenizer, grid)
+            self._generate_kwargs[grid] = {"max_new_tokens": MAX_ANSWER_TOKENS, "do_sample": False,
+                                           "logits_processor": LogitsProcessorList([grammar])}  # fmt: skip
+        return self._generate_kwargs[grid]
 
     def answer(self, generate: Callable[..., torch.Tensor], inputs: Any) -> Sighting:
         """The sighting that ``generate`` (``model.generate`` or a cache controller's) answers."""
@@ -113,7 +120,7 @@ def load_map_head(model_dir: Path, hidden_size: int) -> torch.nn.Linear:
 
 
 class MapHeadReader:
-    """The upper bound of System 2's answer: the sighting of the map head's goal map, read from the
+    """System 2 read through its map head: the sighting of the head's goal map, read from the
     last hidden state of every current-view token under full compute."""
 
     def __init__(self, model: Any, head: torch.nn.Linear, image_token_id: int, threshold: float = 0.5) -> None:

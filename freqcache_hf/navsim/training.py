@@ -11,7 +11,7 @@ Loss: the cross-entropy of the answer's tokens (``sighting.answer_text`` of the 
 end of the turn), plus ``map_weight`` times the per-token binary cross-entropy of a linear map
 head on the last hidden state of every current-view token. The map gives one label per token,
 the answer one per prompt; the head is saved beside the weights (``policy.MAP_HEAD_FILE``) and
-measured at evaluation as the answer's upper bound.
+read at evaluation beside the answer (``--system2 map``).
 
 Reproducible and resumable: the initial weights, the episodes, the noise, the batch order and
 the mirroring are seeded, batch ``b`` is a function of ``(seed, b)`` alone, and the model, map
