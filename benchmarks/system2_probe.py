@@ -8,7 +8,10 @@ kept in ``--demos`` when given), each asked about every object of its room. For 
 column under teacher forcing on the true row; so "exact" is what greedy decoding would answer.
 Printed: for views that show the named object, exact and row accuracy; for views that do not,
 the share answered ``none``, split by what else the view shows (nothing, only unrelated objects,
-an object of the goal's colour, of its kind, of both); the map head's precision and recall at 0.5.
+an object of the goal's colour, of its kind, of both); the map head's precision and recall at 0.5;
+and how much of an object's colour and kind a linear probe reads from the vision tower's merged
+tokens (the language model's input at the image; tokens showing exactly one object; fitted on
+even val episodes, scored on odd ones, beside the majority class's share).
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ def main() -> None:
     chosen = np.random.default_rng(args.seed).choice(len(demos.samples), args.samples, replace=False).tolist()
     counts = probe(model, processor, head, demos, chosen)
     report(counts)
+    for attribute, (accuracy, majority) in token_decodability(model, processor, demos, chosen).items():
+        print(f"{attribute} from one vision token: linear probe {accuracy:.2f} (majority class {majority:.2f})")
 
 
 def val_views(path: Path | None, episodes: int) -> Demonstrations:
@@ -111,6 +116,56 @@ def probe(model, processor, head, demos: Demonstrations, chosen: list[int]) -> c
         counts["fp"] += int((scores & ~goal).sum())
         counts["fn"] += int((~scores & goal).sum())
     return counts
+
+
+@torch.no_grad()
+def vision_tokens(
+    model, processor, demos: Demonstrations, chosen: list[int]
+) -> tuple[torch.Tensor, list[str], list[int]]:
+    """The merged vision token of every cell that shows exactly one object, its name and episode."""
+    maps = collections.defaultdict(dict)  # (episode, view) -> {name: goal map}
+    for k, (episode, view, name) in enumerate(demos.samples):
+        maps[(episode, view)][name] = demos.goal_maps[k].reshape(-1)
+    batches, features, names, episodes = Batches(demos, processor), [], [], []
+    views = sorted({demos.samples[k][:2] for k in chosen})
+    first = {}
+    for k, sample in enumerate(demos.samples):
+        first.setdefault(sample[:2], k)
+    for start in range(0, len(views), 32):
+        part = views[start : start + 32]
+        batch = batches.make([first[v] for v in part], [False] * len(part))
+        embeddings = model(**batches.model_inputs(batch), output_hidden_states=True).hidden_states[0]
+        for i, view in enumerate(part):
+            owners, stack = list(maps[view]), np.stack(list(maps[view].values()))
+            for cell in np.flatnonzero(stack.sum(0) == 1):
+                features.append(embeddings[i, batch["cell_positions"][i, cell]])
+                names.append(owners[int(stack[:, cell].argmax())])
+                episodes.append(view[0])
+    return torch.stack(features), names, episodes
+
+
+def token_decodability(model, processor, demos: Demonstrations, chosen: list[int]) -> dict[str, tuple[float, float]]:
+    """Held-out accuracy of a linear probe for colour and kind, and the majority class's share."""
+    features, names, episodes = vision_tokens(model, processor, demos, chosen)
+    fit = torch.tensor([e % 2 == 0 for e in episodes])
+    features = (features - features[fit].mean(0)) / (features[fit].std(0) + 1e-6)
+    out = {}
+    for attribute, part in (("colour", 0), ("kind", 1)):
+        values = [name.split()[part] for name in names]
+        classes = sorted(set(values))
+        labels = torch.tensor([classes.index(v) for v in values])
+        torch.manual_seed(0)
+        linear = torch.nn.Linear(features.shape[1], len(classes))
+        optimiser = torch.optim.Adam(linear.parameters(), lr=1e-2, weight_decay=1e-4)
+        with torch.enable_grad():
+            for _ in range(500):
+                optimiser.zero_grad()
+                torch.nn.functional.cross_entropy(linear(features[fit]), labels[fit]).backward()
+                optimiser.step()
+        held = labels[~fit]
+        accuracy = float((linear(features[~fit]).argmax(-1) == held).float().mean())
+        out[attribute] = accuracy, float(torch.bincount(held).max()) / len(held)
+    return out
 
 
 def report(counts: collections.Counter) -> None:
