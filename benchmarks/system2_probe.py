@@ -8,10 +8,13 @@ kept in ``--demos`` when given), each asked about every object of its room. For 
 column under teacher forcing on the true row; so "exact" is what greedy decoding would answer.
 Printed: for views that show the named object, exact and row accuracy; for views that do not,
 the share answered ``none``, split by what else the view shows (nothing, only unrelated objects,
-an object of the goal's colour, of its kind, of both); the map head's precision and recall at 0.5;
-and how much of an object's colour and kind a linear probe reads from the vision tower's merged
-tokens (the language model's input at the image; tokens showing exactly one object; fitted on
-even val episodes, scored on odd ones, beside the majority class's share).
+an object of the goal's colour, of its kind, of both), with the AUC of "a cell" against ``none``
+(the first token's log-odds) between views that show the goal and each kind of view that does
+not, which says how well it tells them apart whatever its leaning to ``none``; the map head's
+precision and recall at 0.5; and how much of an object's colour and kind a linear probe reads
+from the vision tower's merged tokens (the language model's input at the image; tokens showing
+exactly one object; fitted on even val episodes, scored on odd ones, beside the majority class's
+share).
 """
 
 from __future__ import annotations
@@ -91,20 +94,25 @@ def probe(model, processor, head, demos: Demonstrations, chosen: list[int]) -> c
         if demos.goal_maps[k].any():
             in_view[(episode, view)].add(name)
     batches, counts = Batches(demos, processor), collections.Counter()
+    scores_by = collections.defaultdict(list)
     for start in range(0, len(chosen), 32):
         part = chosen[start : start + 32]
         batch = batches.make(part, [False] * len(part))
         outputs = model(**batches.model_inputs(batch), output_hidden_states=True)
         for i, k in enumerate(part):
             answer = (batch["targets"][i] != -100).nonzero()[:, 0]
-            first = int(outputs.logits[i, answer[0], first_ids].argmax())
+            logits = outputs.logits[i, answer[0], first_ids]
+            first = int(logits.argmax())
             truth = sighting_from_map(demos.goal_maps[k])
+            log_odds = float(torch.logsumexp(logits[:-1], 0) - logits[-1])  # a cell against none
             if truth is None:
                 episode, view, name = demos.samples[k]
                 kind = relation(name, in_view[(episode, view)] - {name})
                 counts[kind] += 1
                 counts[kind, "none"] += first == TOKEN_GRID[0]
+                scores_by[kind].append(log_odds)
             else:
+                scores_by["seen"].append(log_odds)
                 column = int(outputs.logits[i, answer[1], column_ids].argmax())
                 counts["seen"] += 1
                 counts["seen", "row"] += first == truth[0]
@@ -115,7 +123,17 @@ def probe(model, processor, head, demos: Demonstrations, chosen: list[int]) -> c
         counts["tp"] += int((scores & goal).sum())
         counts["fp"] += int((scores & ~goal).sum())
         counts["fn"] += int((~scores & goal).sum())
+    for kind in UNSEEN_KINDS:
+        counts[kind, "auc"] = auc(scores_by["seen"], scores_by[kind])
     return counts
+
+
+def auc(positives: list[float], negatives: list[float]) -> float:
+    """P(a positive scores above a negative), ties counting half."""
+    if not positives or not negatives:
+        return float("nan")
+    pos, neg = np.array(positives)[:, None], np.array(negatives)[None, :]
+    return float((pos > neg).mean() + 0.5 * (pos == neg).mean())
 
 
 @torch.no_grad()
@@ -176,7 +194,8 @@ def report(counts: collections.Counter) -> None:
     print(f"views not showing it:   {unseen:5d}  'none' {sum(counts[k, 'none'] for k in UNSEEN_KINDS) / unseen:.2f}")
     for kind in UNSEEN_KINDS:
         if counts[kind]:
-            print(f"  beside {kind:22s} {counts[kind]:5d}  'none' {counts[kind, 'none'] / counts[kind]:.2f}")
+            print(f"  beside {kind:22s} {counts[kind]:5d}  'none' {counts[kind, 'none'] / counts[kind]:.2f}  "
+                  f"AUC against the views showing it {counts[kind, 'auc']:.2f}")  # fmt: skip
     precision = counts["tp"] / max(1, counts["tp"] + counts["fp"])
     recall = counts["tp"] / max(1, counts["tp"] + counts["fn"])
     print(f"map head at 0.5: precision {precision:.2f} recall {recall:.2f}")
