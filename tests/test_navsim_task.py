@@ -219,7 +219,21 @@ def test_a_batch_is_a_function_of_the_seed_and_its_index_alone():
     from freqcache_hf.navsim.training import TrainSettings, batch_plan
 
     settings = TrainSettings(batch_size=4)
-    plans = [batch_plan(settings, 10, k) for k in range(6)]
-    assert plans == [batch_plan(settings, 10, k) for k in range(6)]
+    plans = [batch_plan(settings, list(range(10)), k) for k in range(6)]
+    assert plans == [batch_plan(settings, list(range(10)), k) for k in range(6)]
     epoch = sorted(i for chosen, _ in plans[:3] for i in chosen)
     assert epoch == list(range(10)) and plans[3] != plans[0]  # each epoch every sample once, in a new order
+
+
+def test_an_epoch_repeats_the_samples_whose_view_shows_another_object_of_their_colour():
+    import numpy as np
+
+    from freqcache_hf.navsim.training import Demonstrations, TrainSettings, epoch_samples, lookalikes
+
+    shown, hidden = np.ones((6, 6), bool), np.zeros((6, 6), bool)
+    samples = [(0, 0, "red box"), (0, 0, "red ball"), (0, 0, "blue key"), (0, 1, "red box"), (0, 1, "red ball")]
+    maps = np.stack([shown, shown, hidden, shown, hidden])  # view 1 shows the red box alone
+    demos = Demonstrations(frames=[], samples=samples, goal_maps=maps)
+    assert lookalikes(demos).tolist() == [True, True, False, False, True]
+    assert epoch_samples(demos, TrainSettings()) == [0, 1, 2, 3, 4]
+    assert epoch_samples(demos, TrainSettings(lookalike_repeat=3)) == [0, 0, 0, 1, 1, 1, 2, 3, 4, 4, 4]

@@ -62,13 +62,14 @@ class TrainSettings:
     map_weight: float = 3.0
     none_weight: float = 0.3  # weight of the answer's loss where the goal is not in view (two thirds of the samples)
     mirror: float = 0.5  # share of samples shown left-right mirrored
+    lookalike_repeat: int = 1  # times per epoch a sample is seen whose view shows another object of its colour
     save_every: int = 250  # batches between resumable states
 
     def __post_init__(self) -> None:
         for name in ("noise", "mirror"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise FreqCacheError(f"{name} is a share of steps or samples, 0 to 1, not {getattr(self, name)}")
-        for name in ("episodes", "batches", "batch_size", "save_every"):
+        for name in ("episodes", "batches", "batch_size", "save_every", "lookalike_repeat"):
             if getattr(self, name) < 1:
                 raise FreqCacheError(f"{name} must be at least 1, not {getattr(self, name)}")
         for name in ("map_weight", "none_weight"):
@@ -257,12 +258,34 @@ class Batches:
         return {name: batch[name] for name in names + (["mm_token_type_ids"] if self.token_types else [])}
 
 
-def batch_plan(settings: TrainSettings, count: int, index: int) -> tuple[list[int], list[bool]]:
-    """The samples and mirror flags of batch ``index`` out of ``count`` samples: a function of
-    ``(seed, index)`` alone, so a resumed run sees the batches an unbroken one would."""
-    per_epoch = math.ceil(count / settings.batch_size)
+def lookalikes(demos: Demonstrations) -> np.ndarray:
+    """Per sample: does its view show another object of the named object's colour? There the
+    colour alone does not answer, and the shipped policy's false sightings sit there."""
+    shown: dict[tuple[int, int], set[str]] = {}
+    for k, (episode, view, name) in enumerate(demos.samples):
+        if demos.goal_maps[k].any():
+            shown.setdefault((episode, view), set()).add(name)
+
+    def colour(name: str) -> str:
+        return name.split()[0]  # names are "<colour> <kind>"
+
+    return np.array([any(other != name and colour(other) == colour(name) for other in shown.get((e, v), ()))
+                     for e, v, name in demos.samples], dtype=bool)  # fmt: skip
+
+
+def epoch_samples(demos: Demonstrations, settings: TrainSettings) -> list[int]:
+    """The samples of one epoch, before its shuffle: each once, a look-alike one ``lookalike_repeat`` times."""
+    repeats = np.where(lookalikes(demos), settings.lookalike_repeat, 1)
+    return np.repeat(np.arange(len(demos.samples)), repeats).tolist()
+
+
+def batch_plan(settings: TrainSettings, samples: list[int], index: int) -> tuple[list[int], list[bool]]:
+    """The samples and mirror flags of batch ``index``, drawn from an epoch of ``samples``
+    (``epoch_samples``): a function of ``(seed, index)`` alone, so a resumed run sees the batches
+    an unbroken one would."""
+    per_epoch = math.ceil(len(samples) / settings.batch_size)
     epoch, offset = divmod(index, per_epoch)
-    order = list(range(count))
+    order = list(samples)
     random.Random(settings.seed * 1_000_003 + epoch).shuffle(order)
     chosen = order[offset * settings.batch_size : (offset + 1) * settings.batch_size]
     flips = random.Random(settings.seed * 1_000_003 + 7_919 * (index + 1))
@@ -319,11 +342,11 @@ def train(
             raise FreqCacheError(f"nothing to resume: {state_dir} holds no training state")
         accelerator.load_state(str(state_dir))
         log(f"resumed at batch {progress.done} from {state_dir}")
-    batches = Batches(demos, processor)
+    batches, samples = Batches(demos, processor), epoch_samples(demos, settings)
     model.train()
     sums, begin = {"answer": 0.0, "map": 0.0, "exact": 0.0, "n": 0}, time.time()
     while progress.done < min(settings.batches, until or settings.batches):
-        chosen, flips = batch_plan(settings, len(demos.samples), progress.done)
+        chosen, flips = batch_plan(settings, samples, progress.done)
         batch = {name: tensor.to(accelerator.device) for name, tensor in batches.make(chosen, flips).items()}
         answer, goal_map, exact = losses(model, head, batches, batch, settings.none_weight)
         loss = answer + settings.map_weight * goal_map
