@@ -268,8 +268,8 @@ def test_none_weight_scales_the_answers_where_the_goal_is_not_in_view(policy_mod
     batches = Batches(demos, processor)
     head = torch.nn.Linear(256, 1)
     with torch.no_grad():
-        seen_only, _, _ = losses(model, head, batches, batches.make([0, 2], [False, False]))
-        mixed, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4), none_weight=0.0)
-        unweighted, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4))
+        seen_only, _, _, _ = losses(model, head, batches, batches.make([0, 2], [False, False]))
+        mixed, _, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4), none_weight=0.0)
+        unweighted, _, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4))
     torch.testing.assert_close(mixed, seen_only)
     assert not torch.isclose(unweighted, seen_only)

@@ -42,7 +42,7 @@ from freqcache_hf.navsim.expert import Expert
 from freqcache_hf.navsim.policy import MAP_HEAD_FILE, goal_messages
 from freqcache_hf.navsim.rollout import goal_fields, run_episode
 from freqcache_hf.navsim.sighting import answer_text, sighting_from_map
-from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
+from freqcache_hf.navsim.task import FORWARD, KINDS, LEFT, RIGHT, STOP, make_episode
 
 
 @dataclass(frozen=True)
@@ -63,6 +63,7 @@ class TrainSettings:
     none_weight: float = 0.3  # weight of the answer's loss where the goal is not in view (two thirds of the samples)
     mirror: float = 0.5  # share of samples shown left-right mirrored
     lookalike_repeat: int = 1  # times per epoch a sample is seen whose view shows another object of its colour
+    kind_weight: float = 0.0  # weight of the per-token kind loss on the vision tokens (0: no kind head)
     save_every: int = 250  # batches between resumable states
 
     def __post_init__(self) -> None:
@@ -72,7 +73,7 @@ class TrainSettings:
         for name in ("episodes", "batches", "batch_size", "save_every", "lookalike_repeat"):
             if getattr(self, name) < 1:
                 raise FreqCacheError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("map_weight", "none_weight"):
+        for name in ("map_weight", "none_weight", "kind_weight"):
             if getattr(self, name) < 0:
                 raise FreqCacheError(f"{name} must be 0 or more, not {getattr(self, name)}")
 
@@ -202,6 +203,7 @@ class Batches:
         # image tokens; without mm_token_type_ids a forward silently falls back to 1-D positions.
         self.token_types = "mm_token_type_ids" in processor.model_input_names
         self._prompts: dict[str, list[int]] = {}
+        self.kind_maps = kind_maps(demos)
 
     def prompt_ids(self, name: str) -> list[int]:
         """Token ids of the prompt asking for ``name`` (cached: they depend on nothing else)."""
@@ -218,17 +220,18 @@ class Batches:
     def make(self, chosen: list[int], mirrored: list[bool]) -> dict[str, torch.Tensor]:
         """A batch of the samples ``demos.samples[i]`` for ``i`` in ``chosen``; a ``mirrored``
         sample's view and goal map are flipped left-right (its answer follows from the map)."""
-        views, rows, maps, answers = [], [], [], []
+        views, rows, maps, kind_rows = [], [], [], []
         for index, flip in zip(chosen, mirrored, strict=True):
             episode, view_index, name = self.demos.samples[index]
             view, goal_map = self.demos.frames[episode][view_index], self.demos.goal_maps[index]
+            kinds = self.kind_maps[(episode, view_index)]
             if flip:
-                view, goal_map = np.ascontiguousarray(view[:, ::-1]), np.ascontiguousarray(goal_map[:, ::-1])
+                view, goal_map, kinds = (np.ascontiguousarray(a[:, ::-1]) for a in (view, goal_map, kinds))
             prompt, answer = self.prompt_ids(name), self.answer_ids(goal_map)
             views.append(view)
             rows.append((prompt, answer))
             maps.append(goal_map.reshape(-1))
-            answers.append(answer)
+            kind_rows.append(kinds.reshape(-1, len(KINDS)))
         length = max(len(p) + len(a) for p, a in rows)
         input_ids = torch.full((len(rows), length), self.pad)
         attention = torch.zeros((len(rows), length), dtype=torch.long)
@@ -247,6 +250,7 @@ class Batches:
             "targets": targets,
             "cell_positions": torch.stack([torch.nonzero(row)[:, 0] for row in image]),
             "goal_maps": torch.from_numpy(np.stack(maps)).float(),
+            "kind_maps": torch.from_numpy(np.stack(kind_rows)).float(),
         }
         if self.token_types:
             batch["mm_token_type_ids"] = image.long()
@@ -256,6 +260,16 @@ class Batches:
         """What the model's forward takes, as the processor would have given it."""
         names = ["input_ids", "attention_mask", "pixel_values", "image_grid_thw"]
         return {name: batch[name] for name in names + (["mm_token_type_ids"] if self.token_types else [])}
+
+
+def kind_maps(demos: Demonstrations) -> dict[tuple[int, int], np.ndarray]:
+    """Per visited view, (rows, cols, len(KINDS)) bool: the tokens showing an object of each kind
+    (the union of the goal maps of the room's objects of that kind)."""
+    out: dict[tuple[int, int], np.ndarray] = {}
+    for k, (episode, view, name) in enumerate(demos.samples):
+        kinds = out.setdefault((episode, view), np.zeros((*demos.goal_maps.shape[1:], len(KINDS)), dtype=bool))
+        kinds[..., KINDS.index(name.split()[1])] |= demos.goal_maps[k]  # names are "<colour> <kind>"
+    return out
 
 
 def lookalikes(demos: Demonstrations) -> np.ndarray:
@@ -331,10 +345,14 @@ def train(
     accelerator = Accelerator(cpu=model.device.type == "cpu")
     torch.manual_seed(settings.seed)
     head = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
-    parameters = list(model.parameters()) + list(head.parameters())
+    # The kind head reads the vision tokens as the language model receives them; training only.
+    kind_head = torch.nn.Linear(head.in_features, len(KINDS)) if settings.kind_weight > 0 else None
+    heads = [head] + ([kind_head] if kind_head is not None else [])
+    parameters = list(model.parameters()) + [p for h in heads for p in h.parameters()]
     optimiser = torch.optim.AdamW(parameters, lr=settings.lr, weight_decay=settings.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: _rate(i, settings))
-    model, head, optimiser, schedule = accelerator.prepare(model, head, optimiser, schedule)
+    model, optimiser, schedule, *heads = accelerator.prepare(model, optimiser, schedule, *heads)
+    head, kind_head = heads[0], (heads[1] if len(heads) > 1 else None)
     progress = _Progress(asdict(settings))
     accelerator.register_for_checkpointing(progress)
     if resume:
@@ -344,28 +362,29 @@ def train(
         log(f"resumed at batch {progress.done} from {state_dir}")
     batches, samples = Batches(demos, processor), epoch_samples(demos, settings)
     model.train()
-    sums, begin = {"answer": 0.0, "map": 0.0, "exact": 0.0, "n": 0}, time.time()
+    sums, begin = {"answer": 0.0, "map": 0.0, "kind": 0.0, "exact": 0.0, "n": 0}, time.time()
     while progress.done < min(settings.batches, until or settings.batches):
         chosen, flips = batch_plan(settings, samples, progress.done)
         batch = {name: tensor.to(accelerator.device) for name, tensor in batches.make(chosen, flips).items()}
-        answer, goal_map, exact = losses(model, head, batches, batch, settings.none_weight)
-        loss = answer + settings.map_weight * goal_map
+        answer, goal_map, kind, exact = losses(model, head, batches, batch, settings.none_weight, kind_head)
+        loss = answer + settings.map_weight * goal_map + settings.kind_weight * kind
         optimiser.zero_grad()
         accelerator.backward(loss)
         torch.nn.utils.clip_grad_norm_(parameters, 1.0)
         optimiser.step()
         schedule.step()
         progress.done += 1
-        for name, value in (("answer", answer.item()), ("map", goal_map.item()), ("exact", exact)):
-            sums[name] += value
+        for name, value in zip(("answer", "map", "kind"), (answer, goal_map, kind), strict=True):
+            sums[name] += value.item()
+        sums["exact"] += exact
         sums["n"] += 1
         if progress.done % settings.save_every == 0 or progress.done == settings.batches:
             n = sums["n"]
             progress.history.append({"batch": progress.done, "answer_loss": sums["answer"] / n,
-                                     "map_loss": sums["map"] / n, "answer_exact": sums["exact"] / n,
-                                     "seconds": time.time() - begin})  # fmt: skip
+                                     "map_loss": sums["map"] / n, "kind_loss": sums["kind"] / n,
+                                     "answer_exact": sums["exact"] / n, "seconds": time.time() - begin})  # fmt: skip
             log(json.dumps(progress.history[-1]))
-            sums, begin = {"answer": 0.0, "map": 0.0, "exact": 0.0, "n": 0}, time.time()
+            sums, begin = {"answer": 0.0, "map": 0.0, "kind": 0.0, "exact": 0.0, "n": 0}, time.time()
             if state_dir is not None:
                 accelerator.save_state(str(state_dir))
     model.eval()
@@ -380,10 +399,16 @@ def _rate(i: int, settings: TrainSettings) -> float:
 
 
 def losses(
-    model: Any, head: torch.nn.Module, batches: Batches, batch: dict, none_weight: float = 1.0
-) -> tuple[torch.Tensor, torch.Tensor, float]:
+    model: Any,
+    head: torch.nn.Module,
+    batches: Batches,
+    batch: dict,
+    none_weight: float = 1.0,
+    kind_head: torch.nn.Module | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
     """The answer's cross-entropy (the tokens of a ``none`` answer weighted ``none_weight``), the
-    map head's BCE and the share of answers exactly right under teacher forcing."""
+    map head's BCE, the kind head's BCE on the vision tokens as the language model receives them
+    (0 without a kind head) and the share of answers exactly right under teacher forcing."""
     outputs = model(**batches.model_inputs(batch), output_hidden_states=True)
     targets = batch["targets"]
     per_token = torch.nn.functional.cross_entropy(
@@ -396,9 +421,14 @@ def losses(
     states = outputs.hidden_states[-1][rows, batch["cell_positions"]]
     scores = head(states).squeeze(-1)
     goal_map = torch.nn.functional.binary_cross_entropy_with_logits(scores, batch["goal_maps"].to(scores.dtype))
+    kind = torch.zeros((), device=scores.device)
+    if kind_head is not None:
+        vision = outputs.hidden_states[0][rows, batch["cell_positions"]]
+        kind_targets = batch["kind_maps"].to(scores.dtype)
+        kind = torch.nn.functional.binary_cross_entropy_with_logits(kind_head(vision), kind_targets)
     predicted = outputs.logits.argmax(-1)
     wrong = ((predicted != targets) & (targets != -100)).any(-1)
-    return answer, goal_map, float((~wrong).float().mean())
+    return answer, goal_map, kind, float((~wrong).float().mean())
 
 
 def save_policy(model: Any, head: torch.nn.Linear, out: Path, settings: TrainSettings, history: list[dict]) -> None:
