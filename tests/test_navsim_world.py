@@ -273,3 +273,27 @@ def test_none_weight_scales_the_answers_where_the_goal_is_not_in_view(policy_mod
         unweighted, _, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4))
     torch.testing.assert_close(mixed, seen_only)
     assert not torch.isclose(unweighted, seen_only)
+
+
+def test_the_kind_loss_labels_each_vision_token_with_the_kinds_it_shows_mirrored_with_its_view(policy_model_dir):
+    """A batch's kind map is the union of its view's goal maps per kind, flipped with the view;
+    without a kind head the kind loss is 0."""
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_hf.navsim.task import KINDS
+    from freqcache_hf.navsim.training import Batches, losses
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir).eval()
+    demos = synthetic_demos()
+    batches = Batches(demos, processor)
+    batch = batches.make([1, 1], [False, True])  # view 0 asked for the blue key: the red box is still its kind
+    box = batch["kind_maps"][..., KINDS.index("box")].view(2, 6, 6)
+    assert box[0].bool().equal(torch.from_numpy(demos.goal_maps[0]))
+    assert box[1].bool().equal(torch.from_numpy(demos.goal_maps[0][:, ::-1].copy()))
+    assert batch["kind_maps"][..., KINDS.index("key")].sum() == 0
+    head, kind_head = torch.nn.Linear(256, 1), torch.nn.Linear(256, len(KINDS))
+    with torch.no_grad():
+        _, _, without, _ = losses(model, head, batches, batch)
+        _, _, kind, _ = losses(model, head, batches, batch, kind_head=kind_head)
+    assert float(without) == 0.0 and float(kind) > 0.0

@@ -13,6 +13,12 @@ head on the last hidden state of every current-view token. The map gives one lab
 the answer one per prompt; the head is saved beside the weights (``policy.MAP_HEAD_FILE``) and
 read at evaluation beside the answer (``--system2 map``).
 
+Two options aim at the shipped policy's failure, that it binds the goal's colour and not its kind
+(README, "Closed loop"); neither is on in the shipped run. ``kind_weight`` adds a per-token BCE
+of which kinds each vision token shows, read from the tokens as the language model receives
+them (training only); ``lookalike_repeat`` repeats, in every epoch, the samples whose view shows
+another object of the named one's colour.
+
 Reproducible and resumable: the initial weights, the episodes, the noise, the batch order and
 the mirroring are seeded, batch ``b`` is a function of ``(seed, b)`` alone, and the model, map
 head, optimiser and schedule are kept every ``save_every`` batches with accelerate's
