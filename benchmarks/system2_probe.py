@@ -29,6 +29,7 @@ from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 from freqcache_hf.navsim.policy import answer_token_ids, load_map_head
 from freqcache_hf.navsim.sighting import NONE_WORD, sighting_from_map
+from freqcache_hf.navsim.task import colour_and_kind
 from freqcache_hf.navsim.training import (
     Batches,
     Demonstrations,
@@ -36,6 +37,7 @@ from freqcache_hf.navsim.training import (
     collect,
     load_demonstrations,
     save_demonstrations,
+    view_maps,
 )
 from freqcache_hf.navsim.world import TOKEN_GRID
 
@@ -74,9 +76,9 @@ def val_views(path: Path | None, episodes: int) -> Demonstrations:
 
 def relation(name: str, others: set[str]) -> str:
     """What the view shows beside (not) the named object, as ``UNSEEN_KINDS`` names it."""
-    colour, kind = name.split()
-    same_colour = any(other.split()[0] == colour for other in others)
-    same_kind = any(other.split()[1] == kind for other in others)
+    colour, kind = colour_and_kind(name)
+    same_colour = any(colour_and_kind(other)[0] == colour for other in others)
+    same_kind = any(colour_and_kind(other)[1] == kind for other in others)
     if not others:
         return "nothing"
     if same_colour and same_kind:
@@ -89,10 +91,9 @@ def probe(model, processor, head, demos: Demonstrations, chosen: list[int]) -> c
     ids = answer_token_ids(processor.tokenizer, TOKEN_GRID)
     first_ids = [ids[str(r)] for r in range(TOKEN_GRID[0])] + [ids[NONE_WORD]]
     column_ids = [ids[str(c)] for c in range(TOKEN_GRID[1])]
-    in_view = collections.defaultdict(set)  # (episode, view) -> names of the objects it shows
-    for k, (episode, view, name) in enumerate(demos.samples):
-        if demos.goal_maps[k].any():
-            in_view[(episode, view)].add(name)
+    in_view = {
+        view: {name for name, goal_map in maps.items() if goal_map.any()} for view, maps in view_maps(demos).items()
+    }
     batches, counts = Batches(demos, processor), collections.Counter()
     scores_by = collections.defaultdict(list)
     for start in range(0, len(chosen), 32):
@@ -141,9 +142,7 @@ def vision_tokens(
     model, processor, demos: Demonstrations, chosen: list[int]
 ) -> tuple[torch.Tensor, list[str], list[int]]:
     """The merged vision token of every cell that shows exactly one object, its name and episode."""
-    maps = collections.defaultdict(dict)  # (episode, view) -> {name: goal map}
-    for k, (episode, view, name) in enumerate(demos.samples):
-        maps[(episode, view)][name] = demos.goal_maps[k].reshape(-1)
+    maps = view_maps(demos)
     batches, features, names, episodes = Batches(demos, processor), [], [], []
     views = sorted({demos.samples[k][:2] for k in chosen})
     first = {}
@@ -154,7 +153,7 @@ def vision_tokens(
         batch = batches.make([first[v] for v in part], [False] * len(part))
         embeddings = model(**batches.model_inputs(batch), output_hidden_states=True).hidden_states[0]
         for i, view in enumerate(part):
-            owners, stack = list(maps[view]), np.stack(list(maps[view].values()))
+            owners, stack = list(maps[view]), np.stack([m.reshape(-1) for m in maps[view].values()])
             for cell in np.flatnonzero(stack.sum(0) == 1):
                 features.append(embeddings[i, batch["cell_positions"][i, cell]])
                 names.append(owners[int(stack[:, cell].argmax())])
@@ -169,7 +168,7 @@ def token_decodability(model, processor, demos: Demonstrations, chosen: list[int
     features = (features - features[fit].mean(0)) / (features[fit].std(0) + 1e-6)
     out = {}
     for attribute, part in (("colour", 0), ("kind", 1)):
-        values = [name.split()[part] for name in names]
+        values = [colour_and_kind(name)[part] for name in names]
         classes = sorted(set(values))
         labels = torch.tensor([classes.index(v) for v in values])
         torch.manual_seed(0)

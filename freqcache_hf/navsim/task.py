@@ -59,6 +59,12 @@ class NavObject:
         return f"{self.colour} {self.kind}"
 
 
+def colour_and_kind(name: str) -> tuple[str, str]:
+    """The colour and the kind an object's ``name`` says (the inverse of ``NavObject.name``)."""
+    colour, kind = name.split()
+    return colour, kind
+
+
 @dataclass(frozen=True)
 class Episode:
     """A seeded episode: the room, its objects, the goals (indices into ``objects``, visited in

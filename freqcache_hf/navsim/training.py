@@ -48,7 +48,7 @@ from freqcache_hf.navsim.expert import Expert
 from freqcache_hf.navsim.policy import MAP_HEAD_FILE, goal_messages
 from freqcache_hf.navsim.rollout import goal_fields, run_episode
 from freqcache_hf.navsim.sighting import answer_text, sighting_from_map
-from freqcache_hf.navsim.task import FORWARD, KINDS, LEFT, RIGHT, STOP, make_episode
+from freqcache_hf.navsim.task import FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
 
 
 @dataclass(frozen=True)
@@ -268,29 +268,37 @@ class Batches:
         return {name: batch[name] for name in names + (["mm_token_type_ids"] if self.token_types else [])}
 
 
+def view_maps(demos: Demonstrations) -> dict[tuple[int, int], dict[str, np.ndarray]]:
+    """Per visited view, every object named over it and its goal map."""
+    out: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    for k, (episode, view, name) in enumerate(demos.samples):
+        out.setdefault((episode, view), {})[name] = demos.goal_maps[k]
+    return out
+
+
 def kind_maps(demos: Demonstrations) -> dict[tuple[int, int], np.ndarray]:
     """Per visited view, (rows, cols, len(KINDS)) bool: the tokens showing an object of each kind
     (the union of the goal maps of the room's objects of that kind)."""
-    out: dict[tuple[int, int], np.ndarray] = {}
-    for k, (episode, view, name) in enumerate(demos.samples):
-        kinds = out.setdefault((episode, view), np.zeros((*demos.goal_maps.shape[1:], len(KINDS)), dtype=bool))
-        kinds[..., KINDS.index(name.split()[1])] |= demos.goal_maps[k]  # names are "<colour> <kind>"
+    out = {}
+    for view, maps in view_maps(demos).items():
+        kinds = np.zeros((*demos.goal_maps.shape[1:], len(KINDS)), dtype=bool)
+        for name, goal_map in maps.items():
+            kinds[..., KINDS.index(colour_and_kind(name)[1])] |= goal_map
+        out[view] = kinds
     return out
 
 
 def lookalikes(demos: Demonstrations) -> np.ndarray:
     """Per sample: does its view show another object of the named object's colour? There the
     colour alone does not answer, and the shipped policy's false sightings sit there."""
-    shown: dict[tuple[int, int], set[str]] = {}
-    for k, (episode, view, name) in enumerate(demos.samples):
-        if demos.goal_maps[k].any():
-            shown.setdefault((episode, view), set()).add(name)
+    maps = view_maps(demos)
 
-    def colour(name: str) -> str:
-        return name.split()[0]  # names are "<colour> <kind>"
+    def shows_lookalike(episode: int, view: int, name: str) -> bool:
+        colour = colour_and_kind(name)[0]
+        return any(other != name and colour_and_kind(other)[0] == colour and goal_map.any()
+                   for other, goal_map in maps[(episode, view)].items())  # fmt: skip
 
-    return np.array([any(other != name and colour(other) == colour(name) for other in shown.get((e, v), ()))
-                     for e, v, name in demos.samples], dtype=bool)  # fmt: skip
+    return np.array([shows_lookalike(*sample) for sample in demos.samples], dtype=bool)
 
 
 def epoch_samples(demos: Demonstrations, settings: TrainSettings) -> list[int]:
