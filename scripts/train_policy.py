@@ -1,6 +1,7 @@
 """Train System 2, the navsim policy shipped in freqcache_hf/data/navsim-policy, from random weights.
 
     .venv/bin/python scripts/train_policy.py [--out DIR] [--demos FILE.npz] [--resume] [--batches 3000]
+        [--init POLICY_DIR]
 
 Reproducible: the random initial weights, the train episodes, the noise, the batch order and the
 mirroring are seeded (``--seed``, default 0; the same Transformers line and torch build give the
@@ -8,6 +9,8 @@ same policy). The model, map head, optimiser and schedule are kept in ``DIR-stat
 ``--save-every`` batches (accelerate's ``save_state``); ``--resume`` goes on from there, so a run
 may be stopped and continued. ``--demos`` keeps the collected data (or reuses it). One torch
 thread (``--threads``): on the project's 2-core CPU that ran 3-5x faster than the default.
+``--init`` starts from a saved policy's weights and map head instead of random ones (a further
+stage; its ``training.json`` is kept in the new one's, under ``init``).
 The shipped policy is the defaults: about 7 minutes of collection and 59 minutes for the 3,000
 batches on that CPU (beside a second run on the other core). CI never trains.
 """
@@ -27,6 +30,7 @@ from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.navsim.policy import MAP_HEAD_FILE, load_map_head
 from freqcache_hf.navsim.training import (
     TrainSettings,
     check_collected,
@@ -45,6 +49,7 @@ def main() -> None:
     parser.add_argument("--resume", action="store_true", help="Go on from the state kept in OUT-state.")
     parser.add_argument("--device", default="cpu", help="Train there: cpu, cuda, cuda:1 (MiniWorld renders on CPU).")
     parser.add_argument("--threads", type=int, default=1, help="torch threads on a CPU.")
+    parser.add_argument("--init", type=Path, default=None, help="Start from this saved policy, not random weights.")
     for item in dataclasses.fields(TrainSettings):
         parser.add_argument(f"--{item.name.replace('_', '-')}", type=type(item.default), default=item.default)
     args = parser.parse_args()
@@ -61,6 +66,9 @@ def main() -> None:
     state_dir = args.out.with_name(f"{args.out.name}-state")
     if args.resume and not state_dir.is_dir():
         parser.error(f"--resume: {state_dir} holds no training state")
+    for needed in ("training.json", MAP_HEAD_FILE):
+        if args.init is not None and not (args.init / needed).is_file():
+            parser.error(f"--init: {args.init} is no policy saved by this script (no {needed})")
     torch.set_num_threads(args.threads)
 
     def log(message: str) -> None:
@@ -75,17 +83,22 @@ def main() -> None:
         except FreqCacheError as error:
             parser.error(f"{args.demos}: {error}; give the same settings or another --demos")
         log(f"demonstrations from {args.demos}")
+    head, init_record = None, None
     with tempfile.TemporaryDirectory() as tmp:
-        init = save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
+        init = args.init or save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
         processor = AutoProcessor.from_pretrained(init)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init).to(device).eval()
+    if args.init is not None:
+        head = load_map_head(args.init, model.config.get_text_config().hidden_size).to(device)
+        init_record = json.loads((args.init / "training.json").read_text())
+        log(f"starting from {args.init}")
     if demos is None:
         demos = collect(settings, log)
         if args.demos is not None:
             save_demonstrations(demos, args.demos)
     log(f"{len(demos.samples)} samples from {settings.episodes} episodes")
-    head, history = train(model, processor, demos, settings, state_dir, args.resume, log)
-    save_policy(model, head, args.out, settings, history)
+    head, history = train(model, processor, demos, settings, state_dir, args.resume, log, head=head)
+    save_policy(model, head, args.out, settings, history, init_record)
     log(f"saved {args.out}: {json.dumps(history[-1])}")
 
 

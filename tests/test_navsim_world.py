@@ -297,3 +297,22 @@ def test_the_kind_loss_labels_each_vision_token_with_the_kinds_it_shows_mirrored
         _, _, without, _ = losses(model, head, batches, batch)
         _, _, kind, _ = losses(model, head, batches, batch, kind_head=kind_head)
     assert float(without) == 0.0 and float(kind) > 0.0
+
+
+def test_a_further_stage_starts_from_the_given_map_head_and_records_its_start(policy_model_dir, tmp_path):
+    """``train(head=...)`` trains the given head, not a fresh one (with lr 0 it comes back
+    unchanged), and ``save_policy(init=...)`` keeps the earlier stage's record."""
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_hf.navsim.training import TrainSettings, save_policy, train
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
+    given = torch.nn.Linear(model.config.get_text_config().hidden_size, 1)
+    torch.nn.init.constant_(given.weight, 0.25)
+    settings = TrainSettings(batches=1, batch_size=2, warmup=1, save_every=1, lr=0.0)
+    head, history = train(model, processor, synthetic_demos(), settings, log=lambda _: None, head=given)
+    torch.testing.assert_close(head.weight, torch.full_like(head.weight, 0.25))
+    earlier = {"settings": {"batches": 3000}, "history": []}
+    save_policy(model, head, tmp_path / "policy", settings, history, init=earlier)
+    assert json.loads((tmp_path / "policy" / "training.json").read_text())["init"] == earlier

@@ -348,17 +348,20 @@ def train(
     resume: bool = False,
     log: Callable[[str], None] = print,
     until: int | None = None,
+    head: torch.nn.Linear | None = None,
 ) -> tuple[torch.nn.Linear, list[dict]]:
     """Train ``model`` and a new map head (see the module docstring); AdamW with linear warm-up
     and cosine decay over ``settings.batches``. With ``state_dir`` the state is kept there every
     ``save_every`` batches; ``resume`` loads it first. ``until`` stops after that many batches
-    (of the whole run), as a stopped run would. Returns the map head and the logged history (one
-    record per ``save_every`` batches)."""
+    (of the whole run), as a stopped run would. ``head`` starts the map head from a trained one
+    (a further stage from a saved policy, whose weights ``model`` then holds) instead of a fresh
+    one. Returns the map head and the logged history (one record per ``save_every`` batches)."""
     from accelerate import Accelerator
 
     accelerator = Accelerator(cpu=model.device.type == "cpu")
     torch.manual_seed(settings.seed)
-    head = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
+    if head is None:
+        head = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
     # The kind head reads the vision tokens as the language model receives them; training only.
     kind_head = torch.nn.Linear(head.in_features, len(KINDS)) if settings.kind_weight > 0 else None
     heads = [head] + ([kind_head] if kind_head is not None else [])
@@ -445,9 +448,12 @@ def losses(
     return answer, goal_map, kind, float((~wrong).float().mean())
 
 
-def save_policy(model: Any, head: torch.nn.Linear, out: Path, settings: TrainSettings, history: list[dict]) -> None:
+def save_policy(
+    model: Any, head: torch.nn.Linear, out: Path, settings: TrainSettings, history: list[dict], init: dict | None = None
+) -> None:
     """The trained policy as an ordinary checkpoint folder, with the map head and
-    ``training.json`` beside it."""
+    ``training.json`` beside it; ``init`` (the ``training.json`` record of the policy this run
+    started from, if any) is kept in it, so a staged policy records every stage."""
     from safetensors.torch import save_file
 
     from freqcache_hf.checkpoints import save_checkpoint
@@ -456,4 +462,6 @@ def save_policy(model: Any, head: torch.nn.Linear, out: Path, settings: TrainSet
     save_file({name: tensor.detach().cpu().contiguous() for name, tensor in head.state_dict().items()},
               str(out / MAP_HEAD_FILE))  # fmt: skip
     record = {"settings": asdict(settings), "device": model.device.type, "history": history}
+    if init is not None:
+        record["init"] = init
     (out / "training.json").write_text(json.dumps(record, indent=2) + "\n")
