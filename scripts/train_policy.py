@@ -66,9 +66,10 @@ def main() -> None:
     state_dir = args.out.with_name(f"{args.out.name}-state")
     if args.resume and not state_dir.is_dir():
         parser.error(f"--resume: {state_dir} holds no training state")
-    for needed in ("training.json", MAP_HEAD_FILE):
-        if args.init is not None and not (args.init / needed).is_file():
-            parser.error(f"--init: {args.init} is no policy saved by this script (no {needed})")
+    if args.init is not None:
+        for needed in ("training.json", MAP_HEAD_FILE):
+            if not (args.init / needed).is_file():
+                parser.error(f"--init: {args.init} is no policy saved by this script (no {needed})")
     torch.set_num_threads(args.threads)
 
     def log(message: str) -> None:

@@ -350,7 +350,7 @@ def train(
     until: int | None = None,
     head: torch.nn.Linear | None = None,
 ) -> tuple[torch.nn.Linear, list[dict]]:
-    """Train ``model`` and a new map head (see the module docstring); AdamW with linear warm-up
+    """Train ``model`` and a map head (see the module docstring); AdamW with linear warm-up
     and cosine decay over ``settings.batches``. With ``state_dir`` the state is kept there every
     ``save_every`` batches; ``resume`` loads it first. ``until`` stops after that many batches
     (of the whole run), as a stopped run would. ``head`` starts the map head from a trained one
