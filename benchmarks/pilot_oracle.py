@@ -16,7 +16,7 @@ import statistics
 
 from freqcache_hf.navsim.pilot import Pilot, PilotSettings
 from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
-from freqcache_hf.navsim.sighting import sighting_from_map
+from freqcache_hf.navsim.sighting import Answer, sighting_from_map
 from freqcache_hf.navsim.task import make_episode
 from freqcache_hf.navsim.training import goal_cells
 from freqcache_hf.navsim.world import TOKEN_GRID, world
@@ -43,7 +43,8 @@ def main() -> None:
             def policy(state, episode=episode, pilot=pilot) -> int:
                 goal = episode.goals[pilot.leg]
                 cells = goal_cells(state.frames[-1], env.view_without(goal, state.pose[2]))
-                return pilot.act(sighting_from_map(cells), state.frames[-1])
+                sighting = sighting_from_map(cells)  # the truth, as sure as can be
+                return pilot.act(Answer(sighting, 1.0 if sighting is not None else -1.0), state.frames[-1])
 
             fields = goal_fields(episode)
             trajectory = run_episode(env, episode, policy, args.max_steps, fields)

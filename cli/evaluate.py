@@ -187,17 +187,17 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
     def policy(state: Any) -> int:
         inputs = system2.inputs(state.frames[-1], pilot.goal_name)
         generate = controller.generate if controller is not None else loaded.model.generate
-        sighting, ms = timed_call(lambda: answer(generate, inputs), device)
+        reading, ms = timed_call(lambda: answer(generate, inputs), device)
         if controller is None:
             steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "agree": 1.0})
-            return pilot.act(sighting, state.frames[-1])
-        stock_sighting, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
+            return pilot.act(reading, state.frames[-1])
+        stock_reading, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
         record = controller.last_step
         current = record.images[-1]  # the current frame: the tokens the strategy plans
         steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,
                       "current_reuse": current.n_reused / current.n_tokens,
-                      "agree": float(sighting == stock_sighting)})  # fmt: skip
-        return pilot.act(sighting, state.frames[-1])
+                      "agree": float(reading.sighting == stock_reading.sighting)})  # fmt: skip
+        return pilot.act(reading, state.frames[-1])
 
     fields = goal_fields(episode)
     trajectory = run_episode(world(), episode, policy, options.max_steps, fields)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.pilot import Pilot, PilotSettings
-from freqcache_hf.navsim.sighting import answer_text, parse_answer, sighting_from_map
+from freqcache_hf.navsim.pilot import FULL_TURN, Pilot, PilotSettings
+from freqcache_hf.navsim.sighting import Answer, answer_text, parse_answer, sighting_from_map
 from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
 
 GRID = (6, 6)
@@ -42,26 +42,36 @@ def view(value: int) -> np.ndarray:
     return np.full((4, 4, 3), value, np.uint8)
 
 
+def sure(sighting) -> Answer:
+    return Answer(sighting, 1.0 if sighting is not None else -1.0)
+
+
 def drive(pilot: Pilot, sightings: list, views: list[int] | None = None) -> list[int]:
+    """The actions for ``sightings``, each answered surely (with ``Answer``s as they are)."""
     views = views if views is not None else list(range(len(sightings)))  # a new view every step
-    return [pilot.act(s, view(v)) for s, v in zip(sightings, views, strict=True)]
+    answers = [s if isinstance(s, Answer) else sure(s) for s in sightings]
+    return [pilot.act(a, view(v)) for a, v in zip(answers, views, strict=True)]
+
+
+def no_scan(**settings) -> PilotSettings:
+    return PilotSettings(scan=0, **settings)
 
 
 def test_it_searches_left_and_servos_on_the_goals_column():
-    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=1.0, memory=0))
+    pilot = Pilot(["red box"], GRID, no_scan(deadband=1.0, memory=0))
     assert drive(pilot, [None, None, (2, 0), (2, 3), (2, 2)]) == [LEFT, LEFT, LEFT, FORWARD, FORWARD]
-    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=1.0))
+    pilot = Pilot(["red box"], GRID, no_scan(deadband=1.0))
     assert drive(pilot, [(2, 5), (2, 4)]) == [RIGHT, RIGHT]
 
 
 def test_no_turn_undoes_the_last_one_and_a_search_keeps_its_way():
-    pilot = Pilot(["red box"], GRID, PilotSettings(deadband=0.5, memory=0))
+    pilot = Pilot(["red box"], GRID, no_scan(deadband=0.5, memory=0))
     # right, then a goal left of the centre: forward, not back left; lost: search on to the right
     assert drive(pilot, [(2, 5), (2, 1), None, None]) == [RIGHT, FORWARD, RIGHT, RIGHT]
 
 
 def test_it_stops_after_enough_close_sightings_and_asks_for_the_next_goal_first():
-    pilot = Pilot(["red box", "blue key"], GRID, PilotSettings(approach=2))
+    pilot = Pilot(["red box", "blue key"], GRID, no_scan(approach=2))
     assert pilot.goal_name == "red box"
     assert drive(pilot, [(5, 2), (5, 2)]) == [FORWARD, LEFT]  # reached: the next goal is looked for
     assert pilot.goal_name == "blue key"
@@ -69,7 +79,7 @@ def test_it_stops_after_enough_close_sightings_and_asks_for_the_next_goal_first(
 
 
 def test_a_forward_step_that_left_the_view_unchanged_is_stepped_around():
-    pilot = Pilot(["red box"], GRID, PilotSettings(aside_turns=2, aside_steps=1))
+    pilot = Pilot(["red box"], GRID, no_scan(aside_turns=2, aside_steps=1))
     actions = drive(pilot, [(2, 2)] * 6, views=[0, 0, 1, 2, 3, 4])
     assert actions == [FORWARD, RIGHT, RIGHT, FORWARD, FORWARD, FORWARD]
 
@@ -102,12 +112,40 @@ def test_an_unknown_level_is_refused():
 
 
 def test_close_sightings_must_come_in_a_row():
-    pilot = Pilot(["red box"], GRID, PilotSettings(approach=2))
+    pilot = Pilot(["red box"], GRID, no_scan(approach=2))
     assert drive(pilot, [(5, 2), (3, 2), (5, 2), (5, 2)]) == [FORWARD, FORWARD, FORWARD, STOP]
 
 
 def test_memory_keeps_a_lost_sighting_for_its_steps_then_searches():
-    pilot = Pilot(["red box"], GRID, PilotSettings(memory=2, deadband=0.5))
+    pilot = Pilot(["red box"], GRID, no_scan(memory=2, deadband=0.5))
     assert drive(pilot, [(2, 5), None, None, None]) == [RIGHT, RIGHT, RIGHT, RIGHT]
-    pilot = Pilot(["red box"], GRID, PilotSettings(memory=2, deadband=0.5))
+    pilot = Pilot(["red box"], GRID, no_scan(memory=2, deadband=0.5))
     assert drive(pilot, [(2, 2), None, None, None, None]) == [FORWARD, FORWARD, FORWARD, LEFT, LEFT]
+
+
+def scan_answers(log_odds: dict[int, float], sighting=(2, 2)) -> list[Answer]:
+    """A scan's answers: ``log_odds`` at the given headings (a sighting there), none elsewhere."""
+    return [Answer(sighting, log_odds[k]) if k in log_odds else sure(None) for k in range(FULL_TURN)]
+
+
+@pytest.mark.parametrize(("surest", "back"), [(3, [LEFT] * 4), (20, [RIGHT] * 3), (FULL_TURN - 1, [])])
+def test_the_scan_turns_a_whole_circle_then_faces_the_surest_heading(surest, back):
+    pilot = Pilot(["red box"], GRID, PilotSettings(memory=0))
+    answers = scan_answers({1: 0.5, surest: 2.0, (surest + 12) % FULL_TURN: 1.0})
+    assert drive(pilot, answers) == [LEFT] * (FULL_TURN - 1) + [back[0] if back else FORWARD]
+    assert drive(pilot, [(2, 2)] * len(back)) == back[1:] + [FORWARD] * bool(back)  # facing it: servo on
+
+
+def test_a_scan_that_sees_nothing_explores_and_each_goal_gets_its_own():
+    pilot = Pilot(["red box", "blue key"], GRID, PilotSettings(approach=1, explore_steps=2, memory=0))
+    assert drive(pilot, [None] * FULL_TURN) == [LEFT] * (FULL_TURN - 1) + [FORWARD]
+    assert drive(pilot, [None, (5, 2)]) == [FORWARD, LEFT]  # explored; close at once: the next goal
+    assert pilot.goal_name == "blue key"
+    assert drive(pilot, [None]) == [LEFT]  # the blue key's scan has begun
+    assert pilot.scan_log_odds == [-1.0]
+
+
+def test_a_scan_ignores_headings_that_lean_to_none():
+    pilot = Pilot(["red box"], GRID, PilotSettings(memory=0))
+    actions = drive(pilot, scan_answers({5: -0.5}, sighting=None))
+    assert actions == [LEFT] * (FULL_TURN - 1) + [FORWARD]  # nothing leaned to a cell: explore

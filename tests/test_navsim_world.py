@@ -119,8 +119,10 @@ def test_system2_answers_only_in_its_grammar(policy_model_dir):
     system2 = System2(model, processor)
     for value in (10, 90, 200):
         inputs = system2.inputs(np.full((168, 168, 3), value, dtype=np.uint8), "red box")
-        sighting = system2.answer(model.generate, inputs)
+        answer = system2.answer(model.generate, inputs)
+        sighting = answer.sighting
         assert sighting is None or (0 <= sighting[0] < 6 and 0 <= sighting[1] < 6)
+        assert sighting is None or answer.log_odds > 0  # a row digit won, so rows outweigh none
 
 
 def test_blank_views_are_grey(policy_model_dir):

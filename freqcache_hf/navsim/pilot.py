@@ -1,8 +1,14 @@
 """System 1: a scripted controller that drives from System 2's sightings, as InternVLA-N1's
 System 1 drives from its System 2's pixel goal.
 
-Each step it gets the sighting of the goal it is after (``sighting.py``) and the current view:
+Each step it gets System 2's answer for the goal it is after (``sighting.py``: the sighting and
+how sure) and the current view:
 
+- scan: at the start of each goal, turn a whole circle, one view per heading, then turn back to
+  the heading where System 2 leaned most to a cell (its log-odds against ``none``) and go on
+  from there; where no heading leans to a cell, explore. Driving at the first sighting sent the
+  robot to look-alikes; the surest of all headings is more often the goal (README, "Closed
+  loop");
 - blocked: the last action was ``↑`` and the view did not change (MiniWorld refused the move):
   step aside (``aside_turns`` turns right, ``aside_steps`` steps forward), then search left, where
   the goal was;
@@ -29,7 +35,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.sighting import Sighting
+from freqcache_hf.navsim.sighting import Answer, Sighting
 from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP
 
 UNDOES = {LEFT: RIGHT, RIGHT: LEFT}
@@ -47,6 +53,7 @@ class PilotSettings:
     aside_steps: int = 2
     explore_steps: int = 4
     memory: int = 3  # steps a lost sighting is kept
+    scan: int = 1  # 1: a whole turn at the start of each goal, then face the surest heading; 0: none
 
     def __post_init__(self) -> None:
         for item in fields(self):
@@ -72,14 +79,23 @@ class Pilot:
         self.search_turns = 0  # search turns since the goal was last in view
         self.remembered: Sighting = None
         self.kept = 0  # steps the remembered sighting has stood in for System 2's
+        self.scanned_leg = -1  # the last goal whose scan has started
+        self.scan_log_odds: list[float] | None = None  # per heading, while a scan runs
 
     @property
     def goal_name(self) -> str:
         """The object System 2 is asked about at this step."""
         return self.goal_names[self.leg]
 
-    def act(self, sighting: Sighting, view: np.ndarray) -> int:
-        """The action for this step's sighting and view."""
+    def act(self, answer: Answer, view: np.ndarray) -> int:
+        """The action for this step's answer and view."""
+        if self.settings.scan and self.scanned_leg != self.leg and not self.queue:
+            self.scanned_leg, self.scan_log_odds = self.leg, []
+        if self.scan_log_odds is not None:
+            action = self._scan(answer.log_odds)
+            if action is not None:
+                self.last_view, self.last_action = view, action
+                return action
         blocked = self.last_action == FORWARD and self.last_view is not None and np.array_equal(view, self.last_view)
         self.last_view = view
         if blocked:  # also in the middle of a manoeuvre: step aside from here
@@ -88,10 +104,29 @@ class Pilot:
         if self.queue:  # a manoeuvre's turns leave the search's way as it is
             action = self.queue.pop(0)
         else:
-            action = self._decide(sighting)
+            action = self._decide(answer.sighting)
             self.last_turn = action if action in UNDOES else self.last_turn
         self.last_action = action
         return action
+
+    def _scan(self, log_odds: float) -> int | None:
+        """The scan's next turn; None once it has seen every heading (the turns back to the
+        surest one are queued then)."""
+        self.scan_log_odds.append(log_odds)
+        if len(self.scan_log_odds) < FULL_TURN:
+            self.last_turn = LEFT
+            return LEFT
+        surest = int(np.argmax(self.scan_log_odds))
+        leaning = self.scan_log_odds[surest] > 0
+        self.scan_log_odds = None
+        if not leaning:  # the goal is nowhere in view from here: explore at the next search turn
+            self.search_turns = FULL_TURN
+            return None
+        left = (surest + 1) % FULL_TURN  # FULL_TURN - 1 turns left of the first heading, we face the last
+        if left:
+            self.queue = [LEFT] * left if left <= FULL_TURN // 2 else [RIGHT] * (FULL_TURN - left)
+            self.last_turn = self.queue[0]
+        return None
 
     def _decide(self, sighting: Sighting) -> int:
         sighting = self._recall(sighting)

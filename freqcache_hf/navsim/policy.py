@@ -5,6 +5,8 @@ The prompt is the goal ("go to the red box"), then the current view; no history 
 task needs none: System 1 keeps what state there is). The answer is decoded greedily and
 constrained to the answer's grammar (a row digit then a column digit, or ``none``), as a robot's
 controller parses its model's output; an untrained model then still drives, which the tests need.
+How sure the answer is comes from the same call: the first answer token's log-odds of a row
+digit against ``none``, under the model's own logits.
 
 ``map_head.safetensors`` beside the weights (written by training) is the per-token goal map's
 linear head on the last hidden state of each current-view token: the auxiliary loss of training,
@@ -15,6 +17,7 @@ than the answer does (README, "Closed loop").
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -24,7 +27,7 @@ import torch
 from PIL import Image
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.sighting import NONE_WORD, Sighting, parse_answer, sighting_from_map
+from freqcache_hf.navsim.sighting import NONE_WORD, Answer, parse_answer, sighting_from_map
 
 MAP_HEAD_FILE = "map_head.safetensors"
 MAX_ANSWER_TOKENS = 2
@@ -66,6 +69,12 @@ class AnswerGrammar:
         masked[:, allowed] = scores[:, allowed]
         return masked
 
+    def log_odds(self, first_logits: torch.Tensor) -> float:
+        """log P(a row digit) - log P(``none``) from the first answer token's unmasked logits."""
+        logits = first_logits.float()
+        row_ids = self.rows[:-1].to(logits.device)  # self.rows ends with ``none``
+        return float(torch.logsumexp(logits[row_ids], 0) - logits[self.none])
+
 
 def view_grid(inputs: Any) -> tuple[int, int]:
     """(rows, cols) of the current view's merged tokens."""
@@ -97,14 +106,17 @@ class System2:
         if grid not in self._generate_kwargs:
             grammar = AnswerGrammar(self.tokenizer, grid)
             self._generate_kwargs[grid] = {"max_new_tokens": MAX_ANSWER_TOKENS, "do_sample": False,
-                                           "logits_processor": LogitsProcessorList([grammar])}  # fmt: skip
+                                           "logits_processor": LogitsProcessorList([grammar]),
+                                           "output_logits": True, "return_dict_in_generate": True}  # fmt: skip
         return self._generate_kwargs[grid]
 
-    def answer(self, generate: Callable[..., torch.Tensor], inputs: Any) -> Sighting:
-        """The sighting that ``generate`` (``model.generate`` or a cache controller's) answers."""
-        output = generate(**inputs, **self.generate_kwargs(inputs))
-        text = self.tokenizer.decode(output[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True)
-        return parse_answer(text, view_grid(inputs))
+    def answer(self, generate: Callable[..., Any], inputs: Any) -> Answer:
+        """What ``generate`` (``model.generate`` or a cache controller's) answers, and how sure."""
+        kwargs = self.generate_kwargs(inputs)
+        output = generate(**inputs, **kwargs)
+        text = self.tokenizer.decode(output.sequences[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True)
+        grammar = kwargs["logits_processor"][0]
+        return Answer(parse_answer(text, view_grid(inputs)), grammar.log_odds(output.logits[0][0]))
 
 
 def load_map_head(model_dir: Path, hidden_size: int) -> torch.nn.Linear:
@@ -131,12 +143,18 @@ class MapHeadReader:
             threshold,
         )
 
-    def goal_map(self, inputs: Any) -> np.ndarray:
-        """(rows, cols) bool: the current view's tokens the head scores above ``threshold``."""
+    def token_log_odds(self, inputs: Any) -> torch.Tensor:
+        """(rows, cols): the head's log-odds, less the threshold's, for each current-view token."""
         outputs = self.model(**inputs, output_hidden_states=True)
         positions = torch.nonzero(inputs["input_ids"][0] == self.image_token_id)[:, 0]
-        scores = torch.sigmoid(self.head(outputs.hidden_states[-1][0, positions]).squeeze(-1))
-        return (scores > self.threshold).reshape(view_grid(inputs)).cpu().numpy()
+        logits = self.head(outputs.hidden_states[-1][0, positions]).squeeze(-1).float()
+        return (logits - math.log(self.threshold / (1 - self.threshold))).reshape(view_grid(inputs))
 
-    def answer(self, inputs: Any) -> Sighting:
-        return sighting_from_map(self.goal_map(inputs))
+    def goal_map(self, inputs: Any) -> np.ndarray:
+        """(rows, cols) bool: the current view's tokens the head scores above ``threshold``."""
+        return (self.token_log_odds(inputs) > 0).cpu().numpy()
+
+    def answer(self, inputs: Any) -> Answer:
+        """The goal map's sighting; how sure: its most certain token's log-odds."""
+        log_odds = self.token_log_odds(inputs)
+        return Answer(sighting_from_map((log_odds > 0).cpu().numpy()), float(log_odds.max()))

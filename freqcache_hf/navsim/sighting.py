@@ -5,12 +5,15 @@ goal map says which tokens show the named goal; its *sighting* is the cell of th
 token row, the most central column of that row (ties: the left one), or None when no token shows
 it. The lowest row tells how close the goal stands (the camera looks down), the column which way
 it lies. As text the answer is ``"<row><col>"`` (two digit tokens, ``"52"``: bottom row, third
-column) or ``"none"``.
+column) or ``"none"``. With it comes how sure System 2 is (``Answer.log_odds``), which System 1's
+scan compares across headings.
 
 Pure numpy; the tokens of these words are checked against a tokenizer in ``policy.py``.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,6 +21,15 @@ from freqcache_hf.errors import FreqCacheError
 
 Sighting = tuple[int, int] | None  # (row, column) on the token grid, or not in view
 NONE_WORD = "none"
+
+
+@dataclass(frozen=True)
+class Answer:
+    """System 2's reading of one view: the sighting, and its log-odds of "a cell" against
+    ``none`` (above 0 where it leans to a cell; the scale is the reader's own)."""
+
+    sighting: Sighting
+    log_odds: float
 
 
 def sighting_from_map(goal_map: np.ndarray) -> Sighting:
