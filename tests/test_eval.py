@@ -128,9 +128,10 @@ def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, 
     assert len(one) == 3 * 2 + 2
 
 
-def test_the_shipped_policy_is_what_train_policy_makes_by_default():
-    """The bundled System 2 fits its budget, carries its map head, and was trained with the
-    script's default settings (so ``scripts/train_policy.py`` alone reproduces it)."""
+def test_the_shipped_policy_is_what_the_readmes_three_train_policy_stages_make():
+    """The bundled System 2 fits its budget, carries its map head, and records the three stages
+    of the README's commands (the script's defaults, then ``--init`` with the kind loss, then
+    ``--init`` with look-alike repeats), so ``scripts/train_policy.py`` reproduces it."""
     import dataclasses
 
     from freqcache_hf.bundled import DEFAULT_POLICY
@@ -139,5 +140,11 @@ def test_the_shipped_policy_is_what_train_policy_makes_by_default():
 
     assert sum(f.stat().st_size for f in DEFAULT_POLICY.iterdir()) <= 25 * 2**20
     assert (DEFAULT_POLICY / MAP_HEAD_FILE).is_file()
+    further = dataclasses.replace(TrainSettings(), batches=1500, warmup=100, lr=3e-4)
+    stages = [TrainSettings(), dataclasses.replace(further, kind_weight=3.0),
+              dataclasses.replace(further, lookalike_repeat=3)]  # fmt: skip
     record = json.loads((DEFAULT_POLICY / "training.json").read_text())
-    assert record["settings"] == dataclasses.asdict(TrainSettings())
+    for settings in reversed(stages):
+        assert record["settings"] == dataclasses.asdict(settings)
+        record = record.get("init")
+    assert record is None  # the first stage started from random weights

@@ -13,8 +13,9 @@ head on the last hidden state of every current-view token. The map gives one lab
 the answer one per prompt; the head is saved beside the weights (``policy.MAP_HEAD_FILE``) and
 read at evaluation beside the answer (``--system2 map``).
 
-Two options aim at the shipped policy's failure, that it binds the goal's colour and not its kind
-(README, "Closed loop"); neither is on in the shipped run. ``kind_weight`` adds a per-token BCE
+Two options aim at the failure of a first run, that it binds the goal's colour and not its kind
+(README, "Closed loop"); the shipped policy's second and third stages use one each.
+``kind_weight`` adds a per-token BCE
 of which kinds each vision token shows, read from the tokens as the language model receives
 them (training only); ``lookalike_repeat`` repeats, in every epoch, the samples whose view shows
 another object of the named one's colour.
