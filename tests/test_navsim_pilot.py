@@ -85,7 +85,8 @@ def test_a_forward_step_that_left_the_view_unchanged_is_stepped_around():
 
 
 @pytest.mark.parametrize(
-    ("setting", "value"), [("deadband", -1.0), ("approach", 0), ("close_row", -1), ("explore_steps", 0)]
+    ("setting", "value"),
+    [("deadband", -1.0), ("approach", 0), ("close_row", -1), ("explore_steps", 0), ("scan", 2)],
 )
 def test_pilot_settings_out_of_range_are_refused(setting, value):
     with pytest.raises(FreqCacheError, match=setting):

@@ -62,6 +62,8 @@ class PilotSettings:
         for name in ("approach", "explore_steps"):
             if getattr(self, name) < 1:
                 raise FreqCacheError(f"pilot setting {name} must be at least 1, not {getattr(self, name)}")
+        if self.scan not in (0, 1):
+            raise FreqCacheError(f"pilot setting scan must be 0 or 1, not {self.scan}")
 
 
 class Pilot:
