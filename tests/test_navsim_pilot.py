@@ -86,7 +86,15 @@ def test_a_forward_step_that_left_the_view_unchanged_is_stepped_around():
 
 @pytest.mark.parametrize(
     ("setting", "value"),
-    [("deadband", -1.0), ("approach", 0), ("close_row", -1), ("explore_steps", 0), ("scan", 2)],
+    [
+        ("deadband", -1.0),
+        ("approach", 0),
+        ("close_row", -1),
+        ("explore_steps", 0),
+        ("scan", 2),
+        ("scan_window", 4),
+        ("scan_window", FULL_TURN + 1),
+    ],
 )
 def test_pilot_settings_out_of_range_are_refused(setting, value):
     with pytest.raises(FreqCacheError, match=setting):
@@ -131,7 +139,7 @@ def scan_answers(log_odds: dict[int, float], sighting=(2, 2)) -> list[Answer]:
 
 @pytest.mark.parametrize(("surest", "back"), [(3, [LEFT] * 4), (20, [RIGHT] * 3), (FULL_TURN - 1, [])])
 def test_the_scan_turns_a_whole_circle_then_faces_the_surest_heading(surest, back):
-    pilot = Pilot(["red box"], GRID, PilotSettings(memory=0))
+    pilot = Pilot(["red box"], GRID, PilotSettings(memory=0, scan_window=1))
     answers = scan_answers({1: 0.5, surest: 2.0, (surest + 12) % FULL_TURN: 1.0})
     assert drive(pilot, answers) == [LEFT] * (FULL_TURN - 1) + [back[0] if back else FORWARD]
     assert drive(pilot, [(2, 2)] * len(back)) == back[1:] + [FORWARD] * bool(back)  # facing it: servo on
@@ -150,3 +158,13 @@ def test_a_scan_ignores_headings_that_lean_to_none():
     pilot = Pilot(["red box"], GRID, PilotSettings(memory=0))
     actions = drive(pilot, scan_answers({5: -0.5}, sighting=None))
     assert actions == [LEFT] * (FULL_TURN - 1) + [FORWARD]  # nothing leaned to a cell: explore
+
+
+def test_the_scan_ranks_a_heading_by_the_mean_of_its_window():
+    spike, plateau = {3: 3.0}, {k: 1.0 for k in range(14, 19)}  # one sure view; five fairly sure ones
+    alone = Pilot(["red box"], GRID, PilotSettings(memory=0, scan_window=1))
+    assert drive(alone, scan_answers(spike | plateau))[-1] == LEFT  # heading 3: four turns left
+    assert alone.queue == [LEFT] * 3
+    windowed = Pilot(["red box"], GRID, PilotSettings(memory=0, scan_window=5))
+    assert drive(windowed, scan_answers(spike | plateau))[-1] == RIGHT  # heading 16, the plateau's middle
+    assert windowed.queue == [RIGHT] * 6  # seven turns right of heading 23

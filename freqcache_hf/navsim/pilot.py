@@ -5,7 +5,8 @@ Each step it gets System 2's answer for the goal it is after (``sighting.py``: t
 how sure) and the current view:
 
 - scan: at the start of each goal, turn a whole circle, one view per heading, then turn back to
-  the heading where System 2 leaned most to a cell (its log-odds against ``none``) and go on
+  the heading where System 2 leaned most to a cell (its log-odds against ``none``, averaged
+  over ``scan_window`` headings about each, about the camera's field of view at 5) and go on
   from there; where no heading leans to a cell, explore. Driving at the first sighting sent the
   robot to look-alikes; the surest of all headings is more often the goal (README, "Closed
   loop");
@@ -54,6 +55,7 @@ class PilotSettings:
     explore_steps: int = 4
     memory: int = 3  # steps a lost sighting is kept
     scan: int = 1  # 1: a whole turn at the start of each goal, then face the surest heading; 0: none
+    scan_window: int = 5  # headings (odd) whose mean log-odds rank the one in their middle
 
     def __post_init__(self) -> None:
         for item in fields(self):
@@ -64,6 +66,10 @@ class PilotSettings:
                 raise FreqCacheError(f"pilot setting {name} must be at least 1, not {getattr(self, name)}")
         if self.scan not in (0, 1):
             raise FreqCacheError(f"pilot setting scan must be 0 or 1, not {self.scan}")
+        if self.scan_window % 2 == 0 or self.scan_window > FULL_TURN:
+            raise FreqCacheError(
+                f"pilot setting scan_window must be odd and at most {FULL_TURN}, not {self.scan_window}"
+            )
 
 
 class Pilot:
@@ -118,12 +124,13 @@ class Pilot:
         if len(self.scan_log_odds) < FULL_TURN:
             self.last_turn = LEFT
             return LEFT
-        surest = int(np.argmax(self.scan_log_odds))
-        leaning = self.scan_log_odds[surest] > 0
-        self.scan_log_odds = None
-        if not leaning:  # the goal is nowhere in view from here: explore at the next search turn
+        log_odds, self.scan_log_odds = np.array(self.scan_log_odds), None
+        if log_odds.max() <= 0:  # the goal is nowhere in view from here: explore at the next search turn
             self.search_turns = FULL_TURN
             return None
+        half = self.settings.scan_window // 2
+        window = [log_odds[[(k + d) % FULL_TURN for d in range(-half, half + 1)]].mean() for k in range(FULL_TURN)]
+        surest = int(np.argmax(window))
         left = (surest + 1) % FULL_TURN  # FULL_TURN - 1 turns left of the first heading, we face the last
         if left:
             self.queue = [LEFT] * left if left <= FULL_TURN // 2 else [RIGHT] * (FULL_TURN - left)
