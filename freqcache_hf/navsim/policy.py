@@ -150,10 +150,6 @@ class MapHeadReader:
         logits = self.head(outputs.hidden_states[-1][0, positions]).squeeze(-1).float()
         return (logits - math.log(self.threshold / (1 - self.threshold))).reshape(view_grid(inputs))
 
-    def goal_map(self, inputs: Any) -> np.ndarray:
-        """(rows, cols) bool: the current view's tokens the head scores above ``threshold``."""
-        return (self.token_log_odds(inputs) > 0).cpu().numpy()
-
     def answer(self, inputs: Any) -> Answer:
         """The goal map's sighting; how sure: its most certain token's log-odds."""
         log_odds = self.token_log_odds(inputs)
