@@ -43,8 +43,7 @@ def main() -> None:
             def policy(state, episode=episode, pilot=pilot) -> int:
                 goal = episode.goals[pilot.leg]
                 cells = goal_cells(state.frames[-1], env.view_without(goal, state.pose[2]))
-                sighting = sighting_from_map(cells)  # the truth, as sure as can be
-                return pilot.act(Answer(sighting, 1.0 if sighting is not None else -1.0), state.frames[-1])
+                return pilot.act(Answer.certain(sighting_from_map(cells)), state.frames[-1])
 
             fields = goal_fields(episode)
             trajectory = run_episode(env, episode, policy, args.max_steps, fields)

@@ -42,14 +42,10 @@ def view(value: int) -> np.ndarray:
     return np.full((4, 4, 3), value, np.uint8)
 
 
-def sure(sighting) -> Answer:
-    return Answer(sighting, 1.0 if sighting is not None else -1.0)
-
-
 def drive(pilot: Pilot, sightings: list, views: list[int] | None = None) -> list[int]:
     """The actions for ``sightings``, each answered surely (with ``Answer``s as they are)."""
     views = views if views is not None else list(range(len(sightings)))  # a new view every step
-    answers = [s if isinstance(s, Answer) else sure(s) for s in sightings]
+    answers = [s if isinstance(s, Answer) else Answer.certain(s) for s in sightings]
     return [pilot.act(a, view(v)) for a, v in zip(answers, views, strict=True)]
 
 
@@ -134,7 +130,7 @@ def test_memory_keeps_a_lost_sighting_for_its_steps_then_searches():
 
 def scan_answers(log_odds: dict[int, float], sighting=(2, 2)) -> list[Answer]:
     """A scan's answers: ``log_odds`` at the given headings (a sighting there), none elsewhere."""
-    return [Answer(sighting, log_odds[k]) if k in log_odds else sure(None) for k in range(FULL_TURN)]
+    return [Answer(sighting, log_odds[k]) if k in log_odds else Answer.certain(None) for k in range(FULL_TURN)]
 
 
 @pytest.mark.parametrize(("surest", "back"), [(3, [LEFT] * 4), (20, [RIGHT] * 3), (FULL_TURN - 1, [])])

@@ -31,6 +31,11 @@ class Answer:
     sighting: Sighting
     log_odds: float
 
+    @classmethod
+    def certain(cls, sighting: Sighting) -> Answer:
+        """A reader that knows: log-odds +1 for a sighting, -1 for none (true maps, tests)."""
+        return cls(sighting, 1.0 if sighting is not None else -1.0)
+
 
 def sighting_from_map(goal_map: np.ndarray) -> Sighting:
     """The sighting of a ``(rows, cols)`` bool goal map (see the module docstring)."""
