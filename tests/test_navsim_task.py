@@ -237,3 +237,16 @@ def test_an_epoch_repeats_the_samples_whose_view_shows_another_object_of_their_c
     assert lookalikes(demos).tolist() == [True, True, False, False, True]
     assert epoch_samples(demos, TrainSettings()) == [0, 1, 2, 3, 4]
     assert epoch_samples(demos, TrainSettings(lookalike_repeat=3)) == [0, 0, 0, 1, 1, 1, 2, 3, 4, 4, 4]
+
+
+def test_a_lookalike_shares_the_colour_the_kind_or_either_as_the_setting_says():
+    from freqcache_hf.navsim.training import Demonstrations, TrainSettings, lookalikes
+
+    shown, hidden = np.ones((6, 6), bool), np.zeros((6, 6), bool)
+    samples = [(0, 0, "red box"), (0, 0, "red ball"), (0, 0, "blue box"), (0, 0, "green key")]
+    demos = Demonstrations(frames=[], samples=samples, goal_maps=np.stack([shown, shown, shown, hidden]))
+    assert lookalikes(demos, "colour").tolist() == [True, True, False, False]
+    assert lookalikes(demos, "kind").tolist() == [True, False, True, False]
+    assert lookalikes(demos, "either").tolist() == [True, True, True, False]
+    with pytest.raises(FreqCacheError, match="lookalike must be one of colour, kind, either"):
+        TrainSettings(lookalike="shape")

@@ -14,11 +14,11 @@ the answer one per prompt; the head is saved beside the weights (``policy.MAP_HE
 read at evaluation beside the answer (``--system2 map``).
 
 Two options aim at the failure of a first run, that it binds the goal's colour and not its kind
-(README, "Closed loop"); the shipped policy's second and third stages use one each.
-``kind_weight`` adds a per-token BCE
-of which kinds each vision token shows, read from the tokens as the language model receives
+(README, "Closed loop"); the shipped policy's stages use both. ``kind_weight`` adds a per-token
+BCE of which kinds each vision token shows, read from the tokens as the language model receives
 them (training only); ``lookalike_repeat`` repeats, in every epoch, the samples whose view shows
-another object of the named one's colour.
+a look-alike of the named object: another object of its colour, its kind or either
+(``lookalike``).
 
 Reproducible and resumable: the initial weights, the episodes, the noise, the batch order and
 the mirroring are seeded, batch ``b`` is a function of ``(seed, b)`` alone, and the model, map
@@ -51,6 +51,8 @@ from freqcache_hf.navsim.rollout import goal_fields, run_episode
 from freqcache_hf.navsim.sighting import answer_text, sighting_from_map
 from freqcache_hf.navsim.task import FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
 
+LOOKALIKES = ("colour", "kind", "either")
+
 
 @dataclass(frozen=True)
 class TrainSettings:
@@ -69,7 +71,8 @@ class TrainSettings:
     map_weight: float = 3.0
     none_weight: float = 0.3  # weight of the answer's loss where the goal is not in view (two thirds of the samples)
     mirror: float = 0.5  # share of samples shown left-right mirrored
-    lookalike_repeat: int = 1  # times per epoch a sample is seen whose view shows another object of its colour
+    lookalike_repeat: int = 1  # times per epoch a sample is seen whose view shows a look-alike of the named object
+    lookalike: str = "colour"  # what a look-alike shares with it: its colour, its kind or either
     kind_weight: float = 0.0  # weight of the per-token kind loss on the vision tokens (0: no kind head)
     save_every: int = 250  # batches between resumable states
 
@@ -83,6 +86,8 @@ class TrainSettings:
         for name in ("map_weight", "none_weight", "kind_weight"):
             if getattr(self, name) < 0:
                 raise FreqCacheError(f"{name} must be 0 or more, not {getattr(self, name)}")
+        if self.lookalike not in LOOKALIKES:
+            raise FreqCacheError(f"lookalike must be one of {', '.join(LOOKALIKES)}, not {self.lookalike!r}")
 
 
 COLLECTION = ("episodes", "noise", "level", "max_steps", "seed")  # what collect reads
@@ -289,22 +294,27 @@ def kind_maps(demos: Demonstrations) -> dict[tuple[int, int], np.ndarray]:
     return out
 
 
-def lookalikes(demos: Demonstrations) -> np.ndarray:
-    """Per sample: does its view show another object of the named object's colour? There the
-    colour alone does not answer, and the shipped policy's false sightings sit there."""
+def lookalikes(demos: Demonstrations, shared: str = "colour") -> np.ndarray:
+    """Per sample: does its view show a look-alike of the named object, another object sharing its
+    colour, its kind or either (``shared``)? There that one attribute does not answer, and the
+    false sightings sit there."""
     maps = view_maps(demos)
+    attributes = {"colour": (0,), "kind": (1,), "either": (0, 1)}[shared]  # indices into (colour, kind)
+
+    def alike(name: str, other: str) -> bool:
+        mine, theirs = colour_and_kind(name), colour_and_kind(other)
+        return any(mine[i] == theirs[i] for i in attributes)
 
     def shows_lookalike(episode: int, view: int, name: str) -> bool:
-        colour = colour_and_kind(name)[0]
-        return any(other != name and colour_and_kind(other)[0] == colour and goal_map.any()
-                   for other, goal_map in maps[(episode, view)].items())  # fmt: skip
+        named = maps[(episode, view)].items()
+        return any(other != name and alike(name, other) and goal_map.any() for other, goal_map in named)
 
     return np.array([shows_lookalike(*sample) for sample in demos.samples], dtype=bool)
 
 
 def epoch_samples(demos: Demonstrations, settings: TrainSettings) -> list[int]:
     """The samples of one epoch, before its shuffle: each once, a look-alike one ``lookalike_repeat`` times."""
-    repeats = np.where(lookalikes(demos), settings.lookalike_repeat, 1)
+    repeats = np.where(lookalikes(demos, settings.lookalike), settings.lookalike_repeat, 1)
     return np.repeat(np.arange(len(demos.samples)), repeats).tolist()
 
 
