@@ -11,9 +11,9 @@ may be stopped and continued. ``--demos`` keeps the collected data (or reuses it
 thread (``--threads``): on the project's 2-core CPU that ran 3-5x faster than the default.
 ``--init`` starts from a saved policy's weights and map head instead of random ones (a further
 stage; its ``training.json`` is kept in the new one's, under ``init``).
-The shipped policy is three stages: the defaults (about 7 minutes of collection and 59 minutes
-for the 3,000 batches on that CPU, beside a second run on the other core), then two ``--init``
-stages of 1,500 batches (README, "Training", has the commands). CI never trains.
+The shipped policy is four stages: 4,000 batches from random weights with the kind loss (about
+7 minutes of collection and 76 minutes on that CPU, beside a second run on the other core), then
+three ``--init`` stages (README, "Training", has the commands). CI never trains.
 """
 
 from __future__ import annotations

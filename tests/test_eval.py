@@ -128,10 +128,11 @@ def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, 
     assert len(one) == 3 * 2 + 2
 
 
-def test_the_shipped_policy_is_what_the_readmes_three_train_policy_stages_make():
-    """The bundled System 2 fits its budget, carries its map head, and records the three stages
-    of the README's commands (the script's defaults, then ``--init`` with the kind loss, then
-    ``--init`` with look-alike repeats), so ``scripts/train_policy.py`` reproduces it."""
+def test_the_shipped_policy_is_what_the_readmes_four_train_policy_stages_make():
+    """The bundled System 2 fits its budget, carries its map head, and records the four stages
+    of the README's commands (4,000 batches with the kind loss from random weights, then three
+    ``--init`` stages, the last two with look-alike repeats), so ``scripts/train_policy.py``
+    reproduces it."""
     import dataclasses
 
     from freqcache_hf.bundled import DEFAULT_POLICY
@@ -140,9 +141,10 @@ def test_the_shipped_policy_is_what_the_readmes_three_train_policy_stages_make()
 
     assert sum(f.stat().st_size for f in DEFAULT_POLICY.iterdir()) <= 25 * 2**20
     assert (DEFAULT_POLICY / MAP_HEAD_FILE).is_file()
-    further = dataclasses.replace(TrainSettings(), batches=1500, warmup=100, lr=3e-4)
-    stages = [TrainSettings(), dataclasses.replace(further, kind_weight=3.0),
-              dataclasses.replace(further, lookalike_repeat=3)]  # fmt: skip
+    first = dataclasses.replace(TrainSettings(), batches=4000, kind_weight=3.0)
+    second = dataclasses.replace(first, batches=1500, warmup=100, lr=3e-4)
+    lookalikes = dataclasses.replace(second, batches=750, warmup=50, lookalike_repeat=3, lookalike="either")
+    stages = [first, second, lookalikes, lookalikes]
     record = json.loads((DEFAULT_POLICY / "training.json").read_text())
     for settings in reversed(stages):
         assert record["settings"] == dataclasses.asdict(settings)
