@@ -234,7 +234,7 @@ def test_an_epoch_repeats_the_samples_whose_view_shows_another_object_of_their_c
     samples = [(0, 0, "red box"), (0, 0, "red ball"), (0, 0, "blue key"), (0, 1, "red box"), (0, 1, "red ball")]
     maps = np.stack([shown, shown, hidden, shown, hidden])  # view 1 shows the red box alone
     demos = Demonstrations(frames=[], samples=samples, goal_maps=maps)
-    assert lookalikes(demos).tolist() == [True, True, False, False, True]
+    assert lookalikes(demos, "colour").tolist() == [True, True, False, False, True]
     assert epoch_samples(demos, TrainSettings()) == [0, 1, 2, 3, 4]
     assert epoch_samples(demos, TrainSettings(lookalike_repeat=3)) == [0, 0, 0, 1, 1, 1, 2, 3, 4, 4, 4]
 

@@ -51,7 +51,8 @@ from freqcache_hf.navsim.rollout import goal_fields, run_episode
 from freqcache_hf.navsim.sighting import answer_text, sighting_from_map
 from freqcache_hf.navsim.task import FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
 
-LOOKALIKES = ("colour", "kind", "either")
+# What a look-alike may share with the named object, as indices into (colour, kind).
+LOOKALIKES = {"colour": (0,), "kind": (1,), "either": (0, 1)}
 
 
 @dataclass(frozen=True)
@@ -294,12 +295,12 @@ def kind_maps(demos: Demonstrations) -> dict[tuple[int, int], np.ndarray]:
     return out
 
 
-def lookalikes(demos: Demonstrations, shared: str = "colour") -> np.ndarray:
+def lookalikes(demos: Demonstrations, shared: str) -> np.ndarray:
     """Per sample: does its view show a look-alike of the named object, another object sharing its
     colour, its kind or either (``shared``)? There that one attribute does not answer, and the
     false sightings sit there."""
     maps = view_maps(demos)
-    attributes = {"colour": (0,), "kind": (1,), "either": (0, 1)}[shared]  # indices into (colour, kind)
+    attributes = LOOKALIKES[shared]
 
     def alike(name: str, other: str) -> bool:
         mine, theirs = colour_and_kind(name), colour_and_kind(other)
