@@ -232,13 +232,19 @@ def run_episodes(
     loaded = load(options)
     records = []
     indices = list(range(options.seed, options.seed + options.episodes))
-    with torch.no_grad(), state.split_between_processes(indices) as mine:
-        for done, index in enumerate(mine):
-            for name in options.names:
-                records.append(run_strategy_episode(loaded, name, index, options))
-            if progress is not None and state.is_main_process:
-                progress(done + 1, len(mine))
-    gathered = gather_object(records) if state.num_processes > 1 else records
+    try:
+        with torch.no_grad(), state.split_between_processes(indices) as mine:
+            for done, index in enumerate(mine):
+                for name in options.names:
+                    records.append(run_strategy_episode(loaded, name, index, options))
+                if progress is not None and state.is_main_process:
+                    progress(done + 1, len(mine))
+        gathered = gather_object(records) if state.num_processes > 1 else records
+    finally:
+        # A gloo group left for interpreter exit can abort the process ("terminate called without
+        # an active exception"): 4 of 15 two-process runs here, none of 20 after this.
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
     if not state.is_main_process:
         return None
     order = {name: k for k, name in enumerate(options.names)}

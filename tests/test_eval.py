@@ -114,6 +114,12 @@ def test_the_map_head_drives_at_every_level(policy_model_dir, tmp_path, renderin
         assert episode["level"] == int(level) and 1 <= episode["decisions"] <= 2
 
 
+def launch_failure(stderr: str) -> str:
+    """A failed launch's own lines (a rank's error sits above torchrun's long report), then the end."""
+    marks = ("Error", "error:", "terminate", "Fatal", "Abort")
+    return "\n".join(line for line in stderr.splitlines() if any(m in line for m in marks))[-3000:] + stderr[-800:]
+
+
 def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, rendering):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same arithmetic in both runs
     base = [sys.executable, "-m", "freqcache_hf.cli.app", "eval", "--model", policy_model_dir, "--episodes", "3",
@@ -121,7 +127,7 @@ def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, 
     for name, extra in (("one", []), ("two", ["--processes", "2"])):
         done = subprocess.run([*base, *extra, "--json", str(tmp_path / f"{name}.jsonl")], env=env,
                               capture_output=True, text=True, timeout=600)  # fmt: skip
-        assert done.returncode == 0, done.stderr[-2000:]
+        assert done.returncode == 0, launch_failure(done.stderr)
     one, two = records(tmp_path / "one.jsonl"), records(tmp_path / "two.jsonl")
     strip = [{k: v for k, v in r.items() if k not in TIMINGS} for r in one]
     assert strip == [{k: v for k, v in r.items() if k not in TIMINGS} for r in two]
