@@ -66,6 +66,11 @@ def test_no_turn_undoes_the_last_one_and_a_search_keeps_its_way():
     assert drive(pilot, [(2, 5), (2, 1), None, None]) == [RIGHT, FORWARD, RIGHT, RIGHT]
 
 
+def test_a_whole_turn_without_a_sighting_walks_on():
+    pilot = Pilot(["red box"], GRID, no_scan(memory=0, explore_steps=2))
+    assert drive(pilot, [None] * (FULL_TURN + 3)) == [LEFT] * FULL_TURN + [FORWARD, FORWARD, LEFT]
+
+
 def test_it_stops_after_enough_close_sightings_and_asks_for_the_next_goal_first():
     pilot = Pilot(["red box", "blue key"], GRID, no_scan(approach=2))
     assert pilot.goal_name == "red box"
@@ -78,6 +83,15 @@ def test_a_forward_step_that_left_the_view_unchanged_is_stepped_around():
     pilot = Pilot(["red box"], GRID, no_scan(aside_turns=2, aside_steps=1))
     actions = drive(pilot, [(2, 2)] * 6, views=[0, 0, 1, 2, 3, 4])
     assert actions == [FORWARD, RIGHT, RIGHT, FORWARD, FORWARD, FORWARD]
+
+
+def test_blocked_again_on_the_way_aside_it_steps_aside_left_then_searches_right():
+    """The obstacle lies on the right (turning right led into it): left, as far past the heading it
+    came from, then left again; once aside, the search turns right, where the goal now lies."""
+    pilot = Pilot(["red box"], GRID, no_scan(aside_turns=2, aside_steps=1, memory=0))
+    views = [0, 0, 1, 2, 2, 3, 4, 5, 6, 6, 7, 8, 9]
+    actions = drive(pilot, [(2, 2)] * 12 + [None], views=views)
+    assert actions == [FORWARD, RIGHT, RIGHT, FORWARD, LEFT, LEFT, LEFT, LEFT, FORWARD, LEFT, LEFT, FORWARD, RIGHT]
 
 
 @pytest.mark.parametrize(

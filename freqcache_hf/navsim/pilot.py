@@ -12,7 +12,8 @@ how sure) and the current view:
   loop");
 - blocked: the last action was ``↑`` and the view did not change (MiniWorld refused the move):
   step aside (``aside_turns`` turns right, ``aside_steps`` steps forward), then search left, where
-  the goal was;
+  the goal was; blocked again on the way, the obstacle (beside the robot, out of view) lies on
+  the right: step aside left instead, as far past the heading it came from, then search right;
 - search: the goal is not in view: turn, the way of the last turn (left at first), so a search
   never undoes the turn before it; after a whole turn without a sighting (the goal hidden behind
   something), walk ``explore_steps`` forward and search again;
@@ -85,6 +86,7 @@ class Pilot:
         self.last_turn = LEFT
         self.last_view: np.ndarray | None = None
         self.search_turns = 0  # search turns since the goal was last in view
+        self.asides = 0  # blocked steps within the manoeuvre under way
         self.remembered: Sighting = None
         self.kept = 0  # steps the remembered sighting has stood in for System 2's
         self.scanned_leg = -1  # the last goal whose scan has started
@@ -107,15 +109,25 @@ class Pilot:
         blocked = self.last_action == FORWARD and self.last_view is not None and np.array_equal(view, self.last_view)
         self.last_view = view
         if blocked:  # also in the middle of a manoeuvre: step aside from here
-            self.queue = [RIGHT] * self.settings.aside_turns + [FORWARD] * self.settings.aside_steps
-            self.last_turn = LEFT  # once aside, the goal lies to the left
+            self._step_aside()
         if self.queue:  # a manoeuvre's turns leave the search's way as it is
             action = self.queue.pop(0)
         else:
+            self.asides = 0
             action = self._decide(answer.sighting)
             self.last_turn = action if action in UNDOES else self.last_turn
         self.last_action = action
         return action
+
+    def _step_aside(self) -> None:
+        """Queue a step aside: right at first; blocked again within it, left, as far past the
+        heading it came from (the obstacle, out of view, was on the right); blocked once more,
+        further left."""
+        side = RIGHT if self.asides == 0 else LEFT
+        turns = self.settings.aside_turns * (2 if self.asides == 1 else 1)
+        self.queue = [side] * turns + [FORWARD] * self.settings.aside_steps
+        self.last_turn = UNDOES[side]  # once aside, the goal lies the other way
+        self.asides += 1
 
     def _scan(self, log_odds: float) -> int | None:
         """The scan's next turn; None once it has seen every heading (the turns back to the
