@@ -120,8 +120,8 @@ def main() -> None:
     model = InternVLAN1Shaped.from_pretrained(model_dir).to(device).eval()
     arms = {"on": make_controller(model, "freqcache", None, model_dir),
             "off": make_controller(model, "freqcache", None, model_dir)}  # fmt: skip
-    arms["off"].configure_store(max_bytes=0, max_depth=args.max_depth)
-    arms["on"].configure_store(max_depth=args.max_depth)
+    arms["off"].configure(max_bytes=0, max_depth=args.max_depth)
+    arms["on"].configure(max_depth=args.max_depth)
     walk = OfficeWalk()
     frames = [walk.image(i * args.stride, size=(384, 384)) for i in range(args.steps)]
     prompts = InternNavPrompts(INSTRUCTION, num_history=args.history, seed=0)

@@ -52,7 +52,7 @@ def main() -> None:
     processor = AutoProcessor.from_pretrained(model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, cache_strategy="freqcache").eval()
     budget = int(args.store_mb * 2**20)
-    model.freqcache.configure_store(max_bytes=budget)
+    model.freqcache.configure(max_bytes=budget)
     walk = OfficeWalk()
     n_frames = len(walk) // args.stride
     # Loaded once: the prompt builder keeps every step's frame, as InternNav's loop does, and the

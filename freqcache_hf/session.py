@@ -7,8 +7,9 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
+from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.layout import PromptLayout
-from freqcache_hf.kv.store import FrameStore, StoreConfig
+from freqcache_hf.kv.store import FrameStore
 
 
 @dataclass
@@ -26,6 +27,12 @@ class ImageRecord:
             see :mod:`freqcache_hf.kv.depth`).
         vision_cached: the vision tower did not run on it at this step (its features were in the
             session's cache, or every token reused its K/V).
+        recomputed: why its other tokens were recomputed, with how many for each reason: a
+            restart (``first step``, ``text changed``), ``history off``, ``store miss`` (in
+            neither the last prompt nor the frame store), ``size changed`` or ``no earlier
+            frame`` (the current frame had nothing of its size to be planned against), ``depth
+            bound``, ``age bound``, ``flushed`` (the strategy saw a scene cut) or ``strategy``
+            (the strategy did not pick them). Empty when all its tokens were reused.
         flushed, shift, sim_freq, entropy, alpha, n_candidates: the strategy's analysis
             (current frame only).
     """
@@ -37,6 +44,7 @@ class ImageRecord:
     source: str | None = None
     depth: int = 0
     vision_cached: bool = False
+    recomputed: dict[str, int] = field(default_factory=dict)
     shift: tuple[int, int] | None = None
     sim_freq: float | None = None
     entropy: float | None = None
@@ -64,6 +72,8 @@ class StepRecord:
         flushed: the strategy saw a scene cut (for the current frame).
         shift, sim_freq, entropy, alpha, n_candidates: the current frame's analysis (last image).
         images: one record per image.
+        recomputed (a property, in the JSON record too): visual tokens recomputed at this step,
+            by reason (``ImageRecord.recomputed``; ``no cache strategy`` for a stock step).
         store_images, store_bytes: what the session's frame store holds after the step.
         latency_ms: ``analysis`` (FreqCache's own work before the model runs: image identities,
             prompt matching, the strategy's plan), ``vision``, ``prefill``, ``decode``, ``total``.
@@ -106,6 +116,17 @@ class StepRecord:
         return self.n_reused / self.n_tokens if self.n_tokens else 0.0
 
     @property
+    def recomputed(self) -> dict[str, int]:
+        """Visual tokens recomputed at this step, by reason (see ``ImageRecord.recomputed``)."""
+        if self.strategy == "none":
+            return {"no cache strategy": self.n_tokens} if self.n_tokens else {}
+        counts: dict[str, int] = {}
+        for image in self.images:
+            for reason, count in image.recomputed.items():
+                counts[reason] = counts.get(reason, 0) + count
+        return counts
+
+    @property
     def image_sources(self) -> dict[str, int]:
         """Images by where they were seen: ``last prompt`` (the exact prefix, or moved from the
         last prompt; the K/V read from the frame store when it holds them), ``store`` (seen
@@ -126,6 +147,7 @@ class StepRecord:
         record["shift"] = list(self.shift) if self.shift is not None else None
         record["reuse_ratio"] = self.reuse_ratio
         record["image_sources"] = self.image_sources
+        record["recomputed"] = self.recomputed
         return record
 
 
@@ -164,7 +186,7 @@ class Session:
     depth: torch.Tensor | None = None
     origin: torch.Tensor | None = None
     sequence: torch.Tensor | None = None
-    store: FrameStore = field(default_factory=lambda: FrameStore(StoreConfig()))
+    store: FrameStore = field(default_factory=lambda: FrameStore(CacheConfig()))
     last_step: StepRecord | None = None
     last_plan: object | None = None  # the strategy's TokenPlan for the current frame, if one was made
 

@@ -8,8 +8,9 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
 from freqcache_hf import FreqCacheError
+from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.depth import fill_computed, reuse_allowed
-from freqcache_hf.kv.store import FrameStore, StoreConfig
+from freqcache_hf.kv.store import FrameStore
 from freqcache_hf.prompts import InternNavPrompts, sample_history
 from freqcache_hf.testing import stock_kv
 
@@ -46,13 +47,13 @@ def max_logit_difference(a, b) -> float:
      {"max_depth": 1.5}],
 )  # fmt: skip
 def test_bad_store_settings_are_one_line_errors(settings, tiny_model_dir):
-    with pytest.raises(ValueError, match="store setting"):
-        StoreConfig(**settings)
+    with pytest.raises(ValueError, match="cache setting"):
+        CacheConfig(**settings)
     model = load(tiny_model_dir)
-    with pytest.raises(FreqCacheError, match="store setting"):
+    with pytest.raises(FreqCacheError, match="cache setting"):
         model.freqcache.configure_store(**settings)
-    with pytest.raises(FreqCacheError, match="unknown store setting 'budget'"):
-        model.freqcache.configure_store(budget=1)
+    with pytest.raises(FreqCacheError, match="unknown cache setting 'budget'"):
+        model.freqcache.configure(budget=1)
 
 
 def kv_of(n_tokens: int, fill: float) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -61,7 +62,7 @@ def kv_of(n_tokens: int, fill: float) -> list[tuple[torch.Tensor, torch.Tensor]]
 
 def test_the_store_evicts_the_least_recently_used_beyond_its_budget():
     one = 3 * 2 * (2 * 4 * 4 * 4)  # 3 layers, keys and values, 2 heads x 4 tokens x 4 dims, fp32
-    store = FrameStore(StoreConfig(max_bytes=2 * one))
+    store = FrameStore(CacheConfig(max_bytes=2 * one))
     positions, depth = torch.zeros(3, 4, dtype=torch.long), torch.zeros(4, dtype=torch.long)
     for key in ("a", "b"):
         store.put(key, kv_of(4, 1.0), slice(0, 4), positions, depth, (2, 2))
@@ -72,10 +73,10 @@ def test_the_store_evicts_the_least_recently_used_beyond_its_budget():
     entry = store.get("c")
     assert entry.kv[0][0].shape == (1, 2, 4, 4) and torch.equal(entry.positions, torch.arange(18).view(3, 6)[:, 2:6])
     assert torch.equal(entry.origin_depth, torch.arange(2, 6))
-    store.config = StoreConfig(max_bytes=one)
+    store.config = CacheConfig(max_bytes=one)
     store.shrink()
     assert list(store.entries) == ["c"] and store.nbytes == one
-    off = FrameStore(StoreConfig(max_bytes=0))
+    off = FrameStore(CacheConfig(max_bytes=0))
     off.put("a", kv_of(4, 1.0), slice(0, 4), positions, depth, (2, 2))
     assert len(off) == 0 and off.nbytes == 0
 

@@ -44,7 +44,8 @@ def test_visual_reuses_up_to_its_top_k_on_identical_frames(office):
     for top_k in (0.25, 0.5, 1.0):
         plan = make_strategy("visual", {"top_k": top_k}).plan(frame, frame)
         assert plan.n_reused == int(top_k * 196)
-    assert make_strategy("visual", {"threshold": 1.01}).plan(frame, frame).n_reused == 0
+    with pytest.raises(FreqCacheError, match="would reuse nothing"):
+        make_strategy("visual", {"threshold": 1.01})
 
 
 def test_naive_freq_reuses_identical_patches_and_fewer_after_motion(office):

@@ -6,7 +6,7 @@ The one entry point is :func:`analyze`; the building blocks are public for tests
 
 from freqcache_hf.frequency.analyze import FrequencyPlan, analyze
 from freqcache_hf.frequency.budget import k_reuse, reuse_budget, spectral_entropy
-from freqcache_hf.frequency.config import FrequencyConfig, check_type
+from freqcache_hf.frequency.config import FrequencyConfig
 from freqcache_hf.frequency.edges import (
     block_dct,
     block_dct_energy,
@@ -38,7 +38,6 @@ __all__ = [
     "block_dct",
     "block_dct_energy",
     "block_pixel_similarity",
-    "check_type",
     "dct_matrix",
     "downsample",
     "high_pass_filter",

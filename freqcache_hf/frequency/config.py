@@ -8,14 +8,13 @@ on the HoloLens office walk (see ``docs/default-preset.md`` for the measurements
 from __future__ import annotations
 
 import dataclasses
-import math
-import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
 from freqcache_hf.frequency.spectra import WindowKind
+from freqcache_hf.validate import check_type
 
 EntropyNorm = Literal["raw", "log_n", "calibrated"]
 PresetName = Literal["default", "paper"]
@@ -114,6 +113,13 @@ class FrequencyConfig:
             raise ValueError(f"spectrum_scale must be a divisor of block_size, got {self.spectrum_scale}")
         if self.window not in ("none", "hann", "tukey"):
             raise ValueError(f"window must be none, hann or tukey, got {self.window!r}")
+        for name in ("tau_mig", "min_confidence", "min_match_share", "token_change_max", "window_taper", "entropy_ref"):
+            if not 0.0 <= getattr(self, name) <= 1.0:  # each compares a value that lies in [0, 1]
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        if self.pc_lowpass_sigma is not None and self.pc_lowpass_sigma <= 0:
+            raise ValueError(
+                f"pc_lowpass_sigma must be positive (or None for no weighting), got {self.pc_lowpass_sigma}"
+            )
         if self.entropy_temperature <= 0:
             raise ValueError(f"entropy_temperature must be positive, got {self.entropy_temperature}")
         if self.fixed_alpha is not None and not 0.0 <= self.fixed_alpha <= 1.0:
@@ -172,6 +178,21 @@ class FrequencyConfig:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
 
+    def unread(self) -> dict[str, str]:
+        """The settings this config's other settings leave unused, each with the reason: a value
+        given for one of them would change nothing, so strategies refuse it."""
+        switches = [
+            (self.fixed_alpha is not None, "fixed_alpha is set",
+             ("alpha_min", "alpha_max", "entropy_norm", "entropy_ref", "entropy_temperature")),
+            (self.fixed_alpha is None and self.entropy_norm != "calibrated",
+             f"entropy_norm is {self.entropy_norm!r}", ("entropy_ref", "entropy_temperature")),
+            (not self.edge_refresh, "edge_refresh is off", ("edge_lambda",)),
+            (not self.token_gate, "token_gate is off", ("token_change_max", "min_match_share")),
+            (self.window != "tukey", f"window is {self.window!r}", ("window_taper",)),
+            (not self.migration, "migration is off", ("subpixel",)),
+        ]  # fmt: skip
+        return {name: reason for on, reason, names in switches if on for name in names}
+
     @property
     def effective_dct_cutoff(self) -> int:
         """The cutoff of Eq. 3-4: max(1, floor(P / 4)) unless set explicitly."""
@@ -181,34 +202,3 @@ class FrequencyConfig:
 def setting_names() -> list[str]:
     """The fields a user may set (every field but ``preset_name``)."""
     return [field.name for field in dataclasses.fields(FrequencyConfig) if field.name != "preset_name"]
-
-
-def check_type(name: str, value: object, expected: object) -> object:
-    """``value`` if it has the annotated type ``expected`` (bool, int, float, a Literal of strings,
-    or a union of them with None; an int given for a float becomes a float; numbers must be
-    finite), else a ValueError that begins with ``name``."""
-    options = typing.get_args(expected) if isinstance(expected, types.UnionType) else (expected,)
-    for option in options:
-        if option is type(None) and value is None:
-            return value
-        if typing.get_origin(option) is Literal and isinstance(value, str) and value in typing.get_args(option):
-            return value
-        if option is bool and isinstance(value, bool):
-            return value
-        if option is int and isinstance(value, int) and not isinstance(value, bool):
-            return value
-        if option is float and isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
-            return float(value)
-    raise ValueError(f"{name} must be {_describe(options)}, got {value!r}")
-
-
-def _describe(options: tuple[object, ...]) -> str:
-    words = []
-    for option in options:
-        if typing.get_origin(option) is Literal:
-            words.append("one of " + ", ".join(repr(v) for v in typing.get_args(option)))
-        elif option is type(None):
-            words.append("null")
-        else:
-            words.append({bool: "true or false", int: "an integer", float: "a finite number"}.get(option, str(option)))
-    return " or ".join(words)

@@ -45,6 +45,12 @@ from freqcache_hf.kv.layout import ImageSpan, PromptLayout
 
 FIRST_STEP = "first step"
 TEXT_CHANGED = "text changed"
+# Why an image of the new prompt is recomputed (``Match.misses``), besides a restart.
+HISTORY_OFF = "history off"  # reuse_history is off: only the exact prefix and the current frame
+STORE_MISS = "store miss"  # in neither the last prompt nor the frame store
+SIZE_CHANGED = "size changed"  # the current frame's grid differs from the base's current frame
+NO_EARLIER_FRAME = "no earlier frame"  # the base has no image to plan the current frame against
+DEPTH_BOUND = "depth bound"  # its reuse would pass the store's max_depth (set by the controller)
 
 
 @dataclass
@@ -60,6 +66,9 @@ class Match:
             cached sequence).
         current: the base's current image, which the strategy plans the new current image
             against (rule 5), or None.
+        misses: new image index -> why it is recomputed whole (``HISTORY_OFF``, ``STORE_MISS``,
+            ``SIZE_CHANGED``, ``NO_EARLIER_FRAME``, ``DEPTH_BOUND``); empty after a restart,
+            whose reason is ``restart``.
     """
 
     n_exact: int = 0
@@ -68,6 +77,7 @@ class Match:
     carried: dict[int, ImageSpan] = field(default_factory=dict)
     stored: dict[int, tuple] = field(default_factory=dict)
     current: ImageSpan | None = None
+    misses: dict[int, str] = field(default_factory=dict)
 
 
 def exact_prefix(cached: PromptLayout, new: PromptLayout, limit: int) -> int:
@@ -182,15 +192,25 @@ def match_prompt(
     match = Match(n_exact=min(n_exact, base_length))
     by_key = {span.key: span for span in cached.images}
     for index, span in enumerate(new.images[:-1]):
-        if span.end <= match.n_exact or not reuse_history:
+        if span.end <= match.n_exact:
             continue
         earlier = by_key.get(span.key)
-        if earlier is not None and earlier.grid == span.grid:
+        if not reuse_history:
+            match.misses[index] = HISTORY_OFF
+        elif earlier is not None and earlier.grid == span.grid:
             match.carried[index] = earlier
         elif earlier is None and span.key in stored_keys:
             match.stored[index] = span.key
+        else:
+            match.misses[index] = STORE_MISS
     current, reference = new.images[-1], base.images[-1] if base.images else None
-    if current.end > match.n_exact and reference is not None and reference.grid == current.grid:
+    if current.end <= match.n_exact:
+        return match
+    if reference is None:
+        match.misses[len(new.images) - 1] = NO_EARLIER_FRAME
+    elif reference.grid != current.grid:
+        match.misses[len(new.images) - 1] = SIZE_CHANGED
+    else:
         match.current = reference
     return match
 

@@ -19,41 +19,8 @@ from dataclasses import dataclass
 
 import torch
 
+from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.engine import KV
-
-LOCATIONS = ("device", "host")
-# A 7B bf16 model's K/V are about 57 KB a token (28 layers x 4 KV heads x 128 x 2 x 2 bytes), 11 MB
-# for a 196-token frame: 4 GiB hold about 370 frames, and fit beside the 15 GB of weights on a 24 GB card.
-DEFAULT_MAX_BYTES = 4 * 2**30
-
-
-@dataclass(frozen=True)
-class StoreConfig:
-    """Settings of a session's frame store (``model.freqcache.configure_store(...)``).
-
-    Attributes:
-        max_bytes: the store's budget; 0 turns it off (only images of the last prompt are then
-            carried, from the last prompt's K/V).
-        location: ``"device"`` (beside the model) or ``"host"`` (host memory, pinned on CUDA).
-        max_depth: the deepest approximation a reused image or token may reach (see
-            :mod:`freqcache_hf.kv.depth`); past it, it is recomputed. None: no bound.
-    """
-
-    max_bytes: int = DEFAULT_MAX_BYTES
-    location: str = "device"
-    max_depth: int | None = None
-
-    def __post_init__(self) -> None:
-        if not _is_int(self.max_bytes) or self.max_bytes < 0:
-            raise ValueError(f"store setting max_bytes must be an integer >= 0, got {self.max_bytes!r}")
-        if self.location not in LOCATIONS:
-            raise ValueError(f"store setting location must be one of {', '.join(LOCATIONS)}, got {self.location!r}")
-        if self.max_depth is not None and (not _is_int(self.max_depth) or self.max_depth < 0):
-            raise ValueError(f"store setting max_depth must be None or an integer >= 0, got {self.max_depth!r}")
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 @dataclass
@@ -86,7 +53,7 @@ class StoredImage:
 class FrameStore:
     """Images' K/V by picture key, least recently used first, within ``config.max_bytes``."""
 
-    def __init__(self, config: StoreConfig) -> None:
+    def __init__(self, config: CacheConfig) -> None:
         self.config = config
         self.entries: OrderedDict[tuple, StoredImage] = OrderedDict()
         self.nbytes = 0

@@ -45,12 +45,14 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.kv import engine
+from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.depth import fill_computed, reuse_allowed
 from freqcache_hf.kv.layout import PromptLayout, find_images
-from freqcache_hf.kv.matching import Match, build_sources, check_sources, match_prompt
+from freqcache_hf.kv.matching import DEPTH_BOUND, Match, build_sources, check_sources, match_prompt
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
-from freqcache_hf.kv.store import FrameStore, StoreConfig, StoredImage
+from freqcache_hf.kv.store import FrameStore, StoredImage
 from freqcache_hf.models.backends import backend
+from freqcache_hf.models.settings import CacheSettings
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
 from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.session import ImageRecord, Session, StepRecord
@@ -59,6 +61,11 @@ from freqcache_hf.session import ImageRecord, Session, StepRecord
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 DEFAULT_SESSION = "default"
+# Why the strategy's current frame has recomputed tokens (``ImageRecord.recomputed``).
+FLUSHED = "flushed"  # the strategy saw a scene cut
+BY_STRATEGY = "strategy"  # the strategy did not pick them (not aligned, an edge, past the budget)
+AGE_BOUND = "age bound"  # their reuse would pass the strategy's max_reuse_age
+FOLLOW_UP = "follow-up turn"  # new in a turn that continues the last prompt (computed, nothing planned)
 
 
 def attach(
@@ -193,7 +200,7 @@ class _Clock:
         return {**self.ms, "total": (self._now() - self.start) * 1e3}
 
 
-class FreqCacheController:
+class FreqCacheController(CacheSettings):
     """``model.freqcache``: sessions, statistics and the reusing ``generate``.
 
     Sessions are implicit (one called ``"default"``) or explicit: ``with model.freqcache.session(
@@ -212,7 +219,7 @@ class FreqCacheController:
         self.model = model
         self.strategy_name = strategy_name
         self.strategy = strategy
-        self.image_mean, self.image_std = image_mean, image_std
+        self._image_mean, self._image_std = image_mean, image_std
         self.sessions: dict[str, Session] = {}
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
@@ -220,33 +227,16 @@ class FreqCacheController:
         # Token ids the latent pass puts between the answer and the latent queries (InternNav's
         # trajectory-start token in its 2025-08/09 releases); read from the model's code.
         self.latent_start_ids = latent_start_ids(model) if has_latent_pass(model) else []
-        # Move images seen in the last prompt to their new position (off: only the exact prefix and
-        # the current frame are reused).
-        self.reuse_history = True
-        # Text may change by this many tokens beside an image without a restart (matching rule 3).
-        self.max_text_edit = 16
         config = model.config
         self._markers = {config.vision_start_token_id, config.vision_end_token_id}
-        # Vision features kept per session (a 7B model's 196-token frame is about 1.4 MB in bf16).
-        self.max_vision_frames = 256
-        self.store_config = StoreConfig()
+        self.config = CacheConfig()
 
-    def configure_store(self, **settings: Any) -> StoreConfig:
-        """Change the frame store's settings (``max_bytes``, ``location``, ``max_depth``; see
-        :class:`~freqcache_hf.kv.store.StoreConfig`) for every session; a smaller budget evicts at
-        once. Entries already stored stay where they are."""
-        known = [f.name for f in dataclasses.fields(StoreConfig)]
-        for name in settings:
-            if name not in known:
-                raise FreqCacheError(f"unknown store setting {name!r}; known: {', '.join(known)}")
-        try:
-            self.store_config = dataclasses.replace(self.store_config, **settings)
-        except ValueError as error:
-            raise FreqCacheError(str(error)) from error
+    def _config_changed(self) -> None:
+        """A new config reaches every session's store; a smaller budget evicts at once. Entries
+        already stored stay where they are."""
         for session in self.sessions.values():
-            session.store.config = self.store_config
+            session.store.config = self.config
             session.store.shrink()
-        return self.store_config
 
     # --- sessions -------------------------------------------------------------------------
 
@@ -261,7 +251,7 @@ class FreqCacheController:
 
     def _session(self, name: str) -> Session:
         if name not in self.sessions:
-            self.sessions[name] = Session(name, store=FrameStore(self.store_config))
+            self.sessions[name] = Session(name, store=FrameStore(self.config))
         return self.sessions[name]
 
     def reset(self, name: str | None = None) -> None:
@@ -306,6 +296,7 @@ class FreqCacheController:
             session.last_step = session.last_plan = None
             return self._stock_generate(**request.model_inputs(), **kwargs)
 
+        check_generation(self.model, kwargs, request.input_ids.shape[1])
         session = self._session(self._current)
         clock = _Clock(request.input_ids.device)
         with clock.section("analysis"):  # everything FreqCache adds before the model runs
@@ -314,9 +305,9 @@ class FreqCacheController:
             n_prefill = layout.length - 1  # the last prompt token goes with the decode
             match = match_prompt(
                 session.cached, session.prompt_length, session.base_length, layout, self._markers,
-                self.max_text_edit, self.reuse_history, session.store,
+                self.config.max_text_edit, self.config.reuse_history, session.store,
             )  # fmt: skip
-            stored = self._bound_image_depth(session, match)
+            match, stored = self._bound_image_depth(session, match)
             moves = _moved_from_the_cache(match, stored)
             frame = self._current_frame(slices[-1])
             plan, ages = None, None
@@ -357,6 +348,10 @@ class FreqCacheController:
         last token: only that token (with ``latent_start_ids``, if the model's method appends
         any) and the latent queries go through the decoder, over the cached K/V, and the vision
         encoder does not run. Anything else runs the model's own method."""
+        if self._stock_generate_latents is None:
+            raise FreqCacheError(
+                f"{type(self.model).__name__} has no latent pass (InternVLA-N1's generate_latents): nothing to run"
+            )
         session = self._session(self._current)
         if not self._continues_last_step(session, input_ids, pixel_values, image_grid_thw):
             return self._stock_generate_latents(self.model, input_ids, pixel_values, image_grid_thw)
@@ -391,32 +386,37 @@ class FreqCacheController:
         keys = [image_key(pixels, grid) for pixels, grid in _image_slices(pixel_values, image_grid_thw)]
         return keys == [span.key for span in session.cached.images]
 
-    def _bound_image_depth(self, session: Session, match: Match) -> dict[int, StoredImage]:
-        """Drop from ``match`` the moved images whose depth would pass the store's ``max_depth``
-        (they are recomputed), and return the store's entries of the moved images it holds: those
-        of ``match.stored``, and those of the last prompt too (their keys are then rotated once
-        from where they were computed, not once per step: in bf16, 98 step-by-step moves drift
-        20 % of a key, one move 0.8 %)."""
-        max_depth = self.store_config.max_depth
+    def _bound_image_depth(self, session: Session, match: Match) -> tuple[Match, dict[int, StoredImage]]:
+        """``match`` without the moved images whose depth would pass the store's ``max_depth``
+        (they are recomputed, their miss ``depth bound``), and the store's entries of the moved
+        images it holds: those of ``match.stored``, and those of the last prompt too (their keys
+        are then rotated once from where they were computed, not once per step: in bf16, 98
+        step-by-step moves drift 20 % of a key, one move 0.8 %)."""
+        max_depth = self.config.max_depth
         keys = {**{k: span.key for k, span in match.carried.items()}, **match.stored}
         stored = {k: entry for k, key in keys.items() if (entry := session.store.get(key)) is not None}
         if max_depth is None:
-            return stored
+            return match, stored
+        too_deep = set()
         for k in keys:
             # The same numbers either way: the store's entry, else the last prompt's positions.
             span = match.carried.get(k)
             origin = stored[k].origin_depth if k in stored else session.origin[span.start : span.end]
             if not bool(reuse_allowed(origin, max_depth).all()):
-                stored.pop(k, None)
-                match.stored.pop(k, None)
-                match.carried.pop(k, None)
-        return stored
+                too_deep.add(k)
+        bounded = dataclasses.replace(
+            match,
+            carried={k: v for k, v in match.carried.items() if k not in too_deep},
+            stored={k: v for k, v in match.stored.items() if k not in too_deep},
+            misses={**match.misses, **dict.fromkeys(too_deep, DEPTH_BOUND)},
+        )
+        return bounded, {k: entry for k, entry in stored.items() if k not in too_deep}
 
     def _bound_token_depth(
         self, session: Session, match: Match, plan: TokenPlan, ages: torch.Tensor
     ) -> tuple[TokenPlan, torch.Tensor]:
         """The plan without the current-frame reuses whose depth would pass ``max_depth``."""
-        max_depth = self.store_config.max_depth
+        max_depth = self.config.max_depth
         if max_depth is None:
             return plan, ages
         span = match.current
@@ -449,7 +449,7 @@ class FreqCacheController:
         pixels, grid = current
         return frames_from_pixel_values(
             pixels, grid[None], vision.patch_size, vision.spatial_merge_size, vision.temporal_patch_size,
-            self.image_mean, self.image_std,
+            self._image_mean, self._image_std,
         )[0]  # fmt: skip
 
     def _vision_features(
@@ -479,7 +479,7 @@ class FreqCacheController:
         for k in wanted:
             session.vision.move_to_end(layout.images[k].key)
             features[k] = session.vision[layout.images[k].key]
-        while len(session.vision) > self.max_vision_frames:
+        while len(session.vision) > self.config.max_vision_frames:
             session.vision.popitem(last=False)
         return features, [k in missing for k in range(len(layout.images))]
 
@@ -645,6 +645,47 @@ class _Request:
         return {name: value for name, value in inputs.items() if value is not None}
 
 
+SUPPORTED_MODES = ("greedy_search", "sample")  # GenerationMode values: one sequence on one cache
+
+
+def check_generation(model: Qwen2_5_VLForConditionalGeneration, kwargs: dict[str, Any], prompt_length: int) -> None:
+    """Refuse, in one line, what the reusing ``generate`` cannot do: decoding modes that expand
+    or fork the cache (beam search, several sequences, assisted, contrastive or DoLa decoding), a
+    cache implementation of Transformers' own, and answers longer than the model's positions.
+    The effective settings are the stock method's: ``generation_config`` (or the model's) updated
+    by the keyword arguments."""
+    import copy
+
+    config = copy.deepcopy(kwargs.get("generation_config") or model.generation_config)
+    config.update(**{name: value for name, value in kwargs.items() if hasattr(config, name)})
+    stock = "load the model with cache_strategy='none' or call model.freqcache.stock_generate(...)"
+    if kwargs.get("assistant_model") is not None or getattr(config, "prompt_lookup_num_tokens", None):
+        raise FreqCacheError(f"FreqCache does not support assisted decoding; {stock}")
+    mode = getattr(config.get_generation_mode(), "value", None)
+    if mode not in SUPPORTED_MODES:
+        raise FreqCacheError(
+            f"FreqCache supports greedy and sampled decoding, not {mode} (num_beams={config.num_beams}); {stock}"
+        )
+    if (config.num_return_sequences or 1) > 1:
+        raise FreqCacheError(
+            f"FreqCache returns one sequence per call, not num_return_sequences={config.num_return_sequences}; {stock}"
+        )
+    if getattr(config, "cache_implementation", None) is not None:
+        raise FreqCacheError(
+            f"FreqCache brings its own cache; cache_implementation={config.cache_implementation!r} was given"
+        )
+    positions = model.config.get_text_config().max_position_embeddings
+    if config.max_new_tokens is not None:
+        new_tokens = config.max_new_tokens
+    else:  # a total length (Transformers' max_length), or neither given
+        new_tokens = max(0, (config.max_length or prompt_length) - prompt_length)
+    if prompt_length + new_tokens > positions:
+        raise FreqCacheError(
+            f"a {prompt_length}-token prompt and {new_tokens} new tokens pass the model's {positions} positions "
+            "(max_position_embeddings)"
+        )
+
+
 def _image_slices(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Each image's rows of ``pixel_values`` with its (t, h, w) patch grid."""
     counts = image_grid_thw.prod(-1).tolist()
@@ -708,7 +749,8 @@ def _depths(
 def _image_records(
     layout: PromptLayout, match: Match, plan: TokenPlan | None, computed: list[bool], depth: torch.Tensor
 ) -> list[ImageRecord]:
-    """One record per image: how many of its tokens reused K/V, and from where."""
+    """One record per image: how many of its tokens reused K/V, from where, and why the others
+    were recomputed."""
     records = []
     for index, span in enumerate(layout.images):
         role = "current" if index == len(layout.images) - 1 else "history"
@@ -722,6 +764,7 @@ def _image_records(
             record = _strategy_record(plan, span.length)
         else:
             record = ImageRecord(n_tokens=span.length, n_reused=0, flushed=False)
+            record.recomputed = {match.restart or match.misses.get(index, FOLLOW_UP): span.length}
         record.role = role
         record.depth = int(depth[span.start : span.end].max())
         record.vision_cached = not computed[index]
@@ -731,6 +774,10 @@ def _image_records(
 
 def _strategy_record(plan: TokenPlan, n_tokens: int) -> ImageRecord:
     record = ImageRecord(n_tokens=n_tokens, n_reused=plan.n_reused, flushed=plan.flushed, source="strategy")
+    bounded = {AGE_BOUND: int(plan.stats.get("aged_out", 0)), DEPTH_BOUND: int(plan.stats.get("too_deep", 0))}
+    by_strategy = n_tokens - plan.n_reused - sum(bounded.values())
+    counts = {FLUSHED if plan.flushed else BY_STRATEGY: by_strategy, **bounded}
+    record.recomputed = {reason: count for reason, count in counts.items() if count}
     details = plan.details
     if details is not None:
         record.shift = (int(details.shift[0]), int(details.shift[1]))

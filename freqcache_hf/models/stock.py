@@ -1,6 +1,7 @@
 """``model.freqcache`` for a model loaded with ``cache_strategy="none"`` (or ``None``): the model
-stays stock, and the calls a navigation loop makes on FreqCache's controller still work, so an
-A/B loop of stock against FreqCache runs the same code on both arms."""
+stays stock, and every call a navigation loop makes on FreqCache's controller still works, so an
+A/B loop of stock against FreqCache runs the same code on both arms. Settings are checked as
+FreqCache's controller checks them (a bad one fails on both arms) and change nothing here."""
 
 from __future__ import annotations
 
@@ -8,24 +9,34 @@ import contextlib
 from collections.abc import Iterator
 from typing import Any
 
+from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.models.settings import CacheSettings
 from freqcache_hf.names import NO_STRATEGY
 
 
-class StockController:
+class StockController(CacheSettings):
     """Sessions and records of a stock model: nothing is kept, nothing is recorded.
 
     Attributes:
-        strategy_name: ``"none"``.
+        strategy_name: ``"none"``; strategy: None.
+        sessions: always empty (a stock model keeps no history).
         last_step, last_frame, last_plan: always None (FreqCache planned nothing).
+        latent_start_ids: always empty (no cached latent pass).
     """
 
     strategy_name = NO_STRATEGY
+    strategy = None
     last_step = None
     last_frame = None
     last_plan = None
 
     def __init__(self, model: Any) -> None:
+        from freqcache_hf.kv.config import CacheConfig  # the model is loaded: torch is in already
+
         self.model = model
+        self.config = CacheConfig()
+        self.sessions: dict[str, Any] = {}
+        self.latent_start_ids: list[int] = []
 
     @contextlib.contextmanager
     def session(self, name: str) -> Iterator[None]:
@@ -35,6 +46,19 @@ class StockController:
     def reset(self, name: str | None = None) -> None:
         """A no-op: a stock model keeps no history."""
 
+    def generate(self, *args: Any, **kwargs: Any) -> Any:
+        """The model's own ``generate`` (which ``model.generate`` is too)."""
+        return self.model.generate(*args, **kwargs)
+
     def stock_generate(self, *args: Any, **kwargs: Any) -> Any:
         """The model's own ``generate`` (which ``model.generate`` is too)."""
         return self.model.generate(*args, **kwargs)
+
+    def generate_latents(self, *args: Any, **kwargs: Any) -> Any:
+        """The model's own latent pass (InternVLA-N1's ``generate_latents``), if it has one."""
+        method = getattr(self.model, "generate_latents", None)
+        if method is None:
+            raise FreqCacheError(
+                f"{type(self.model).__name__} has no latent pass (InternVLA-N1's generate_latents): nothing to run"
+            )
+        return method(*args, **kwargs)

@@ -2,7 +2,14 @@
 
 from freqcache_hf.selection.base import ReuseStrategy, TokenPlan
 from freqcache_hf.selection.freqcache import FreqCachePaperStrategy, FreqCacheStrategy
-from freqcache_hf.selection.registry import NO_STRATEGY, STRATEGIES, make_strategy, register_strategy, strategy_names
+from freqcache_hf.selection.registry import (
+    NO_STRATEGY,
+    STRATEGIES,
+    make_strategy,
+    register_strategy,
+    strategy_names,
+    strategy_setting_names,
+)
 
 __all__ = [
     "NO_STRATEGY",
@@ -14,4 +21,5 @@ __all__ = [
     "make_strategy",
     "register_strategy",
     "strategy_names",
+    "strategy_setting_names",
 ]

@@ -22,6 +22,16 @@ def _grid(frame: torch.Tensor, block: int) -> tuple[int, int]:
     return height // block, width // block
 
 
+def _check_similarity_threshold(strategy: str, what: str, threshold: float) -> None:
+    """Both baselines compare non-negative vectors, so their cosine lies in [0, 1]: a threshold
+    above 1 would never let a token through."""
+    if not 0.0 <= threshold <= 1.0:
+        raise ValueError(
+            f"threshold of strategy {strategy!r} is {what} of non-negative values, in [0, 1]; {threshold} "
+            + ("would reuse nothing" if threshold > 1 else "is below its range")
+        )
+
+
 def _position_wise(similarity: torch.Tensor, grid: tuple[int, int], reuse: torch.Tensor) -> TokenPlan:
     h, w = grid
     source = torch.arange(h * w, device=similarity.device).view(h, w)
@@ -35,6 +45,7 @@ class NaiveFreqStrategy(ReuseStrategy):
     name = "naive-freq"
 
     def __init__(self, threshold: float = 0.95, block_size: int = 28) -> None:
+        _check_similarity_threshold(self.name, "an amplitude cosine", threshold)
         self.threshold, self.block_size = threshold, block_size
 
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
@@ -53,8 +64,9 @@ class VisualStrategy(ReuseStrategy):
     name = "visual"
 
     def __init__(self, threshold: float = 0.99, top_k: float = 0.5, block_size: int = 28) -> None:
+        _check_similarity_threshold(self.name, "a pixel cosine", threshold)
         if not 0.0 <= top_k <= 1.0:
-            raise ValueError(f"top_k is a share of the tokens in [0, 1], got {top_k}")
+            raise ValueError(f"top_k of strategy 'visual' is a share of the tokens in [0, 1], got {top_k}")
         self.threshold, self.top_k, self.block_size = threshold, top_k, block_size
 
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:

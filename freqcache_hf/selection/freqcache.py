@@ -38,6 +38,10 @@ class FreqCacheStrategy(ReuseStrategy):
             if name in changed and getattr(config, name) != value:
                 raise ValueError(f"strategy {self.name!r} sets {name}={value!r}; it cannot be changed")
         self.config = config.replace(**self.overrides) if self.overrides else config
+        unread = self.config.unread()
+        for name in sorted(changed - set(self.overrides)):
+            if name in unread:
+                raise ValueError(f"strategy {self.name!r} does not read {name}: {unread[name]}")
 
     @property
     def max_reuse_age(self) -> int | None:

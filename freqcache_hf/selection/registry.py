@@ -7,12 +7,14 @@ import typing
 from collections.abc import Mapping
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.frequency import FrequencyConfig, check_type
+from freqcache_hf.frequency import FrequencyConfig
+from freqcache_hf.frequency.config import setting_names as frequency_setting_names
 from freqcache_hf.names import NO_STRATEGY
 from freqcache_hf.selection.ablations import FreqCacheFixedBudget, FreqCacheNoEdge, FreqCacheNoMigration
 from freqcache_hf.selection.base import ReuseStrategy
 from freqcache_hf.selection.baselines import NaiveFreqStrategy, VisualStrategy
 from freqcache_hf.selection.freqcache import FreqCachePaperStrategy, FreqCacheStrategy
+from freqcache_hf.validate import check_type
 
 STRATEGIES: dict[str, type[ReuseStrategy]] = {}
 
@@ -28,6 +30,16 @@ def register_strategy(cls: type[ReuseStrategy]) -> type[ReuseStrategy]:
 def strategy_names() -> list[str]:
     """Every valid ``cache_strategy`` value, ``none`` first, then in registration order."""
     return [NO_STRATEGY, *STRATEGIES]
+
+
+def strategy_setting_names(name: str) -> list[str]:
+    """The settings strategy ``name`` reads: for the FreqCache family every ``FrequencyConfig``
+    field but those the strategy fixes (an ablation's switched-off module), for the others their
+    constructor's arguments."""
+    cls = STRATEGIES[name]
+    if issubclass(cls, FreqCacheStrategy):
+        return [field for field in frequency_setting_names() if field not in cls.overrides]
+    return [arg for arg in inspect.signature(cls.__init__).parameters if arg != "self"]
 
 
 def make_strategy(name: str, settings: FrequencyConfig | Mapping[str, object] | None = None) -> ReuseStrategy:
@@ -52,7 +64,7 @@ def make_strategy(name: str, settings: FrequencyConfig | Mapping[str, object] | 
 def _checked_arguments(cls: type[ReuseStrategy], settings: dict[str, object]) -> dict[str, object]:
     """A strategy's constructor arguments, checked against its signature and annotations."""
     hints = typing.get_type_hints(cls.__init__)
-    known = [name for name in inspect.signature(cls.__init__).parameters if name != "self"]
+    known = strategy_setting_names(cls.name)
     for key, value in settings.items():
         if key not in known:
             raise ValueError(f"unknown setting {key!r} for strategy {cls.name!r}; known: {', '.join(known) or 'none'}")

@@ -1,0 +1,70 @@
+"""The KV engine's settings: what may be reused across steps besides the strategy's plan.
+
+One frozen, validated config per controller (``model.freqcache.configure(...)``); the strategy's
+own settings are :class:`~freqcache_hf.frequency.FrequencyConfig` (or a baseline's arguments).
+Every field is type-checked as the frequency settings are, and an unknown name is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+from freqcache_hf.validate import check_type
+
+# A 7B bf16 model's K/V are about 57 KB a token (28 layers x 4 KV heads x 128 x 2 x 2 bytes), 11 MB
+# for a 196-token frame: 4 GiB hold about 370 frames, and fit beside the 15 GB of weights on a 24 GB card.
+DEFAULT_MAX_BYTES = 4 * 2**30
+Location = Literal["device", "host"]
+
+
+@dataclass(frozen=True)
+class CacheConfig:
+    """Settings of the KV engine (``model.freqcache.configure(...)``).
+
+    Attributes:
+        max_bytes: the frame store's budget; 0 turns it off (only images of the last prompt are
+            then carried, from the last prompt's K/V).
+        location: ``"device"`` (the store beside the model) or ``"host"`` (host memory, pinned on CUDA).
+        max_depth: the deepest approximation a reused image or token may reach (see
+            :mod:`freqcache_hf.kv.depth`); past it, it is recomputed. None: no bound.
+        reuse_history: move images seen earlier in the session to their new position (off: only
+            the exact prefix and the current frame are reused).
+        max_text_edit: text may change by this many tokens beside an image without a restart
+            (matching rule 3 of :mod:`freqcache_hf.kv.matching`).
+        max_vision_frames: vision features kept per session, least recently used out first (a
+            7B model's 196-token frame is about 1.4 MB in bf16).
+    """
+
+    max_bytes: int = DEFAULT_MAX_BYTES
+    location: Location = "device"
+    max_depth: int | None = None
+    reuse_history: bool = True
+    max_text_edit: int = 16
+    max_vision_frames: int = 256
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for field in dataclasses.fields(self):
+            value = check_type(f"cache setting {field.name}", getattr(self, field.name), hints[field.name])
+            object.__setattr__(self, field.name, value)
+        for name, low in (("max_bytes", 0), ("max_depth", 0), ("max_text_edit", 0), ("max_vision_frames", 1)):
+            value = getattr(self, name)
+            if value is not None and value < low:
+                raise ValueError(f"cache setting {name} must be at least {low}, got {value}")
+
+    def replace(self, settings: Mapping[str, object]) -> CacheConfig:
+        """A copy with ``settings`` applied, every name and value checked."""
+        known = setting_names()
+        for name in settings:
+            if name not in known:
+                raise ValueError(f"unknown cache setting {name!r}; known: {', '.join(known)}")
+        return dataclasses.replace(self, **settings)  # type: ignore[arg-type]
+
+
+def setting_names() -> list[str]:
+    """Every field of :class:`CacheConfig`."""
+    return [field.name for field in dataclasses.fields(CacheConfig)]

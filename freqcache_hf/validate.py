@@ -1,0 +1,43 @@
+"""Type checks of user settings against their annotations, shared by every config of the package.
+
+Pure Python: the frequency configs, the cache config and the strategies' own arguments all check
+their values here, so that one kind of wrong value gets one kind of message wherever it is given.
+"""
+
+from __future__ import annotations
+
+import math
+import types
+import typing
+from typing import Literal
+
+
+def check_type(name: str, value: object, expected: object) -> object:
+    """``value`` if it has the annotated type ``expected`` (bool, int, float, a Literal of strings,
+    or a union of them with None; an int given for a float becomes a float; numbers must be
+    finite), else a ValueError that begins with ``name``."""
+    options = typing.get_args(expected) if isinstance(expected, types.UnionType) else (expected,)
+    for option in options:
+        if option is type(None) and value is None:
+            return value
+        if typing.get_origin(option) is Literal and isinstance(value, str) and value in typing.get_args(option):
+            return value
+        if option is bool and isinstance(value, bool):
+            return value
+        if option is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if option is float and isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+            return float(value)
+    raise ValueError(f"{name} must be {_describe(options)}, got {value!r}")
+
+
+def _describe(options: tuple[object, ...]) -> str:
+    words = []
+    for option in options:
+        if typing.get_origin(option) is Literal:
+            words.append("one of " + ", ".join(repr(v) for v in typing.get_args(option)))
+        elif option is type(None):
+            words.append("null")
+        else:
+            words.append({bool: "true or false", int: "an integer", float: "a finite number"}.get(option, str(option)))
+    return " or ".join(words)
