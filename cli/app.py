@@ -21,7 +21,7 @@ from typer.exceptions import TyperException
 
 from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.cli.checks import RunError, parse_settings, parse_size
-from freqcache_hf.cli.table import SPEEDUP_NOTE
+from freqcache_hf.cli.table import SPEEDUP_NOTE, plural
 
 app = typer.Typer(
     help="FreqCache for Qwen2.5-VL navigation models.", pretty_exceptions_enable=False,
@@ -29,6 +29,7 @@ app = typer.Typer(
 )  # fmt: skip
 
 USAGE_ERROR = 2
+INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C (SIGINT)
 DEMO_INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 RANDOM_WEIGHTS_NOTE = (
     "agree: the answer equals the stock model's on the same prompt; with random weights this says whether reuse "
@@ -198,15 +199,19 @@ def run(
         note = ", answers not shown (random weights)" if random_weights else ""
         print(f"freqcache run: strategy {strategy}, latency in ms{note}", flush=True)
         table.header()
+    interrupted = False
     try:
-        for record in run_steps(prepared, log):
-            records.append(record)
-            sink.write(record)
-            if table is not None:
-                table.row(record)
-            else:
-                print(json.dumps(record), flush=True)
-        summary = summarise(records, strategy)
+        try:
+            for record in run_steps(prepared, log):
+                records.append(record)
+                sink.write(record)
+                if table is not None:
+                    table.row(record)
+                else:
+                    print(json.dumps(record), flush=True)
+        except KeyboardInterrupt:  # Ctrl-C: the steps so far still get their summary
+            interrupted = True
+        summary = summarise(records, strategy, interrupted)
         sink.write(summary)
     except (RunError, FreqCacheError) as error:
         fail(str(error))
@@ -215,15 +220,21 @@ def run(
     finally:
         sink.close()
     if table is None:
-        print(json.dumps(summary))
+        print(json.dumps(summary), flush=True)
     else:
         print_summary(summary, random_weights=options.model is None)
+    if interrupted:
+        log(f"interrupted after {plural(len(records), 'step')}: the summary covers those")
+        raise typer.Exit(INTERRUPTED)
 
 
 def print_summary(summary: dict[str, Any], random_weights: bool) -> None:
+    if not summary["steps"]:
+        print(f"0 steps, strategy {summary['strategy']}" + (" (interrupted)" if summary.get("interrupted") else ""))
+        return
     latency = summary["latency_ms"]
     print(
-        f"{summary['steps']} steps, strategy {summary['strategy']}: mean reuse "
+        f"{plural(summary['steps'], 'step')}, strategy {summary['strategy']}: mean reuse "
         f"{100 * summary['mean_reuse_ratio']:.1f}% of visual tokens, {summary['flushes']} flushes, "
         f"{summary['restarts']} restarts"
     )
@@ -276,11 +287,14 @@ def bench(
     ] = None,
     device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
     out: Annotated[
-        Path, typer.Option(metavar="DIR", help="Folder for bench.json, bench.csv, steps.csv, bench.png.")
-    ] = Path("freqcache-bench"),
+        Path | None,
+        typer.Option(metavar="DIR", help="Write bench.json, bench.csv, steps.csv and bench.png here (default: none)."),
+    ] = None,
 ) -> None:
     """Compare strategies against full compute: reuse, speedup (none's step latency ÷ the strategy's,
     higher is faster), prefill FLOPs and fidelity per strategy."""
+    if not path.exists():  # answered before the seconds of torch's import
+        fail(f"{path} does not exist")
     from freqcache_hf.errors import FreqCacheError
 
     try:
@@ -303,7 +317,7 @@ def bench(
 
     columns = ("strategy", "reuse", "speedup", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
     steps = results["steps"]
-    print(f"freqcache bench: {steps} step{'s' if steps != 1 else ''}, {means_caption(results)}")
+    print(f"freqcache bench: {plural(steps, 'step')}, {means_caption(results)}")
     print(f"({SPEEDUP_NOTE}, median over the steps; FLOPs: prefill FLOPs ÷ full compute's; analysis: ms)")
     print(" ".join(f"{name:>10}" if k else f"{name:<22}" for k, name in enumerate(columns)))
     for name, values in results["strategies"].items():
@@ -313,7 +327,10 @@ def bench(
             f"{values['hidden_cosine']:.4f}", f"{values['analysis_ms']:.2f}", str(values["flushes"]),
         ]  # fmt: skip
         print(" ".join([f"{name:<22}", *(f"{cell:>10}" for cell in cells)]))
-    log(f"wrote {out / 'bench.json'}, {out / 'bench.csv'}, {out / 'steps.csv'}, {out / 'bench.png'}")
+    if out is None:
+        log("no files written (--out DIR keeps bench.json, bench.csv, steps.csv and bench.png)")
+    else:
+        log(f"wrote {out / 'bench.json'}, {out / 'bench.csv'}, {out / 'steps.csv'}, {out / 'bench.png'}")
 
 
 @app.command("eval")
@@ -423,7 +440,7 @@ def main() -> None:
     except typer.Exit as error:
         sys.exit(error.exit_code)
     except (typer.Abort, KeyboardInterrupt):
-        sys.exit(130)
+        sys.exit(INTERRUPTED)
     sys.exit(code if isinstance(code, int) else 0)
 
 

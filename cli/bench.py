@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from freqcache_hf.cli.checks import RunError, check_output_dir, check_strategy
+from freqcache_hf.cli.checks import RunError, check_output_dir, strategy_settings
 from freqcache_hf.cli.runner import RunOptions, check_options, load_model, processor_inputs, select_frames
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.names import NO_STRATEGY
@@ -40,31 +40,23 @@ class BenchOptions:
     prompt_template: str = "internnav"
     history: int | None = None  # None: 8 with history-capable templates, 0 with qwen
     device: str = "auto"
-    out_dir: Path = Path("freqcache-bench")
-    settings: dict[str, Any] = field(default_factory=dict)  # settings of the FreqCache family
+    out_dir: Path | None = None  # None: the table only, no files
+    settings: dict[str, Any] = field(default_factory=dict)  # ``--set``: KEY or STRATEGY.KEY -> value
 
     def run_options(self) -> RunOptions:
         """The model, input and prompt part, checked as ``freqcache run`` checks them."""
         return RunOptions(source=self.source, instruction=self.instruction, model=self.model, strategy=NO_STRATEGY,
-                          device=self.device, resize=self.resize, prompt_template=self.prompt_template,
-                          history=self.history)  # fmt: skip
+                          max_new_tokens=self.max_new_tokens, device=self.device, resize=self.resize,
+                          prompt_template=self.prompt_template, history=self.history)  # fmt: skip
 
-    def settings_for(self, name: str) -> dict[str, Any]:
-        from freqcache_hf.selection import STRATEGIES, FreqCacheStrategy
-
-        return self.settings if issubclass(STRATEGIES[name], FreqCacheStrategy) else {}
-
-    def check(self) -> RunOptions:
-        """Every check that needs no model; returns the checked run options."""
-        from freqcache_hf.selection import STRATEGIES
-
-        for name in self.strategies:
-            if name != NO_STRATEGY:
-                check_strategy(name, None, self.settings_for(name) if name in STRATEGIES else {})
+    def check(self) -> tuple[RunOptions, dict[str, dict[str, Any]]]:
+        """Every check that needs no model; returns the checked run options and each
+        strategy's own settings."""
+        per_strategy = strategy_settings(self.strategies, self.settings)
         check_output_dir(self.out_dir, "--out")
         run_options = self.run_options()
         check_options(run_options)
-        return run_options
+        return run_options, per_strategy
 
 
 def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float]:
@@ -93,22 +85,22 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
     from freqcache_hf.prompts import step_prompts
     from freqcache_hf.timing import timed_call
 
-    run_options = options.check()
+    run_options, per_strategy = options.check()
     names = [NO_STRATEGY] + [name for name in dict.fromkeys(options.strategies) if name != NO_STRATEGY]
     source = open_source(options.source, log)
     log(f"input: {source.description}")
+    frames = list(select_frames(source, options.stride, options.max_steps, options.resize))
+    if not frames:
+        raise RunError(f"no readable frame in {options.source}")
     model, processor, checkpoint = load_model(run_options, log)
     device = model.device
     try:
-        controllers = {name: make_controller(model, name, options.settings_for(name), checkpoint) for name in names[1:]}
+        controllers = {name: make_controller(model, name, per_strategy[name], checkpoint) for name in names[1:]}
     except FreqCacheError as error:
         raise RunError(str(error)) from error
     gen = {"max_new_tokens": options.max_new_tokens, "min_new_tokens": options.max_new_tokens, "do_sample": False,
            "output_logits": True, "output_hidden_states": True, "return_dict_in_generate": True}  # fmt: skip
 
-    frames = list(select_frames(source, options.stride, options.max_steps, options.resize))
-    if not frames:
-        raise RunError(f"no readable frame in {options.source}")
     prompts = step_prompts(options.prompt_template, options.instruction, run_options.num_history)
     inputs_per_step = [processor_inputs(processor, *prompts.step(image), {}).to(device) for _, image in frames]
 
@@ -139,12 +131,13 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
                              "analysis_ms": 0.0, **fidelity(reference, reference, prompt_length)})  # fmt: skip
             log(f"step {step} ({frames[step][0]}) done")
 
-    replay = {name: make_controller(model, name, options.settings_for(name), checkpoint) for name in names[1:]}
+    replay = {name: make_controller(model, name, per_strategy[name], checkpoint) for name in names[1:]}
     flops = count_prefill_flops(model, checkpoint, replay, inputs_per_step[: options.flops_steps], gen, log)
     for row in rows:
         row["latency_ms"] = statistics.median(latency[row["strategy"]][row["step"]])
     results = summarise_bench(names, rows, flops)
-    write_outputs(options.out_dir, results, rows)
+    if options.out_dir is not None:
+        write_outputs(options.out_dir, results, rows)
     return results
 
 

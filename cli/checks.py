@@ -168,6 +168,51 @@ def check_checkpoint(path: Path) -> None:
             raise RunError(f"{path} has no {kind} files (one of {', '.join(names)})")
 
 
+def strategy_settings(names: list[str], settings: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Each strategy's own settings from ``--set``: ``KEY=VALUE`` goes to every strategy of
+    ``names`` but none, ``STRATEGY.KEY=VALUE`` to that one alone. A setting that no strategy
+    would read, or that one it goes to does not read, is refused (never silently unused); the
+    values are checked by :func:`check_strategy`."""
+    from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, strategy_names, strategy_setting_names
+
+    unknown = [name for name in names if name != NO_STRATEGY and name not in STRATEGIES]
+    if unknown:
+        raise RunError(f"unknown strategy {unknown[0]!r}; valid: {', '.join(strategy_names())}")
+    cached = [name for name in dict.fromkeys(names) if name != NO_STRATEGY]
+    per_strategy: dict[str, dict[str, Any]] = {name: {} for name in cached}
+    for key, value in settings.items():
+        given = f"--set {key}={value if isinstance(value, str) else json.dumps(value)}"
+        scope, dot, setting = key.rpartition(".")
+        targets = [scope] if dot else cached
+        if dot and scope not in per_strategy:
+            known = scope in STRATEGIES or scope == NO_STRATEGY
+            raise RunError(f"{given}: {'that strategy is not run here' if known else 'no such strategy'} "
+                           f"(strategies here: {', '.join(names)})")  # fmt: skip
+        if not targets:
+            raise RunError(f"{given}: no strategy here reads settings (none runs the stock model)")
+        for name in targets:
+            if setting not in strategy_setting_names(name):
+                known = ", ".join(strategy_setting_names(name)) or "none"
+                hint = f"; give it to one strategy as STRATEGY.{setting}=VALUE" if len(targets) > 1 else ""
+                raise RunError(f"{given}: strategy {name!r} does not read {setting!r} (it reads: {known}){hint}")
+            per_strategy[name][setting] = value
+    for name, own in per_strategy.items():
+        check_strategy(name, None, own)
+    return per_strategy
+
+
+def check_answer_length(path: Path, max_new_tokens: int) -> None:
+    """``--max-new-tokens`` fits the positions of the checkpoint in ``path`` (read from its
+    ``config.json``, before the weights load), with room left for a prompt."""
+    config = json.loads((path / "config.json").read_text())
+    positions = config.get("text_config", {}).get("max_position_embeddings") or config.get("max_position_embeddings")
+    if positions and max_new_tokens >= positions:
+        raise RunError(
+            f"--max-new-tokens {max_new_tokens} passes the model's {positions} positions (max_position_embeddings), "
+            "with none left for the prompt"
+        )
+
+
 def check_strategy(strategy: str, preset: str | None, settings: dict[str, Any]) -> None:
     """The strategy exists and takes these settings; ``--preset``, if given, is its own."""
     from freqcache_hf import FreqCacheError

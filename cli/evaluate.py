@@ -26,8 +26,8 @@ from freqcache_hf.cli.checks import (
     check_checkpoint,
     check_output_dir,
     check_output_file,
-    check_strategy,
     parse_device,
+    strategy_settings,
 )
 from freqcache_hf.names import NO_STRATEGY
 
@@ -50,7 +50,7 @@ class EvalOptions:
     split: str = "test"
     seed: int = 0  # the first episode's index in the split; episodes seed .. seed + episodes - 1
     max_steps: int = 120  # the expert needs up to 79 on 60 test episodes
-    settings: dict[str, Any] = field(default_factory=dict)  # settings of the FreqCache family
+    settings: dict[str, Any] = field(default_factory=dict)  # ``--set``: KEY or STRATEGY.KEY -> value
     blank: bool = False
     level: int = 2
     system2: str = "answer"
@@ -66,9 +66,8 @@ class EvalOptions:
         return [NO_STRATEGY] + [name for name in dict.fromkeys(self.strategies) if name != NO_STRATEGY]
 
     def settings_for(self, name: str) -> dict[str, Any]:
-        from freqcache_hf.selection import STRATEGIES, FreqCacheStrategy
-
-        return self.settings if issubclass(STRATEGIES[name], FreqCacheStrategy) else {}
+        """Strategy ``name``'s own settings (``--set``, checked by ``check_eval_options``)."""
+        return strategy_settings(self.names, self.settings)[name]
 
     @property
     def model_dir(self) -> Path:
@@ -80,7 +79,6 @@ def check_eval_options(options: EvalOptions) -> None:
     from freqcache_hf.errors import FreqCacheError
     from freqcache_hf.navsim.pilot import PilotSettings
     from freqcache_hf.navsim.task import LEVELS, SPLIT_SIZES
-    from freqcache_hf.selection import STRATEGIES
 
     if options.split not in SPLITS:
         raise RunError(f"unknown --split {options.split!r}; choose one of: {', '.join(SPLITS)}")
@@ -111,8 +109,7 @@ def check_eval_options(options: EvalOptions) -> None:
             f"--seed {options.seed} --episodes {options.episodes} asks for episodes {options.seed}..{last}, but "
             f"split {options.split!r} has episodes 0..{size - 1}"
         )
-    for name in options.names[1:]:
-        check_strategy(name, None, options.settings_for(name) if name in STRATEGIES else {})
+    strategy_settings(options.names, options.settings)
     if options.model is None and not (default_policy_dir() / "config.json").is_file():
         raise RunError(f"the shipped policy is missing ({default_policy_dir()}); pass --model DIR")
     check_checkpoint(options.model_dir)
@@ -330,10 +327,10 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from freqcache_hf.cli.table import SPEEDUP_NOTE
+    from freqcache_hf.cli.table import SPEEDUP_NOTE, plural
 
-    title = (f"{options.episodes} {options.split} episodes from #{options.seed} at level {options.level}, "
-             f"max {options.max_steps} steps, System 2: {options.system2}")  # fmt: skip
+    title = (f"{plural(options.episodes, options.split + ' episode')} from #{options.seed} at level {options.level}, "
+             f"max {plural(options.max_steps, 'step')}, System 2: {options.system2}")  # fmt: skip
     caption = f"{SPEEDUP_NOTE} (generate time, summed over the decisions)"
     table = Table(title=title + (", blank frames" if options.blank else ""), caption=caption)
     columns = ("strategy", "SR", "1-goal", "2-step", "SPL", "NE m", "OS", "reuse", "current", "speedup", "agree",
@@ -361,8 +358,19 @@ def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]]
     outcome = {(r["index"], r["strategy"]): (r["success"], r["steps"]) for r in records}
     differs = [i for i in indices if len({outcome[i, name] for name in options.names}) > 1]
     chosen = (differs or indices)[0]
-    paths = {r["strategy"]: r["path"] for r in records if r["index"] == chosen}
-    trajectory_figure(make_episode(options.split, chosen), paths).save(options.out_dir / "trajectory.png")
+    shown = [r for r in records if r["index"] == chosen]
+    paths = {r["strategy"]: r["path"] for r in shown}
+    outcomes = {r["strategy"]: outcome_words(r) for r in shown}
+    trajectory_figure(make_episode(options.split, chosen), paths, outcomes).save(options.out_dir / "trajectory.png")
+
+
+def outcome_words(record: dict[str, Any]) -> str:
+    """How an episode ended, in words for the trajectory's legend."""
+    if record["success"]:
+        return "success"
+    if record["stopped"]:
+        return f"failure: stopped {record['ne']:.1f} m from the goal"
+    return "failure: ran out of steps"
 
 
 def relaunch(processes: int, argv: list[str]) -> int:

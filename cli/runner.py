@@ -16,12 +16,14 @@ from typing import TYPE_CHECKING, Any
 
 from freqcache_hf.cli.checks import (
     RunError,
+    check_answer_length,
     check_checkpoint,
     check_output_dir,
     check_output_file,
     check_strategy,
     parse_device,
     pixel_range,
+    strategy_settings,
 )
 from freqcache_hf.cli.frames import open_source
 
@@ -92,7 +94,8 @@ def check_options(options: RunOptions) -> None:
         raise RunError("--history needs --prompt-template internnav or internvla-n1")
     if options.dtype not in DTYPES:
         raise RunError(f"unknown dtype {options.dtype!r}; choose one of: {', '.join(DTYPES)}")
-    check_strategy(options.strategy, options.preset, options.settings)
+    check_strategy(options.strategy, options.preset, {})  # the name, and --preset against it
+    options.settings = strategy_settings([options.strategy], options.settings).get(options.strategy, {})
     if options.save_masks is not None and options.strategy == "none":
         raise RunError("--save-masks needs a cache strategy other than none")
     if options.model is not None:
@@ -113,6 +116,7 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
         log(f"model: the embedded {DEFAULT_SIZE} random Qwen2.5-VL checkpoint ({path})")
     else:
         path = options.model
+    check_answer_length(path, options.max_new_tokens)
     strategy = {}
     if options.strategy != "none":
         strategy = {"cache_strategy": options.strategy, "freqcache_config": options.settings or None}
@@ -132,34 +136,6 @@ def load_error(path: Path, error: Exception) -> str:
     """One line for a checkpoint that passed the file checks but does not load."""
     lines = str(error).strip().splitlines() or [""]
     return f"cannot load the checkpoint {path}: {type(error).__name__}: {lines[0]}"
-
-
-def mask_overlay(image: Image.Image, plan: Any, block: int = 28) -> Image.Image:
-    """The frame with its token grid coloured: reused green, edge (refreshed) yellow, other
-    recomputed red, as in the paper's Fig. 7. ``plan`` None (step 0, or any step the strategy
-    made no plan for: a full recompute): every token recomputed."""
-    from PIL import Image, ImageDraw
-
-    overlay = Image.new("RGBA", image.size, (0, 0, 0, 0))
-    draw = ImageDraw.Draw(overlay)
-    if plan is None:
-        h, w = max(1, image.height // block), max(1, image.width // block)
-        reuse = [[False] * w for _ in range(h)]
-    else:
-        h, w = plan.reuse_mask.shape
-        reuse = plan.reuse_mask.tolist()
-    details = getattr(plan, "details", None)
-    edges = details.edge_mask.tolist() if details is not None else [[False] * w for _ in range(h)]
-    for i in range(h):
-        for j in range(w):
-            if reuse[i][j]:
-                colour = (0, 200, 0, 90)
-            elif edges[i][j]:
-                colour = (255, 210, 0, 110)
-            else:
-                colour = (220, 0, 0, 70)
-            draw.rectangle([j * block, i * block, (j + 1) * block - 1, (i + 1) * block - 1], fill=colour)
-    return Image.alpha_composite(image.convert("RGBA"), overlay).convert("RGB")
 
 
 @dataclass
@@ -207,8 +183,16 @@ def prepare(options: RunOptions, log: Callable[[str], None]) -> Prepared:
     check_options(options)
     source = open_source(options.source, log)
     log(f"input: {source.description}")
+    check_readable(source, options)
     model, processor, _ = load_model(options, log)
     return Prepared(options, source, model, processor)
+
+
+def check_readable(source: Any, options: RunOptions) -> None:
+    """At least one frame of ``source`` decodes, found before the model loads and the table
+    starts (a folder of damaged images fails here, each skipped one warned of)."""
+    if next(select_frames(source, options.stride, 1, None), None) is None:
+        raise RunError(f"no readable frame in {options.source}")
 
 
 def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, Any]]:
@@ -216,6 +200,7 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
     summary with :func:`summarise`."""
     import torch
 
+    from freqcache_hf.cli.plot import mask_figure
     from freqcache_hf.prompts import step_prompts
     from freqcache_hf.session import StepRecord
     from freqcache_hf.timing import timed_call
@@ -249,8 +234,8 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
             }
         if options.save_masks is not None and controller.last_frame is not None:
             # One PNG per step: without a plan (step 0, a full recompute) every token is red.
-            image = _as_image(controller.last_frame)
-            mask_overlay(image, controller.last_plan).save(options.save_masks / f"step{step:04d}.png")
+            figure = mask_figure(_as_image(controller.last_frame), controller.last_plan, step, options.resize)
+            figure.save(options.save_masks / f"step{step:04d}.png")
         produced = True
         yield row
     if not produced:
@@ -265,9 +250,12 @@ def _as_image(frame: Any) -> Image.Image:
     return Image.fromarray(array)
 
 
-def summarise(records: list[dict[str, Any]], strategy: str) -> dict[str, Any]:
+def summarise(records: list[dict[str, Any]], strategy: str, interrupted: bool = False) -> dict[str, Any]:
     """The closing record: mean reuse, flushes and restarts, p50/p95 step latency and, when
-    compared, the speedup."""
+    compared, the speedup; ``interrupted`` marks a run stopped before its last frame (Ctrl-C),
+    whose figures cover the steps it finished."""
+    if not records:
+        return {"type": "summary", "strategy": strategy, "steps": 0, "interrupted": interrupted}
     totals = sorted(r["latency_ms"]["total"] for r in records)
 
     def percentile(q: float) -> float:
@@ -281,6 +269,7 @@ def summarise(records: list[dict[str, Any]], strategy: str) -> dict[str, Any]:
         "flushes": sum(1 for r in records if r["flushed"]),
         "restarts": sum(1 for r in records if r["full_recompute"] == "text changed"),
         "latency_ms": {"p50": percentile(0.5), "p95": percentile(0.95)},
+        "interrupted": interrupted,
     }
     compared = [r["compare"] for r in records if "compare" in r]
     if compared:

@@ -22,6 +22,11 @@ MIN_OUTPUT = 8
 SPEEDUP_NOTE = "speedup: stock latency ÷ the strategy's, higher is faster"
 
 
+def plural(count: int, noun: str) -> str:
+    """``1 step``, ``2 steps``, ``0 steps``."""
+    return f"{count} {noun}{'' if count == 1 else 's'}"
+
+
 def _number(value: Any, spec: str) -> str:
     return "–" if value is None else format(value, spec)
 

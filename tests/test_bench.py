@@ -60,9 +60,15 @@ def test_none_is_exact(tiny_model_dir, tmp_path):
     )
 
 
+EDGE_READERS = ("freqcache", "freqcache-paper", "freqcache-no-migration")  # freqcache-no-edge has no edge_lambda
+
+
 @pytest.mark.parametrize(
     "settings",
-    [{"alpha_min": 0.0, "alpha_max": 0.0}, {"alpha_min": 1.0, "alpha_max": 1.0, "edge_lambda": 1e9}],
+    [
+        {"alpha_min": 0.0, "alpha_max": 0.0},
+        {"alpha_min": 1.0, "alpha_max": 1.0, **{f"{name}.edge_lambda": 1e9 for name in EDGE_READERS}},
+    ],
     ids=["nothing reused", "everything reused"],
 )
 def test_identical_frames_are_exact_for_the_freqcache_family(tiny_model_dir, tmp_path, settings):

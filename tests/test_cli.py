@@ -71,7 +71,7 @@ def test_the_json_record_is_the_step_record(runner, tiny_model_dir, tmp_path):
 
     result = invoke(runner, tiny_model_dir, frames_folder(tmp_path, 2), "-i", "Go.", "--format", "json")
     step = json_records(result.stdout)[1]
-    fields = set(StepRecord.__dataclass_fields__) | {"reuse_ratio", "image_sources"}
+    fields = set(StepRecord.__dataclass_fields__) | {"reuse_ratio", "image_sources", "recomputed"}
     assert set(step) == fields | {"type", "frame", "output"}
 
 
@@ -222,10 +222,11 @@ def test_checkpoint_that_is_not_qwen(runner, tmp_path):
 
 def test_bad_setting(runner, tiny_model_dir):
     one_line_error(
-        invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--set", "speed=11"), "unknown FreqCache setting 'speed'"
+        invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--set", "speed=11"),
+        "strategy 'freqcache' does not read 'speed'",
     )
     one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--strategy", "visual", "--set", "speed=1"),
-                   "unknown setting 'speed' for strategy 'visual'")  # fmt: skip
+                   "strategy 'visual' does not read 'speed' (it reads: threshold, top_k, block_size)")  # fmt: skip
     one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--alpha-max", "3"), "alpha_max")
 
 
@@ -288,7 +289,7 @@ def checkpoint_without(tiny_model_dir, tmp_path, *patterns) -> Path:
         (["--device", "tpu"], "unknown --device 'tpu'; use auto, cpu, cuda or cuda:N"),
         (["--device", "cuda:x"], "unknown --device 'cuda:x'"),
         (["--set", "tau_mig=abc"], "FreqCache setting tau_mig must be a finite number, got 'abc'"),
-        (["--set", "nosuch=1"], "unknown FreqCache setting 'nosuch'"),
+        (["--set", "nosuch=1"], "strategy 'freqcache' does not read 'nosuch'"),
         (
             ["--strategy", "freqcache", "--preset", "paper"],
             "uses the 'default' preset; for 'paper', --strategy freqcache-paper",

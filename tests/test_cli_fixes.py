@@ -228,8 +228,9 @@ def test_kl_ticks_are_whole_decades(values):
     from freqcache_hf.cli.plot import log_kl_axis
 
     logs, (low, high), ticks = log_kl_axis(values)
-    assert all(re.fullmatch(r"0|1e-?\d+", label) for _, label in ticks), ticks
-    assert all(low <= value <= high for value, _ in ticks) and all(low <= y <= high for y in logs)
+    assert all(re.fullmatch(r"1e-?\d+", label) for _, label in ticks), ticks
+    assert all(low <= value <= high for value, _ in ticks) and all(low <= y <= high for y in logs if y is not None)
+    assert [y is None for y in logs] == [v < 1e-9 for v in values]  # exact values are drawn apart, not as a decade
     assert 2 <= len(ticks) <= 7
 
 
@@ -237,9 +238,10 @@ def test_bench_figure_draws_coinciding_strategies(tmp_path):
     from freqcache_hf.cli.plot import bench_figure
 
     names = ["none", "freqcache", "freqcache-paper", "freqcache-no-edge", "visual", "naive-freq"]
+    values = {"median_latency_ms": 12.0, "speedup": 1.0}
     results = {"steps": 3, "measured_steps": [1, 2],
                "strategies": {name: {"mean_reuse": 0.0 if name == "none" else 0.1, "kl_mean": 0.0 if name == "none"
-                                     else 1e-3} for name in names}}  # fmt: skip
+                                     else 1e-3, **values} for name in names}}  # fmt: skip
     rows = [{"strategy": name, "step": step, "latency_ms": 10.0 + step} for name in names for step in range(3)]
     assert bench_figure(results, rows).size == (1280, 420)
 
@@ -326,7 +328,7 @@ def test_save_masks_writes_step_0_all_recomputed(runner, tiny_model_dir, tmp_pat
     assert sorted(p.name for p in masks.iterdir()) == ["step0000.png", "step0001.png"]
     import numpy as np
 
-    from freqcache_hf.cli.runner import mask_overlay
+    from freqcache_hf.cli.plot import mask_overlay
 
     plain = Image.new("RGB", (56, 28), (100, 100, 100))
     red = np.asarray(mask_overlay(plain, None), dtype=int)

@@ -13,7 +13,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_pyproject_lists_every_package():
     setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     on_disk = {".".join(path.parent.relative_to(ROOT).parts) for path in (ROOT / "freqcache_hf").rglob("__init__.py")}
-    assert set(setuptools["packages"]) == on_disk | {"freqcache_hf.cli"}
+    # The data folders hold no code; listed so that setuptools does not warn they would be ignored.
+    data = {"freqcache_hf.data", "freqcache_hf.data.frames"}
+    assert set(setuptools["packages"]) == on_disk | {"freqcache_hf.cli"} | data
     assert setuptools["package-dir"] == {"freqcache_hf.cli": "cli"}
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import io
 import os
 import sys
 from typing import Any
@@ -111,9 +112,11 @@ class NavWorld:
         mw = _miniworld()
         self.size = size
         self.objects: list[Any] = []  # the episode's objects as MiniWorld entities, set by reset
+        printed = io.StringIO()
         try:
-            # MiniWorld prints "Falling back to num_samples=..." on stdout, which belongs to the data.
-            with contextlib.redirect_stdout(sys.stderr):
+            # MiniWorld prints on stdout, which belongs to the data; its note that Mesa's EGL takes
+            # 4 multisamples rather than 8 comes with every start and says nothing to a user.
+            with contextlib.redirect_stdout(printed):
                 self.env = _env_class(mw)(
                     max_episode_steps=10**9, params=_params(mw), obs_width=size, obs_height=size, domain_rand=False
                 )
@@ -122,6 +125,10 @@ class NavWorld:
                 f"MiniWorld could not open a headless OpenGL context ({type(error).__name__}: {error}); it needs "
                 "libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 and PYGLET_HEADLESS=True before pyglet is imported"
             ) from error
+        finally:
+            for line in printed.getvalue().splitlines():
+                if not line.startswith("Falling back to num_samples="):
+                    print(line, file=sys.stderr)
 
     def reset(self, episode: Episode) -> np.ndarray:
         """Build ``episode``'s room and return the first view, ``(size, size, 3)`` uint8."""

@@ -1,0 +1,86 @@
+"""The pictures at the sizes the CLI writes: every strategy drawn and told apart, legends off the
+data, step 0 alone drawn as nothing to compare, masks with their legend and size."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from freqcache_hf.cli.plot import (
+    COLOURS,
+    PATH_COLOURS,
+    WIDTH,
+    bench_figure,
+    eval_figure,
+    mask_figure,
+    trajectory_figure,
+)
+
+NAMES = ["none", "freqcache", "freqcache-paper", "freqcache-no-edge", "visual", "naive-freq"]
+
+
+def has_colour(image: Image.Image, colour: tuple[int, int, int], box: tuple[int, int, int, int] | None = None) -> bool:
+    pixels = np.asarray(image.crop(box) if box else image)[..., :3]
+    return bool((np.abs(pixels.astype(int) - colour).sum(-1) <= 6).any())
+
+
+def bench_results(measured: list[int], kl: float = 1e-3) -> tuple[dict, list[dict]]:
+    strategies = {
+        name: {
+            "mean_reuse": 0.0 if name == "none" else 0.4,
+            "kl_mean": 0.0 if name == "none" else kl,
+            "median_latency_ms": 2730.0 if name == "none" else 1200.0,
+            "speedup": 2.3,
+        }
+        for name in NAMES
+    }  # fmt: skip  (every strategy but none on one point)
+    rows = [{"strategy": name, "step": step, "latency_ms": 10.0} for name in NAMES for step in range(3)]
+    return {"steps": 3, "measured_steps": measured, "strategies": strategies}, rows
+
+
+def test_coinciding_strategies_each_keep_a_visible_marker():
+    figure = bench_figure(*bench_results([1, 2]))
+    assert figure.size == (2 * WIDTH, 420)
+    left = (0, 0, WIDTH, 420)
+    for index, _ in enumerate(NAMES):
+        assert has_colour(figure, COLOURS[index], left), NAMES[index]  # drawn, not hidden under another
+
+
+def test_a_bench_of_step_0_alone_draws_no_points():
+    figure = bench_figure(*bench_results([0, 0], kl=5e-14))
+    plot_area = (110, 60, WIDTH - 24, 300)
+    assert not any(has_colour(figure, COLOURS[index], plot_area) for index in range(len(NAMES)))
+
+
+def test_eval_figure_draws_every_strategy_and_its_interval():
+    summaries = [{"strategy": name, "episodes": 40, "sr": 0.6, "mean_reuse": 0.3 * k, "current_reuse": 0.1 * k,
+                  "delta_sr": 0.0, "delta_sr_ci": [0.0, 0.0]} for k, name in enumerate(NAMES[:3])]  # fmt: skip
+    figure = eval_figure(summaries)
+    assert figure.size == (2 * WIDTH, 420)
+    for index in range(3):
+        assert has_colour(figure, COLOURS[index])
+
+
+def test_trajectory_shows_every_path_beside_equal_ones_and_a_legend():
+    from freqcache_hf.navsim.task import make_episode
+
+    episode = make_episode("test", 0)
+    path = [[episode.start[0], episode.start[1]], [episode.start[0] + 0.5, episode.start[1]]]
+    paths = {"none": path, "freqcache": path, "visual": path}
+    outcomes = {"none": "success", "freqcache": "success", "visual": "failure: ran out of steps"}
+    figure = trajectory_figure(episode, paths, outcomes)
+    room_bottom = 30 + int(1.45 * 70) + int(episode.depth * 70)
+    for colour in PATH_COLOURS[:2]:  # freqcache and visual, although on none's path
+        assert has_colour(figure, colour, (0, 0, figure.width, room_bottom))
+        assert has_colour(figure, colour, (0, room_bottom + 20, figure.width, figure.height))  # the legend
+
+
+@pytest.mark.parametrize("resized", [(384, 384), None])
+def test_masks_carry_their_legend_step_and_size(resized):
+    frame = Image.new("RGB", (392, 392), (120, 120, 120))
+    figure = mask_figure(frame, None, step=3, resized=resized)
+    assert figure.height == 392 + 40 and figure.width >= 392
+    strip = (0, 392, figure.width, 432)
+    for colour in ((0, 200, 0), (255, 210, 0), (230, 0, 0)):
+        assert has_colour(figure, colour, strip)
