@@ -349,6 +349,13 @@ def eval_command(
         list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the FreqCache strategies.")
     ] = None,
     blank: Annotated[bool, typer.Option(help="Show the policy grey frames (the control: vision must matter).")] = False,
+    blank_current: Annotated[
+        bool, typer.Option(help="Grey current view, real history frames (the control: history must not answer).")
+    ] = False,
+    history: Annotated[
+        int | None,
+        typer.Option(min=0, metavar="N", help="History frames per prompt (default: what the policy was trained with)."),
+    ] = None,
     level: Annotated[
         int, typer.Option(metavar="L", help="0: goal alone; 1: distractors sharing neither colour nor kind; 2: both.")
     ] = 2,
@@ -376,6 +383,7 @@ def eval_command(
     options = EvalOptions(
         model=model, strategies=[s.strip() for s in strategies.split(",") if s.strip()], episodes=episodes,
         split=str(getattr(split, "value", split)), seed=seed, max_steps=max_steps, blank=blank, level=level,
+        blank_current=blank_current, history=history,
         system2=system2, threads=threads, json_file=json_file, out_dir=out, device=device,
     )  # fmt: skip
     try:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from freqcache_hf.cli.checks import RunError, check_output_dir, strategy_settings
+from freqcache_hf.cli.checks import Arm, RunError, check_output_dir, parse_arms
 from freqcache_hf.cli.runner import RunOptions, check_options, load_model, processor_inputs, select_frames
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.names import NO_STRATEGY
@@ -49,14 +49,14 @@ class BenchOptions:
                           max_new_tokens=self.max_new_tokens, device=self.device, resize=self.resize,
                           prompt_template=self.prompt_template, history=self.history)  # fmt: skip
 
-    def check(self) -> tuple[RunOptions, dict[str, dict[str, Any]]]:
-        """Every check that needs no model; returns the checked run options and each
-        strategy's own settings."""
-        per_strategy = strategy_settings(self.strategies, self.settings)
+    def check(self) -> tuple[RunOptions, dict[str, Arm]]:
+        """Every check that needs no model; returns the checked run options and the arms (none
+        first)."""
+        arms = parse_arms([NO_STRATEGY, *self.strategies], self.settings)
         check_output_dir(self.out_dir, "--out")
         run_options = self.run_options()
         check_options(run_options)
-        return run_options, per_strategy
+        return run_options, arms
 
 
 def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float]:
@@ -81,12 +81,11 @@ def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float
 def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, Any]:
     """Run the benchmark and write JSON, CSV and PNG into ``options.out_dir``; return the results."""
     from freqcache_hf.cli.frames import open_source
-    from freqcache_hf.models.qwen2_5_vl import make_controller
     from freqcache_hf.prompts import step_prompts
     from freqcache_hf.timing import timed_call
 
-    run_options, per_strategy = options.check()
-    names = [NO_STRATEGY] + [name for name in dict.fromkeys(options.strategies) if name != NO_STRATEGY]
+    run_options, arms = options.check()
+    names = list(arms)
     source = open_source(options.source, log)
     log(f"input: {source.description}")
     frames = list(select_frames(source, options.stride, options.max_steps, options.resize))
@@ -95,7 +94,7 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
     model, processor, checkpoint = load_model(run_options, log)
     device = model.device
     try:
-        controllers = {name: make_controller(model, name, per_strategy[name], checkpoint) for name in names[1:]}
+        controllers = {name: arms[name].controller(model, checkpoint) for name in names[1:]}
     except FreqCacheError as error:
         raise RunError(str(error)) from error
     gen = {"max_new_tokens": options.max_new_tokens, "min_new_tokens": options.max_new_tokens, "do_sample": False,
@@ -131,7 +130,7 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
                              "analysis_ms": 0.0, **fidelity(reference, reference, prompt_length)})  # fmt: skip
             log(f"step {step} ({frames[step][0]}) done")
 
-    replay = {name: make_controller(model, name, per_strategy[name], checkpoint) for name in names[1:]}
+    replay = {name: arms[name].controller(model, checkpoint) for name in names[1:]}
     flops = count_prefill_flops(model, checkpoint, replay, inputs_per_step[: options.flops_steps], gen, log)
     for row in rows:
         row["latency_ms"] = statistics.median(latency[row["strategy"]][row["step"]])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
@@ -168,37 +169,72 @@ def check_checkpoint(path: Path) -> None:
             raise RunError(f"{path} has no {kind} files (one of {', '.join(names)})")
 
 
-def strategy_settings(names: list[str], settings: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Each strategy's own settings from ``--set``: ``KEY=VALUE`` goes to every strategy of
-    ``names`` but none, ``STRATEGY.KEY=VALUE`` to that one alone. A setting that no strategy
-    would read, or that one it goes to does not read, is refused (never silently unused); the
-    values are checked by :func:`check_strategy`."""
+@dataclass(frozen=True)
+class Arm:
+    """One arm of a comparison: its label, its strategy, the strategy's own settings and the KV
+    engine's (``CacheConfig`` fields, given to ``controller.configure``)."""
+
+    label: str
+    strategy: str
+    settings: dict[str, Any] = field(default_factory=dict)
+    cache: dict[str, Any] = field(default_factory=dict)
+
+    def controller(self, model: Any, checkpoint: Path) -> Any:
+        """A FreqCache controller of ``model`` for this arm (not for ``none``)."""
+        from freqcache_hf.models.qwen2_5_vl import make_controller
+
+        controller = make_controller(model, self.strategy, self.settings, checkpoint)
+        controller.configure(**self.cache)
+        return controller
+
+
+def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
+    """The arms of ``--strategies`` (``STRATEGY``, or ``LABEL=STRATEGY`` for a second arm of one
+    strategy) with ``--set`` shared out: ``KEY=VALUE`` goes to every arm but none,
+    ``LABEL.KEY=VALUE`` to that arm alone. A key is the strategy's setting or the KV engine's
+    (``max_depth``, ``max_bytes``, ...). A setting that no arm would read, or that an arm it goes
+    to does not read, is refused (never silently unused); the values are checked too."""
+    from freqcache_hf.kv.config import CacheConfig
+    from freqcache_hf.kv.config import setting_names as cache_names
     from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, strategy_names, strategy_setting_names
 
-    unknown = [name for name in names if name != NO_STRATEGY and name not in STRATEGIES]
-    if unknown:
-        raise RunError(f"unknown strategy {unknown[0]!r}; valid: {', '.join(strategy_names())}")
-    cached = [name for name in dict.fromkeys(names) if name != NO_STRATEGY]
-    per_strategy: dict[str, dict[str, Any]] = {name: {} for name in cached}
+    arms: dict[str, Arm] = {}
+    for entry in entries:
+        label, _, strategy = entry.rpartition("=")
+        label = label or strategy
+        if strategy != NO_STRATEGY and strategy not in STRATEGIES:
+            raise RunError(f"unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
+        if label in arms and arms[label].strategy != strategy:
+            raise RunError(f"two arms are labelled {label!r}: give one of them another LABEL=STRATEGY")
+        arms[label] = Arm(label, strategy)
+    cached = [arm for arm in arms.values() if arm.strategy != NO_STRATEGY]
     for key, value in settings.items():
         given = f"--set {key}={value if isinstance(value, str) else json.dumps(value)}"
         scope, dot, setting = key.rpartition(".")
-        targets = [scope] if dot else cached
-        if dot and scope not in per_strategy:
-            known = scope in STRATEGIES or scope == NO_STRATEGY
-            raise RunError(f"{given}: {'that strategy is not run here' if known else 'no such strategy'} "
-                           f"(strategies here: {', '.join(names)})")  # fmt: skip
-        if not targets:
-            raise RunError(f"{given}: no strategy here reads settings (none runs the stock model)")
-        for name in targets:
-            if setting not in strategy_setting_names(name):
-                known = ", ".join(strategy_setting_names(name)) or "none"
-                hint = f"; give it to one strategy as STRATEGY.{setting}=VALUE" if len(targets) > 1 else ""
-                raise RunError(f"{given}: strategy {name!r} does not read {setting!r} (it reads: {known}){hint}")
-            per_strategy[name][setting] = value
-    for name, own in per_strategy.items():
-        check_strategy(name, None, own)
-    return per_strategy
+        targets = [arms[scope]] if dot and scope in arms else cached
+        if dot and scope not in arms:
+            raise RunError(f"{given}: {scope!r} is not an arm here (arms: {', '.join(arms)})")
+        if not targets or targets[0].strategy == NO_STRATEGY:
+            raise RunError(f"{given}: no arm here reads settings (none runs the stock model)")
+        for arm in targets:
+            if setting in cache_names():
+                arm.cache[setting] = value
+            elif setting in strategy_setting_names(arm.strategy):
+                arm.settings[setting] = value
+            else:
+                known = ", ".join(strategy_setting_names(arm.strategy)) or "none"
+                hint = f"; give it to one arm as LABEL.{setting}=VALUE" if len(targets) > 1 else ""
+                raise RunError(
+                    f"{given}: strategy {arm.strategy!r} does not read {setting!r} (it reads: {known}; the cache: "
+                    f"{', '.join(cache_names())}){hint}"
+                )
+    for arm in cached:
+        check_strategy(arm.strategy, None, arm.settings)
+        try:
+            CacheConfig().replace(arm.cache)
+        except ValueError as error:
+            raise RunError(str(error)) from error
+    return arms
 
 
 def check_answer_length(path: Path, max_new_tokens: int) -> None:

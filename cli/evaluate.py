@@ -22,12 +22,13 @@ from typing import Any
 
 from freqcache_hf.bundled import DEFAULT_POLICY
 from freqcache_hf.cli.checks import (
+    Arm,
     RunError,
     check_checkpoint,
     check_output_dir,
     check_output_file,
+    parse_arms,
     parse_device,
-    strategy_settings,
 )
 from freqcache_hf.names import NO_STRATEGY
 
@@ -52,6 +53,8 @@ class EvalOptions:
     max_steps: int = 120  # the expert needs up to 79 on 60 test episodes
     settings: dict[str, Any] = field(default_factory=dict)  # ``--set``: KEY or STRATEGY.KEY -> value
     blank: bool = False
+    blank_current: bool = False  # the current view grey, history frames real
+    history: int | None = None  # history frames per prompt; None: the most the policy was trained with
     level: int = 2
     system2: str = "answer"
     pilot: dict[str, Any] = field(default_factory=dict)  # System 1's settings (PilotSettings)
@@ -61,17 +64,27 @@ class EvalOptions:
     device: str = "cpu"
 
     @property
-    def names(self) -> list[str]:
-        """``none`` first (the reference of ΔSR and of the latency ratio), each strategy once."""
-        return [NO_STRATEGY] + [name for name in dict.fromkeys(self.strategies) if name != NO_STRATEGY]
+    def arms(self) -> dict[str, Arm]:
+        """The arms by label, ``none`` first (the reference of ΔSR and of the speedup), each once,
+        with their settings (``--set``, checked by ``check_eval_options``)."""
+        return parse_arms([NO_STRATEGY, *self.strategies], self.settings)
 
-    def settings_for(self, name: str) -> dict[str, Any]:
-        """Strategy ``name``'s own settings (``--set``, checked by ``check_eval_options``)."""
-        return strategy_settings(self.names, self.settings)[name]
+    @property
+    def names(self) -> list[str]:
+        return list(self.arms)
 
     @property
     def model_dir(self) -> Path:
         return self.model if self.model is not None else default_policy_dir()
+
+    @property
+    def prompt(self) -> tuple[str, int]:
+        """System 2's prompt and history frames: the policy's own prompt, ``history`` frames (by
+        default the most it was trained with)."""
+        from freqcache_hf.navsim.policy import policy_prompt
+
+        prompt, trained = policy_prompt(self.model_dir)
+        return prompt, trained if self.history is None else self.history
 
 
 def check_eval_options(options: EvalOptions) -> None:
@@ -109,14 +122,29 @@ def check_eval_options(options: EvalOptions) -> None:
             f"--seed {options.seed} --episodes {options.episodes} asks for episodes {options.seed}..{last}, but "
             f"split {options.split!r} has episodes 0..{size - 1}"
         )
-    strategy_settings(options.names, options.settings)
+    options.arms  # noqa: B018  (parsing the arms checks them)
     if options.model is None and not (default_policy_dir() / "config.json").is_file():
         raise RunError(f"the shipped policy is missing ({default_policy_dir()}); pass --model DIR")
     check_checkpoint(options.model_dir)
+    check_history(options)
     if is_main_process():  # the only process that writes it (under accelerate, rank 0 holds its lock)
         check_output_file(options.json_file, "--json")
     check_output_dir(options.out_dir, "--out")
     options.device = parse_device(options.device)
+
+
+def check_history(options: EvalOptions) -> None:
+    """``--history`` within what the policy was trained with, and one blank control at a time."""
+    from freqcache_hf.navsim.policy import policy_prompt
+
+    if options.blank and options.blank_current:
+        raise RunError("--blank greys every frame and --blank-current the current view only: give one")
+    prompt, trained = policy_prompt(options.model_dir)
+    if options.history is not None and options.history > trained:
+        seen = "no history frames" if prompt == "goal" else f"up to {trained} history frames"
+        raise RunError(f"--history {options.history}: the policy in {options.model_dir} was trained with {seen}")
+    if options.blank_current and options.prompt[1] == 0:
+        raise RunError("--blank-current needs history frames (--history 1 or more): without them it is --blank")
 
 
 @dataclass
@@ -136,7 +164,6 @@ def load(options: EvalOptions) -> Loaded:
 
     from freqcache_hf.cli.runner import load_error
     from freqcache_hf.errors import FreqCacheError
-    from freqcache_hf.models.qwen2_5_vl import make_controller
     from freqcache_hf.navsim.policy import MapHeadReader, System2, answer_token_ids, load_map_head
     from freqcache_hf.navsim.world import TOKEN_GRID
 
@@ -145,9 +172,7 @@ def load(options: EvalOptions) -> Loaded:
         model = AutoModelForImageTextToText.from_pretrained(path).to(options.device).eval()
         processor = AutoProcessor.from_pretrained(path)
         answer_token_ids(processor.tokenizer, TOKEN_GRID)  # a policy's answers, before any step
-        controllers = {
-            name: make_controller(model, name, options.settings_for(name), path) for name in options.names[1:]
-        }
+        controllers = {name: arm.controller(model, path) for name, arm in options.arms.items() if name != NO_STRATEGY}
         map_reader = None
         if options.system2 == "map":
             head = load_map_head(path, model.config.get_text_config().hidden_size)
@@ -157,7 +182,9 @@ def load(options: EvalOptions) -> Loaded:
         raise RunError(str(error)) from error
     except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
         raise RunError(load_error(path, error)) from error
-    return Loaded(model, processor, controllers, System2(model, processor, options.blank), map_reader)
+    prompt, history = options.prompt
+    system2 = System2(model, processor, options.blank, prompt, history, options.blank_current)
+    return Loaded(model, processor, controllers, system2, map_reader)
 
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOptions) -> dict[str, Any]:
@@ -174,7 +201,9 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
         controller.reset()
     pilot = Pilot(episode.goal_names, TOKEN_GRID, PilotSettings(**options.pilot))
     system2, device = loaded.system2, loaded.model.device
+    system2.reset(episode.seed)  # every strategy draws the same phrases on the same steps
     steps: list[dict[str, float]] = []
+    first_change: dict[str, Any] = {}  # where the strategy's answer first differed from stock's
 
     def answer(generate: Any, inputs: Any) -> Any:
         if loaded.map_reader is not None:
@@ -182,7 +211,7 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
         return system2.answer(generate, inputs)
 
     def policy(state: Any) -> int:
-        inputs = system2.inputs(state.frames[-1], pilot.goal_name)
+        inputs = system2.inputs(state.frames, pilot.goal_name)
         generate = controller.generate if controller is not None else loaded.model.generate
         reading, ms = timed_call(lambda: answer(generate, inputs), device)
         if controller is None:
@@ -194,6 +223,8 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
         steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,
                       "current_reuse": current.n_reused / current.n_tokens,
                       "agree": float(reading.sighting == stock_reading.sighting)})  # fmt: skip
+        if reading.sighting != stock_reading.sighting and not first_change:
+            first_change.update(where_changed(record, len(steps) - 1))
         return pilot.act(reading, state.frames[-1])
 
     fields = goal_fields(episode)
@@ -209,7 +240,21 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOpt
         "agreement": statistics.mean(s["agree"] for s in steps),
         "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
         "decisions": len(steps), "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
+        "history": system2.history, "first_change": first_change or None,
     }  # fmt: skip
+
+
+def where_changed(record: Any, decision: int) -> dict[str, Any]:
+    """Where an answer that differs from stock's came from: the decision's index, the deepest
+    approximation among the prompt's K/V, and the reused tokens by source (``exact``, ``last
+    prompt``, ``store``, ``strategy``: the current view) with the current view's depth."""
+    reused: dict[str, int] = {}
+    for image in record.images:
+        if image.n_reused:
+            reused[image.source] = reused.get(image.source, 0) + image.n_reused
+    current = record.images[-1]
+    return {"decision": decision, "depth": max(image.depth for image in record.images), "reused": reused,
+            "current_reused": current.n_reused, "current_depth": current.depth}  # fmt: skip
 
 
 def run_episodes(
@@ -252,7 +297,7 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
     """One summary record per strategy: SR, SPL, NE, OS (overall and by instruction kind), mean
     reuse and agreement over all decisions, latency ratio, ΔSR against ``none`` with its paired
     95 % bootstrap interval."""
-    from freqcache_hf.navsim.stats import paired_bootstrap_ci
+    from freqcache_hf.navsim.stats import mcnemar_exact_p, paired_bootstrap_ci
 
     by_name = {name: [r for r in records if r["strategy"] == name] for name in names}
     reference = [float(r["success"]) for r in by_name[NO_STRATEGY]]
@@ -277,8 +322,26 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             "latency_ratio": sum(r["step_ms"] for r in rows) / sum(r["stock_ms"] for r in rows),
             "delta_sr": statistics.mean(success) - statistics.mean(reference),
             "delta_sr_ci": list(paired_bootstrap_ci(success, reference)),
+            "mcnemar_p": mcnemar_exact_p(success, reference),
+            **first_changes(rows),
         })  # fmt: skip
     return summaries
+
+
+def first_changes(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Over a strategy's episodes: how many had an answer differ from stock's, the median decision
+    of the first such answer, and the sources its reused tokens came from (episodes each)."""
+    firsts = [r["first_change"] for r in rows if r.get("first_change")]
+    sources: dict[str, int] = {}
+    for first in firsts:
+        for source in first["reused"]:
+            sources[source] = sources.get(source, 0) + 1
+    return {
+        "changed_episodes": len(firsts),
+        "first_change_decision": statistics.median(f["decision"] for f in firsts) if firsts else None,
+        "first_change_depth": statistics.median(f["depth"] for f in firsts) if firsts else None,
+        "first_change_sources": sources,
+    }
 
 
 def evaluate(options: EvalOptions) -> list[dict[str, Any]] | None:
@@ -332,9 +395,10 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
     title = (f"{plural(options.episodes, options.split + ' episode')} from #{options.seed} at level {options.level}, "
              f"max {plural(options.max_steps, 'step')}, System 2: {options.system2}")  # fmt: skip
     caption = f"{SPEEDUP_NOTE} (generate time, summed over the decisions)"
-    table = Table(title=title + (", blank frames" if options.blank else ""), caption=caption)
+    controls = ", blank frames" if options.blank else ", current view blank" if options.blank_current else ""
+    table = Table(title=f"{title}, {plural(options.prompt[1], 'history frame')}{controls}", caption=caption)
     columns = ("strategy", "SR", "1-goal", "2-step", "SPL", "NE m", "OS", "reuse", "current", "speedup", "agree",
-               "ΔSR [95% CI]")  # fmt: skip
+               "ΔSR [95% CI]", "McNemar p", "changed: at, depth")  # fmt: skip
     for column in columns:
         table.add_column(column, justify="left" if column == "strategy" else "right")
     for s in summaries:
@@ -343,8 +407,17 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
         table.add_row(s["strategy"], f"{s['sr']:.2f}", *by_kind, f"{s['spl']:.2f}", f"{s['ne']:.2f}", f"{s['os']:.2f}",
                       f"{s['mean_reuse']:.3f}", f"{s['current_reuse']:.3f}", f"{s['speedup']:.2f}x",
                       f"{s['agreement']:.3f}",
-                      f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]")  # fmt: skip
-    Console(width=140).print(table)
+                      f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]", f"{s['mcnemar_p']:.2f}",
+                      change_cell(s))  # fmt: skip
+    Console(width=170).print(table)
+
+
+def change_cell(summary: dict[str, Any]) -> str:
+    """``episodes changed: median decision of the first change, its median depth``."""
+    if not summary["changed_episodes"]:
+        return "0"
+    return (f"{summary['changed_episodes']}: {summary['first_change_decision']:g}, "
+            f"{summary['first_change_depth']:g}")  # fmt: skip
 
 
 def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]], options: EvalOptions) -> None:

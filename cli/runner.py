@@ -21,9 +21,9 @@ from freqcache_hf.cli.checks import (
     check_output_dir,
     check_output_file,
     check_strategy,
+    parse_arms,
     parse_device,
     pixel_range,
-    strategy_settings,
 )
 from freqcache_hf.cli.frames import open_source
 
@@ -59,7 +59,8 @@ class RunOptions:
     model: Path | None = None
     strategy: str = "freqcache"
     preset: str | None = None
-    settings: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)  # the strategy's (``--set``, split by check_options)
+    cache: dict[str, Any] = field(default_factory=dict)  # the KV engine's (``--set max_depth=...``)
     stride: int = 1
     max_steps: int | None = None
     max_new_tokens: int = 8
@@ -95,7 +96,8 @@ def check_options(options: RunOptions) -> None:
     if options.dtype not in DTYPES:
         raise RunError(f"unknown dtype {options.dtype!r}; choose one of: {', '.join(DTYPES)}")
     check_strategy(options.strategy, options.preset, {})  # the name, and --preset against it
-    options.settings = strategy_settings([options.strategy], options.settings).get(options.strategy, {})
+    arm = parse_arms([options.strategy], options.settings)[options.strategy]
+    options.settings, options.cache = arm.settings, arm.cache
     if options.save_masks is not None and options.strategy == "none":
         raise RunError("--save-masks needs a cache strategy other than none")
     if options.model is not None:
@@ -129,6 +131,8 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
         raise RunError(load_error(path, error)) from error
     model = model.to(options.device).eval()
+    if options.cache:
+        model.freqcache.configure(**options.cache)  # checked with the options
     return model, processor, path
 
 

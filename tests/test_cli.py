@@ -226,7 +226,7 @@ def test_bad_setting(runner, tiny_model_dir):
         "strategy 'freqcache' does not read 'speed'",
     )
     one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--strategy", "visual", "--set", "speed=1"),
-                   "strategy 'visual' does not read 'speed' (it reads: threshold, top_k, block_size)")  # fmt: skip
+                   "does not read 'speed' (it reads: threshold, top_k, block_size; the cache")  # fmt: skip
     one_line_error(invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Go.", "--alpha-max", "3"), "alpha_max")
 
 

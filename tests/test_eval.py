@@ -153,6 +153,6 @@ def test_the_shipped_policy_is_what_the_readmes_four_train_policy_stages_make():
     stages = [first, second, lookalikes, lookalikes]
     record = json.loads((DEFAULT_POLICY / "training.json").read_text())
     for settings in reversed(stages):
-        assert record["settings"] == dataclasses.asdict(settings)
+        assert TrainSettings(**record["settings"]) == settings  # settings added since take their defaults
         record = record.get("init")
     assert record is None  # the first stage started from random weights

@@ -77,7 +77,7 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
     maps[0, 4, 1] = True
     batches = Batches(Demonstrations([frames], [(0, 1, "red box")], maps), processor)
     batch = batches.make([0], [False])
-    theirs = System2(ON_CPU, processor).inputs(frames[1], "red box")
+    theirs = System2(ON_CPU, processor).inputs([frames[1]], "red box")
     prompt = theirs["input_ids"].shape[1]
     assert set(theirs) == set(batches.model_inputs(batch))
     for name, value in batches.model_inputs(batch).items():
@@ -118,7 +118,7 @@ def test_system2_answers_only_in_its_grammar(policy_model_dir):
     model = AutoModelForImageTextToText.from_pretrained(policy_model_dir).eval()
     system2 = System2(model, processor)
     for value in (10, 90, 200):
-        inputs = system2.inputs(np.full((168, 168, 3), value, dtype=np.uint8), "red box")
+        inputs = system2.inputs([np.full((168, 168, 3), value, dtype=np.uint8)], "red box")
         answer = system2.answer(model.generate, inputs)
         sighting = answer.sighting
         assert sighting is None or (0 <= sighting[0] < 6 and 0 <= sighting[1] < 6)
@@ -131,9 +131,9 @@ def test_blank_views_are_grey(policy_model_dir):
     from freqcache_hf.navsim.policy import System2
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
-    grey = System2(ON_CPU, processor).inputs(np.full((168, 168, 3), 128, np.uint8), "red box")
+    grey = System2(ON_CPU, processor).inputs([np.full((168, 168, 3), 128, np.uint8)], "red box")
     noise = np.random.default_rng(0).integers(0, 256, (168, 168, 3), dtype=np.uint8)
-    blank = System2(ON_CPU, processor, blank=True).inputs(noise, "red box")
+    blank = System2(ON_CPU, processor, blank=True).inputs([noise], "red box")
     torch.testing.assert_close(blank["pixel_values"], grey["pixel_values"])
 
 

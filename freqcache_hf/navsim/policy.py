@@ -1,8 +1,13 @@
 """System 2: a Qwen2.5-VL checkpoint that answers, as generated text, where the named goal is in
 the current view (``sighting.py``), built the way InternVLA-N1's System 2 answers its pixel goal.
 
-The prompt is the goal ("go to the red box"), then the current view; no history frames (the
-task needs none: System 1 keeps what state there is). The answer is decoded greedily and
+Two prompts, the one a policy was trained on being recorded in its ``training.json``
+(``policy_prompt``): ``goal``, the goal ("go to the red box") then the current view, as the
+policies before history frames were trained; and ``internnav``, InternNav's System-2 prompt
+(``freqcache_hf.prompts.internnav_messages``: its task text with the instruction, up to
+``history`` earlier views after "These are your historical observations:", sampled as InternNav
+samples them, then a phrase drawn at random and the current view). Either way the answer is
+about the current view alone. The answer is decoded greedily and
 constrained to the answer's grammar (a row digit then a column digit, or ``none``), as a robot's
 controller parses its model's output; an untrained model then still drives, which the tests need.
 How sure the answer is comes from the same call: the first answer token's log-odds of a row
@@ -17,8 +22,10 @@ than the answer does (README, "Closed loop").
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Callable
+import random
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,14 +35,37 @@ from PIL import Image
 
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.sighting import NONE_WORD, Answer, parse_answer, sighting_from_map
+from freqcache_hf.prompts import internnav_messages, sample_history
 
 MAP_HEAD_FILE = "map_head.safetensors"
 MAX_ANSWER_TOKENS = 2
+PROMPTS = ("goal", "internnav")  # see the module docstring
+MAX_HISTORY = 8  # InternNav's default num_history
 
 
 def goal_messages(goal_name: str) -> list[dict]:
-    """System 2's prompt: the goal, then the current view."""
+    """The ``goal`` prompt: the goal, then the current view."""
     return [{"role": "user", "content": [{"type": "text", "text": f"go to the {goal_name}"}, {"type": "image"}]}]
+
+
+def system2_messages(goal_name: str, prompt: str, n_history: int, rng: random.Random) -> list[dict]:
+    """System 2's messages for one step: ``n_history`` history image slots (``internnav`` only),
+    then the current view's, which is always the last image."""
+    if prompt == "goal":
+        if n_history:
+            raise FreqCacheError("the goal prompt has no history frames: a policy trained on it sees the current view")
+        return goal_messages(goal_name)
+    if prompt == "internnav":
+        return internnav_messages(f"go to the {goal_name}", n_history, rng)
+    raise FreqCacheError(f"unknown System 2 prompt {prompt!r}; choose one of: {', '.join(PROMPTS)}")
+
+
+def policy_prompt(model_dir: Path) -> tuple[str, int]:
+    """The prompt and the most history frames a policy was trained with, from its
+    ``training.json`` (``goal`` and 0 for one trained before history frames, or without a record)."""
+    path = Path(model_dir) / "training.json"
+    settings = json.loads(path.read_text()).get("settings", {}) if path.is_file() else {}
+    return str(settings.get("prompt", "goal")), int(settings.get("max_history", 0))
 
 
 def answer_token_ids(tokenizer: Any, grid: tuple[int, int]) -> dict[str, int]:
@@ -84,18 +114,44 @@ def view_grid(inputs: Any) -> tuple[int, int]:
 
 class System2:
     """The policy checkpoint as System 2: its inputs for a step and its answer (a sighting).
-    ``blank`` shows it grey views of the same size (the control that shows vision is used)."""
 
-    def __init__(self, model: Any, processor: Any, blank: bool = False) -> None:
-        self.model, self.processor, self.blank = model, processor, blank
+    ``prompt`` and ``history`` say how the step's prompt is built (see the module docstring);
+    ``blank`` shows it grey views of the same size, every frame (the control that shows vision
+    is used), ``blank_current`` only the current view, history frames real (the control that
+    shows no history frame answers for the current view). ``reset(seed)`` starts an episode:
+    the phrase before the current view is drawn from that seed, so runs repeat."""
+
+    def __init__(self, model: Any, processor: Any, blank: bool = False, prompt: str = "goal", history: int = 0,
+                 blank_current: bool = False) -> None:  # fmt: skip
+        system2_messages("a goal", prompt, history, random.Random(0))  # checks the combination
+        self.model, self.processor, self.blank, self.blank_current = model, processor, blank, blank_current
+        self.prompt, self.history = prompt, history
         self.tokenizer = processor.tokenizer
+        self.rng = random.Random(0)
         self._generate_kwargs: dict[tuple[int, int], dict[str, Any]] = {}  # per grid, built once
 
-    def inputs(self, view: np.ndarray, goal_name: str) -> Any:
-        """Processor inputs (batch of one) asking where ``goal_name`` is in ``view``, on the model's device."""
-        view = np.full_like(view, 128) if self.blank else view
-        text = self.processor.apply_chat_template(goal_messages(goal_name), add_generation_prompt=True)
-        inputs = self.processor(text=[text], images=[Image.fromarray(view)], return_tensors="pt")
+    def reset(self, seed: int) -> None:
+        """A new episode: the drawn phrases start again from ``seed``."""
+        self.rng = random.Random(seed)
+
+    def step_images(self, frames: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """The step's images: up to ``history`` of the earlier views, sampled as InternNav
+        samples them (``sample_history``), then the current view (the last of ``frames``)."""
+        history = [frames[i] for i in sample_history(len(frames) - 1, self.history)]
+        current = frames[-1]
+        if self.blank or self.blank_current:
+            current = np.full_like(current, 128)
+        if self.blank:
+            history = [np.full_like(view, 128) for view in history]
+        return [*history, current]
+
+    def inputs(self, frames: Sequence[np.ndarray], goal_name: str) -> Any:
+        """Processor inputs (batch of one) asking where ``goal_name`` is in the current view (the
+        last of ``frames``, the episode's views so far), on the model's device."""
+        images = self.step_images(frames)
+        messages = system2_messages(goal_name, self.prompt, len(images) - 1, self.rng)
+        text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
+        inputs = self.processor(text=[text], images=[Image.fromarray(view) for view in images], return_tensors="pt")
         return inputs.to(self.model.device)
 
     def generate_kwargs(self, inputs: Any) -> dict[str, Any]:
@@ -146,7 +202,8 @@ class MapHeadReader:
     def token_log_odds(self, inputs: Any) -> torch.Tensor:
         """(rows, cols): the head's log-odds, less the threshold's, for each current-view token."""
         outputs = self.model(**inputs, output_hidden_states=True)
-        positions = torch.nonzero(inputs["input_ids"][0] == self.image_token_id)[:, 0]
+        rows, cols = view_grid(inputs)
+        positions = torch.nonzero(inputs["input_ids"][0] == self.image_token_id)[-rows * cols :, 0]  # the current view
         logits = self.head(outputs.hidden_states[-1][0, positions]).squeeze(-1).float()
         return (logits - math.log(self.threshold / (1 - self.threshold))).reshape(view_grid(inputs))
 

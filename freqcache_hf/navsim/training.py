@@ -25,6 +25,12 @@ the mirroring are seeded, batch ``b`` is a function of ``(seed, b)`` alone, and 
 head, optimiser and schedule are kept every ``save_every`` batches with accelerate's
 ``save_state``; ``train(resume=...)`` loads them (``load_state``) and goes on at the next batch.
 
+History frames (``prompt="internnav"``): each sample is shown, before its view, the history
+InternNav would show at that step of its episode (``sample_history`` over the earlier views),
+with the count drawn per sample from 0 to ``max_history`` and the phrase before the current view
+drawn at random, so that one policy serves every history setting up to ``max_history``. The
+labels stay the current view's: a history frame never answers for it.
+
 Inputs are built as ``policy.System2.inputs`` builds them at evaluation; the image patches are cut
 here in torch (``patchify``, checked against the processor by the tests) because running
 Transformers' image processor on every sample costs more than the model.
@@ -46,10 +52,11 @@ import torch
 
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.navsim.expert import Expert
-from freqcache_hf.navsim.policy import MAP_HEAD_FILE, goal_messages
+from freqcache_hf.navsim.policy import MAP_HEAD_FILE, MAX_HISTORY, PROMPTS, system2_messages
 from freqcache_hf.navsim.rollout import goal_fields, run_episode
 from freqcache_hf.navsim.sighting import answer_text, sighting_from_map
 from freqcache_hf.navsim.task import FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
+from freqcache_hf.prompts import sample_history
 
 # What a look-alike may share with the named object, as indices into (colour, kind).
 LOOKALIKES = {"colour": (0,), "kind": (1,), "either": (0, 1)}
@@ -76,6 +83,8 @@ class TrainSettings:
     lookalike: str = "colour"  # what a look-alike shares with it: its colour, its kind or either
     kind_weight: float = 0.0  # weight of the per-token kind loss on the vision tokens (0: no kind head)
     save_every: int = 250  # batches between resumable states
+    prompt: str = "goal"  # System 2's prompt (policy.PROMPTS): the goal and the view, or InternNav's
+    max_history: int = 0  # history frames per sample drawn from 0 .. this (internnav only)
 
     def __post_init__(self) -> None:
         for name in ("noise", "mirror"):
@@ -89,6 +98,11 @@ class TrainSettings:
                 raise FreqCacheError(f"{name} must be 0 or more, not {getattr(self, name)}")
         if self.lookalike not in LOOKALIKES:
             raise FreqCacheError(f"lookalike must be one of {', '.join(LOOKALIKES)}, not {self.lookalike!r}")
+        if self.prompt not in PROMPTS:
+            raise FreqCacheError(f"prompt must be one of {', '.join(PROMPTS)}, not {self.prompt!r}")
+        if not 0 <= self.max_history <= (MAX_HISTORY if self.prompt == "internnav" else 0):
+            most = f"0 to {MAX_HISTORY}" if self.prompt == "internnav" else "0 with the goal prompt"
+            raise FreqCacheError(f"max_history must be {most}, not {self.max_history}")
 
 
 COLLECTION = ("episodes", "noise", "level", "max_steps", "seed")  # what collect reads
@@ -202,8 +216,8 @@ class Batches:
     grids, the answer's targets (``-100`` where no answer token is predicted), the positions of
     each prompt's current-view tokens and their goal map."""
 
-    def __init__(self, demos: Demonstrations, processor: Any) -> None:
-        self.demos, self.processor, self.tokenizer = demos, processor, processor.tokenizer
+    def __init__(self, demos: Demonstrations, processor: Any, prompt: str = "goal") -> None:
+        self.demos, self.processor, self.tokenizer, self.prompt = demos, processor, processor.tokenizer, prompt
         self.mean = tuple(processor.image_processor.image_mean)
         self.std = tuple(processor.image_processor.image_std)
         self.pad = self.tokenizer.pad_token_id
@@ -215,33 +229,41 @@ class Batches:
         # Transformers 5 computes M-RoPE's 2-D image positions only when told which tokens are
         # image tokens; without mm_token_type_ids a forward silently falls back to 1-D positions.
         self.token_types = "mm_token_type_ids" in processor.model_input_names
-        self._prompts: dict[str, list[int]] = {}
+        self._prompts: dict[tuple[str, int, int], list[int]] = {}
         self.kind_maps = kind_maps(demos)
 
-    def prompt_ids(self, name: str) -> list[int]:
-        """Token ids of the prompt asking for ``name`` (cached: they depend on nothing else)."""
-        if name not in self._prompts:
-            text = self.processor.apply_chat_template(goal_messages(name), add_generation_prompt=True)
+    def prompt_ids(self, name: str, n_history: int = 0, phrase_seed: int = 0) -> list[int]:
+        """Token ids of the prompt asking for ``name`` over ``n_history`` history views and the
+        current one, the phrase before it drawn from ``phrase_seed`` (cached: they depend on
+        nothing else)."""
+        key = (name, n_history, phrase_seed)
+        if key not in self._prompts:
+            messages = system2_messages(name, self.prompt, n_history, random.Random(phrase_seed))
+            text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
             pad = self.processor.image_token * (self.rows * self.cols)
-            self._prompts[name] = self.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
-        return self._prompts[name]
+            self._prompts[key] = self.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
+        return self._prompts[key]
 
     def answer_ids(self, goal_map: np.ndarray) -> list[int]:
         """The answer's tokens for ``goal_map``, then the end of the turn."""
         return [*self.tokenizer.encode(answer_text(sighting_from_map(goal_map)), add_special_tokens=False), self.end]
 
-    def make(self, chosen: list[int], mirrored: list[bool]) -> dict[str, torch.Tensor]:
+    def make(self, chosen: list[int], mirrored: list[bool], histories: list[tuple[int, int]] | None = None) -> dict:
         """A batch of the samples ``demos.samples[i]`` for ``i`` in ``chosen``; a ``mirrored``
-        sample's view and goal map are flipped left-right (its answer follows from the map)."""
+        sample's views and goal map are flipped left-right (its answer follows from the map);
+        ``histories``: per sample, how many history views it is shown and the seed of the phrase
+        before its view (none and 0 when not given)."""
         views, rows, maps, kind_rows = [], [], [], []
-        for index, flip in zip(chosen, mirrored, strict=True):
+        for index, flip, (n_history, phrase) in zip(chosen, mirrored, histories or [(0, 0)] * len(chosen), strict=True):
             episode, view_index, name = self.demos.samples[index]
-            view, goal_map = self.demos.frames[episode][view_index], self.demos.goal_maps[index]
+            shown = [*sample_history(view_index, n_history), view_index]
+            images, goal_map = self.demos.frames[episode][shown], self.demos.goal_maps[index]
             kinds = self.kind_maps[(episode, view_index)]
             if flip:
-                view, goal_map, kinds = (np.ascontiguousarray(a[:, ::-1]) for a in (view, goal_map, kinds))
-            prompt, answer = self.prompt_ids(name), self.answer_ids(goal_map)
-            views.append(view)
+                images = np.ascontiguousarray(images[:, :, ::-1])
+                goal_map, kinds = (np.ascontiguousarray(a[:, ::-1]) for a in (goal_map, kinds))
+            prompt, answer = self.prompt_ids(name, len(shown) - 1, phrase), self.answer_ids(goal_map)
+            views.extend(images)
             rows.append((prompt, answer))
             maps.append(goal_map.reshape(-1))
             kind_rows.append(kinds.reshape(-1, len(KINDS)))
@@ -255,13 +277,15 @@ class Batches:
             attention[i, : len(ids)] = 1
             targets[i, len(prompt) - 1 : len(ids) - 1] = torch.tensor(answer)  # position t predicts token t + 1
         image = input_ids == self.image_token_id
+        n_cells = self.rows * self.cols
         batch = {
             "input_ids": input_ids,
             "attention_mask": attention,
             "pixel_values": patchify(torch.from_numpy(np.stack(views)), self.mean, self.std),
             "image_grid_thw": torch.tensor([self.grid] * len(views)),
             "targets": targets,
-            "cell_positions": torch.stack([torch.nonzero(row)[:, 0] for row in image]),
+            # The current view's tokens: the last image of each prompt.
+            "cell_positions": torch.stack([torch.nonzero(row)[-n_cells:, 0] for row in image]),
             "goal_maps": torch.from_numpy(np.stack(maps)).float(),
             "kind_maps": torch.from_numpy(np.stack(kind_rows)).float(),
         }
@@ -332,6 +356,17 @@ def batch_plan(settings: TrainSettings, samples: list[int], index: int) -> tuple
     return chosen, [flips.random() < settings.mirror for _ in chosen]
 
 
+def batch_histories(settings: TrainSettings, index: int, size: int) -> list[tuple[int, int]]:
+    """Per sample of batch ``index``: the history views it is shown (drawn from 0 ..
+    ``max_history``) and the seed of the phrase before its view; a function of ``(seed, index)``
+    alone, drawn apart from the batch's samples and flips (a run without history sees the
+    batches it saw before)."""
+    if settings.prompt == "goal":
+        return [(0, 0)] * size
+    draws = random.Random(settings.seed * 1_000_003 + 104_729 * (index + 1))
+    return [(draws.randint(0, settings.max_history), draws.randrange(2**31)) for _ in range(size)]
+
+
 class _Progress:
     """The batches done and the history, saved and loaded with accelerate's state; a state saved
     under other settings is refused (the batches and schedule would not be the ones resumed)."""
@@ -389,12 +424,14 @@ def train(
             raise FreqCacheError(f"nothing to resume: {state_dir} holds no training state")
         accelerator.load_state(str(state_dir))
         log(f"resumed at batch {progress.done} from {state_dir}")
-    batches, samples = Batches(demos, processor), epoch_samples(demos, settings)
+    batches, samples = Batches(demos, processor, settings.prompt), epoch_samples(demos, settings)
     model.train()
     sums, begin = {"answer": 0.0, "map": 0.0, "kind": 0.0, "exact": 0.0, "n": 0}, time.time()
     while progress.done < min(settings.batches, until or settings.batches):
         chosen, flips = batch_plan(settings, samples, progress.done)
-        batch = {name: tensor.to(accelerator.device) for name, tensor in batches.make(chosen, flips).items()}
+        histories = batch_histories(settings, progress.done, len(chosen))
+        made = batches.make(chosen, flips, histories)
+        batch = {name: tensor.to(accelerator.device) for name, tensor in made.items()}
         answer, goal_map, kind, exact = losses(model, head, batches, batch, settings.none_weight, kind_head)
         loss = answer + settings.map_weight * goal_map + settings.kind_weight * kind
         optimiser.zero_grad()

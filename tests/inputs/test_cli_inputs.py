@@ -36,13 +36,13 @@ def frames_folder(tmp_path: Path, count: int) -> Path:
 
 @pytest.mark.parametrize(
     ("args", "fragment"),
-    [(["--strategies", "none", "--set", "alpha_max=0.5"], "--set alpha_max=0.5: no strategy here reads settings"),
+    [(["--strategies", "none", "--set", "alpha_max=0.5"], "--set alpha_max=0.5: no arm here reads settings"),
      (["--strategies", "none,visual", "--set", "alpha_max=0.5"], "strategy 'visual' does not read 'alpha_max'"),
      (["--strategies", "none,visual,freqcache", "--set", "threshold=0.5"],
       "strategy 'freqcache' does not read 'threshold' (it reads: block_size"),
      (["--strategies", "visual", "--set", "threshold=1.5"], "1.5 would reuse nothing"),
      (["--strategies", "naive-freq", "--set", "threshold=2"], "2.0 would reuse nothing"),
-     (["--strategies", "visual", "--set", "freqcache.alpha_max=0.5"], "freqcache.alpha_max=0.5: that strategy is not"),
+     (["--strategies", "visual", "--set", "freqcache.alpha_max=0.5"], "'freqcache' is not an arm here"),
      (["--strategies", "freqcache-fixed-budget", "--set", "alpha_max=0.5"], "does not read alpha_max")],
 )  # fmt: skip
 @pytest.mark.parametrize("command", ["bench", "eval"])
@@ -64,7 +64,7 @@ def test_a_setting_given_to_one_strategy_reaches_it(runner, tiny_model_dir, tmp_
 
 def test_run_refuses_a_setting_for_another_strategy(runner, no_model_loading, tmp_path, one_line_error):
     result = runner.invoke(app, ["run", str(frames_folder(tmp_path, 1)), "-i", "Go.", "--set", "visual.threshold=1"])
-    one_line_error(result, "--set visual.threshold=1: that strategy is not run here (strategies here: freqcache)")
+    one_line_error(result, "--set visual.threshold=1: 'visual' is not an arm here (arms: freqcache)")
 
 
 @pytest.mark.parametrize("command", ["run", "bench"])
@@ -187,3 +187,32 @@ def test_miniworld_says_nothing_about_multisampling(rendering):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "num_samples" not in done.stdout + done.stderr
+
+
+# --- labelled arms: one strategy twice, cache settings per arm -----------------------------------
+
+
+@pytest.mark.parametrize(
+    ("entries", "settings", "fragment"),
+    [(["none", "freqcache", "visual"], {"alpha_max": 0.4}, "strategy 'visual' does not read 'alpha_max'"),
+     (["none", "a=freqcache", "a=visual"], {}, "two arms are labelled 'a'"),
+     (["none", "d2=freqcache"], {"d2.max_depth": -1}, "max_depth must be at least 0"),
+     (["none", "x=fast"], {}, "unknown strategy 'fast'")],
+)  # fmt: skip
+def test_bad_arms_are_one_line(entries, settings, fragment):
+    from freqcache_hf.cli.checks import RunError, parse_arms
+
+    with pytest.raises(RunError, match=fragment):
+        parse_arms(entries, settings)
+
+
+def test_a_labelled_arm_gets_its_own_cache_settings():
+    from freqcache_hf.cli.checks import parse_arms
+
+    arms = parse_arms(["none", "freqcache", "store-off=freqcache", "d2=freqcache"],
+                      {"store-off.max_bytes": 0, "d2.max_depth": 2, "alpha_max": 0.4})  # fmt: skip
+    assert list(arms) == ["none", "freqcache", "store-off", "d2"]
+    assert arms["store-off"].strategy == "freqcache" and arms["store-off"].cache == {"max_bytes": 0}
+    assert arms["d2"].cache == {"max_depth": 2} and arms["freqcache"].cache == {}
+    assert all(arms[name].settings == {"alpha_max": 0.4} for name in ("freqcache", "store-off", "d2"))
+    assert arms["none"].settings == {} and arms["none"].cache == {}
