@@ -21,6 +21,7 @@ __all__ = [
     "FreqCacheError",
     "FrequencyConfig",
     "__version__",
+    "attached",
     "disable",
     "enable",
     "register_strategy",
@@ -34,6 +35,10 @@ def __getattr__(name: str) -> Any:
         from freqcache_hf.frequency import FrequencyConfig
 
         return FrequencyConfig
+    if name == "attached":
+        from freqcache_hf.models.qwen2_5_vl import attached
+
+        return attached
     if name in ("register_strategy", "strategy_names"):
         from freqcache_hf import selection
 

@@ -1,7 +1,8 @@
 """FreqCache on Qwen2.5-VL: the controller that makes a plain per-step ``generate()`` reuse K/V.
 
 ``attach`` gives a loaded model a ``model.freqcache`` controller and replaces the instance's
-``generate``. Each call goes through these stages, one method each:
+``generate``; ``model.freqcache.detach()`` (or leaving an ``attached(model)`` block) restores
+it. Each call goes through these stages, one method each:
 
 1. **request**: the prompt's tensors are taken out of the keyword arguments and checked;
 2. **layout**: token ids, M-RoPE positions and image spans (each image identified by its pixels);
@@ -68,19 +69,43 @@ AGE_BOUND = "age bound"  # their reuse would pass the strategy's max_reuse_age
 FOLLOW_UP = "follow-up turn"  # new in a turn that continues the last prompt (computed, nothing planned)
 
 
+_ABSENT = object()  # an instance attribute attach found missing (the class's method showed through)
+
+
 def attach(
     model: Qwen2_5_VLForConditionalGeneration,
     strategy_name: str,
     config: FrequencyConfig | dict | None = None,
     checkpoint: str | Path | None = None,
 ) -> FreqCacheController:
-    """Give ``model`` a FreqCache controller (``model.freqcache``) and a reusing ``generate``."""
+    """Give ``model`` a FreqCache controller (``model.freqcache``) and a reusing ``generate``
+    (and ``generate_latents``, for InternVLA-N1's latent pass); ``model.freqcache.detach()``
+    puts back what was there."""
+    if isinstance(getattr(model, "freqcache", None), FreqCacheController):
+        raise FreqCacheError("this model already has a FreqCache controller: call model.freqcache.detach() first")
     controller = make_controller(model, strategy_name, config, checkpoint)
-    model.freqcache = controller
-    model.generate = controller.generate
+    replaced = {"freqcache": controller, "generate": controller.generate}
     if has_latent_pass(model):
-        model.generate_latents = controller.generate_latents
+        replaced["generate_latents"] = controller.generate_latents
+    controller._replaced = {name: vars(model).get(name, _ABSENT) for name in replaced}
+    for name, value in replaced.items():
+        setattr(model, name, value)
     return controller
+
+
+@contextlib.contextmanager
+def attached(
+    model: Qwen2_5_VLForConditionalGeneration,
+    strategy_name: str = "freqcache",
+    config: FrequencyConfig | dict | None = None,
+) -> Iterator[FreqCacheController]:
+    """FreqCache on an already loaded ``model`` for the ``with`` block only: attached on entry,
+    detached in ``finally`` (the model is stock again, whatever the block raised)."""
+    controller = attach(model, strategy_name, config, checkpoint=getattr(model, "name_or_path", None) or None)
+    try:
+        yield controller
+    finally:
+        controller.detach()
 
 
 def latent_start_ids(model: torch.nn.Module) -> list[int]:
@@ -223,6 +248,7 @@ class FreqCacheController(CacheSettings):
         self.sessions: dict[str, Session] = {}
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
+        self._replaced: dict[str, Any] = {}  # what attach replaced on the model, for detach
         self._stock_generate_latents = getattr(type(model), "generate_latents", None)
         # Token ids the latent pass puts between the answer and the latent queries (InternNav's
         # trajectory-start token in its 2025-08/09 releases); read from the model's code.
@@ -230,6 +256,18 @@ class FreqCacheController(CacheSettings):
         config = model.config
         self._markers = {config.vision_start_token_id, config.vision_end_token_id}
         self.config = CacheConfig()
+
+    def detach(self) -> None:
+        """Give the model back what ``attach`` replaced (its own ``generate``, and
+        ``generate_latents``) and drop ``model.freqcache`` and every session's history. The
+        controller itself still works when called directly."""
+        for name, previous in self._replaced.items():
+            if previous is _ABSENT:
+                vars(self.model).pop(name, None)
+            else:
+                setattr(self.model, name, previous)
+        self._replaced = {}
+        self.sessions.clear()
 
     def _config_changed(self) -> None:
         """A new config reaches every session's store; a smaller budget evicts at once. Entries

@@ -46,6 +46,11 @@ class StockController(CacheSettings):
     def reset(self, name: str | None = None) -> None:
         """A no-op: a stock model keeps no history."""
 
+    def detach(self) -> None:
+        """Drop ``model.freqcache``: nothing else was replaced."""
+        if getattr(self.model, "freqcache", None) is self:
+            del self.model.freqcache
+
     def generate(self, *args: Any, **kwargs: Any) -> Any:
         """The model's own ``generate`` (which ``model.generate`` is too)."""
         return self.model.generate(*args, **kwargs)
