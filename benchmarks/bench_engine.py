@@ -19,12 +19,10 @@ import tempfile
 from pathlib import Path
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
 from freqcache_hf.checkpoints import save_tiny_model
-from freqcache_hf.kv import engine
 from freqcache_hf.testing import OfficeWalk
 from freqcache_hf.timing import timed_call
 
@@ -80,14 +78,6 @@ def main() -> None:
         with fast.freqcache.session("warm-up"):
             fast.generate(**warm, **gen)
 
-    flops: list[int] = []
-    original_prefill = engine.partial_prefill
-
-    def counted_prefill(*a, **k):
-        with FlopCounterMode(display=False) as counter:
-            original_prefill(*a, **k)
-        flops.append(counter.get_total_flops())
-
     rows = []
     print(
         f"{'step':>4} {'frame':>5} {'flush':>5} {'shift':>8} {'reused':>7} {'recomp':>6} {'none ms':>8} "
@@ -116,18 +106,16 @@ def main() -> None:
 
     # FLOPs of the same prefills, counted on a replay of the episode (the counter slows execution,
     # so it stays out of the timed runs; the replay makes the same plans).
-    engine.partial_prefill = counted_prefill
-    try:
+    with fast.freqcache.counting_flops():
         for row, image in zip(rows, frames, strict=True):
             inputs = build_prompt(processor, image).to(device)
             with fast.freqcache.session("flops"):
                 fast.generate(**inputs, **gen)
+                reused = fast.freqcache.last_step.prefill_flops
             with fast.freqcache.session("flops-full"):
                 fast.freqcache.reset("flops-full")
                 fast.generate(**inputs, **gen)
-            row["flops"] = (flops[-2], flops[-1])
-    finally:
-        engine.partial_prefill = original_prefill
+                row["flops"] = (reused, fast.freqcache.last_step.prefill_flops)
 
     steady = rows[1:]  # step 0 is a full recompute by definition
     ratio = statistics.median(r["stock"] / r["fast"] for r in steady)

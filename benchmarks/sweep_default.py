@@ -141,14 +141,14 @@ def main() -> None:
             handle.write(json.dumps(record) + "\n")
     figure(summaries).save(args.out / "sweep.png")
 
-    print(f"\n{'#':>2} {'point':<55} {'SR':>5} {'ΔSR [95% CI]':>22} {'reuse':>6} {'cur.':>6} {'agree':>6} {'lat':>5} "
+    print(f"\n{'#':>2} {'point':<55} {'SR':>5} {'ΔSR [95% CI]':>22} {'reuse':>6} {'cur.':>6} {'agree':>6} {'speed':>5} "
           f"{'flush c3/u60/u150':>18}")  # fmt: skip
     for index, s in enumerate(summaries):
         low, high = s["delta_sr_ci"]
         flush = "/".join(f"{v:.2f}" for v in s["flush"].values()) or "-"
         print(f"{index - 1:>2} {s['strategy']:<55} {s['sr']:>5.2f} {s['delta_sr']:>+6.2f} [{low:+.2f}, {high:+.2f}] "
               f"{s['mean_reuse']:>6.3f} {s['current_reuse']:>6.3f}"
-              f" {s['agreement']:>6.3f} {s['latency_ratio']:>5.2f} {flush:>18}")  # fmt: skip
+              f" {s['agreement']:>6.3f} {s['speedup']:>5.2f} {flush:>18}")  # fmt: skip
     chosen = choose(summaries)
     print(f"\nchosen by the rule: {chosen['strategy'] if chosen else 'none passes'}")
 

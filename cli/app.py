@@ -21,6 +21,7 @@ from typer.exceptions import TyperException
 
 from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.cli.checks import RunError, parse_settings, parse_size
+from freqcache_hf.cli.runner import DEFAULT_RESIZE
 from freqcache_hf.cli.table import SPEEDUP_NOTE, plural
 
 app = typer.Typer(
@@ -29,6 +30,7 @@ app = typer.Typer(
 )  # fmt: skip
 
 USAGE_ERROR = 2
+RESIZE = "x".join(map(str, DEFAULT_RESIZE))  # InternVLA-N1's frame size, 384x384
 INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C (SIGINT)
 DEMO_INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 RANDOM_WEIGHTS_NOTE = (
@@ -133,7 +135,7 @@ def run(
     dtype: Annotated[DType, typer.Option(help="Model dtype.")] = DType.float32,
     resize: Annotated[
         str, typer.Option(metavar="WxH", help="Resize frames first (InternVLA-N1: 384x384), or none.")
-    ] = "384x384",
+    ] = RESIZE,
     min_pixels: Annotated[int | None, typer.Option(metavar="N", help="Image processor's lower pixel bound.")] = None,
     max_pixels: Annotated[int | None, typer.Option(metavar="N", help="Image processor's upper pixel bound.")] = None,
     prompt_template: Annotated[
@@ -278,7 +280,7 @@ def bench(
     settings: Annotated[
         list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the FreqCache strategies.")
     ] = None,
-    resize: Annotated[str, typer.Option(metavar="WxH", help="Resize frames first, or none.")] = "384x384",
+    resize: Annotated[str, typer.Option(metavar="WxH", help="Resize frames first, or none.")] = RESIZE,
     prompt_template: Annotated[PromptTemplate, typer.Option(help="Prompt built each step.")] = (
         PromptTemplate.internnav
     ),

@@ -20,7 +20,14 @@ from pathlib import Path
 from typing import Any
 
 from freqcache_hf.cli.checks import Arm, RunError, check_output_dir, parse_arms
-from freqcache_hf.cli.runner import RunOptions, check_options, load_model, processor_inputs, select_frames
+from freqcache_hf.cli.runner import (
+    DEFAULT_RESIZE,
+    RunOptions,
+    check_options,
+    load_model,
+    processor_inputs,
+    select_frames,
+)
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.names import NO_STRATEGY
 
@@ -36,7 +43,7 @@ class BenchOptions:
     repeat: int = 1
     max_new_tokens: int = 4
     flops_steps: int | None = None  # steps replayed under the FLOP counter; None: all
-    resize: tuple[int, int] | None = (384, 384)
+    resize: tuple[int, int] | None = DEFAULT_RESIZE
     prompt_template: str = "internnav"
     history: int | None = None  # None: 8 with history-capable templates, 0 with qwen
     device: str = "auto"
@@ -151,34 +158,23 @@ def count_prefill_flops(
     """Mean over ``steps`` (the first, a full recompute, left out) of each strategy's prefill
     FLOPs divided by a full prefill's; ``replay`` holds a fresh controller per strategy. The
     counter makes a step several times slower, so each replayed step is logged."""
-    from torch.utils.flop_counter import FlopCounterMode
+    from contextlib import ExitStack
 
-    from freqcache_hf.kv import engine
     from freqcache_hf.models.qwen2_5_vl import make_controller
-
-    counts: list[int] = []
-    original = engine.partial_prefill
-
-    def counted(*args: Any, **kwargs: Any) -> None:
-        with FlopCounterMode(display=False) as counter:
-            original(*args, **kwargs)
-        counts.append(counter.get_total_flops())
 
     full = make_controller(model, "freqcache", None, checkpoint)
     ratios: dict[str, list[float]] = {name: [] for name in replay}
-    engine.partial_prefill = counted
     log(f"counting prefill FLOPs: replaying {len(steps)} step(s) for {len(replay) + 1} runs each (untimed)")
-    try:
+    with ExitStack() as counting:
+        for controller in [full, *replay.values()]:
+            counting.enter_context(controller.counting_flops())
         for step, inputs in enumerate(steps):
             full.reset()
             full.generate(**inputs, **gen)
-            full_flops = counts[-1]
             for name, controller in replay.items():
                 controller.generate(**inputs, **gen)
-                ratios[name].append(counts[-1] / full_flops)
+                ratios[name].append(controller.last_step.prefill_flops / full.last_step.prefill_flops)
             log(f"FLOPs replay: step {step + 1}/{len(steps)} done")
-    finally:
-        engine.partial_prefill = original
     # The stock prefill is the full one (the engine's full prefill is the reference of the ratio).
     return {NO_STRATEGY: 1.0, **{name: statistics.mean(values[1:] or values) for name, values in ratios.items()}}
 
@@ -197,7 +193,6 @@ def summarise_bench(names: list[str], rows: list[dict[str, Any]], flops: dict[st
         summary["strategies"][name] = {
             "mean_reuse": statistics.mean(r["reuse_ratio"] for r in mine),
             "speedup": speedup,  # none's latency ÷ the strategy's, as eval's and run --compare's speedup
-            "latency_ratio": speedup,  # the same value under its earlier name (kept for readers of bench.json)
             "median_latency_ms": statistics.median(r["latency_ms"] for r in mine),
             "prefill_flops_ratio": flops[name],
             "kl_mean": statistics.mean(r["kl"] for r in mine),

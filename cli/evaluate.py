@@ -316,10 +316,8 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             "mean_reuse": sum(r["mean_reuse"] * r["decisions"] for r in rows) / decisions,
             "current_reuse": sum(r["current_reuse"] * r["decisions"] for r in rows) / decisions,
             "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
-            # speedup: stock time ÷ the strategy's (higher is faster), as bench's and run --compare's;
-            # latency_ratio: its inverse, the strategy's time ÷ stock's (lower is faster), kept as it was.
+            # speedup: stock time ÷ the strategy's (higher is faster), as bench's and run --compare's.
             "speedup": sum(r["stock_ms"] for r in rows) / sum(r["step_ms"] for r in rows),
-            "latency_ratio": sum(r["step_ms"] for r in rows) / sum(r["stock_ms"] for r in rows),
             "delta_sr": statistics.mean(success) - statistics.mean(reference),
             "delta_sr_ci": list(paired_bootstrap_ci(success, reference)),
             "mcnemar_p": mcnemar_exact_p(success, reference),

@@ -410,17 +410,19 @@ def mask_overlay(image: Image.Image, plan: Any, block: int = 28) -> Image.Image:
     return Image.alpha_composite(image.convert("RGBA"), overlay).convert("RGB")
 
 
-def mask_figure(image: Image.Image, plan: Any, step: int, resized: tuple[int, int] | None) -> Image.Image:
+def mask_figure(
+    image: Image.Image, plan: Any, step: int, resized: tuple[int, int] | None, block: int = 28
+) -> Image.Image:
     """``mask_overlay`` with a strip below: the step, the colours' legend and the size the
     model saw (``resized``: the ``--resize`` size the frame had before the processor's own
     resize to multiples of 28)."""
     from PIL import Image, ImageDraw
 
-    overlaid = mask_overlay(image, plan)
+    overlaid = mask_overlay(image, plan, block)
     small = font(11)
     size = f"model input {image.width}x{image.height}"
     if resized is not None and tuple(resized) != image.size:
-        size += f" (--resize {resized[0]}x{resized[1]}, rounded to multiples of 28)"
+        size += f" (--resize {resized[0]}x{resized[1]}, rounded to multiples of {block})"
     measure = ImageDraw.Draw(overlaid)
     width = max(overlaid.width, int(measure.textlength(size, font=small)) + 8, 330)
     canvas = Image.new("RGB", (width, overlaid.height + 40), "white")

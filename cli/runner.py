@@ -31,6 +31,7 @@ if TYPE_CHECKING:  # PIL, torch and Transformers load when a run starts, not whe
     from PIL import Image
 
 DTYPES = ("float32", "bfloat16", "float16")
+DEFAULT_RESIZE = (384, 384)  # InternVLA-N1 resizes its frames to this before the processor
 DEFAULT_SIZE = "mini"  # the embedded default: a language model that dominates the step, as in real checkpoints
 
 
@@ -66,7 +67,7 @@ class RunOptions:
     max_new_tokens: int = 8
     device: str = "auto"
     dtype: str = "float32"
-    resize: tuple[int, int] | None = (384, 384)
+    resize: tuple[int, int] | None = DEFAULT_RESIZE
     min_pixels: int | None = None
     max_pixels: int | None = None
     prompt_template: str = "internnav"
@@ -238,12 +239,19 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
             }
         if options.save_masks is not None and controller.last_frame is not None:
             # One PNG per step: without a plan (step 0, a full recompute) every token is red.
-            figure = mask_figure(_as_image(controller.last_frame), controller.last_plan, step, options.resize)
+            image = _as_image(controller.last_frame)
+            figure = mask_figure(image, controller.last_plan, step, options.resize, token_size(model))
             figure.save(options.save_masks / f"step{step:04d}.png")
         produced = True
         yield row
     if not produced:
         raise RunError(f"no readable frame in {options.source}")
+
+
+def token_size(model: Any) -> int:
+    """Pixels a side of one of the model's visual tokens (patch size times the merge)."""
+    vision = model.config.vision_config
+    return vision.patch_size * vision.spatial_merge_size
 
 
 def _as_image(frame: Any) -> Image.Image:

@@ -77,6 +77,7 @@ class StepRecord:
         store_images, store_bytes: what the session's frame store holds after the step.
         latency_ms: ``analysis`` (FreqCache's own work before the model runs: image identities,
             prompt matching, the strategy's plan), ``vision``, ``prefill``, ``decode``, ``total``.
+        prefill_flops: the prefill's FLOPs, inside ``controller.counting_flops()`` (else None).
     """
 
     step: int
@@ -99,6 +100,7 @@ class StepRecord:
     store_images: int = 0
     store_bytes: int = 0
     latency_ms: dict[str, float | None] = field(default_factory=dict)
+    prefill_flops: int | None = None
 
     @classmethod
     def stock(cls, step: int, n_tokens: int, n_prompt: int, total_ms: float) -> StepRecord:

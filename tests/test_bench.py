@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -43,7 +44,7 @@ def test_bench_writes_its_outputs_for_every_strategy(tiny_model_dir, tmp_path):
     names = set(data["summary"]["strategies"])
     assert {"none", "freqcache", "freqcache-paper", "visual", "naive-freq", "freqcache-no-edge"} <= names
     for values in data["summary"]["strategies"].values():
-        assert values["speedup"] == values["latency_ratio"] > 0.0  # latency_ratio: the earlier name
+        assert values["speedup"] > 0.0 and "latency_ratio" not in values  # one name, one meaning
         assert 0.0 <= values["mean_reuse"] <= 1.0 and 0.0 < values["prefill_flops_ratio"] <= 1.0
         assert values["kl_mean"] >= 0.0 and 0.0 <= values["token_agreement"] <= 1.0
     with (tmp_path / "out" / "bench.csv").open() as handle:
@@ -51,13 +52,23 @@ def test_bench_writes_its_outputs_for_every_strategy(tiny_model_dir, tmp_path):
     assert Image.open(tmp_path / "out" / "bench.png").size == (1280, 420)
 
 
-def test_none_is_exact(tiny_model_dir, tmp_path):
-    options = BenchOptions(source=EXAMPLES, strategies=["none"], instruction="Go.", model=Path(tiny_model_dir),
-                           max_steps=3, max_new_tokens=2, flops_steps=2, out_dir=tmp_path / "out")  # fmt: skip
-    values = run_bench(options, quiet)["strategies"]["none"]
-    assert (
-        values["kl_max"] == 0.0 and values["token_agreement"] == 1.0 and values["hidden_cosine"] == pytest.approx(1.0)
-    )
+def test_fidelity_tells_an_equal_output_from_a_changed_one():
+    from types import SimpleNamespace
+
+    from freqcache_hf.cli.bench import fidelity
+
+    logits = torch.tensor([[2.0, 0.5, -1.0, 0.0]])
+    hidden = torch.tensor([[[0.3, -0.2, 0.9]]])
+
+    def output(first_logits, tokens, last_hidden):
+        return SimpleNamespace(logits=[first_logits], sequences=torch.tensor([[7, 8, *tokens]]),
+                               hidden_states=[[last_hidden]])  # fmt: skip
+
+    reference = output(logits, [1, 2], hidden)
+    same = fidelity(reference, output(logits.clone(), [1, 2], hidden.clone()), prompt_length=2)
+    assert same == {"kl": 0.0, "agreement": 1.0, "hidden_cosine": pytest.approx(1.0)}
+    changed = fidelity(reference, output(logits.flip(-1), [1, 3], -hidden), prompt_length=2)
+    assert changed["kl"] > 0.5 and changed["agreement"] == 0.5 and changed["hidden_cosine"] == pytest.approx(-1.0)
 
 
 EDGE_READERS = ("freqcache", "freqcache-paper", "freqcache-no-migration")  # freqcache-no-edge has no edge_lambda

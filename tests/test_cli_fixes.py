@@ -173,7 +173,7 @@ def test_bench_and_eval_print_the_same_speedup(fake_eval, runner):
     eval_summary = {s["strategy"]: s for s in summarise(fake_episodes(50.0, 100.0), ["none", "freqcache"])}
     assert bench["freqcache"]["speedup"] == eval_summary["freqcache"]["speedup"] == 2.0
     assert bench["none"]["speedup"] == eval_summary["none"]["speedup"] == 1.0
-    assert eval_summary["freqcache"]["latency_ratio"] == 0.5  # unchanged: the strategy's time ÷ stock's
+    assert "latency_ratio" not in eval_summary["freqcache"] and "latency_ratio" not in bench["freqcache"]
 
     result = runner.invoke(app, ["eval", "--episodes", "1", "--split", "val"])
     assert result.exit_code == 0, result.stderr

@@ -7,11 +7,10 @@ import warnings
 
 import pytest
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
-from freqcache_hf.kv import engine, rotate
+from freqcache_hf.kv import rotate
 from freqcache_hf.models.backends import backend
 from freqcache_hf.testing import stock_kv
 
@@ -124,29 +123,20 @@ def test_rerotated_key_equals_key_computed_at_the_new_position(stock_model):
                           atol=1e-5)  # fmt: skip
 
 
-def count_prefill_flops(monkeypatch) -> list[int]:
-    counts: list[int] = []
-    original = engine.partial_prefill
-
-    def counted(*args, **kwargs):
-        with FlopCounterMode(display=False) as counter:
-            original(*args, **kwargs)
-        counts.append(counter.get_total_flops())
-
-    monkeypatch.setattr(engine, "partial_prefill", counted)
-    return counts
-
-
-def test_prefill_flops_fall_in_proportion_to_recomputed_tokens(frames, processor, tiny_model_dir, monkeypatch):
-    counts = count_prefill_flops(monkeypatch)
+def test_prefill_flops_fall_in_proportion_to_recomputed_tokens(frames, processor, tiny_model_dir):
     model = load(tiny_model_dir, EVERYTHING_REUSED)
     inputs = prompt(processor, frames.image(30))
+    with model.freqcache.counting_flops():
+        model.generate(**inputs, **GEN)
+        full = model.freqcache.last_step
+        model.generate(**inputs, **GEN)
+        partial = model.freqcache.last_step
+    assert partial.n_recomputed < full.n_recomputed / 5
+    assert partial.prefill_flops / full.prefill_flops == pytest.approx(
+        partial.n_recomputed / full.n_recomputed, rel=0.05
+    )
     model.generate(**inputs, **GEN)
-    full = model.freqcache.last_step.n_recomputed
-    model.generate(**inputs, **GEN)
-    partial = model.freqcache.last_step.n_recomputed
-    assert partial < full / 5
-    assert counts[1] / counts[0] == pytest.approx(partial / full, rel=0.05)
+    assert model.freqcache.last_step.prefill_flops is None  # counted inside the block only
 
 
 def test_interleaved_sessions_equal_each_alone(frames, processor, tiny_model_dir):

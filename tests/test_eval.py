@@ -18,10 +18,11 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, r
 
 EPISODE_FIELDS = {"type", "strategy", "split", "level", "index", "seed", "instruction", "two_step", "success", "spl",
                   "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "agreement", "step_ms", "stock_ms",
-                  "decisions", "path"}  # fmt: skip
+                  "decisions", "path", "history", "first_change"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
-                  "current_reuse", "agreement", "speedup", "latency_ratio", "delta_sr", "delta_sr_ci"}  # fmt: skip
-TIMINGS = {"step_ms", "stock_ms", "speedup", "latency_ratio"}
+                  "current_reuse", "agreement", "speedup", "delta_sr", "delta_sr_ci", "mcnemar_p", "changed_episodes",
+                  "first_change_decision", "first_change_depth", "first_change_sources"}  # fmt: skip
+TIMINGS = {"step_ms", "stock_ms", "speedup"}
 
 
 def records(path) -> list[dict]:
@@ -45,8 +46,10 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, ren
         assert 0.0 <= r["mean_reuse"] <= 1.0 and 0.0 <= r["current_reuse"] <= 1.0 and 0.0 <= r["agreement"] <= 1.0
     none, freqcache = summaries
     assert none["strategy"] == "none" and none["mean_reuse"] == 0.0 and none["delta_sr"] == 0.0
-    assert none["latency_ratio"] == 1.0 and none["speedup"] == 1.0 and none["agreement"] == 1.0
-    assert freqcache["speedup"] == pytest.approx(1 / freqcache["latency_ratio"])
+    assert none["mcnemar_p"] == 1.0 and none["changed_episodes"] == 0
+    mine = [e for e in episodes if e["strategy"] == "freqcache"]
+    stock_ms, step_ms = sum(e["stock_ms"] for e in mine), sum(e["step_ms"] for e in mine)
+    assert freqcache["speedup"] == pytest.approx(stock_ms / step_ms)
     assert freqcache["mean_reuse"] > 0.0  # the second step onwards reuses the last frame
     low, high = freqcache["delta_sr_ci"]
     assert low <= freqcache["delta_sr"] <= high

@@ -16,7 +16,7 @@ from freqcache_hf.frequency.edges import (
     to_blocks,
 )
 from freqcache_hf.frequency.fusion import select_reused
-from freqcache_hf.frequency.migration import align_mask, phase_correlation, source_index, token_change, token_shift
+from freqcache_hf.frequency.migration import phase_correlation, source_index, token_change, token_shift
 from freqcache_hf.frequency.patches import block_amplitude_similarity, block_pixel_similarity
 from freqcache_hf.frequency.spectra import (
     amplitude_phase,
@@ -31,7 +31,6 @@ from freqcache_hf.frequency.spectra import (
 __all__ = [
     "FrequencyConfig",
     "FrequencyPlan",
-    "align_mask",
     "amplitude_phase",
     "analyze",
     "block_amplitude_similarity",

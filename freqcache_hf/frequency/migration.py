@@ -1,4 +1,5 @@
-"""Module I geometry: phase correlation (Eq. 4-1), token shift, alignment mask (Eq. 4-2).
+"""Module I geometry: phase correlation (Eq. 4-1), token shift, each token's source (Eq. 4-2's
+alignment: a token is aligned where its source lies inside the previous grid).
 
 Sign convention used throughout: a shift (dy, dx) means that content at (y, x) in the previous
 frame appears at (y + dy, x + dx) in the current one. A camera turning right moves the content
@@ -97,11 +98,6 @@ def source_index(shift: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     src_j = j - shift[:, 1].view(-1, 1, 1)
     inside = (src_i >= 0) & (src_i < h) & (src_j >= 0) & (src_j < w)
     return torch.where(inside, src_i * w + src_j, torch.full_like(src_i * w + src_j, -1))
-
-
-def align_mask(shift: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-    """Eq. 4-2: ``(B, h, w)`` true where the source token (i - di, j - dj) lies inside the grid."""
-    return source_index(shift, grid) >= 0
 
 
 def token_change(blocks_prev: torch.Tensor, blocks_cur: torch.Tensor, source: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,6 @@ import functools
 import inspect
 import json
 import sys
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +56,7 @@ from freqcache_hf.models.settings import CacheSettings
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
 from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.session import ImageRecord, Session, StepRecord
+from freqcache_hf.timing import Clock
 
 # Qwen2-VL's image processor normalises with OpenAI CLIP's statistics unless configured otherwise.
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -200,31 +200,6 @@ def frames_from_pixel_values(
     return frames
 
 
-class _Clock:
-    """Wall-clock sections in ms, synchronising CUDA so that GPU work lands in its section."""
-
-    def __init__(self, device: torch.device) -> None:
-        self.cuda = device.type == "cuda"
-        self.ms: dict[str, float] = {"analysis": 0.0, "vision": 0.0, "prefill": 0.0, "decode": 0.0}
-        self.start = self._now()
-
-    def _now(self) -> float:
-        if self.cuda:
-            torch.cuda.synchronize()
-        return time.perf_counter()
-
-    @contextlib.contextmanager
-    def section(self, name: str) -> Iterator[None]:
-        begin = self._now()
-        try:
-            yield
-        finally:
-            self.ms[name] += (self._now() - begin) * 1e3
-
-    def total(self) -> dict[str, float]:
-        return {**self.ms, "total": (self._now() - self.start) * 1e3}
-
-
 class FreqCacheController(CacheSettings):
     """``model.freqcache``: sessions, statistics and the reusing ``generate``.
 
@@ -249,6 +224,7 @@ class FreqCacheController(CacheSettings):
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
         self._replaced: dict[str, Any] = {}  # what attach replaced on the model, for detach
+        self._count_flops, self._prefill_flops = False, None  # see counting_flops
         self._stock_generate_latents = getattr(type(model), "generate_latents", None)
         # Token ids the latent pass puts between the answer and the latent queries (InternNav's
         # trajectory-start token in its 2025-08/09 releases); read from the model's code.
@@ -268,6 +244,17 @@ class FreqCacheController(CacheSettings):
                 setattr(self.model, name, previous)
         self._replaced = {}
         self.sessions.clear()
+
+    @contextlib.contextmanager
+    def counting_flops(self) -> Iterator[None]:
+        """Count each prefill's FLOPs (torch's FlopCounterMode) inside the block: the step
+        records' ``prefill_flops``. The counter makes a step several times slower: measure
+        latency outside such a block."""
+        self._count_flops = True
+        try:
+            yield
+        finally:
+            self._count_flops, self._prefill_flops = False, None
 
     def _config_changed(self) -> None:
         """A new config reaches every session's store; a smaller budget evicts at once. Entries
@@ -336,7 +323,7 @@ class FreqCacheController(CacheSettings):
 
         check_generation(self.model, kwargs, request.input_ids.shape[1])
         session = self._session(self._current)
-        clock = _Clock(request.input_ids.device)
+        clock = Clock(request.input_ids.device)
         with clock.section("analysis"):  # everything FreqCache adds before the model runs
             slices = _image_slices(request.pixel_values, request.image_grid_thw)
             layout, rope_deltas = self._layout(request, [image_key(pixels, grid) for pixels, grid in slices])
@@ -549,7 +536,14 @@ class FreqCacheController(CacheSettings):
             span = layout.images[k]
             kv = entry.kv_on(inputs_embeds.device)
             engine.place_stored(buffers, span.start, kv, entry.positions, positions[:, span.start : span.end], rotary)
-        engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, rotary)
+        if self._count_flops:  # torch's counter slows the prefill several times: only when asked
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as counter:
+                engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, rotary)
+            self._prefill_flops = counter.get_total_flops()
+        else:
+            engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, rotary)
         return buffers
 
     def _decode(
@@ -607,7 +601,7 @@ class FreqCacheController(CacheSettings):
         match: Match,
         images: list[ImageRecord],
         recompute: torch.Tensor,
-        clock: _Clock,
+        clock: Clock,
     ) -> StepRecord:
         current = images[-1]
         return StepRecord(
@@ -631,6 +625,7 @@ class FreqCacheController(CacheSettings):
             store_images=len(session.store),
             store_bytes=session.store.nbytes,
             latency_ms=clock.total(),
+            prefill_flops=self._prefill_flops,
         )
 
 

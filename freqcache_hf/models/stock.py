@@ -46,6 +46,11 @@ class StockController(CacheSettings):
     def reset(self, name: str | None = None) -> None:
         """A no-op: a stock model keeps no history."""
 
+    @contextlib.contextmanager
+    def counting_flops(self) -> Iterator[None]:
+        """A no-op: a stock model writes no step records to count into."""
+        yield None
+
     def detach(self) -> None:
         """Drop ``model.freqcache``: nothing else was replaced."""
         if getattr(self.model, "freqcache", None) is self:

@@ -46,7 +46,6 @@ FACING = math.radians(10.0)
 DEADBAND = math.radians(16.0)
 IN_VIEW = math.radians(33.0)  # inside the 70 degree field of view, with a margin
 SEARCH_TURN = LEFT
-REGIMES = ("final", "search", "servo", "planner")  # the rules of ``Expert.regime``, in a fixed order
 
 
 class Expert:

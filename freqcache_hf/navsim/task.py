@@ -25,9 +25,8 @@ import numpy as np
 
 from freqcache_hf.errors import FreqCacheError
 
-# VLN-CE's discrete actions (Habitat's ids) and the word the policy answers for each.
+# VLN-CE's discrete actions (Habitat's ids).
 STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
-ACTION_WORDS = {STOP: "STOP", FORWARD: "↑", LEFT: "←", RIGHT: "→"}
 FORWARD_STEP = 0.25  # metres
 TURN_STEP = 15.0  # degrees
 
@@ -192,8 +191,3 @@ def bearing(x: float, z: float, direction: float, target: NavObject) -> float:
     """The angle in radians from the heading to the target, in (-pi, pi], positive to the left."""
     to_target = math.atan2(-(target.z - z), target.x - x)
     return (to_target - direction + math.pi) % (2 * math.pi) - math.pi
-
-
-def surface_distance(x: float, z: float, target: NavObject) -> float:
-    """Straight-line distance from the agent's centre to the target's surface."""
-    return max(0.0, math.hypot(x - target.x, z - target.z) - OBJECT_RADIUS)

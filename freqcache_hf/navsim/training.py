@@ -223,8 +223,10 @@ class Batches:
         self.pad = self.tokenizer.pad_token_id
         self.end = self.tokenizer.convert_tokens_to_ids("<|im_end|>")
         height, width = demos.frames[0].shape[1:3]
-        self.rows, self.cols = height // 28, width // 28
-        self.grid = [1, height // 14, width // 14]
+        image_processor = processor.image_processor
+        token = image_processor.patch_size * image_processor.merge_size  # 28 for Qwen2.5-VL
+        self.rows, self.cols = height // token, width // token
+        self.grid = [1, height // image_processor.patch_size, width // image_processor.patch_size]
         self.image_token_id = self.tokenizer.convert_tokens_to_ids(processor.image_token)  # 4.51's lacks the id
         # Transformers 5 computes M-RoPE's 2-D image positions only when told which tokens are
         # image tokens; without mm_token_type_ids a forward silently falls back to 1-D positions.
