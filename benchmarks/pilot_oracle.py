@@ -14,12 +14,12 @@ import argparse
 import dataclasses
 import statistics
 
-from freqcache_hf.navsim.pilot import Pilot, PilotSettings
-from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
-from freqcache_hf.navsim.sighting import Answer, sighting_from_map
-from freqcache_hf.navsim.task import make_episode
-from freqcache_hf.navsim.training import goal_cells
-from freqcache_hf.navsim.world import TOKEN_GRID, world
+from freqcache_nav.pilot import Pilot, PilotSettings
+from freqcache_nav.rollout import goal_fields, run_episode, score
+from freqcache_nav.sighting import Answer, sighting_from_map
+from freqcache_nav.task import make_episode
+from freqcache_nav.training import goal_cells
+from freqcache_nav.world import TOKEN_GRID, world
 
 
 def main() -> None:

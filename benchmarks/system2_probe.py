@@ -27,10 +27,10 @@ import numpy as np
 import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-from freqcache_hf.navsim.policy import answer_token_ids, load_map_head
-from freqcache_hf.navsim.sighting import NONE_WORD, sighting_from_map
-from freqcache_hf.navsim.task import colour_and_kind
-from freqcache_hf.navsim.training import (
+from freqcache_nav.policy import answer_token_ids, load_map_head
+from freqcache_nav.sighting import NONE_WORD, sighting_from_map
+from freqcache_nav.task import colour_and_kind
+from freqcache_nav.training import (
     Batches,
     Demonstrations,
     TrainSettings,
@@ -39,9 +39,9 @@ from freqcache_hf.navsim.training import (
     save_demonstrations,
     view_maps,
 )
-from freqcache_hf.navsim.world import TOKEN_GRID
+from freqcache_nav.world import TOKEN_GRID
 
-SHIPPED = Path(__file__).resolve().parents[1] / "freqcache_hf" / "data" / "navsim-policy"
+SHIPPED = Path(__file__).resolve().parents[1] / "freqcache_nav" / "data" / "policy"
 UNSEEN_KINDS = ("nothing", "unrelated only", "same colour", "same kind", "same colour and kind")
 
 

@@ -338,7 +338,7 @@ def bench(
 @app.command("eval")
 def eval_command(
     model: Annotated[
-        Path | None, typer.Option(metavar="DIR", help="Policy checkpoint (default: the shipped navsim policy).")
+        Path | None, typer.Option(metavar="DIR", help="Policy checkpoint (default: the shipped policy).")
     ] = None,
     strategies: Annotated[
         str, typer.Option(metavar="A,B,...", help="Comma-separated strategies; none is always run first.")
@@ -424,6 +424,11 @@ def tiny_model(
         fail(str(error))
     if directory.exists() and any(directory.iterdir()):
         fail(f"{directory} exists and is not empty")
+    if size == Size.policy:  # the navigation harness's policy: its tokenizer knows the task's words
+        from freqcache_nav.checkpoint import save_untrained_policy
+
+        print(save_untrained_policy(directory, seed=seed))
+        return
     from freqcache_hf.checkpoints import save_tiny_model
 
     print(save_tiny_model(directory, size=size.value, seed=seed))

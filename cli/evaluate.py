@@ -1,9 +1,9 @@
 """``freqcache eval``: closed-loop navigation episodes per strategy, on the same episodes and weights.
 
-Every strategy drives the same episodes of a split (MiniWorld, ``freqcache_hf.navsim``) with the
+Every strategy drives the same episodes of a split (MiniWorld, ``freqcache_nav``) with the
 same policy weights, one controller per strategy on one model (as ``freqcache bench`` does).
-The policy is System 2 (``navsim.policy``: where the goal is in the view, generated under the
-strategy) and a scripted System 1 (``navsim.pilot``: the action from that answer). At each step
+The policy is System 2 (``freqcache_nav.policy``: where the goal is in the view, generated under the
+strategy) and a scripted System 1 (``freqcache_nav.pilot``: the action from that answer). At each step
 of a strategy other than ``none`` the stock model also answers the strategy's own observation:
 that gives the answer agreement and, timed around both calls in the same step, the latency
 ratio. ``--system2 map`` reads the goal map's head instead of the generated answer (full compute
@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from freqcache_hf.bundled import DEFAULT_POLICY
 from freqcache_hf.cli.checks import (
     Arm,
     RunError,
@@ -31,6 +30,7 @@ from freqcache_hf.cli.checks import (
     parse_device,
 )
 from freqcache_hf.names import NO_STRATEGY
+from freqcache_nav.bundled import DEFAULT_POLICY
 
 SPLITS = ("train", "val", "test")
 READERS = ("answer", "map")  # System 2's generated answer, or its goal map's head
@@ -81,7 +81,7 @@ class EvalOptions:
     def prompt(self) -> tuple[str, int]:
         """System 2's prompt and history frames: the policy's own prompt, ``history`` frames (by
         default the most it was trained with)."""
-        from freqcache_hf.navsim.policy import policy_prompt
+        from freqcache_nav.policy import policy_prompt
 
         prompt, trained = policy_prompt(self.model_dir)
         return prompt, trained if self.history is None else self.history
@@ -90,8 +90,8 @@ class EvalOptions:
 def check_eval_options(options: EvalOptions) -> None:
     """Every check that needs neither the model nor MiniWorld."""
     from freqcache_hf.errors import FreqCacheError
-    from freqcache_hf.navsim.pilot import PilotSettings
-    from freqcache_hf.navsim.task import LEVELS, SPLIT_SIZES
+    from freqcache_nav.pilot import PilotSettings
+    from freqcache_nav.task import LEVELS, SPLIT_SIZES
 
     if options.split not in SPLITS:
         raise RunError(f"unknown --split {options.split!r}; choose one of: {', '.join(SPLITS)}")
@@ -135,7 +135,7 @@ def check_eval_options(options: EvalOptions) -> None:
 
 def check_history(options: EvalOptions) -> None:
     """``--history`` within what the policy was trained with, and one blank control at a time."""
-    from freqcache_hf.navsim.policy import policy_prompt
+    from freqcache_nav.policy import policy_prompt
 
     if options.blank and options.blank_current:
         raise RunError("--blank greys every frame and --blank-current the current view only: give one")
@@ -164,8 +164,8 @@ def load(options: EvalOptions) -> Loaded:
 
     from freqcache_hf.cli.runner import load_error
     from freqcache_hf.errors import FreqCacheError
-    from freqcache_hf.navsim.policy import MapHeadReader, System2, answer_token_ids, load_map_head
-    from freqcache_hf.navsim.world import TOKEN_GRID
+    from freqcache_nav.policy import MapHeadReader, System2, answer_token_ids, load_map_head
+    from freqcache_nav.world import TOKEN_GRID
 
     path = options.model_dir
     try:
@@ -189,11 +189,11 @@ def load(options: EvalOptions) -> Loaded:
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOptions) -> dict[str, Any]:
     """One episode driven by strategy ``name``: its record (see the README's "freqcache eval")."""
-    from freqcache_hf.navsim.pilot import Pilot, PilotSettings
-    from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
-    from freqcache_hf.navsim.task import make_episode
-    from freqcache_hf.navsim.world import TOKEN_GRID, world
     from freqcache_hf.timing import timed_call
+    from freqcache_nav.pilot import Pilot, PilotSettings
+    from freqcache_nav.rollout import goal_fields, run_episode, score
+    from freqcache_nav.task import make_episode
+    from freqcache_nav.world import TOKEN_GRID, world
 
     episode = make_episode(options.split, index, options.level)
     controller = loaded.controllers.get(name)
@@ -297,7 +297,7 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
     """One summary record per strategy: SR, SPL, NE, OS (overall and by instruction kind), mean
     reuse and agreement over all decisions, latency ratio, ΔSR against ``none`` with its paired
     95 % bootstrap interval."""
-    from freqcache_hf.navsim.stats import mcnemar_exact_p, paired_bootstrap_ci
+    from freqcache_nav.stats import mcnemar_exact_p, paired_bootstrap_ci
 
     by_name = {name: [r for r in records if r["strategy"] == name] for name in names}
     reference = [float(r["success"]) for r in by_name[NO_STRATEGY]]
@@ -350,7 +350,7 @@ def evaluate(options: EvalOptions) -> list[dict[str, Any]] | None:
     from rich.progress import Progress
 
     from freqcache_hf.cli.jsonl import JsonSink
-    from freqcache_hf.navsim.world import world
+    from freqcache_nav.world import world
 
     world()  # MiniWorld's start-up errors before the model loads
     sink = JsonSink(options.json_file)
@@ -422,7 +422,7 @@ def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]]
     """``eval.png`` (SR and reuse per strategy) and ``trajectory.png``: the first episode where a
     strategy's outcome differs from none's (else the first), every strategy's path."""
     from freqcache_hf.cli.plot import eval_figure, trajectory_figure
-    from freqcache_hf.navsim.task import make_episode
+    from freqcache_nav.task import make_episode
 
     eval_figure(summaries).save(options.out_dir / "eval.png")
     indices = sorted({r["index"] for r in records})

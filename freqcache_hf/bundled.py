@@ -7,5 +7,3 @@ from pathlib import Path
 DATA = Path(__file__).resolve().parent / "data"
 # 12 frames of a real office walk (DeepVideoMVS sample scene, MIT licence; see its README).
 DEMO_FRAMES = DATA / "frames"
-# The navsim policy `freqcache eval` runs by default (scripts/train_policy.py wrote it).
-DEFAULT_POLICY = DATA / "navsim-policy"

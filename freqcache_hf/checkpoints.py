@@ -11,6 +11,7 @@ under 5.27 and the other way round, through exactly the ``from_pretrained`` path
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -134,16 +135,6 @@ def _corpus() -> list[str]:
     return lines
 
 
-def _navigation_corpus() -> list[str]:
-    """The navsim task's goal names and System 2's answers (the ``policy`` size's tokenizer learns
-    each name's words and ``none`` as whole tokens; the cells are digits, one token each)."""
-    from freqcache_hf.navsim.sighting import NONE_WORD
-    from freqcache_hf.navsim.task import COLOURS, KINDS
-
-    names = [f"go to the {colour} {kind}" for colour in COLOURS for kind in KINDS]
-    return names * 20 + [NONE_WORD] * 50  # the answer alone, as after "assistant\n"
-
-
 _VISION_COMMON: dict[str, Any] = {
     "hidden_act": "silu",
     "in_channels": 3,
@@ -196,7 +187,7 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
             "fullatt_block_indexes": [1, 3],
         },
     },
-    # The navsim policy shipped in freqcache_hf/data/navsim-policy (about 4.5 M parameters, 18 MB in float32).
+    # The navigation harness's policy (freqcache_nav/data/policy, about 4.5 M parameters, 18 MB in float32).
     # M-RoPE gives the image's width axis the lowest frequencies; at theta 10,000 and 64-dim heads
     # a 6-token-wide frame spans under 0.02 rad there, too little to tell left from right when
     # learning from scratch, so this size rotates faster (theta 20: up to 0.15 rad per token).
@@ -227,10 +218,10 @@ _MIN_PIXELS = 56 * 56
 _MAX_PIXELS = 28 * 28 * 1280
 
 
-def _build_tokenizer(size: str = "tiny") -> Tokenizer:
+def _build_tokenizer(extra_corpus: Sequence[str] = ()) -> Tokenizer:
     """Train a ~1000-token byte-level BPE with Qwen2's normaliser, pre-tokeniser and decoder, and add
     Qwen2.5-VL's special tokens right after its vocabulary, in Qwen's order (``<|endoftext|>`` first).
-    The ``policy`` size also learns the navsim task's words."""
+    ``extra_corpus``: more training text (a task's own words, learnt as whole tokens)."""
     raw = Tokenizer(models.BPE())
     raw.normalizer = normalizers.NFC()
     raw.pre_tokenizer = pre_tokenizers.Sequence(
@@ -247,7 +238,7 @@ def _build_tokenizer(size: str = "tiny") -> Tokenizer:
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
         show_progress=False,
     )
-    corpus = _corpus() + (_navigation_corpus() if size == "policy" else [])
+    corpus = _corpus() + list(extra_corpus)
     raw.train_from_iterator(corpus, trainer=trainer)
     raw.add_special_tokens([AddedToken(token, special=True, normalized=False) for token in SPECIAL_TOKENS])
     return raw
@@ -329,15 +320,17 @@ def _write_json(path: Path, values: dict[str, Any]) -> None:
     path.write_text(json.dumps(values, indent=2, ensure_ascii=False) + "\n")
 
 
-def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0) -> Path:
+def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0, extra_corpus: Sequence[str] = ()) -> Path:
     """Write a complete offline Qwen2.5-VL checkpoint folder with random weights.
 
     Args:
         path: Folder to write (created if missing). Existing files of the same names are overwritten.
         size: ``"tiny"`` (unit tests, seconds on a CPU), ``"mini"`` (benchmarks, ~12-layer language model)
-            or ``"policy"`` (the navsim policy's architecture, before training).
+            or ``"policy"`` (the navigation harness's policy architecture; ``freqcache_nav.checkpoint`` adds its words).
         seed: Seeds the weight initialisation; the same seed gives the same weights under one
             Transformers line (their initialisation code differs between lines).
+        extra_corpus: more text for the tokenizer to learn (the navigation harness gives its
+            goal names and answer words: ``freqcache_nav.checkpoint``).
 
     Returns:
         The folder as a :class:`Path`, loadable with ``Qwen2_5_VLForConditionalGeneration.from_pretrained``,
@@ -352,22 +345,25 @@ def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0) -> Path
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
 
-    tokenizer = _build_tokenizer(size)
+    tokenizer = _build_tokenizer(extra_corpus)
     ids = {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS}
     config = Qwen2_5_VLConfig.from_dict(_flat_config(size, ids))
     # fork_rng: seed the init without clobbering the caller's global RNG state.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = Qwen2_5_VLForConditionalGeneration(config).to(torch.float32).eval()
-    return save_checkpoint(model, out, size)
+    return save_checkpoint(model, out, size, extra_corpus)
 
 
-def save_checkpoint(model: Qwen2_5_VLForConditionalGeneration, path: str | Path, size: str) -> Path:
+def save_checkpoint(
+    model: Qwen2_5_VLForConditionalGeneration, path: str | Path, size: str, extra_corpus: Sequence[str] = ()
+) -> Path:
     """Write ``model`` (of architecture ``size``, e.g. after training) as a checkpoint folder with
-    this project's own JSON files, so it loads under Transformers 4.51 and 5.27 alike."""
+    this project's own JSON files, so it loads under Transformers 4.51 and 5.27 alike;
+    ``extra_corpus`` as the model was built with (the tokenizer is rebuilt from it)."""
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
-    tokenizer = _build_tokenizer(size)  # deterministic: the same tokenizer the model was built with
+    tokenizer = _build_tokenizer(extra_corpus)  # deterministic: the same tokenizer the model was built with
     ids = {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS}
     flat = _flat_config(size, ids)
     model.save_pretrained(out)  # the weights; every JSON file is (re)written below

@@ -1,4 +1,4 @@
-"""Train System 2, the navsim policy shipped in freqcache_hf/data/navsim-policy, from random weights.
+"""Train System 2, the policy shipped in freqcache_nav/data/policy, from random weights.
 
     .venv/bin/python scripts/train_policy.py [--out DIR] [--demos FILE.npz] [--resume] [--batches 3000]
         [--init POLICY_DIR]
@@ -29,10 +29,10 @@ from pathlib import Path
 import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.policy import MAP_HEAD_FILE, load_map_head
-from freqcache_hf.navsim.training import (
+from freqcache_nav.checkpoint import save_untrained_policy
+from freqcache_nav.policy import MAP_HEAD_FILE, load_map_head
+from freqcache_nav.training import (
     TrainSettings,
     check_collected,
     collect,
@@ -45,7 +45,7 @@ from freqcache_hf.navsim.training import (
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", type=Path, default=Path("freqcache_hf/data/navsim-policy"))
+    parser.add_argument("--out", type=Path, default=Path("freqcache_nav/data/policy"))
     parser.add_argument("--demos", type=Path, default=None, help="Keep (or reuse) the collected data in this .npz.")
     parser.add_argument("--resume", action="store_true", help="Go on from the state kept in OUT-state.")
     parser.add_argument("--device", default="cpu", help="Train there: cpu, cuda, cuda:1 (MiniWorld renders on CPU).")
@@ -87,7 +87,7 @@ def main() -> None:
         log(f"demonstrations from {args.demos}")
     head, init_record = None, None
     with tempfile.TemporaryDirectory() as tmp:
-        init = args.init or save_tiny_model(Path(tmp) / "init", size="policy", seed=settings.seed)
+        init = args.init or save_untrained_policy(Path(tmp) / "init", seed=settings.seed)
         processor = AutoProcessor.from_pretrained(init)
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(init).to(device).eval()
     if args.init is not None:

@@ -41,7 +41,7 @@ def rendering() -> None:
     """MiniWorld's headless rendering: skip (the reason names what is missing) where it cannot
     start, or where FREQCACHE_NO_RENDER=1; fail instead where FREQCACHE_REQUIRE_RENDER=1 (CI)."""
     from freqcache_hf.errors import FreqCacheError
-    from freqcache_hf.navsim.world import world
+    from freqcache_nav.world import world
 
     try:
         world()  # the process's one environment, which the tests then share
@@ -65,10 +65,10 @@ def tiny_model_dir(tmp_path_factory) -> str:
 
 @pytest.fixture(scope="session")
 def policy_model_dir(tmp_path_factory) -> str:
-    """The navsim policy's architecture and tokenizer, random weights (``freqcache eval`` tests)."""
-    from freqcache_hf.testing import save_tiny_model
+    """The navigation policy's architecture and tokenizer, random weights (``freqcache eval`` tests)."""
+    from freqcache_nav.checkpoint import save_untrained_policy
 
-    return str(save_tiny_model(tmp_path_factory.mktemp("policy") / "model", size="policy", seed=0))
+    return str(save_untrained_policy(tmp_path_factory.mktemp("policy") / "model", seed=0))
 
 
 @pytest.fixture(scope="session")

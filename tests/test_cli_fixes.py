@@ -122,7 +122,7 @@ def fake_episodes(step_ms: float = 50.0, stock_ms: float = 100.0) -> list[dict]:
 def fake_eval(monkeypatch):
     """`freqcache eval` with the episodes faked: no MiniWorld, no model."""
     import freqcache_hf.cli.evaluate as evaluate_module
-    import freqcache_hf.navsim.world as world_module
+    import freqcache_nav.world as world_module
 
     monkeypatch.setattr(world_module, "world", lambda: None)
     monkeypatch.setattr(evaluate_module, "run_episodes", lambda options, progress=None: fake_episodes())

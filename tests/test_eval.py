@@ -100,7 +100,7 @@ def test_the_map_head_drives_at_every_level(policy_model_dir, tmp_path, renderin
     import torch
     from safetensors.torch import save_file
 
-    from freqcache_hf.navsim.policy import MAP_HEAD_FILE
+    from freqcache_nav.policy import MAP_HEAD_FILE
 
     one_line_error(CliRunner().invoke(app, ["eval", "--model", policy_model_dir, "--system2", "map",
                                             "--strategies", "none", "--episodes", "1"]), MAP_HEAD_FILE)  # fmt: skip
@@ -144,9 +144,9 @@ def test_the_shipped_policy_is_what_the_readmes_four_train_policy_stages_make():
     reproduces it."""
     import dataclasses
 
-    from freqcache_hf.bundled import DEFAULT_POLICY
-    from freqcache_hf.navsim.policy import MAP_HEAD_FILE
-    from freqcache_hf.navsim.training import TrainSettings
+    from freqcache_nav.bundled import DEFAULT_POLICY
+    from freqcache_nav.policy import MAP_HEAD_FILE
+    from freqcache_nav.training import TrainSettings
 
     assert sum(f.stat().st_size for f in DEFAULT_POLICY.iterdir()) <= 25 * 2**20
     assert (DEFAULT_POLICY / MAP_HEAD_FILE).is_file()

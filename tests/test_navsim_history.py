@@ -31,7 +31,7 @@ def views(count: int, seed: int = 0) -> np.ndarray:
 
 
 def test_history_is_sampled_as_internnav_samples_it_and_the_current_view_is_last(processor):
-    from freqcache_hf.navsim.policy import System2
+    from freqcache_nav.policy import System2
 
     frames = list(views(20))
     system2 = System2(ON_CPU, processor, prompt="internnav", history=8)
@@ -52,7 +52,7 @@ def test_history_is_sampled_as_internnav_samples_it_and_the_current_view_is_last
 
 
 def test_the_first_step_and_history_0_show_the_current_view_alone(processor):
-    from freqcache_hf.navsim.policy import System2
+    from freqcache_nav.policy import System2
 
     frames = list(views(5))
     assert len(System2(ON_CPU, processor, prompt="internnav", history=8).step_images(frames[:1])) == 1
@@ -60,7 +60,7 @@ def test_the_first_step_and_history_0_show_the_current_view_alone(processor):
 
 
 def test_blank_current_greys_the_current_view_only_and_blank_every_frame(processor):
-    from freqcache_hf.navsim.policy import System2
+    from freqcache_nav.policy import System2
 
     frames = list(views(6))
     current_only = System2(ON_CPU, processor, prompt="internnav", history=3, blank_current=True).step_images(frames)
@@ -74,15 +74,15 @@ def test_blank_current_greys_the_current_view_only_and_blank_every_frame(process
 
 def test_the_goal_prompt_takes_no_history(processor):
     from freqcache_hf.errors import FreqCacheError
-    from freqcache_hf.navsim.policy import System2
+    from freqcache_nav.policy import System2
 
     with pytest.raises(FreqCacheError, match="no history frames"):
         System2(ON_CPU, processor, prompt="goal", history=2)
 
 
 def test_history_batches_are_what_system2_gives(processor):
-    from freqcache_hf.navsim.policy import System2
-    from freqcache_hf.navsim.training import Batches, Demonstrations
+    from freqcache_nav.policy import System2
+    from freqcache_nav.training import Batches, Demonstrations
 
     frames = views(6, seed=3)
     maps = np.zeros((1, 6, 6), bool)
@@ -102,7 +102,7 @@ def test_history_batches_are_what_system2_gives(processor):
 
 
 def test_history_counts_are_drawn_per_sample_and_none_without_history():
-    from freqcache_hf.navsim.training import TrainSettings, batch_histories
+    from freqcache_nav.training import TrainSettings, batch_histories
 
     drawn = [n for b in range(20) for n, _ in batch_histories(TrainSettings(prompt="internnav", max_history=8), b, 32)]
     assert set(drawn) == set(range(9))
@@ -120,7 +120,7 @@ def test_history_counts_are_drawn_per_sample_and_none_without_history():
 )  # fmt: skip
 def test_bad_history_settings_are_refused(settings, fragment):
     from freqcache_hf.errors import FreqCacheError
-    from freqcache_hf.navsim.training import TrainSettings
+    from freqcache_nav.training import TrainSettings
 
     with pytest.raises(FreqCacheError, match=fragment):
         TrainSettings(**settings)

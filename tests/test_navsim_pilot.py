@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.pilot import FULL_TURN, Pilot, PilotSettings
-from freqcache_hf.navsim.sighting import Answer, answer_text, parse_answer, sighting_from_map
-from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
+from freqcache_nav.pilot import FULL_TURN, Pilot, PilotSettings
+from freqcache_nav.sighting import Answer, answer_text, parse_answer, sighting_from_map
+from freqcache_nav.task import FORWARD, LEFT, RIGHT, STOP, make_episode
 
 GRID = (6, 6)
 

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.geodesic import DistanceField, shortest_path_length
-from freqcache_hf.navsim.rollout import score, track_progress
-from freqcache_hf.navsim.stats import paired_bootstrap_ci
-from freqcache_hf.navsim.task import (
+from freqcache_nav.geodesic import DistanceField, shortest_path_length
+from freqcache_nav.rollout import score, track_progress
+from freqcache_nav.stats import paired_bootstrap_ci
+from freqcache_nav.task import (
     AGENT_RADIUS,
     LEFT,
     OBJECT_RADIUS,
@@ -158,7 +158,7 @@ def test_the_expert_searches_one_way_and_goes_round_what_blocks(side):
     """Out of view with nothing in the way the expert turns SEARCH_TURN on either side (the way
     to turn is not in the view); in view it turns towards the goal; a wall of boxes in between
     hands the decision to the planner."""
-    from freqcache_hf.navsim.expert import SEARCH_TURN, Expert
+    from freqcache_nav.expert import SEARCH_TURN, Expert
 
     goal = NavObject("red", "box", 6.0, 3.0)
     expert = Expert(open_room((goal,)))
@@ -174,7 +174,7 @@ def test_the_expert_searches_one_way_and_goes_round_what_blocks(side):
 
 
 def test_demonstrations_of_an_older_layout_are_refused(tmp_path):
-    from freqcache_hf.navsim.training import load_demonstrations
+    from freqcache_nav.training import load_demonstrations
 
     path = tmp_path / "old.npz"  # the action-answer layout of the policies before System 2
     np.savez(path, samples=np.zeros((3, 6), dtype=int), instructions=np.array(["go to the red box"]),
@@ -184,7 +184,7 @@ def test_demonstrations_of_an_older_layout_are_refused(tmp_path):
 
 
 def test_demonstrations_come_back_as_saved(tmp_path):
-    from freqcache_hf.navsim.training import (
+    from freqcache_nav.training import (
         Demonstrations,
         TrainSettings,
         check_collected,
@@ -209,14 +209,14 @@ def test_demonstrations_come_back_as_saved(tmp_path):
 
 @pytest.mark.parametrize(("setting", "value"), [("mirror", 1.5), ("noise", -0.1), ("map_weight", -1.0), ("batches", 0)])
 def test_training_settings_out_of_range_are_refused(setting, value):
-    from freqcache_hf.navsim.training import TrainSettings
+    from freqcache_nav.training import TrainSettings
 
     with pytest.raises(FreqCacheError, match=setting):
         TrainSettings(**{setting: value})
 
 
 def test_a_batch_is_a_function_of_the_seed_and_its_index_alone():
-    from freqcache_hf.navsim.training import TrainSettings, batch_plan
+    from freqcache_nav.training import TrainSettings, batch_plan
 
     settings = TrainSettings(batch_size=4)
     plans = [batch_plan(settings, list(range(10)), k) for k in range(6)]
@@ -228,7 +228,7 @@ def test_a_batch_is_a_function_of_the_seed_and_its_index_alone():
 def test_an_epoch_repeats_the_samples_whose_view_shows_another_object_of_their_colour():
     import numpy as np
 
-    from freqcache_hf.navsim.training import Demonstrations, TrainSettings, epoch_samples, lookalikes
+    from freqcache_nav.training import Demonstrations, TrainSettings, epoch_samples, lookalikes
 
     shown, hidden = np.ones((6, 6), bool), np.zeros((6, 6), bool)
     samples = [(0, 0, "red box"), (0, 0, "red ball"), (0, 0, "blue key"), (0, 1, "red box"), (0, 1, "red ball")]
@@ -240,7 +240,7 @@ def test_an_epoch_repeats_the_samples_whose_view_shows_another_object_of_their_c
 
 
 def test_a_lookalike_shares_the_colour_the_kind_or_either_as_the_setting_says():
-    from freqcache_hf.navsim.training import Demonstrations, TrainSettings, lookalikes
+    from freqcache_nav.training import Demonstrations, TrainSettings, lookalikes
 
     shown, hidden = np.ones((6, 6), bool), np.zeros((6, 6), bool)
     samples = [(0, 0, "red box"), (0, 0, "red ball"), (0, 0, "blue box"), (0, 0, "green key")]

@@ -11,16 +11,16 @@ import pytest
 import torch
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.expert import Expert
-from freqcache_hf.navsim.rollout import goal_fields, run_episode, score
-from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, make_episode
+from freqcache_nav.expert import Expert
+from freqcache_nav.rollout import goal_fields, run_episode, score
+from freqcache_nav.task import FORWARD, LEFT, RIGHT, STOP, make_episode
 
 ON_CPU = SimpleNamespace(device=torch.device("cpu"))  # what System2.inputs asks of a model
 
 
 @pytest.fixture(scope="module")
 def world(rendering):
-    from freqcache_hf.navsim.world import world
+    from freqcache_nav.world import world
 
     return world()
 
@@ -68,8 +68,8 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
     it never saw again)."""
     from transformers import AutoProcessor
 
-    from freqcache_hf.navsim.policy import System2
-    from freqcache_hf.navsim.training import Batches, Demonstrations
+    from freqcache_nav.policy import System2
+    from freqcache_nav.training import Batches, Demonstrations
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     frames = np.random.default_rng(0).integers(0, 256, (2, 168, 168, 3), dtype=np.uint8)
@@ -95,7 +95,7 @@ def test_training_batches_are_what_the_processor_gives(policy_model_dir):
 def test_a_mirrored_sample_is_the_mirror_view_with_the_mirror_maps_answer(policy_model_dir):
     from transformers import AutoProcessor
 
-    from freqcache_hf.navsim.training import Batches, Demonstrations, patchify
+    from freqcache_nav.training import Batches, Demonstrations, patchify
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     frames = np.random.default_rng(1).integers(0, 256, (1, 168, 168, 3), dtype=np.uint8)
@@ -112,7 +112,7 @@ def test_a_mirrored_sample_is_the_mirror_view_with_the_mirror_maps_answer(policy
 def test_system2_answers_only_in_its_grammar(policy_model_dir):
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    from freqcache_hf.navsim.policy import System2
+    from freqcache_nav.policy import System2
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = AutoModelForImageTextToText.from_pretrained(policy_model_dir).eval()
@@ -128,7 +128,7 @@ def test_system2_answers_only_in_its_grammar(policy_model_dir):
 def test_blank_views_are_grey(policy_model_dir):
     from transformers import AutoProcessor
 
-    from freqcache_hf.navsim.policy import System2
+    from freqcache_nav.policy import System2
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     grey = System2(ON_CPU, processor).inputs([np.full((168, 168, 3), 128, np.uint8)], "red box")
@@ -138,7 +138,7 @@ def test_blank_views_are_grey(policy_model_dir):
 
 
 def test_a_tokenizer_without_the_answer_words_is_refused(processor):
-    from freqcache_hf.navsim.policy import answer_token_ids
+    from freqcache_nav.policy import answer_token_ids
 
     with pytest.raises(FreqCacheError, match=r"into \d+ tokens: no policy"):
         answer_token_ids(processor.tokenizer, (6, 6))  # the tiny model's tokenizer never learnt "none" alone
@@ -149,8 +149,8 @@ def test_goal_cells_are_the_tokens_showing_the_goal_and_nothing_else(world):
     leaving it out changes nothing after."""
     import math
 
-    from freqcache_hf.navsim.task import bearing
-    from freqcache_hf.navsim.training import goal_cells
+    from freqcache_nav.task import bearing
+    from freqcache_nav.training import goal_cells
 
     episode = make_episode("train", 0)
     first = world.reset(episode)
@@ -168,7 +168,7 @@ def test_goal_cells_are_the_tokens_showing_the_goal_and_nothing_else(world):
 def test_collection_names_every_object_over_every_visited_view(world):
     """Each visited view is a sample under every object's name, labelled with that object's goal
     map; the expert (noise 0) drives."""
-    from freqcache_hf.navsim.training import TrainSettings, collect, goal_cells
+    from freqcache_nav.training import TrainSettings, collect, goal_cells
 
     demos = collect(TrainSettings(episodes=1, noise=0.0, max_steps=6), log=lambda _: None)
     episode = make_episode("train", 0)
@@ -188,7 +188,7 @@ def test_collection_names_every_object_over_every_visited_view(world):
 
 def synthetic_demos() -> object:
     """Four views with a bright square somewhere: the goal map is the square's tokens."""
-    from freqcache_hf.navsim.training import Demonstrations
+    from freqcache_nav.training import Demonstrations
 
     frames = np.zeros((4, 168, 168, 3), np.uint8)
     maps = np.zeros((8, 6, 6), bool)
@@ -206,7 +206,7 @@ def test_a_resumed_run_trains_the_weights_an_unbroken_one_does(policy_model_dir,
     weights, map head and history as 4 batches in one go."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_hf.navsim.training import TrainSettings, train
+    from freqcache_nav.training import TrainSettings, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     settings = TrainSettings(batches=4, batch_size=4, warmup=2, save_every=2)
@@ -227,7 +227,7 @@ def test_a_resumed_run_trains_the_weights_an_unbroken_one_does(policy_model_dir,
 def test_resuming_without_a_state_is_refused(policy_model_dir, tmp_path):
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_hf.navsim.training import TrainSettings, train
+    from freqcache_nav.training import TrainSettings, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
@@ -238,8 +238,8 @@ def test_resuming_without_a_state_is_refused(policy_model_dir, tmp_path):
 def test_training_lowers_both_losses_and_saves_an_ordinary_checkpoint(policy_model_dir, tmp_path):
     from transformers import AutoModelForImageTextToText, AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_hf.navsim.policy import MAP_HEAD_FILE, load_map_head
-    from freqcache_hf.navsim.training import TrainSettings, save_policy, train
+    from freqcache_nav.policy import MAP_HEAD_FILE, load_map_head
+    from freqcache_nav.training import TrainSettings, save_policy, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
@@ -262,7 +262,7 @@ def test_none_weight_scales_the_answers_where_the_goal_is_not_in_view(policy_mod
     """With ``none_weight`` 0 the answer's loss is the loss of the samples that see their goal."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_hf.navsim.training import Batches, losses
+    from freqcache_nav.training import Batches, losses
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir).eval()
@@ -282,8 +282,8 @@ def test_the_kind_loss_labels_each_vision_token_with_the_kinds_it_shows_mirrored
     without a kind head the kind loss is 0."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_hf.navsim.task import KINDS
-    from freqcache_hf.navsim.training import Batches, losses
+    from freqcache_nav.task import KINDS
+    from freqcache_nav.training import Batches, losses
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir).eval()
@@ -306,7 +306,7 @@ def test_a_further_stage_starts_from_the_given_map_head_and_records_its_start(po
     unchanged), and ``save_policy(init=...)`` keeps the earlier stage's record."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_hf.navsim.training import TrainSettings, save_policy, train
+    from freqcache_nav.training import TrainSettings, save_policy, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)

@@ -1,7 +1,10 @@
-"""The package list in pyproject.toml names every package, and the CLI installs as freqcache_hf.cli."""
+"""The package list in pyproject.toml names every package, the CLI installs as freqcache_hf.cli, and the
+library stays apart from the navigation harness beside it (freqcache_nav)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,9 +15,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_pyproject_lists_every_package():
     setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    on_disk = {".".join(path.parent.relative_to(ROOT).parts) for path in (ROOT / "freqcache_hf").rglob("__init__.py")}
+    inits = [path for package in ("freqcache_hf", "freqcache_nav") for path in (ROOT / package).rglob("__init__.py")]
+    on_disk = {".".join(path.parent.relative_to(ROOT).parts) for path in inits}
     # The data folders hold no code; listed so that setuptools does not warn they would be ignored.
-    data = {"freqcache_hf.data", "freqcache_hf.data.frames"}
+    data = {"freqcache_hf.data", "freqcache_hf.data.frames", "freqcache_nav.data", "freqcache_nav.data.policy"}
     assert set(setuptools["packages"]) == on_disk | {"freqcache_hf.cli"} | data
     assert setuptools["package-dir"] == {"freqcache_hf.cli": "cli"}
 
@@ -39,3 +43,23 @@ def test_pip_can_only_install_the_transformers_lines_the_backends_support():
     ]
     admitted = {".".join(v.split(".")[:2]) for v in releases if spec.contains(v)}
     assert admitted == set(SUPPORTED_LINES)
+
+
+def test_the_library_never_imports_the_navigation_harness(tiny_model_dir):
+    import ast
+
+    for path in (ROOT / "freqcache_hf").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [alias.name for alias in node.names] if isinstance(node, ast.Import) else []
+            names += [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert not any(name.startswith("freqcache_nav") for name in names), path
+    code = (
+        "import sys\n"
+        "from transformers import Qwen2_5_VLForConditionalGeneration\n"
+        "import freqcache_hf\n"
+        f"Qwen2_5_VLForConditionalGeneration.from_pretrained({tiny_model_dir!r}, cache_strategy='freqcache')\n"
+        "print(sorted(m for m in sys.modules if m.startswith('freqcache_nav')))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "[]"

@@ -189,7 +189,12 @@ def test_mini_config_proportions() -> None:
 
 
 def test_the_policy_architecture_fits_its_budget() -> None:
-    tokenizer = _build_tokenizer("policy")
+    from freqcache_nav.bundled import DEFAULT_POLICY
+    from freqcache_nav.checkpoint import navigation_corpus
+
+    tokenizer = _build_tokenizer(navigation_corpus())
+    shipped = json.loads((DEFAULT_POLICY / "tokenizer.json").read_text())
+    assert json.loads(tokenizer.to_str()) == shipped  # the harness's corpus builds the shipped tokenizer
     config = _flat_config("policy", {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS})
     head_dim = config["hidden_size"] // config["num_attention_heads"]
     assert sum(config["rope_scaling"]["mrope_section"]) == head_dim // 2

@@ -180,9 +180,7 @@ def test_one_step_and_one_episode_are_singular(runner, tiny_model_dir, tmp_path,
 
 def test_miniworld_says_nothing_about_multisampling(rendering):
     code = (
-        "import os; os.environ['PYGLET_HEADLESS'] = 'True'\n"
-        "from freqcache_hf.navsim.world import world\n"
-        "world(); world()\n"
+        "import os; os.environ['PYGLET_HEADLESS'] = 'True'\nfrom freqcache_nav.world import world\nworld(); world()\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr

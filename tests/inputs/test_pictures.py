@@ -63,7 +63,7 @@ def test_eval_figure_draws_every_strategy_and_its_interval():
 
 
 def test_trajectory_shows_every_path_beside_equal_ones_and_a_legend():
-    from freqcache_hf.navsim.task import make_episode
+    from freqcache_nav.task import make_episode
 
     episode = make_episode("test", 0)
     path = [[episode.start[0], episode.start[1]], [episode.start[0] + 0.5, episode.start[1]]]

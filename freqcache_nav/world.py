@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.task import FORWARD, FORWARD_STEP, LEFT, RIGHT, TURN_STEP, Episode
+from freqcache_nav.task import FORWARD, FORWARD_STEP, LEFT, RIGHT, TURN_STEP, Episode
 
 OBS_SIZE = 168  # pixels, square: 6 x 6 merged Qwen2.5-VL tokens per frame
 TOKEN_GRID = (OBS_SIZE // 28, OBS_SIZE // 28)  # (rows, cols) of those tokens

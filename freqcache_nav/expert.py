@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import math
 
-from freqcache_hf.navsim.geodesic import DistanceField
-from freqcache_hf.navsim.task import (
+from freqcache_nav.geodesic import DistanceField
+from freqcache_nav.task import (
     AGENT_RADIUS,
     FORWARD,
     FORWARD_STEP,

@@ -51,12 +51,12 @@ import numpy as np
 import torch
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.expert import Expert
-from freqcache_hf.navsim.policy import MAP_HEAD_FILE, MAX_HISTORY, PROMPTS, system2_messages
-from freqcache_hf.navsim.rollout import goal_fields, run_episode
-from freqcache_hf.navsim.sighting import answer_text, sighting_from_map
-from freqcache_hf.navsim.task import FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
 from freqcache_hf.prompts import sample_history
+from freqcache_nav.expert import Expert
+from freqcache_nav.policy import MAP_HEAD_FILE, MAX_HISTORY, PROMPTS, system2_messages
+from freqcache_nav.rollout import goal_fields, run_episode
+from freqcache_nav.sighting import answer_text, sighting_from_map
+from freqcache_nav.task import FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
 
 # What a look-alike may share with the named object, as indices into (colour, kind).
 LOOKALIKES = {"colour": (0,), "kind": (1,), "either": (0, 1)}
@@ -149,7 +149,7 @@ def goal_cells(view: np.ndarray, without: np.ndarray, cell: int = 28) -> np.ndar
 def collect(settings: TrainSettings, log: Callable[[str], None] = print, split: str = "train") -> Demonstrations:
     """Roll the noisy expert out on the first ``settings.episodes`` episodes of ``split`` and
     label every visited view under every object's name (see the module docstring)."""
-    from freqcache_hf.navsim.world import world
+    from freqcache_nav.world import world
 
     rng = random.Random(settings.seed)
     env = world()
@@ -507,9 +507,9 @@ def save_policy(
     started from, if any) is kept in it, so a staged policy records every stage."""
     from safetensors.torch import save_file
 
-    from freqcache_hf.checkpoints import save_checkpoint
+    from freqcache_nav.checkpoint import save_policy_checkpoint
 
-    save_checkpoint(model, out, "policy")
+    save_policy_checkpoint(model, out)
     save_file({name: tensor.detach().cpu().contiguous() for name, tensor in head.state_dict().items()},
               str(out / MAP_HEAD_FILE))  # fmt: skip
     record = {"settings": asdict(settings), "device": model.device.type, "history": history}

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from freqcache_hf.navsim.geodesic import DistanceField, shortest_path_length
-from freqcache_hf.navsim.task import STOP, SUCCESS_DISTANCE, Episode
+from freqcache_nav.geodesic import DistanceField, shortest_path_length
+from freqcache_nav.task import STOP, SUCCESS_DISTANCE, Episode
 
 Pose = tuple[float, float, float]
 

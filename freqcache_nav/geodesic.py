@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from freqcache_hf.navsim.task import AGENT_RADIUS, OBJECT_RADIUS, SUCCESS_DISTANCE, Episode, NavObject
+from freqcache_nav.task import AGENT_RADIUS, OBJECT_RADIUS, SUCCESS_DISTANCE, Episode, NavObject
 
 CELL = 0.1  # metres
 _MOVES = [(di, dj) for di in range(-2, 3) for dj in range(-2, 3) if (di, dj) != (0, 0) and math.gcd(di, dj) == 1]

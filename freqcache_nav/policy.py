@@ -34,8 +34,8 @@ import torch
 from PIL import Image
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.sighting import NONE_WORD, Answer, parse_answer, sighting_from_map
 from freqcache_hf.prompts import internnav_messages, sample_history
+from freqcache_nav.sighting import NONE_WORD, Answer, parse_answer, sighting_from_map
 
 MAP_HEAD_FILE = "map_head.safetensors"
 MAX_ANSWER_TOKENS = 2

@@ -37,8 +37,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.navsim.sighting import Answer, Sighting
-from freqcache_hf.navsim.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP
+from freqcache_nav.sighting import Answer, Sighting
+from freqcache_nav.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP
 
 UNDOES = {LEFT: RIGHT, RIGHT: LEFT}
 FULL_TURN = round(360 / TURN_STEP)
