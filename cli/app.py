@@ -365,7 +365,8 @@ def eval_command(
         str, typer.Option(metavar="READER", help="answer (generated) or map (the map head; --strategies none only).")
     ] = "answer",
     pilot: Annotated[
-        list[str] | None, typer.Option("--pilot", metavar="KEY=VALUE", help="A setting of System 1 (see README).")
+        list[str] | None,
+        typer.Option("--pilot", metavar="KEY=VALUE", help="A setting of System 1 (docs/navigation.md)."),
     ] = None,
     threads: Annotated[int, typer.Option(min=1, metavar="N", help="torch threads per process on a CPU.")] = 1,
     processes: Annotated[int, typer.Option(min=1, metavar="K", help="Split episodes across K processes.")] = 1,

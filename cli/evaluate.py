@@ -188,7 +188,7 @@ def load(options: EvalOptions) -> Loaded:
 
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, options: EvalOptions) -> dict[str, Any]:
-    """One episode driven by strategy ``name``: its record (see the README's "freqcache eval")."""
+    """One episode driven by strategy ``name``: its record (see docs/navigation.md)."""
     from freqcache_hf.timing import timed_call
     from freqcache_nav.pilot import Pilot, PilotSettings
     from freqcache_nav.rollout import goal_fields, run_episode, score

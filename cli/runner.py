@@ -201,7 +201,7 @@ def check_readable(source: Any, options: RunOptions) -> None:
 
 
 def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, Any]]:
-    """Yield one step record per frame (see README, "JSON records"); the caller builds the
+    """Yield one step record per frame (see docs/reference.md, "JSON records"); the caller builds the
     summary with :func:`summarise`."""
     import torch
 

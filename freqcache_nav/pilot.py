@@ -8,8 +8,7 @@ how sure) and the current view:
   the heading where System 2 leaned most to a cell (its log-odds against ``none``, averaged
   over ``scan_window`` headings about each, about the camera's field of view at 5) and go on
   from there; where no heading leans to a cell, explore. Driving at the first sighting sent the
-  robot to look-alikes; the surest of all headings is more often the goal (README, "Closed
-  loop");
+  robot to look-alikes; the surest of all headings is more often the goal (docs/navigation.md).
 - blocked: the last action was ``↑`` and the view did not change (MiniWorld refused the move):
   step aside (``aside_turns`` turns right, ``aside_steps`` steps forward), then search left, where
   the goal was; blocked again on the way, the obstacle (beside the robot, out of view) lies on

@@ -17,7 +17,7 @@ digit against ``none``, under the model's own logits.
 linear head on the last hidden state of each current-view token: the auxiliary loss of training,
 and at evaluation a second reading of the view beside the answer (``MapHeadReader``, full compute
 only). It was meant as the answer's upper bound; at its 0.5 threshold the shipped one sees less
-than the answer does (README, "Closed loop").
+than the answer does (docs/navigation.md).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ the answer one per prompt; the head is saved beside the weights (``policy.MAP_HE
 read at evaluation beside the answer (``--system2 map``).
 
 Two options aim at the failure of a first run, that it binds the goal's colour and not its kind
-(README, "Closed loop"); the shipped policy's stages use both. ``kind_weight`` adds a per-token
+(docs/navigation.md); the shipped policy's stages use both. ``kind_weight`` adds a per-token
 BCE of which kinds each vision token shows, read from the tokens as the language model receives
 them (training only); ``lookalike_repeat`` repeats, in every epoch, the samples whose view shows
 a look-alike of the named object: another object of its colour, its kind or either

@@ -13,7 +13,7 @@ thread (``--threads``): on the project's 2-core CPU that ran 3-5x faster than th
 stage; its ``training.json`` is kept in the new one's, under ``init``).
 The shipped policy is four stages: 4,000 batches from random weights with the kind loss (about
 7 minutes of collection and 76 minutes on that CPU, beside a second run on the other core), then
-three ``--init`` stages (README, "Training", has the commands). CI never trains.
+three ``--init`` stages (docs/navigation.md, "Training", has the commands). CI never trains.
 """
 
 from __future__ import annotations

@@ -139,7 +139,7 @@ def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, 
 
 def test_the_shipped_policy_is_what_the_readmes_four_train_policy_stages_make():
     """The bundled System 2 fits its budget, carries its map head, and records the four stages
-    of the README's commands (4,000 batches with the kind loss from random weights, then three
+    of docs/navigation.md's commands (4,000 batches with the kind loss from random weights, then three
     ``--init`` stages, the last two with look-alike repeats), so ``scripts/train_policy.py``
     reproduces it."""
     import dataclasses

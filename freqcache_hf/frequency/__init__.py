@@ -19,7 +19,6 @@ from freqcache_hf.frequency.fusion import select_reused
 from freqcache_hf.frequency.migration import phase_correlation, source_index, token_change, token_shift
 from freqcache_hf.frequency.patches import block_amplitude_similarity, block_pixel_similarity
 from freqcache_hf.frequency.spectra import (
-    amplitude_phase,
     downsample,
     prepare,
     sim_freq,
@@ -31,7 +30,6 @@ from freqcache_hf.frequency.spectra import (
 __all__ = [
     "FrequencyConfig",
     "FrequencyPlan",
-    "amplitude_phase",
     "analyze",
     "block_amplitude_similarity",
     "block_dct",

@@ -111,12 +111,6 @@ def spectrum(frames: torch.Tensor) -> torch.Tensor:
     return torch.fft.rfft2(frames.contiguous())  # torch 2.6's MKL FFT fails on expanded (stride-0) input
 
 
-def amplitude_phase(frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eq. 3-2: amplitude A(u, v) = |F| and phase Phi(u, v) = atan2(I, R) of the full 2-D spectrum."""
-    full = torch.fft.fft2(frames.to(torch.float32).contiguous())
-    return full.abs(), torch.angle(full)
-
-
 def sim_freq(amp_prev: torch.Tensor, amp_cur: torch.Tensor, width: int, include_dc: bool) -> torch.Tensor:
     """Eq. 3-3: cosine similarity of the two global amplitude spectra, one value per pair ``(B,)``.
 
