@@ -50,11 +50,6 @@ class PromptTemplate(str, Enum):
     qwen = "qwen"
 
 
-class Preset(str, Enum):
-    default = "default"
-    paper = "paper"
-
-
 class DType(str, Enum):
     float32 = "float32"
     bfloat16 = "bfloat16"
@@ -122,7 +117,6 @@ def run(
         "freqcache"
     ),
     list_strategies: Annotated[bool, typer.Option("--list-strategies", help="Print the strategies and exit.")] = False,
-    preset: Annotated[Preset | None, typer.Option(help="Check that the strategy uses this FreqCache preset.")] = None,
     settings: Annotated[
         list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the strategy.")
     ] = None,
@@ -175,7 +169,7 @@ def run(
         overrides.update({k: v for k, v in (("alpha_max", alpha_max), ("alpha_min", alpha_min)) if v is not None})
         options = RunOptions(
             source=path, instruction=instruction, model=model, strategy=strategy,
-            preset=preset.value if preset else None, settings=overrides, stride=stride, max_steps=max_steps,
+            settings=overrides, stride=stride, max_steps=max_steps,
             max_new_tokens=max_new_tokens, device=device, dtype=dtype.value, resize=parse_size(resize),
             min_pixels=min_pixels, max_pixels=max_pixels, prompt_template=prompt_template.value, history=history,
             compare=compare, save_masks=save_masks, json_file=json_file,
@@ -315,7 +309,7 @@ def bench(
         fail(str(error))
     except OSError as error:
         fail(f"{error.strerror or error} ({error.filename or ''})")
-    from freqcache_hf.cli.bench import means_caption
+    from freqcache_hf.cli.table import means_caption
 
     columns = ("strategy", "reuse", "speedup", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
     steps = results["steps"]

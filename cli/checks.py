@@ -229,7 +229,7 @@ def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
                     f"{', '.join(cache_names())}){hint}"
                 )
     for arm in cached:
-        check_strategy(arm.strategy, None, arm.settings)
+        check_strategy(arm.strategy, arm.settings)
         try:
             CacheConfig().replace(arm.cache)
         except ValueError as error:
@@ -249,24 +249,18 @@ def check_answer_length(path: Path, max_new_tokens: int) -> None:
         )
 
 
-def check_strategy(strategy: str, preset: str | None, settings: dict[str, Any]) -> None:
-    """The strategy exists and takes these settings; ``--preset``, if given, is its own."""
+def check_strategy(strategy: str, settings: dict[str, Any]) -> None:
+    """The strategy exists and takes these settings (the name selects the preset:
+    ``freqcache`` the measured default, ``freqcache-paper`` the paper's)."""
     from freqcache_hf import FreqCacheError
-    from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, FreqCacheStrategy, make_strategy, strategy_names
+    from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, make_strategy, strategy_names
 
     if strategy == NO_STRATEGY:
-        if settings or preset:
-            raise RunError("--set and --preset need a cache strategy other than none")
+        if settings:
+            raise RunError("--set needs a cache strategy other than none")
         return
     if strategy not in STRATEGIES:
         raise RunError(f"unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
-    cls = STRATEGIES[strategy]
-    if preset is not None:
-        if not issubclass(cls, FreqCacheStrategy):
-            raise RunError(f"--preset applies to the FreqCache strategies, not {strategy!r}")
-        if preset != cls.preset:
-            name = "freqcache-paper" if preset == "paper" else "freqcache"
-            raise RunError(f"strategy {strategy!r} uses the {cls.preset!r} preset; for {preset!r}, --strategy {name}")
     try:
         make_strategy(strategy, settings)
     except FreqCacheError as error:

@@ -160,7 +160,7 @@ def bench_figure(results: dict[str, Any], rows: list[dict[str, Any]]) -> Image.I
     median step latency (ms) over the measured steps, with its speedup against none."""
     from PIL import Image, ImageDraw
 
-    from freqcache_hf.cli.bench import step_span
+    from freqcache_hf.cli.table import step_span
 
     image = Image.new("RGB", (2 * WIDTH, HEIGHT), "white")
     draw = ImageDraw.Draw(image)

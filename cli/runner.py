@@ -59,7 +59,6 @@ class RunOptions:
     instruction: str
     model: Path | None = None
     strategy: str = "freqcache"
-    preset: str | None = None
     settings: dict[str, Any] = field(default_factory=dict)  # the strategy's (``--set``, split by check_options)
     cache: dict[str, Any] = field(default_factory=dict)  # the KV engine's (``--set max_depth=...``)
     stride: int = 1
@@ -96,7 +95,7 @@ def check_options(options: RunOptions) -> None:
         raise RunError("--history needs --prompt-template internnav or internvla-n1")
     if options.dtype not in DTYPES:
         raise RunError(f"unknown dtype {options.dtype!r}; choose one of: {', '.join(DTYPES)}")
-    check_strategy(options.strategy, options.preset, {})  # the name, and --preset against it
+    check_strategy(options.strategy, {})  # the name, before its settings are shared out
     arm = parse_arms([options.strategy], options.settings)[options.strategy]
     options.settings, options.cache = arm.settings, arm.cache
     if options.save_masks is not None and options.strategy == "none":

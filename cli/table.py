@@ -77,3 +77,20 @@ class StepTable:
 def printable(text: str) -> str:
     """The answer on one line, with undecodable bytes and control characters shown as ``?``."""
     return "".join(ch if ch.isprintable() and ch != "\ufffd" else "?" for ch in " ".join(text.split()))
+
+
+# --- bench's captions (the table and the figure say which steps their means cover) ---
+
+
+def means_caption(results: dict[str, Any]) -> str:
+    """Which steps the means are over: steps 1..N-1 (step 0, a full recompute for every
+    strategy, left out), or step 0 itself when it is the only one."""
+    if results["measured_steps"][0] == 0:
+        return "step 0 only (a full recompute for every strategy: nothing to reuse, no speedup to expect)"
+    return f"means over {step_span(results)} (step 0, a full recompute for every strategy, left out)"
+
+
+def step_span(results: dict[str, Any]) -> str:
+    """``steps 1..N`` or ``step K``: the steps the means are over."""
+    first, last = results["measured_steps"]
+    return f"steps {first}..{last}" if last > first else f"step {first}"

@@ -290,10 +290,6 @@ def checkpoint_without(tiny_model_dir, tmp_path, *patterns) -> Path:
         (["--device", "cuda:x"], "unknown --device 'cuda:x'"),
         (["--set", "tau_mig=abc"], "FreqCache setting tau_mig must be a finite number, got 'abc'"),
         (["--set", "nosuch=1"], "strategy 'freqcache' does not read 'nosuch'"),
-        (
-            ["--strategy", "freqcache", "--preset", "paper"],
-            "uses the 'default' preset; for 'paper', --strategy freqcache-paper",
-        ),
         (["--resize", "100000x100000"], "--resize sides must lie in 28..4096"),
         (["--resize", "big"], "--resize expects WIDTHxHEIGHT (or none)"),
         (["--min-pixels", "100000", "--max-pixels", "50000"], "--min-pixels 100000 is larger than --max-pixels 50000"),

@@ -102,12 +102,16 @@ def causal_mask(recompute: torch.Tensor, length: int) -> torch.Tensor:
     return (torch.arange(length, device=recompute.device)[None, :] <= recompute[:, None])[None, None]
 
 
-def attend(query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+def attend(
+    query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, allowed: torch.Tensor, scale: float | None = None
+) -> torch.Tensor:
     """SDPA of ``(1, heads, R, d)`` queries over ``(1, kv_heads, L, d)`` keys and values (grouped
-    query heads share a key head) under a boolean mask; ``(1, R, heads * d)`` out."""
+    query heads share a key head) under a boolean mask, scores scaled by ``scale`` (the layer's
+    own; 1/sqrt(d) when None); ``(1, R, heads * d)`` out."""
     groups = query.shape[1] // keys.shape[1]
     keys, values = keys.repeat_interleave(groups, dim=1), values.repeat_interleave(groups, dim=1)
-    output = F.scaled_dot_product_attention(query, keys, values, attn_mask=allowed, scale=query.shape[-1] ** -0.5)
+    scale = query.shape[-1] ** -0.5 if scale is None else scale
+    output = F.scaled_dot_product_attention(query, keys, values, attn_mask=allowed, scale=scale)
     return output.transpose(1, 2).reshape(1, query.shape[2], -1)
 
 
@@ -159,16 +163,16 @@ def run_layers(
     rows: torch.Tensor,
     buffers: KV,
     rotary: Rotary,
-    last_layer: bool = False,
+    return_hidden: bool = False,
 ) -> torch.Tensor:
     """Positions ``rows`` ``(R,)`` (sorted) through every decoder layer over ``buffers``.
 
     ``hidden`` ``(1, R, hidden)`` are their input embeddings and ``positions`` ``(3, R)`` their
     M-RoPE positions; their K/V are written into ``buffers`` at ``rows``, and each attends to
-    every buffer index up to its own. Without ``last_layer`` the last layer stops after its K/V
-    (nothing reads its output for prefill positions) and the hidden states returned are the last
-    layer's input; with it, the final norm's output ``(1, R, hidden)`` is returned, as the
-    model's last hidden state."""
+    every buffer index up to its own. With ``return_hidden`` the final norm's output ``(1, R,
+    hidden)`` is returned, as the model's last hidden state; without it (a prefill, whose
+    outputs nothing reads) the last layer stops once its K/V are written, skipping its attention
+    and MLP, and what is returned is that layer's input."""
     length = buffers[0][0].shape[2]
     cos, sin = rotary(hidden, positions)
     mask = causal_mask(rows, length)
@@ -181,9 +185,10 @@ def run_layers(
         shape = (1, rows.numel(), -1, attn.head_dim)
         keys[:, :, rows] = rotate(attn.k_proj(normed).view(shape).transpose(1, 2), cos, sin)
         values[:, :, rows] = attn.v_proj(normed).view(shape).transpose(1, 2)
-        if index == last and not last_layer:
+        if index == last and not return_hidden:
             return hidden  # only this layer's K/V are read later (by the last prompt token and the decode)
         query_states = rotate(attn.q_proj(normed).view(shape).transpose(1, 2), cos, sin)
-        hidden = hidden + attn.o_proj(attend(query_states, keys, values, mask))
+        # The layer's own scaling (Transformers 5 keeps it as attn.scaling; 4.51 uses 1/sqrt(d) inline).
+        hidden = hidden + attn.o_proj(attend(query_states, keys, values, mask, getattr(attn, "scaling", None)))
         hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))
     return text_model.norm(hidden)

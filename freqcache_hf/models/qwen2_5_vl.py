@@ -396,7 +396,9 @@ class FreqCacheController(CacheSettings):
         ]  # fmt: skip
         rows = torch.arange(n_cached, n_cached + n_new, device=embeds.device)
         rotary = functools.partial(backend().rotary, self.model)
-        hidden = engine.run_layers(text_model, embeds, positions[:, n_cached:], rows, buffers, rotary, last_layer=True)
+        hidden = engine.run_layers(
+            text_model, embeds, positions[:, n_cached:], rows, buffers, rotary, return_hidden=True
+        )
         return hidden[:, -queries.shape[1] :]
 
     def _continues_last_step(
