@@ -153,6 +153,24 @@ class StepRecord:
         return record
 
 
+@dataclass(frozen=True)
+class KeptStep:
+    """What a step leaves for the next (``Session.keep``): the cached positions and their K/V,
+    the output ids, the prompt's length, each position's depth and origin depth, the current
+    frame with its tokens' reuse ages and the strategy's plan, and whether it was a follow-up turn."""
+
+    cached: PromptLayout
+    kv: list[tuple[torch.Tensor, torch.Tensor]]
+    sequence: torch.Tensor
+    prompt_length: int
+    depth: torch.Tensor
+    origin: torch.Tensor
+    frame: torch.Tensor
+    ages: torch.Tensor | None
+    plan: object | None
+    follow_up: bool
+
+
 @dataclass
 class Session:
     """What one session keeps between steps.
@@ -191,6 +209,22 @@ class Session:
     store: FrameStore = field(default_factory=lambda: FrameStore(CacheConfig()))
     last_step: StepRecord | None = None
     last_plan: object | None = None  # the strategy's TokenPlan for the current frame, if one was made
+
+    def keep(self, step: KeptStep) -> None:
+        """Hold ``step``'s cache for the next; a follow-up turn keeps the base it continues (the
+        next step is still planned against that base's current frame)."""
+        if step.kv[0][0].shape[2] != step.cached.length or step.depth.shape[0] != step.cached.length:
+            raise ValueError("the kept K/V, depths and cached positions must have one length")
+        self.cached, self.kv, self.sequence = step.cached, step.kv, step.sequence
+        self.prompt_length, self.depth, self.origin = step.prompt_length, step.depth, step.origin
+        if not step.follow_up:
+            self.base_length, self.base_frame, self.base_ages = step.prompt_length, step.frame, step.ages
+        self.current_frame, self.last_plan = step.frame, step.plan
+
+    def record(self, step: StepRecord) -> None:
+        """The record of the step just kept; the session's step count goes on by one."""
+        self.last_step = step
+        self.steps += 1
 
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""

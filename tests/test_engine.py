@@ -235,7 +235,7 @@ def test_step_record_fields(frames, processor, tiny_model_dir):
 def test_run_layers_is_the_stock_decoder(stock_model, processor):
     """All positions through run_layers over empty buffers give the stock language model's last
     hidden state and its K/V, on either Transformers line (each test run uses its own)."""
-    from freqcache_hf.kv.engine import empty_buffers, run_layers
+    from freqcache_hf.kv.engine import Decoder, empty_buffers, run_layers
 
     text_model = backend().text_model(stock_model)
     ids = processor.tokenizer("Walk along the corridor to the second door.", return_tensors="pt")["input_ids"]
@@ -244,10 +244,8 @@ def test_run_layers_is_the_stock_decoder(stock_model, processor):
     with torch.no_grad():
         stock = text_model(inputs_embeds=embeds, position_ids=positions[:, None], use_cache=True)
         buffers = empty_buffers(text_model, ids.shape[1], embeds)
-        rotary = functools.partial(backend().rotary, stock_model)
-        ours = run_layers(
-            text_model, embeds, positions, torch.arange(ids.shape[1]), buffers, rotary, return_hidden=True
-        )
+        decoder = Decoder(text_model, functools.partial(backend().rotary, stock_model))
+        ours = run_layers(decoder, embeds, positions, torch.arange(ids.shape[1]), buffers, return_hidden=True)
     torch.testing.assert_close(ours, stock.last_hidden_state, atol=1e-5, rtol=1e-4)
     stock_kv = backend().cache_kv(stock.past_key_values)
     for (keys, values), (stock_keys, stock_values) in zip(buffers, stock_kv, strict=True):

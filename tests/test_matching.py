@@ -9,6 +9,7 @@ from freqcache_hf.kv.layout import ImageSpan, PromptLayout
 from freqcache_hf.kv.matching import (
     FIRST_STEP,
     TEXT_CHANGED,
+    MatchRules,
     build_sources,
     check_sources,
     exact_prefix,
@@ -49,7 +50,7 @@ def layout(*parts) -> PromptLayout:
 def match(previous: PromptLayout, new: PromptLayout, prompt_length=None, base_length=None, max_text_edit=4):
     prompt_length = previous.length if prompt_length is None else prompt_length
     base_length = prompt_length if base_length is None else base_length
-    return match_prompt(previous, prompt_length, base_length, new, MARKERS, max_text_edit)
+    return match_prompt(previous, prompt_length, base_length, new, MatchRules(MARKERS, max_text_edit))
 
 
 def step_parts(history: list[str], current: str, conjunction=SEE, task=TASK) -> list:
@@ -64,7 +65,7 @@ def step(history: list[str], current: str, conjunction=SEE, task=TASK) -> Prompt
 
 
 def test_first_step_restarts():
-    assert match_prompt(None, 0, 0, step([], "a"), MARKERS, 4).restart == FIRST_STEP
+    assert match_prompt(None, 0, 0, step([], "a"), MatchRules(MARKERS, 4)).restart == FIRST_STEP
 
 
 def test_exact_prefix_runs_through_the_same_pictures_and_stops_at_another():

@@ -63,3 +63,18 @@ def test_the_library_never_imports_the_navigation_harness(tiny_model_dir):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_every_library_function_reads_alone():
+    """No function of the library over 60 lines or with more than 6 parameters (self aside)."""
+    import ast
+
+    long = []
+    for path in (ROOT / "freqcache_hf").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                params = [a for a in node.args.posonlyargs + node.args.args + node.args.kwonlyargs
+                          if a.arg not in ("self", "cls")]  # fmt: skip
+                if node.end_lineno - node.lineno + 1 > 60 or len(params) > 6:
+                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
+    assert not long, long

@@ -107,6 +107,55 @@ def analyze(prev: torch.Tensor, cur: torch.Tensor, config: FrequencyConfig | Non
         A :class:`FrequencyPlan`, batched like the input.
     """
     config = config or FrequencyConfig.default()
+    prev_l, cur_l, batched = _luminance_pair(prev, cur, config.block_size)
+    batch, height, width = cur_l.shape
+    grid = (height // config.block_size, width // config.block_size)
+
+    # Module I: one FFT of both frames serves Sim_freq, phase correlation and the entropy. It
+    # runs on frames pooled by `spectrum_scale`, which also serve the token gate.
+    pooled = torch.cat([downsample(prev_l, config.spectrum_scale), downsample(cur_l, config.spectrum_scale)])
+    spectra = _Spectra.of(pooled, batch, config)
+    sim = sim_freq(spectra.amp_prev, spectra.amp_cur, spectra.width, config.include_dc)
+    shift_px, confidence = phase_correlation(spectra.prev, spectra.cur, spectra.width, config.subpixel,
+                                             config.pc_lowpass_sigma, (spectra.amp_prev, spectra.amp_cur))  # fmt: skip
+    shift_px = shift_px * config.spectrum_scale
+    shift = token_shift(shift_px, config.block_size)
+    if not config.migration:
+        shift = torch.zeros_like(shift)
+    source = source_index(shift, grid)
+
+    # Module II: high-frequency block energy of the current frame.
+    energy = block_dct_energy(to_blocks(cur_l, config.block_size), config.effective_dct_cutoff)
+    edges = (
+        refresh_mask(energy, config.edge_lambda) if config.edge_refresh else torch.zeros_like(energy, dtype=torch.bool)
+    )
+
+    # Module III: the budget from the current frame's spectral entropy.
+    entropy = spectral_entropy(spectra.amp_cur, spectra.width, config.include_dc)
+    alpha = reuse_budget(entropy, spectra.n_frequencies(config.include_dc), config)
+    if config.fixed_alpha is not None:
+        alpha = torch.full_like(alpha, config.fixed_alpha)
+    budget = k_reuse(alpha, grid[0] * grid[1])
+
+    # The flush, and the per-token gate the paper lacks; then Alg. 1's fusion.
+    flushed = (sim < config.tau_mig) | (confidence < config.min_confidence)
+    gate = _token_gate(pooled, source, config)
+    flushed = flushed | gate.flush
+    candidates = (gate.matched & ~edges.view(batch, *grid)).flatten(1)
+    reuse = select_reused(candidates, energy, budget, flushed).view(batch, *grid)
+
+    plan = FrequencyPlan(
+        flushed=flushed, shift=shift, shift_px=shift_px, confidence=confidence, sim_freq=sim, entropy=entropy,
+        alpha=alpha, k_reuse=budget, n_candidates=candidates.sum(1), match_share=gate.match_share,
+        align_mask=source >= 0, edge_mask=edges.view(batch, *grid), reuse_mask=reuse, source_index=source,
+        energy=energy.view(batch, *grid), token_change=gate.change,
+    )  # fmt: skip
+    return plan if batched else plan[0]
+
+
+def _luminance_pair(prev: torch.Tensor, cur: torch.Tensor, block: int) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """Both frames as ``(B, H, W)`` luminance, whether they came batched; the same layout, size
+    and device, sides multiples of ``block``, or a ValueError saying which is not."""
     prev_l, prev_batched = to_luminance(prev)
     cur_l, cur_batched = to_luminance(cur)
     if prev_batched != cur_batched or prev_l.shape != cur_l.shape:
@@ -115,80 +164,57 @@ def analyze(prev: torch.Tensor, cur: torch.Tensor, config: FrequencyConfig | Non
         )
     if prev_l.device != cur_l.device:
         raise ValueError(f"prev and cur are on different devices ({prev_l.device}, {cur_l.device})")
-    batch, height, width = cur_l.shape
-    block = config.block_size
+    height, width = cur_l.shape[-2:]
     if height % block or width % block:
         raise ValueError(f"frame size {height}x{width} is not a multiple of the block size {block}")
-    grid = (height // block, width // block)
-    n_tokens = grid[0] * grid[1]
+    return prev_l, cur_l, cur_batched
 
-    # Module I: one FFT of both frames serves Sim_freq, phase correlation and the entropy. It
-    # runs on frames pooled by `scale`, which also serve the token gate.
-    scale = config.spectrum_scale
-    pooled = torch.cat([downsample(prev_l, scale), downsample(cur_l, scale)])
-    conditioned = prepare(pooled, config.window, config.window_taper)
-    analysed_width = conditioned.shape[-1]
-    spec = spectrum(conditioned)
-    amplitude = spec.abs()
-    spec_prev, spec_cur = spec[:batch], spec[batch:]
-    amp_prev, amp_cur = amplitude[:batch], amplitude[batch:]
-    sim = sim_freq(amp_prev, amp_cur, analysed_width, config.include_dc)
-    shift_px, confidence = phase_correlation(
-        spec_prev, spec_cur, analysed_width, config.subpixel, config.pc_lowpass_sigma, (amp_prev, amp_cur)
-    )
-    shift_px = shift_px * scale
-    shift = token_shift(shift_px, block)
-    if not config.migration:
-        shift = torch.zeros_like(shift)
-    source = source_index(shift, grid)
+
+@dataclass(frozen=True)
+class _Spectra:
+    """Module I's one FFT of the pooled pair: each frame's spectrum and amplitude, and the
+    analysed size."""
+
+    prev: torch.Tensor
+    cur: torch.Tensor
+    amp_prev: torch.Tensor
+    amp_cur: torch.Tensor
+    height: int
+    width: int
+
+    @classmethod
+    def of(cls, pooled: torch.Tensor, batch: int, config: FrequencyConfig) -> _Spectra:
+        conditioned = prepare(pooled, config.window, config.window_taper)
+        spec = spectrum(conditioned)
+        amplitude = spec.abs()
+        return cls(spec[:batch], spec[batch:], amplitude[:batch], amplitude[batch:], *conditioned.shape[-2:])
+
+    def n_frequencies(self, include_dc: bool) -> int:
+        """How many frequencies the entropy counts (Eq. 4-4's log N)."""
+        return self.height * self.width - (0 if include_dc else 1)
+
+
+@dataclass(frozen=True)
+class _Gate:
+    """The per-token gate's outcome: tokens aligned and unchanged, the share of aligned ones that
+    passed, their change (None with the gate off), and the flush a scene cut seen per token adds."""
+
+    matched: torch.Tensor
+    match_share: torch.Tensor
+    change: torch.Tensor | None
+    flush: torch.Tensor
+
+
+def _token_gate(pooled: torch.Tensor, source: torch.Tensor, config: FrequencyConfig) -> _Gate:
+    """Each aligned token's change against its source block, on the pooled frames (``pooled``:
+    the previous frames, then the current ones)."""
+    batch = source.shape[0]
     aligned = source >= 0
-
-    # Module II: high-frequency block energy of the current frame.
-    blocks_cur = to_blocks(cur_l, block)
-    energy = block_dct_energy(blocks_cur, config.effective_dct_cutoff)
-    edges = (
-        refresh_mask(energy, config.edge_lambda) if config.edge_refresh else torch.zeros_like(energy, dtype=torch.bool)
-    )
-
-    # Module III: the budget from the current frame's spectral entropy.
-    entropy = spectral_entropy(amp_cur, analysed_width, config.include_dc)
-    n_frequencies = conditioned.shape[-2] * analysed_width - (0 if config.include_dc else 1)
-    alpha = reuse_budget(entropy, n_frequencies, config)
-    if config.fixed_alpha is not None:
-        alpha = torch.full_like(alpha, config.fixed_alpha)
-    budget = k_reuse(alpha, n_tokens)
-
-    flushed = (sim < config.tau_mig) | (confidence < config.min_confidence)
-    change = None
-    matched = aligned
-    n_aligned = aligned.flatten(1).sum(1)
-    match_share = torch.ones_like(sim)
-    if config.token_gate:
-        gate_block = block // scale
-        change = token_change(to_blocks(pooled[:batch], gate_block), to_blocks(pooled[batch:], gate_block), source)
-        matched = aligned & (change <= config.token_change_max)
-        match_share = matched.flatten(1).sum(1) / n_aligned.clamp_min(1)
-        flushed = flushed | (match_share < config.min_match_share)
-
-    candidates = (matched & ~edges.view(batch, *grid)).flatten(1)
-    reuse = select_reused(candidates, energy, budget, flushed).view(batch, *grid)
-
-    plan = FrequencyPlan(
-        flushed=flushed,
-        shift=shift,
-        shift_px=shift_px,
-        confidence=confidence,
-        sim_freq=sim,
-        entropy=entropy,
-        alpha=alpha,
-        k_reuse=budget,
-        n_candidates=candidates.sum(1),
-        match_share=match_share,
-        align_mask=aligned,
-        edge_mask=edges.view(batch, *grid),
-        reuse_mask=reuse,
-        source_index=source,
-        energy=energy.view(batch, *grid),
-        token_change=change,
-    )
-    return plan if cur_batched else plan[0]
+    if not config.token_gate:
+        no_flush = torch.zeros(batch, dtype=torch.bool, device=source.device)
+        return _Gate(aligned, torch.ones(batch, device=source.device), None, no_flush)
+    gate_block = config.block_size // config.spectrum_scale
+    change = token_change(to_blocks(pooled[:batch], gate_block), to_blocks(pooled[batch:], gate_block), source)
+    matched = aligned & (change <= config.token_change_max)
+    match_share = matched.flatten(1).sum(1) / aligned.flatten(1).sum(1).clamp_min(1)
+    return _Gate(matched, match_share, change, match_share < config.min_match_share)

@@ -26,6 +26,7 @@ function ``rotary(like, positions) -> (cos, sin)`` (see ``freqcache_hf.models.ba
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -34,6 +35,14 @@ from freqcache_hf.kv.rope import rotate
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]
 Rotary = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
+
+class Decoder(NamedTuple):
+    """What the engine runs positions through: the stock language model (its ``layers`` and
+    final ``norm``) and its M-RoPE, ``rotary(like, positions) -> (cos, sin)``."""
+
+    text_model: torch.nn.Module
+    rotary: Rotary
 
 
 def gather_history(
@@ -132,37 +141,30 @@ def place_stored(
 
 
 def partial_prefill(
-    text_model: torch.nn.Module,
-    inputs_embeds: torch.Tensor,
-    positions: torch.Tensor,
-    recompute: torch.Tensor,
-    buffers: KV,
-    rotary: Rotary,
+    decoder: Decoder, inputs_embeds: torch.Tensor, positions: torch.Tensor, recompute: torch.Tensor, buffers: KV
 ) -> None:
     """Run the recomputed positions through the decoder and write their K/V into ``buffers``.
 
     Args:
-        text_model: the stock language model (its ``layers`` are used).
+        decoder: the stock language model and its M-RoPE.
         inputs_embeds: ``(1, L, hidden)`` input embeddings of the prefill positions (text
             embeddings with the image features scattered in); only rows ``recompute`` are read.
         positions: ``(3, L)`` M-RoPE positions.
         recompute: ``(R,)`` sorted prompt indices to compute.
         buffers: per layer (keys, values) ``(1, kv_heads, L, head_dim)``, filled at every
             index not in ``recompute``.
-        rotary: the model's M-RoPE, ``rotary(like, positions) -> (cos, sin)``.
     """
     if recompute.numel() == 0:
         return
-    run_layers(text_model, inputs_embeds[:, recompute], positions[:, recompute], recompute, buffers, rotary)
+    run_layers(decoder, inputs_embeds[:, recompute], positions[:, recompute], recompute, buffers)
 
 
 def run_layers(
-    text_model: torch.nn.Module,
+    decoder: Decoder,
     hidden: torch.Tensor,
     positions: torch.Tensor,
     rows: torch.Tensor,
     buffers: KV,
-    rotary: Rotary,
     return_hidden: bool = False,
 ) -> torch.Tensor:
     """Positions ``rows`` ``(R,)`` (sorted) through every decoder layer over ``buffers``.
@@ -173,8 +175,9 @@ def run_layers(
     hidden)`` is returned, as the model's last hidden state; without it (a prefill, whose
     outputs nothing reads) the last layer stops once its K/V are written, skipping its attention
     and MLP, and what is returned is that layer's input."""
+    text_model = decoder.text_model
     length = buffers[0][0].shape[2]
-    cos, sin = rotary(hidden, positions)
+    cos, sin = decoder.rotary(hidden, positions)
     mask = causal_mask(rows, length)
     last = len(text_model.layers) - 1
 

@@ -155,14 +155,27 @@ def _after_last_image(symbols: list[object]) -> int:
     return max((k + 1 for k, s in enumerate(symbols) if _is_image(s)), default=0)
 
 
+@dataclass(frozen=True)
+class MatchRules:
+    """What rules 3 and 4 allow.
+
+    Attributes:
+        markers: the vision start / end token ids.
+        max_text_edit: rule 3's bound.
+        reuse_history: rule 4 on (off: only the exact prefix and the current frame are reused).
+    """
+
+    markers: Container[int]
+    max_text_edit: int
+    reuse_history: bool = True
+
+
 def match_prompt(
     cached: PromptLayout | None,
     prompt_length: int,
     base_length: int,
     new: PromptLayout,
-    markers: set[int],
-    max_text_edit: int,
-    reuse_history: bool = True,
+    rules: MatchRules,
     stored_keys: Container[tuple] = (),
 ) -> Match:
     """Apply rules 1-5 to ``new`` (see the module docstring).
@@ -173,9 +186,7 @@ def match_prompt(
         prompt_length: length of the last prompt within ``cached``.
         base_length: length of the base within ``cached`` (a prefix of it).
         new: the new prompt.
-        markers: the vision start / end token ids.
-        max_text_edit: rule 3's bound.
-        reuse_history: rule 4 on (off: only the exact prefix and the current frame are reused).
+        rules: the vision markers and what rules 3 and 4 allow.
         stored_keys: the keys of the images in the session's frame store.
     """
     if cached is None:
@@ -186,7 +197,7 @@ def match_prompt(
     if n_exact >= prompt_length or repeats:  # continues the last prompt, or is the same prompt again
         return Match(n_exact=n_exact, follow_up=True)
     base = cached.truncate(base_length)
-    if not text_edits_are_local(base, new, markers, max_text_edit):
+    if not text_edits_are_local(base, new, rules.markers, rules.max_text_edit):
         return Match(restart=TEXT_CHANGED)
 
     match = Match(n_exact=min(n_exact, base_length))
@@ -195,7 +206,7 @@ def match_prompt(
         if span.end <= match.n_exact:
             continue
         earlier = by_key.get(span.key)
-        if not reuse_history:
+        if not rules.reuse_history:
             match.misses[index] = HISTORY_OFF
         elif earlier is not None and earlier.grid == span.grid:
             match.carried[index] = earlier

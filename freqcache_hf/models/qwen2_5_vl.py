@@ -35,7 +35,7 @@ import inspect
 import json
 import sys
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,14 +48,14 @@ from freqcache_hf.kv import engine
 from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.depth import fill_computed, reuse_allowed
 from freqcache_hf.kv.layout import PromptLayout, find_images
-from freqcache_hf.kv.matching import DEPTH_BOUND, Match, build_sources, check_sources, match_prompt
+from freqcache_hf.kv.matching import DEPTH_BOUND, Match, MatchRules, build_sources, check_sources, match_prompt
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
 from freqcache_hf.kv.store import FrameStore, StoredImage
 from freqcache_hf.models.backends import backend
 from freqcache_hf.models.settings import CacheSettings
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
 from freqcache_hf.selection.age import bound_reuse_age
-from freqcache_hf.session import ImageRecord, Session, StepRecord
+from freqcache_hf.session import ImageRecord, KeptStep, Session, StepRecord
 from freqcache_hf.timing import Clock
 
 # Qwen2-VL's image processor normalises with OpenAI CLIP's statistics unless configured otherwise.
@@ -171,17 +171,19 @@ def _normalisation(checkpoint: str | Path | None) -> tuple[tuple[float, ...], tu
 def frames_from_pixel_values(
     pixel_values: torch.Tensor,
     image_grid_thw: torch.Tensor,
-    patch_size: int,
-    merge_size: int,
-    temporal_patch_size: int,
+    vision: Any,
     mean: tuple[float, ...],
     std: tuple[float, ...],
 ) -> list[torch.Tensor]:
     """Undo the Qwen2-VL image processor: each image as ``(3, H, W)`` in [0, 1], as resized.
 
     The processor cuts the normalised image into patches and orders them as
-    (t, h/m, w/m, m, m, channel, temporal, p, p); this inverts that permutation.
+    (t, h/m, w/m, m, m, channel, temporal, p, p); this inverts that permutation. ``vision``: the
+    model's vision config (``patch_size``, ``spatial_merge_size``, ``temporal_patch_size``);
+    ``mean``, ``std``: the image processor's normalisation.
     """
+    patch_size, merge_size = vision.patch_size, vision.spatial_merge_size
+    temporal_patch_size = vision.temporal_patch_size
     frames = []
     offset = 0
     mean_t = torch.tensor(mean, device=pixel_values.device).view(3, 1, 1)
@@ -325,41 +327,51 @@ class FreqCacheController(CacheSettings):
         session = self._session(self._current)
         clock = Clock(request.input_ids.device)
         with clock.section("analysis"):  # everything FreqCache adds before the model runs
-            slices = _image_slices(request.pixel_values, request.image_grid_thw)
-            layout, rope_deltas = self._layout(request, [image_key(pixels, grid) for pixels, grid in slices])
-            n_prefill = layout.length - 1  # the last prompt token goes with the decode
-            match = match_prompt(
-                session.cached, session.prompt_length, session.base_length, layout, self._markers,
-                self.config.max_text_edit, self.config.reuse_history, session.store,
-            )  # fmt: skip
-            match, stored = self._bound_image_depth(session, match)
-            moves = _moved_from_the_cache(match, stored)
-            frame = self._current_frame(slices[-1])
-            plan, ages = None, None
-            if match.current is not None:
-                plan = self.strategy.plan(session.base_frame, frame)
-                plan, ages = bound_reuse_age(plan, session.base_ages, self.strategy.max_reuse_age)
-                plan, ages = self._bound_token_depth(session, match, plan, ages)
-            current_sources = None if plan is None else torch.where(plan.reuse_mask, plan.source_index, -1).flatten()
-            source = build_sources(moves, layout, n_prefill, current_sources)
-            check_sources(source, layout, session.cached, match.n_exact)
-            taken = source >= 0
-            for k in stored:
-                taken[layout.images[k].start : layout.images[k].end] = True
-        recompute = torch.nonzero(~taken).flatten()
-
+            step = self._read(request)
+            self._match(session, step)
+            self._plan(session, step)
         with clock.section("vision"):
-            features, computed = self._vision_features(session, slices, layout, recompute)
+            self._vision_features(session, step)
         with clock.section("prefill"):
-            buffers = self._prefill(session, request, layout, features, source, stored, recompute)
+            buffers = self._prefill(session, step)
         with clock.section("decode"):
-            output, cache = self._decode(request, rope_deltas, buffers, kwargs)
-
-        self._remember(session, layout, match, cache, output, frame, plan, ages, source, stored)
-        records = _image_records(layout, match, plan, computed, session.depth)
-        session.last_step = self._step_record(session, layout, match, records, recompute, clock)
-        session.steps += 1
+            output, cache = self._decode(step, buffers, kwargs)
+        self._remember(session, step, cache, output)
+        session.record(self._step_record(session, step, clock))
         return output
+
+    # --- the stages of a step, each filling its part of ``_Step`` -------------------------
+
+    def _read(self, request: _Request) -> _Step:
+        """Stage 2, layout: the prompt's images (identified by their pixels), token ids, M-RoPE
+        positions and the current frame as the model saw it."""
+        slices = _image_slices(request.pixel_values, request.image_grid_thw)
+        layout, rope_deltas = self._layout(request, [image_key(pixels, grid) for pixels, grid in slices])
+        return _Step(request, slices, layout, rope_deltas, self._current_frame(slices[-1]))
+
+    def _match(self, session: Session, step: _Step) -> None:
+        """Stage 3, match: the prompt against the session's cache, reuses past the depth bound dropped."""
+        rules = MatchRules(self._markers, self.config.max_text_edit, self.config.reuse_history)
+        match = match_prompt(session.cached, session.prompt_length, session.base_length, step.layout, rules,
+                             session.store)  # fmt: skip
+        step.match, step.stored = self._bound_image_depth(session, match)
+
+    def _plan(self, session: Session, step: _Step) -> None:
+        """Stage 4, plan: the strategy's plan of the current frame (bounded by age and depth) and
+        every prefill position's source, checked against the plan's invariants."""
+        match, layout = step.match, step.layout
+        if match.current is not None:
+            plan = self.strategy.plan(session.base_frame, step.frame)
+            plan, ages = bound_reuse_age(plan, session.base_ages, self.strategy.max_reuse_age)
+            step.plan, step.ages = self._bound_token_depth(session, match, plan, ages)
+        plan = step.plan
+        current = None if plan is None else torch.where(plan.reuse_mask, plan.source_index, -1).flatten()
+        step.source = build_sources(_moved_from_the_cache(match, step.stored), layout, layout.length - 1, current)
+        check_sources(step.source, layout, session.cached, match.n_exact)
+        taken = step.source >= 0
+        for k in step.stored:
+            taken[layout.images[k].start : layout.images[k].end] = True
+        step.recompute = torch.nonzero(~taken).flatten()
 
     @torch.no_grad()
     def generate_latents(
@@ -395,10 +407,8 @@ class FreqCacheController(CacheSettings):
             for k, v in session.kv
         ]  # fmt: skip
         rows = torch.arange(n_cached, n_cached + n_new, device=embeds.device)
-        rotary = functools.partial(backend().rotary, self.model)
-        hidden = engine.run_layers(
-            text_model, embeds, positions[:, n_cached:], rows, buffers, rotary, return_hidden=True
-        )
+        decoder = engine.Decoder(text_model, functools.partial(backend().rotary, self.model))
+        hidden = engine.run_layers(decoder, embeds, positions[:, n_cached:], rows, buffers, return_hidden=True)
         return hidden[:, -queries.shape[1] :]
 
     def _continues_last_step(
@@ -474,59 +484,42 @@ class FreqCacheController(CacheSettings):
         """The last image as the model saw it, ``(3, H, W)`` in [0, 1], for the strategy."""
         vision = self.model.config.vision_config
         pixels, grid = current
-        return frames_from_pixel_values(
-            pixels, grid[None], vision.patch_size, vision.spatial_merge_size, vision.temporal_patch_size,
-            self._image_mean, self._image_std,
-        )[0]  # fmt: skip
+        return frames_from_pixel_values(pixels, grid[None], vision, self._image_mean, self._image_std)[0]
 
-    def _vision_features(
-        self,
-        session: Session,
-        slices: list[tuple[torch.Tensor, torch.Tensor]],
-        layout: PromptLayout,
-        recompute: torch.Tensor,
-    ) -> tuple[dict[int, torch.Tensor], list[bool]]:
-        """Vision features of the images with a recomputed token (by image index), and which
-        images went through the vision tower at this step.
+    def _vision_features(self, session: Session, step: _Step) -> None:
+        """Stage 5, vision: features of the images with a recomputed token (by image index), and
+        which images went through the vision tower at this step.
 
         The vision tower sees each image alone, so a frame's features do not depend on the rest
         of the prompt: they are kept per session (up to ``max_vision_frames``, least recently
         used dropped) and computed once. An image whose tokens all reuse K/V needs none."""
-        needed = torch.zeros(layout.length, dtype=torch.bool, device=recompute.device)
-        needed[recompute] = True
+        layout = step.layout
+        needed = torch.zeros(layout.length, dtype=torch.bool, device=step.recompute.device)
+        needed[step.recompute] = True
         wanted = [k for k, span in enumerate(layout.images) if bool(needed[span.start : span.end].any())]
         missing = [k for k in wanted if layout.images[k].key not in session.vision]
         if missing:
-            pixels = torch.cat([slices[k][0] for k in missing])
-            grids = torch.stack([slices[k][1] for k in missing])
+            pixels = torch.cat([step.slices[k][0] for k in missing])
+            grids = torch.stack([step.slices[k][1] for k in missing])
             features = backend().image_features(self.model, pixels, grids)
             for k, part in zip(missing, features, strict=True):
                 session.vision[layout.images[k].key] = part
-        features = {}
         for k in wanted:
             session.vision.move_to_end(layout.images[k].key)
-            features[k] = session.vision[layout.images[k].key]
+            step.features[k] = session.vision[layout.images[k].key]
         while len(session.vision) > self.config.max_vision_frames:
             session.vision.popitem(last=False)
-        return features, [k in missing for k in range(len(layout.images))]
+        step.computed = [k in missing for k in range(len(layout.images))]
 
-    def _prefill(
-        self,
-        session: Session,
-        request: _Request,
-        layout: PromptLayout,
-        features: dict[int, torch.Tensor],
-        source: torch.Tensor,
-        stored: dict[int, StoredImage],
-        recompute: torch.Tensor,
-    ) -> engine.KV:
-        """K/V of the prompt positions 0 .. L-2: reused ones gathered from the last prompt and
-        the frame store (keys re-rotated), the rest through the decoder layers."""
+    def _prefill(self, session: Session, step: _Step) -> engine.KV:
+        """Stage 6, prefill: K/V of the prompt positions 0 .. L-2, reused ones gathered from the
+        last prompt and the frame store (keys re-rotated), the rest through the decoder layers."""
         text_model = backend().text_model(self.model)
         rotary = functools.partial(backend().rotary, self.model)
+        layout, source = step.layout, step.source
         n_prefill = source.shape[0]
-        inputs_embeds = text_model.embed_tokens(request.input_ids[:, :n_prefill])
-        for k, image in features.items():
+        inputs_embeds = text_model.embed_tokens(step.request.input_ids[:, :n_prefill])
+        for k, image in step.features.items():
             span = layout.images[k]
             inputs_embeds[0, span.start : span.end] = image.to(inputs_embeds.dtype)
         positions = layout.position_ids[:, :n_prefill]
@@ -534,77 +527,55 @@ class FreqCacheController(CacheSettings):
             buffers = engine.gather_history(session.kv, session.cached.position_ids, positions, source, rotary)
         else:
             buffers = engine.empty_buffers(text_model, n_prefill, inputs_embeds)
-        for k, entry in stored.items():
+        for k, entry in step.stored.items():
             span = layout.images[k]
             kv = entry.kv_on(inputs_embeds.device)
             engine.place_stored(buffers, span.start, kv, entry.positions, positions[:, span.start : span.end], rotary)
+        decoder = engine.Decoder(text_model, rotary)
         if self._count_flops:  # torch's counter slows the prefill several times: only when asked
             from torch.utils.flop_counter import FlopCounterMode
 
             with FlopCounterMode(display=False) as counter:
-                engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, rotary)
+                engine.partial_prefill(decoder, inputs_embeds, positions, step.recompute, buffers)
             self._prefill_flops = counter.get_total_flops()
         else:
-            engine.partial_prefill(text_model, inputs_embeds, positions, recompute, buffers, rotary)
+            engine.partial_prefill(decoder, inputs_embeds, positions, step.recompute, buffers)
         return buffers
 
-    def _decode(
-        self, request: _Request, rope_deltas: torch.Tensor, buffers: engine.KV, kwargs: dict[str, Any]
-    ) -> tuple[Any, Any]:
-        """The stock ``generate`` from the filled cache: it computes the last prompt token (its
-        logits are the first answer token's) and decodes as usual."""
+    def _decode(self, step: _Step, buffers: engine.KV, kwargs: dict[str, Any]) -> tuple[Any, Any]:
+        """Stage 7, decode: the stock ``generate`` from the filled cache; it computes the last
+        prompt token (its logits are the first answer token's) and decodes as usual."""
         cache = backend().make_cache(self.model, buffers)
-        backend().set_rope_deltas(self.model, rope_deltas)
+        backend().set_rope_deltas(self.model, step.rope_deltas)
+        input_ids = step.request.input_ids
         output = self._stock_generate(
-            input_ids=request.input_ids, attention_mask=torch.ones_like(request.input_ids),
-            **backend().generate_kwargs(cache), **kwargs,
-        )  # fmt: skip
+            input_ids=input_ids, attention_mask=torch.ones_like(input_ids), **backend().generate_kwargs(cache), **kwargs
+        )
         return output, cache
 
-    def _remember(
-        self,
-        session: Session,
-        layout: PromptLayout,
-        match: Match,
-        cache: Any,
-        output: Any,
-        frame: torch.Tensor,
-        plan: TokenPlan | None,
-        ages: torch.Tensor | None,
-        source: torch.Tensor,
-        stored: dict[int, StoredImage],
-    ) -> None:
-        """Keep this step's K/V (the prompt and the answer tokens the decode fed back) for the next
-        with each position's depth, the reuse age of each current-frame token (None: all computed),
-        and the images' K/V in the frame store."""
+    def _remember(self, session: Session, step: _Step, cache: Any, output: Any) -> None:
+        """Stage 8, bookkeeping: this step's K/V (the prompt and the answer tokens the decode fed
+        back) kept for the next with each position's depth, and the images' K/V in the frame store."""
+        layout, match = step.layout, step.match
         sequences = output if isinstance(output, torch.Tensor) else output.sequences
         kv = backend().cache_kv(cache)
         n_cached = kv[0][0].shape[2]
-        session.depth, session.origin = _depths(session, match, source, stored, layout, n_cached)
-        session.kv = kv
-        session.cached = layout.extend(sequences[0, layout.length : n_cached])
-        session.sequence = sequences[0]
-        session.prompt_length = layout.length
-        if not match.follow_up:  # a follow-up turn keeps the base it continues
-            session.base_length, session.base_frame, session.base_ages = layout.length, frame, ages
-        session.current_frame = frame
-        session.last_plan = plan
+        depth, origin = _depths(session, match, step.source, step.stored, layout, n_cached)
+        session.keep(KeptStep(
+            cached=layout.extend(sequences[0, layout.length : n_cached]), kv=kv, sequence=sequences[0],
+            prompt_length=layout.length, depth=depth, origin=origin, frame=step.frame, ages=step.ages,
+            plan=step.plan, follow_up=match.follow_up,
+        ))  # fmt: skip
         for index, span in enumerate(layout.images):
             moved = index in match.carried or index in match.stored or span.end <= match.n_exact
             if moved and session.store.get(span.key) is not None:
                 continue  # the same K/V as the stored ones (now the most recently used)
-            where = slice(span.start, span.end)
-            session.store.put(span.key, kv, where, layout.position_ids, session.origin, span.grid)
+            session.store.put(span.key, kv, slice(span.start, span.end), layout.position_ids, origin, span.grid)
 
-    def _step_record(
-        self,
-        session: Session,
-        layout: PromptLayout,
-        match: Match,
-        images: list[ImageRecord],
-        recompute: torch.Tensor,
-        clock: Clock,
-    ) -> StepRecord:
+    def _step_record(self, session: Session, step: _Step, clock: Clock) -> StepRecord:
+        """The step's record: what was reused, from where, why the rest was not, and the time."""
+        layout, match = step.layout, step.match
+        images = _image_records(layout, match, step.plan, step.computed, session.depth)
         current = images[-1]
         return StepRecord(
             step=session.steps,
@@ -612,7 +583,7 @@ class FreqCacheController(CacheSettings):
             strategy=self.strategy_name,
             n_tokens=layout.n_visual,
             n_reused=sum(record.n_reused for record in images),
-            n_recomputed=int(recompute.numel()),
+            n_recomputed=int(step.recompute.numel()),
             n_prefix_reused=match.n_exact,
             n_prompt=layout.length,
             full_recompute=match.restart,
@@ -629,6 +600,26 @@ class FreqCacheController(CacheSettings):
             latency_ms=clock.total(),
             prefill_flops=self._prefill_flops,
         )
+
+
+@dataclass
+class _Step:
+    """One ``generate`` call's state, filled stage by stage (``_read`` makes it; ``_match``,
+    ``_plan`` and ``_vision_features`` fill their fields; the later stages read them)."""
+
+    request: _Request
+    slices: list[tuple[torch.Tensor, torch.Tensor]]  # each image's pixel rows and (t, h, w) grid
+    layout: PromptLayout
+    rope_deltas: torch.Tensor
+    frame: torch.Tensor  # the current frame as the model saw it
+    match: Match | None = None
+    stored: dict[int, StoredImage] = field(default_factory=dict)  # moved images' K/V from the store
+    plan: TokenPlan | None = None  # the strategy's plan of the current frame
+    ages: torch.Tensor | None = None  # reuse age of each current-frame token
+    source: torch.Tensor | None = None  # each prefill position's source in the cache, -1: recompute
+    recompute: torch.Tensor | None = None  # the prefill positions that go through the decoder
+    features: dict[int, torch.Tensor] = field(default_factory=dict)  # vision features by image index
+    computed: list[bool] = field(default_factory=list)  # images that went through the vision tower
 
 
 @dataclass
