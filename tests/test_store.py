@@ -52,7 +52,7 @@ def test_bad_store_settings_are_one_line_errors(settings, tiny_model_dir):
     model = load(tiny_model_dir)
     with pytest.raises(FreqCacheError, match="cache setting"):
         model.freqcache.configure_store(**settings)
-    with pytest.raises(FreqCacheError, match="unknown cache setting 'budget'"):
+    with pytest.raises(FreqCacheError, match="unknown setting 'budget' for strategy 'freqcache'"):
         model.freqcache.configure(budget=1)
 
 

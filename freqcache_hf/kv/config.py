@@ -68,3 +68,9 @@ class CacheConfig:
 def setting_names() -> list[str]:
     """Every field of :class:`CacheConfig`."""
     return [field.name for field in dataclasses.fields(CacheConfig)]
+
+
+def split_settings(settings: Mapping[str, object] | None) -> tuple[dict[str, object], dict[str, object]]:
+    """One settings mapping as the strategy's part and the KV engine's (``CacheConfig`` fields)."""
+    cache = {name: value for name, value in (settings or {}).items() if name in setting_names()}
+    return {name: value for name, value in (settings or {}).items() if name not in cache}, cache

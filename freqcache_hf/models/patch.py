@@ -46,8 +46,11 @@ def _from_pretrained(cls, *args: Any, cache_strategy: Any = _ABSENT, freqcache_c
     from freqcache_hf.models.backends import check_transformers_version
     from freqcache_hf.selection.registry import make_strategy
 
-    make_strategy(cache_strategy, freqcache_config)  # a bad name or setting fails here, before the weights load
+    make_strategy(cache_strategy, {})  # an unknown strategy is named first
     check_transformers_version()
+    from freqcache_hf.models.qwen2_5_vl import check_settings
+
+    check_settings(cache_strategy, freqcache_config)  # a bad setting fails here, before the weights load
 
     from transformers import Qwen2_5_VLForConditionalGeneration
 

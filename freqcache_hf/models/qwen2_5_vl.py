@@ -45,7 +45,8 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.kv import engine
-from freqcache_hf.kv.config import CacheConfig
+from freqcache_hf.kv.config import CacheConfig, split_settings
+from freqcache_hf.kv.config import setting_names as cache_setting_names
 from freqcache_hf.kv.depth import fill_computed, reuse_allowed
 from freqcache_hf.kv.layout import PromptLayout, find_images
 from freqcache_hf.kv.matching import DEPTH_BOUND, Match, MatchRules, build_sources, check_sources, match_prompt
@@ -53,7 +54,7 @@ from freqcache_hf.kv.rope import check_rotary_is_a_rotation
 from freqcache_hf.kv.store import FrameStore, StoredImage
 from freqcache_hf.models.backends import backend
 from freqcache_hf.models.settings import CacheSettings
-from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy
+from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy, strategy_setting_names
 from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.session import ImageRecord, KeptStep, Session, StepRecord
 from freqcache_hf.timing import Clock
@@ -137,21 +138,48 @@ def make_controller(
     checkpoint: str | Path | None = None,
 ) -> FreqCacheController:
     """A controller for ``model`` without patching it: several can share one model (each with
-    its own sessions), as ``freqcache bench`` does to compare strategies on the same weights."""
+    its own sessions), as ``freqcache bench`` does to compare strategies on the same weights.
+    ``config``: the strategy's settings and the KV engine's in one mapping (or a
+    ``FrequencyConfig`` of the strategy's preset), checked by :func:`check_settings`."""
     if not isinstance(model, Qwen2_5_VLForConditionalGeneration):
         raise FreqCacheError(f"FreqCache needs a Qwen2.5-VL model; got {type(model).__name__}")
-    strategy = make_strategy(strategy_name, config)
-    vision = model.config.vision_config
-    token = vision.patch_size * vision.spatial_merge_size
-    block = getattr(getattr(strategy, "config", strategy), "block_size", token)
-    if block != token:
-        raise FreqCacheError(f"block_size={block}: one visual token of this model is {token} pixels wide")
+    strategy_settings, cache = check_settings(strategy_name, config)
+    strategy = make_strategy(strategy_name, strategy_settings)
+    check_token_size(model, strategy)
     try:
         check_rotary_is_a_rotation(backend().text_model(model).rotary_emb)
     except ValueError as error:
         raise FreqCacheError(str(error)) from error
     mean, std = _normalisation(checkpoint)
-    return FreqCacheController(model, strategy_name, strategy, mean, std)
+    controller = FreqCacheController(model, strategy_name, strategy, (mean, std), strategy_settings)
+    controller.configure(**cache)
+    return controller
+
+
+def check_settings(
+    strategy_name: str, config: FrequencyConfig | dict | None
+) -> tuple[FrequencyConfig | dict[str, object], dict[str, object]]:
+    """``config`` split into the strategy's settings and the KV engine's, each checked (an unknown
+    name, a wrong type, a value that can never act: one FreqCacheError)."""
+    if isinstance(config, FrequencyConfig):
+        strategy_settings, cache = config, {}
+    else:
+        strategy_settings, cache = split_settings(config)
+    make_strategy(strategy_name, strategy_settings)
+    try:
+        CacheConfig().replace(cache)
+    except ValueError as error:
+        raise FreqCacheError(str(error)) from error
+    return strategy_settings, cache
+
+
+def check_token_size(model: Qwen2_5_VLForConditionalGeneration, strategy: ReuseStrategy) -> None:
+    """The strategy's block is one of the model's visual tokens."""
+    vision = model.config.vision_config
+    token = vision.patch_size * vision.spatial_merge_size
+    block = getattr(getattr(strategy, "config", strategy), "block_size", token)
+    if block != token:
+        raise FreqCacheError(f"block_size={block}: one visual token of this model is {token} pixels wide")
 
 
 def _normalisation(checkpoint: str | Path | None) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -215,18 +243,19 @@ class FreqCacheController(CacheSettings):
         model: Qwen2_5_VLForConditionalGeneration,
         strategy_name: str,
         strategy: ReuseStrategy,
-        image_mean: tuple[float, ...],
-        image_std: tuple[float, ...],
+        normalisation: tuple[tuple[float, ...], tuple[float, ...]],
+        strategy_settings: FrequencyConfig | dict[str, object] | None = None,
     ) -> None:
         self.model = model
         self.strategy_name = strategy_name
         self.strategy = strategy
-        self._image_mean, self._image_std = image_mean, image_std
+        self._image_mean, self._image_std = normalisation  # the image processor's mean and std
         self.sessions: dict[str, Session] = {}
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
         self._replaced: dict[str, Any] = {}  # what attach replaced on the model, for detach
         self._count_flops, self._prefill_flops = False, None  # see counting_flops
+        self._strategy_settings = strategy_settings or {}  # as given, for configure and settings()
         self._stock_generate_latents = getattr(type(model), "generate_latents", None)
         # Token ids the latent pass puts between the answer and the latent queries (InternNav's
         # trajectory-start token in its 2025-08/09 releases); read from the model's code.
@@ -257,6 +286,41 @@ class FreqCacheController(CacheSettings):
             yield
         finally:
             self._count_flops, self._prefill_flops = False, None
+
+    def configure(self, **settings: Any) -> CacheConfig:
+        """Change any setting that decides reuse: the KV engine's (see
+        :class:`~freqcache_hf.kv.config.CacheConfig`) and the strategy's (``alpha_max``,
+        ``threshold``, ...: the strategy is rebuilt from its settings so far and these). Every
+        name and value is checked first; a refused one changes nothing."""
+        strategy_part, cache = split_settings(settings)
+        known = strategy_setting_names(self.strategy_name)
+        unknown = [name for name in strategy_part if name not in known]
+        if unknown:
+            raise FreqCacheError(
+                f"unknown setting {unknown[0]!r} for strategy {self.strategy_name!r}; its own: {', '.join(known)}; "
+                f"the cache's: {', '.join(cache_setting_names())}"
+            )
+        try:
+            self.config.replace(cache)  # checked before the strategy changes
+        except ValueError as error:
+            raise FreqCacheError(str(error)) from error
+        if strategy_part:
+            merged = _merged(self._strategy_settings, strategy_part)
+            strategy = make_strategy(self.strategy_name, merged)
+            check_token_size(self.model, strategy)
+            self.strategy, self._strategy_settings = strategy, merged
+        return super().configure(**cache)
+
+    def settings(self) -> dict[str, Any]:
+        """Every setting that decides reuse, as JSON-ready values: the strategy's name, its
+        settings given so far (the rest are its preset's) and the KV engine's whole config.
+        ``from_pretrained(..., cache_strategy=s["cache_strategy"], freqcache_config={**s["strategy"],
+        **s["cache"]})`` rebuilds the same controller."""
+        strategy = self._strategy_settings
+        if isinstance(strategy, FrequencyConfig):
+            strategy = _merged(strategy, {})
+        return {"cache_strategy": self.strategy_name, "strategy": dict(strategy),
+                "cache": dataclasses.asdict(self.config)}  # fmt: skip
 
     def _config_changed(self) -> None:
         """A new config reaches every session's store; a smaller budget evicts at once. Entries
@@ -733,6 +797,16 @@ def image_key(pixels: torch.Tensor, grid: torch.Tensor) -> tuple:
 def _weights(length: int, device: str) -> torch.Tensor:
     generator = torch.Generator().manual_seed(20251213)
     return (torch.randint(0, 2**30, (length,), generator=generator, dtype=torch.int32) * 2 + 1).to(device)
+
+
+def _merged(given: FrequencyConfig | dict[str, object], more: dict[str, object]) -> dict[str, object]:
+    """Strategy settings so far (a dict, or a ``FrequencyConfig`` as the fields that differ from
+    its preset) with ``more`` on top."""
+    if isinstance(given, FrequencyConfig):
+        preset = FrequencyConfig.preset(given.preset_name)
+        names = [f.name for f in dataclasses.fields(given) if f.name != "preset_name"]
+        given = {name: getattr(given, name) for name in names if getattr(given, name) != getattr(preset, name)}
+    return {**given, **more}
 
 
 def _moved_from_the_cache(match: Match, stored: dict[int, StoredImage]) -> Match:

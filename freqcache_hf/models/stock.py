@@ -51,6 +51,12 @@ class StockController(CacheSettings):
         """A no-op: a stock model writes no step records to count into."""
         yield None
 
+    def settings(self) -> dict[str, Any]:
+        """As FreqCache's controller reports them: no strategy, the (unused) cache config."""
+        import dataclasses
+
+        return {"cache_strategy": self.strategy_name, "strategy": {}, "cache": dataclasses.asdict(self.config)}
+
     def detach(self) -> None:
         """Drop ``model.freqcache``: nothing else was replaced."""
         if getattr(self.model, "freqcache", None) is self:

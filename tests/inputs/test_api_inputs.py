@@ -119,7 +119,8 @@ def test_a_latent_pass_the_model_lacks_is_named(model, tiny_model_dir):
     [({"reuse_history": "False"}, "reuse_history must be true or false"),
      ({"max_text_edit": -5}, "max_text_edit must be at least 0"),
      ({"max_vision_frames": 0}, "max_vision_frames must be at least 1"),
-     ({"max_bytes": "1GB"}, "max_bytes must be an integer"), ({"budget": 1}, "unknown cache setting 'budget'")],
+     ({"max_bytes": "1GB"}, "max_bytes must be an integer"),
+     ({"budget": 1}, "unknown setting 'budget' for strategy 'freqcache'")],
 )  # fmt: skip
 def test_engine_settings_are_checked_as_attributes_and_through_configure(model, settings, fragment):
     before = model.freqcache.config
@@ -206,3 +207,27 @@ def test_history_images_say_store_miss_history_off_and_depth_bound(tiny_model_di
     assert "history off" in reasons["history off"]
     assert "depth bound" in reasons["depth 0"]
     assert reasons["store off"] <= {"store miss"}
+
+
+# --- one config for every setting that decides reuse -------------------------------------------
+
+
+def test_one_mapping_configures_strategy_and_cache_and_serialises(tiny_model_dir):
+    import json
+
+    model = load(tiny_model_dir, config={"alpha_max": 0.4, "max_depth": 2})
+    assert model.freqcache.strategy.config.alpha_max == 0.4 and model.freqcache.config.max_depth == 2
+    model.freqcache.configure(alpha_min=0.1, max_bytes=0)
+    assert model.freqcache.strategy.config.alpha_min == 0.1 and model.freqcache.strategy.config.alpha_max == 0.4
+    settings = json.loads(json.dumps(model.freqcache.settings()))
+    assert settings["strategy"] == {"alpha_max": 0.4, "alpha_min": 0.1} and settings["cache"]["max_bytes"] == 0
+    again = load(
+        tiny_model_dir, strategy=settings["cache_strategy"], config={**settings["strategy"], **settings["cache"]}
+    )
+    assert again.freqcache.settings() == settings
+    with pytest.raises(FreqCacheError, match="tau_mig"):
+        model.freqcache.configure(tau_mig=2.0, max_depth=5)
+    assert model.freqcache.config.max_depth == 2  # a refused call changes nothing
+    with pytest.raises(FreqCacheError, match="max_depth must be at least 0"):
+        model.freqcache.configure(alpha_max=0.3, max_depth=-1)
+    assert model.freqcache.strategy.config.alpha_max == 0.4
