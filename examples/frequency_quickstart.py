@@ -9,6 +9,7 @@ Prints the plan and the token grid: R reused, E edge (refreshed), . recomputed, 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -16,10 +17,9 @@ from PIL import Image
 
 from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.frequency import FrequencyConfig, analyze
-from freqcache_hf.testing import OfficeWalk
 
 
-def load(path: str, size: tuple[int, int] = (392, 392)) -> torch.Tensor:
+def load(path: str | Path, size: tuple[int, int] = (392, 392)) -> torch.Tensor:
     image = Image.open(path).convert("RGB").resize(size, Image.Resampling.BICUBIC)
     return torch.from_numpy(np.asarray(image, dtype=np.float32) / 255.0).permute(2, 0, 1)
 
@@ -28,8 +28,7 @@ def main() -> None:
     if len(sys.argv) == 3:
         prev, cur = load(sys.argv[1]), load(sys.argv[2])
     else:
-        walk = OfficeWalk(DEMO_FRAMES)  # the bundled frames 0, 3, ..., 33
-        prev, cur = walk.frame(30), walk.frame(33)
+        prev, cur = load(DEMO_FRAMES / "0030.jpg"), load(DEMO_FRAMES / "0033.jpg")  # two bundled frames
     for preset in ("default", "paper"):
         plan = analyze(prev, cur, FrequencyConfig.preset(preset))
         print(

@@ -15,12 +15,12 @@ import sys
 import tempfile
 from pathlib import Path
 
+from PIL import Image
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy on from_pretrained)
 from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.checkpoints import save_tiny_model
-from freqcache_hf.testing import OfficeWalk
 
 FRAMES = DEMO_FRAMES
 
@@ -30,10 +30,10 @@ def main() -> None:
     processor = AutoProcessor.from_pretrained(model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, cache_strategy="freqcache").eval()
 
-    walk = OfficeWalk(FRAMES)
     instruction = "Walk along the corridor and stop at the second door on your left."
-    for step, index in enumerate(walk.indices):
-        image = walk.image(index)  # the robot's current camera frame (392x392: 14x14 visual tokens)
+    for step, path in enumerate(sorted(FRAMES.glob("*.jpg"))):
+        # The robot's current camera frame (392x392: 14x14 visual tokens).
+        image = Image.open(path).convert("RGB").resize((392, 392), Image.Resampling.BICUBIC)
         messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": instruction}]}]
         text = processor.apply_chat_template(messages, add_generation_prompt=True)
         inputs = processor(text=[text], images=[image], return_tensors="pt")

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 
 import torch
 
 from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.layout import PromptLayout
+from freqcache_hf.kv.lru import Lru
 from freqcache_hf.kv.store import FrameStore
 
 
@@ -186,7 +186,8 @@ class Session:
         base_ages: ``(h, w)`` steps each token of the base's current frame has been reused in a
             row (None: all computed), for the strategy's ``max_reuse_age``.
         current_frame: the last prompt's current frame as the model saw it.
-        vision: vision features of the frames seen so far, by picture.
+        vision: vision features of the frames seen so far, by picture (the controller sets the
+            count they are bounded by, ``max_vision_frames``).
         depth, origin: ``(cached.length,)`` how approximate each cached position's K/V are, and
             the depth its numbers had when computed (see :mod:`freqcache_hf.kv.depth`).
         sequence: the last ``generate``'s output ids ``(L,)`` (the prompt and its answer).
@@ -202,7 +203,7 @@ class Session:
     base_frame: torch.Tensor | None = None
     base_ages: torch.Tensor | None = None
     current_frame: torch.Tensor | None = None
-    vision: OrderedDict[tuple, torch.Tensor] = field(default_factory=OrderedDict)
+    vision: Lru[torch.Tensor] = field(default_factory=lambda: Lru(CacheConfig().max_vision_frames))
     depth: torch.Tensor | None = None
     origin: torch.Tensor | None = None
     sequence: torch.Tensor | None = None
@@ -231,7 +232,7 @@ class Session:
         self.cached = self.kv = self.base_frame = self.base_ages = self.current_frame = None
         self.depth = self.origin = self.sequence = None
         self.prompt_length = self.base_length = 0
-        self.vision = OrderedDict()
+        self.vision = Lru(self.vision.budget)
         self.store = FrameStore(self.store.config)
         self.last_step = self.last_plan = None
         self.steps = 0

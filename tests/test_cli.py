@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from cli_helpers import one_line_error
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -171,13 +172,6 @@ def test_unreadable_image_is_skipped_with_a_warning(runner, tiny_model_dir, tmp_
     assert "warning: skipping frame1b.png" in result.stderr
     assert "ignoring 1 file(s)" in result.stderr
     assert len([r for r in json_records(result.stdout) if r["type"] == "step"]) == 2
-
-
-def one_line_error(result, fragment: str) -> None:
-    assert result.exit_code == 2, (result.exit_code, result.stdout, result.stderr)
-    lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and fragment in lines[0], result.stderr
-    assert "Traceback" not in result.stderr + result.stdout
 
 
 def test_missing_folder(runner, tiny_model_dir, tmp_path):

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import one_line_error
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -23,13 +24,6 @@ from freqcache_hf.cli.app import app
 @pytest.fixture()
 def runner() -> CliRunner:
     return CliRunner()
-
-
-def one_line_error(result, fragment: str) -> None:
-    assert result.exit_code == 2, (result.exit_code, result.stdout, result.stderr)
-    lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and fragment in lines[0], result.stderr
-    assert "Traceback" not in result.stderr + result.stdout
 
 
 def json_records(text: str) -> list[dict]:

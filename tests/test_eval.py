@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import pytest
+from cli_helpers import one_line_error
 from typer.testing import CliRunner
 
 from freqcache_hf.cli.app import app
@@ -55,13 +56,6 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, ren
     assert low <= freqcache["delta_sr"] <= high
     assert (out / "eval.png").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
     assert "freqcache" in result.stdout and "ΔSR" in result.stdout and "speedup" in result.stdout
-
-
-def one_line_error(result, fragment: str) -> None:
-    assert result.exit_code == 2, (result.exit_code, result.stdout, result.stderr)
-    lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and fragment in lines[0], result.stderr
-    assert "Traceback" not in result.stderr + result.stdout
 
 
 @pytest.mark.parametrize(

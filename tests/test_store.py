@@ -185,3 +185,21 @@ def test_reset_empties_the_store_and_keeps_its_settings(frames, processor, tiny_
     model.freqcache.reset("default")
     session = model.freqcache.sessions["default"]
     assert len(session.store) == 0 and session.store.config.max_bytes == 10**9
+
+
+def test_one_lru_bounds_by_count_or_by_size():
+    from freqcache_hf.kv.lru import Lru
+
+    by_count = Lru(2)
+    for key in "abc":
+        by_count.put(key, key.upper())
+    assert list(by_count.entries) == ["b", "c"] and by_count.total == 2
+    assert by_count.get("b") == "B" and list(by_count.entries) == ["c", "b"]  # b is now the most recent
+    by_size = Lru(5, size=len)
+    by_size.put("x", "xxx")
+    by_size.put("y", "yy")
+    by_size.put("x", "x")  # replacing counts the new size only
+    assert by_size.total == 3 and list(by_size.entries) == ["y", "x"]
+    by_size.budget = 1
+    by_size.shrink()
+    assert list(by_size.entries) == ["x"] and by_size.total == 1

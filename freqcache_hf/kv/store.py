@@ -21,6 +21,7 @@ import torch
 
 from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.engine import KV
+from freqcache_hf.kv.lru import Lru
 
 
 @dataclass
@@ -51,25 +52,39 @@ class StoredImage:
 
 
 class FrameStore:
-    """Images' K/V by picture key, least recently used first, within ``config.max_bytes``."""
+    """Images' K/V by picture key, least recently used first, within ``config.max_bytes`` (an
+    :class:`~freqcache_hf.kv.lru.Lru` by bytes)."""
 
     def __init__(self, config: CacheConfig) -> None:
-        self.config = config
-        self.entries: OrderedDict[tuple, StoredImage] = OrderedDict()
-        self.nbytes = 0
+        self._lru: Lru[StoredImage] = Lru(config.max_bytes, size=lambda entry: entry.nbytes)
+        self._config = config
+
+    @property
+    def config(self) -> CacheConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: CacheConfig) -> None:
+        """A new config takes effect at the next ``put`` or ``shrink``."""
+        self._config, self._lru.budget = config, config.max_bytes
+
+    @property
+    def entries(self) -> OrderedDict[tuple, StoredImage]:
+        return self._lru.entries  # type: ignore[return-value]
+
+    @property
+    def nbytes(self) -> int:
+        return self._lru.total
 
     def __len__(self) -> int:
-        return len(self.entries)
+        return len(self._lru)
 
     def __contains__(self, key: tuple) -> bool:
-        return key in self.entries
+        return key in self._lru
 
     def get(self, key: tuple) -> StoredImage | None:
         """The entry of ``key`` (now the most recently used), or None."""
-        entry = self.entries.get(key)
-        if entry is not None:
-            self.entries.move_to_end(key)
-        return entry
+        return self._lru.get(key)
 
     def put(
         self,
@@ -84,27 +99,19 @@ class FrameStore:
         entry), then evict the least recently used entries beyond the budget."""
         if self.config.max_bytes == 0:
             return
-        self.drop(key)
-        entry = StoredImage(
+        self._lru.put(key, StoredImage(
             kv=[(self._copy(k[:, :, span]), self._copy(v[:, :, span])) for k, v in kv],
             positions=positions[:, span].clone(),
             origin_depth=origin_depth[span].clone(),
             grid=grid,
-        )
-        self.entries[key] = entry
-        self.nbytes += entry.nbytes
-        self.shrink()
+        ))  # fmt: skip
 
     def drop(self, key: tuple) -> None:
-        entry = self.entries.pop(key, None)
-        if entry is not None:
-            self.nbytes -= entry.nbytes
+        self._lru.drop(key)
 
     def shrink(self) -> None:
         """Evict least recently used entries until the store fits its budget."""
-        while self.entries and self.nbytes > self.config.max_bytes:
-            _, entry = self.entries.popitem(last=False)
-            self.nbytes -= entry.nbytes
+        self._lru.shrink()
 
     def _copy(self, tensor: torch.Tensor) -> torch.Tensor:
         if self.config.location == "device" or tensor.device.type == "cpu":

@@ -561,18 +561,18 @@ class FreqCacheController(CacheSettings):
         needed = torch.zeros(layout.length, dtype=torch.bool, device=step.recompute.device)
         needed[step.recompute] = True
         wanted = [k for k, span in enumerate(layout.images) if bool(needed[span.start : span.end].any())]
+        session.vision.budget = self.config.max_vision_frames
         missing = [k for k in wanted if layout.images[k].key not in session.vision]
+        computed: dict[int, torch.Tensor] = {}
         if missing:
             pixels = torch.cat([step.slices[k][0] for k in missing])
             grids = torch.stack([step.slices[k][1] for k in missing])
             features = backend().image_features(self.model, pixels, grids)
-            for k, part in zip(missing, features, strict=True):
-                session.vision[layout.images[k].key] = part
+            computed = dict(zip(missing, features, strict=True))
+        for k in wanted:  # a value just computed is used even if the budget is smaller than the prompt
+            step.features[k] = computed[k] if k in missing else session.vision.get(layout.images[k].key)
         for k in wanted:
-            session.vision.move_to_end(layout.images[k].key)
-            step.features[k] = session.vision[layout.images[k].key]
-        while len(session.vision) > self.config.max_vision_frames:
-            session.vision.popitem(last=False)
+            session.vision.put(layout.images[k].key, step.features[k])
         step.computed = [k in missing for k in range(len(layout.images))]
 
     def _prefill(self, session: Session, step: _Step) -> engine.KV:
