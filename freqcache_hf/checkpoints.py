@@ -20,7 +20,7 @@ import transformers
 from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
 from transformers import GenerationConfig, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
-from freqcache_hf.models.qwen2_5_vl import CLIP_MEAN, CLIP_STD
+from freqcache_hf.models.pixels import CLIP_MEAN, CLIP_STD
 
 __all__ = ["QWEN25VL_CHAT_TEMPLATE", "SIZES", "SPECIAL_TOKENS", "save_checkpoint", "save_tiny_model"]
 

@@ -32,7 +32,6 @@ import contextlib
 import dataclasses
 import functools
 import inspect
-import json
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -53,15 +52,13 @@ from freqcache_hf.kv.matching import DEPTH_BOUND, Match, MatchRules, build_sourc
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
 from freqcache_hf.kv.store import FrameStore, StoredImage
 from freqcache_hf.models.backends import backend
+from freqcache_hf.models.pixels import frames_from_pixel_values, image_key, image_slices, normalisation
 from freqcache_hf.models.settings import CacheSettings
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy, strategy_setting_names
 from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.session import ImageRecord, KeptStep, Session, StepRecord
 from freqcache_hf.timing import Clock
 
-# Qwen2-VL's image processor normalises with OpenAI CLIP's statistics unless configured otherwise.
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 DEFAULT_SESSION = "default"
 # Why the strategy's current frame has recomputed tokens (``ImageRecord.recomputed``).
 FLUSHED = "flushed"  # the strategy saw a scene cut
@@ -150,7 +147,7 @@ def make_controller(
         check_rotary_is_a_rotation(backend().text_model(model).rotary_emb)
     except ValueError as error:
         raise FreqCacheError(str(error)) from error
-    mean, std = _normalisation(checkpoint)
+    mean, std = normalisation(checkpoint)
     controller = FreqCacheController(model, strategy_name, strategy, (mean, std), strategy_settings)
     controller.configure(**cache)
     return controller
@@ -180,54 +177,6 @@ def check_token_size(model: Qwen2_5_VLForConditionalGeneration, strategy: ReuseS
     block = getattr(getattr(strategy, "config", strategy), "block_size", token)
     if block != token:
         raise FreqCacheError(f"block_size={block}: one visual token of this model is {token} pixels wide")
-
-
-def _normalisation(checkpoint: str | Path | None) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """image_mean / image_std of the checkpoint's image processor (``processor_config.json`` in
-    Transformers 5, ``preprocessor_config.json`` before), CLIP's when neither is there."""
-    if checkpoint is not None:
-        for name, section in (("processor_config.json", "image_processor"), ("preprocessor_config.json", None)):
-            path = Path(checkpoint) / name
-            if path.is_file():
-                values = json.loads(path.read_text())
-                values = values.get(section, {}) if section else values
-                if "image_mean" in values:
-                    return tuple(values["image_mean"]), tuple(values.get("image_std", CLIP_STD))
-    return CLIP_MEAN, CLIP_STD
-
-
-def frames_from_pixel_values(
-    pixel_values: torch.Tensor,
-    image_grid_thw: torch.Tensor,
-    vision: Any,
-    mean: tuple[float, ...],
-    std: tuple[float, ...],
-) -> list[torch.Tensor]:
-    """Undo the Qwen2-VL image processor: each image as ``(3, H, W)`` in [0, 1], as resized.
-
-    The processor cuts the normalised image into patches and orders them as
-    (t, h/m, w/m, m, m, channel, temporal, p, p); this inverts that permutation. ``vision``: the
-    model's vision config (``patch_size``, ``spatial_merge_size``, ``temporal_patch_size``);
-    ``mean``, ``std``: the image processor's normalisation.
-    """
-    patch_size, merge_size = vision.patch_size, vision.spatial_merge_size
-    temporal_patch_size = vision.temporal_patch_size
-    frames = []
-    offset = 0
-    mean_t = torch.tensor(mean, device=pixel_values.device).view(3, 1, 1)
-    std_t = torch.tensor(std, device=pixel_values.device).view(3, 1, 1)
-    for t, h, w in image_grid_thw.tolist():
-        count = t * h * w
-        patches = pixel_values[offset : offset + count]
-        offset += count
-        patches = patches.reshape(
-            t, h // merge_size, w // merge_size, merge_size, merge_size, 3, temporal_patch_size, patch_size, patch_size
-        )
-        # The first temporal copy of the first frame only: a still image repeats it.
-        patches = patches[0, :, :, :, :, :, 0].float()
-        image = patches.permute(4, 0, 2, 5, 1, 3, 6).reshape(3, h * patch_size, w * patch_size)
-        frames.append(torch.addcmul(mean_t, image, std_t).clamp_(0.0, 1.0))
-    return frames
 
 
 class FreqCacheController(CacheSettings):
@@ -409,7 +358,7 @@ class FreqCacheController(CacheSettings):
     def _read(self, request: _Request) -> _Step:
         """Stage 2, layout: the prompt's images (identified by their pixels), token ids, M-RoPE
         positions and the current frame as the model saw it."""
-        slices = _image_slices(request.pixel_values, request.image_grid_thw)
+        slices = image_slices(request.pixel_values, request.image_grid_thw)
         layout, rope_deltas = self._layout(request, [image_key(pixels, grid) for pixels, grid in slices])
         return _Step(request, slices, layout, rope_deltas, self._current_frame(slices[-1]))
 
@@ -484,7 +433,7 @@ class FreqCacheController(CacheSettings):
             return False
         if not torch.equal(input_ids[0].to(last.device), last) or pixel_values is None or image_grid_thw is None:
             return False
-        keys = [image_key(pixels, grid) for pixels, grid in _image_slices(pixel_values, image_grid_thw)]
+        keys = [image_key(pixels, grid) for pixels, grid in image_slices(pixel_values, image_grid_thw)]
         return keys == [span.key for span in session.cached.images]
 
     def _bound_image_depth(self, session: Session, match: Match) -> tuple[Match, dict[int, StoredImage]]:
@@ -774,29 +723,6 @@ def check_generation(model: Qwen2_5_VLForConditionalGeneration, kwargs: dict[str
             f"a {prompt_length}-token prompt and {new_tokens} new tokens pass the model's {positions} positions "
             "(max_position_embeddings)"
         )
-
-
-def _image_slices(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Each image's rows of ``pixel_values`` with its (t, h, w) patch grid."""
-    counts = image_grid_thw.prod(-1).tolist()
-    return list(zip(torch.split(pixel_values, counts), image_grid_thw, strict=True))
-
-
-def image_key(pixels: torch.Tensor, grid: torch.Tensor) -> tuple:
-    """Identity of an image from its processed pixels: its grid and two sums of the pixels' bit
-    patterns, plain and weighted by fixed pseudo-random odd integers, both wrapping in 32 bits.
-    Equal pixels give equal keys wherever the image sits in a prompt; a changed pixel changes
-    the key except with negligible probability."""
-    flat = pixels.contiguous().reshape(-1)
-    bits = flat.view(torch.int32) if flat.element_size() == 4 else flat.float().view(torch.int32)
-    weights = _weights(bits.numel(), str(bits.device))
-    return (*grid.tolist(), int(bits.sum(dtype=torch.int32)), int((bits * weights).sum(dtype=torch.int32)))
-
-
-@functools.lru_cache(maxsize=8)
-def _weights(length: int, device: str) -> torch.Tensor:
-    generator = torch.Generator().manual_seed(20251213)
-    return (torch.randint(0, 2**30, (length,), generator=generator, dtype=torch.int32) * 2 + 1).to(device)
 
 
 def _merged(given: FrequencyConfig | dict[str, object], more: dict[str, object]) -> dict[str, object]:

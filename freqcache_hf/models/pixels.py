@@ -1,0 +1,88 @@
+"""The prompt's pixels as FreqCache reads them: the image processor's normalisation, its patches
+undone back into frames (what the strategy analyses), and each image's identity (its key).
+
+Nothing here imports Transformers."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+# Qwen2-VL's image processor normalises with OpenAI CLIP's statistics unless configured otherwise.
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+def normalisation(checkpoint: str | Path | None) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """image_mean / image_std of the checkpoint's image processor (``processor_config.json`` in
+    Transformers 5, ``preprocessor_config.json`` before), CLIP's when neither is there."""
+    if checkpoint is not None:
+        for name, section in (("processor_config.json", "image_processor"), ("preprocessor_config.json", None)):
+            path = Path(checkpoint) / name
+            if path.is_file():
+                values = json.loads(path.read_text())
+                values = values.get(section, {}) if section else values
+                if "image_mean" in values:
+                    return tuple(values["image_mean"]), tuple(values.get("image_std", CLIP_STD))
+    return CLIP_MEAN, CLIP_STD
+
+
+def frames_from_pixel_values(
+    pixel_values: torch.Tensor,
+    image_grid_thw: torch.Tensor,
+    vision: Any,
+    mean: tuple[float, ...],
+    std: tuple[float, ...],
+) -> list[torch.Tensor]:
+    """Undo the Qwen2-VL image processor: each image as ``(3, H, W)`` in [0, 1], as resized.
+
+    The processor cuts the normalised image into patches and orders them as
+    (t, h/m, w/m, m, m, channel, temporal, p, p); this inverts that permutation. ``vision``: the
+    model's vision config (``patch_size``, ``spatial_merge_size``, ``temporal_patch_size``);
+    ``mean``, ``std``: the image processor's normalisation.
+    """
+    patch_size, merge_size = vision.patch_size, vision.spatial_merge_size
+    temporal_patch_size = vision.temporal_patch_size
+    frames = []
+    offset = 0
+    mean_t = torch.tensor(mean, device=pixel_values.device).view(3, 1, 1)
+    std_t = torch.tensor(std, device=pixel_values.device).view(3, 1, 1)
+    for t, h, w in image_grid_thw.tolist():
+        count = t * h * w
+        patches = pixel_values[offset : offset + count]
+        offset += count
+        patches = patches.reshape(
+            t, h // merge_size, w // merge_size, merge_size, merge_size, 3, temporal_patch_size, patch_size, patch_size
+        )
+        # The first temporal copy of the first frame only: a still image repeats it.
+        patches = patches[0, :, :, :, :, :, 0].float()
+        image = patches.permute(4, 0, 2, 5, 1, 3, 6).reshape(3, h * patch_size, w * patch_size)
+        frames.append(torch.addcmul(mean_t, image, std_t).clamp_(0.0, 1.0))
+    return frames
+
+
+def image_slices(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Each image's rows of ``pixel_values`` with its (t, h, w) patch grid."""
+    counts = image_grid_thw.prod(-1).tolist()
+    return list(zip(torch.split(pixel_values, counts), image_grid_thw, strict=True))
+
+
+def image_key(pixels: torch.Tensor, grid: torch.Tensor) -> tuple:
+    """Identity of an image from its processed pixels: its grid and two sums of the pixels' bit
+    patterns, plain and weighted by fixed pseudo-random odd integers, both wrapping in 32 bits.
+    Equal pixels give equal keys wherever the image sits in a prompt; a changed pixel changes
+    the key except with negligible probability."""
+    flat = pixels.contiguous().reshape(-1)
+    bits = flat.view(torch.int32) if flat.element_size() == 4 else flat.float().view(torch.int32)
+    weights = _weights(bits.numel(), str(bits.device))
+    return (*grid.tolist(), int(bits.sum(dtype=torch.int32)), int((bits * weights).sum(dtype=torch.int32)))
+
+
+@functools.lru_cache(maxsize=8)
+def _weights(length: int, device: str) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(20251213)
+    return (torch.randint(0, 2**30, (length,), generator=generator, dtype=torch.int32) * 2 + 1).to(device)
