@@ -24,11 +24,12 @@ from typing import Any
 import torch
 from PIL import Image, ImageDraw, ImageFont
 
-from freqcache_hf.cli.evaluate import EvalOptions, Loaded, load, run_strategy_episode, summarise
+from freqcache_hf.cli.evaluate import EvalOptions
 from freqcache_hf.cli.plot import COLOURS, HEIGHT, MARGIN, WIDTH, _axes
 from freqcache_hf.frequency import FrequencyConfig, analyze
 from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.testing import OfficeWalk, find_office_dir
+from freqcache_nav.evaluate import Loaded, load, run_strategy_episode, summarise
 
 # token_change_max, alpha_max and max_reuse_age as issue 11 named them; entropy_ref and alpha_min
 # because on the task's 168 px MiniWorld views (flat walls, a checkered floor) the normalised
@@ -116,8 +117,9 @@ def main() -> None:
     options = EvalOptions(
         model=args.model, split="val", episodes=args.episodes, max_steps=args.max_steps, level=args.level
     )
+    run = options.run()  # none alone: the grid's controllers share its model
     grid = GRID[: args.points]
-    base = load(EvalOptions(model=args.model, strategies=["none"]))
+    base = load(run)
     labels = [label(s) for s in grid]
     controllers = {
         lab: make_controller(base.model, "freqcache", s, options.model_dir) for lab, s in zip(labels, grid, strict=True)
@@ -129,7 +131,7 @@ def main() -> None:
     with torch.no_grad():
         for index in range(options.seed, options.seed + options.episodes):
             for name in names:
-                records.append(run_strategy_episode(loaded, name, index, options))
+                records.append(run_strategy_episode(loaded, name, index, run))
             print(f"episode {index} done", flush=True)
     summaries = summarise(records, names)
     for summary, settings in zip(summaries[1:], grid, strict=True):

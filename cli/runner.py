@@ -110,7 +110,7 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     import torch
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    from freqcache_hf.errors import FreqCacheError
+    from freqcache_hf.errors import FreqCacheError, checkpoint_error
     from freqcache_hf.models.backends import backend
 
     if options.model is None:
@@ -129,17 +129,11 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     except FreqCacheError as error:
         raise RunError(str(error)) from error
     except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
-        raise RunError(load_error(path, error)) from error
+        raise RunError(str(checkpoint_error(path, error))) from error
     model = model.to(options.device).eval()
     if options.cache:
         model.freqcache.configure(**options.cache)  # checked with the options
     return model, processor, path
-
-
-def load_error(path: Path, error: Exception) -> str:
-    """One line for a checkpoint that passed the file checks but does not load."""
-    lines = str(error).strip().splitlines() or [""]
-    return f"cannot load the checkpoint {path}: {type(error).__name__}: {lines[0]}"
 
 
 @dataclass

@@ -1,0 +1,246 @@
+"""``freqcache eval``'s loop: every arm drives the same episodes of a split with the same policy
+weights, one controller per arm on one model, and the episodes' records are summed up per arm.
+
+The policy is System 2 (``freqcache_nav.policy``: where the goal is in the view, generated under
+the arm's strategy) and a scripted System 1 (``freqcache_nav.pilot``: the action from that
+answer). At each step of an arm other than ``none`` the stock model also answers the arm's own
+observation: that gives the answer agreement, where answers first changed, and, timed around
+both calls in the same step, the speedup. ``system2="map"`` reads the goal map's head instead of
+the generated answer (full compute only: reused tokens have no hidden state). Episodes are split
+across processes with accelerate (``split_between_processes``, ``gather_object``); each process
+has its own MiniWorld, as MiniWorld allows one per process. The command line
+(``freqcache_hf.cli.evaluate``) checks the options, prints the table and draws the figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+NO_STRATEGY = "none"  # freqcache_hf.names.NO_STRATEGY: the stock model
+
+
+@dataclass(frozen=True)
+class EvalRun:
+    """What one evaluation runs: the policy, the arms (label -> strategy and its settings, the
+    strategy's and the KV engine's in one mapping; ``none`` first), the episodes and System 2's
+    prompt and controls."""
+
+    model_dir: Path
+    arms: dict[str, tuple[str, dict[str, Any]]] = field(default_factory=lambda: {NO_STRATEGY: (NO_STRATEGY, {})})
+    split: str = "test"
+    seed: int = 0
+    episodes: int = 20
+    level: int = 2
+    max_steps: int = 120
+    pilot: dict[str, Any] = field(default_factory=dict)  # System 1's settings (PilotSettings)
+    system2: str = "answer"  # the generated answer, or "map": the map head
+    prompt: str = "goal"  # System 2's prompt (policy.PROMPTS)
+    history: int = 0
+    blank: bool = False
+    blank_current: bool = False
+    threads: int = 1
+    device: str = "cpu"
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.arms)
+
+
+@dataclass
+class Loaded:
+    """The model, its processor, one controller per strategy, System 2 (its step inputs and its
+    answer) and, for ``--system2 map``, the map head's reader."""
+
+    model: Any
+    processor: Any
+    controllers: dict[str, Any]
+    system2: Any
+    map_reader: Any = None
+
+
+def load(run: EvalRun) -> Loaded:
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    from freqcache_hf.errors import FreqCacheError, checkpoint_error
+    from freqcache_hf.models.qwen2_5_vl import make_controller
+    from freqcache_nav.policy import MapHeadReader, System2, answer_token_ids, load_map_head
+    from freqcache_nav.world import TOKEN_GRID
+
+    path = run.model_dir
+    try:
+        model = AutoModelForImageTextToText.from_pretrained(path).to(run.device).eval()
+        processor = AutoProcessor.from_pretrained(path)
+        answer_token_ids(processor.tokenizer, TOKEN_GRID)  # a policy's answers, before any step
+        controllers = {
+            name: make_controller(model, strategy, settings, path)
+            for name, (strategy, settings) in run.arms.items() if name != NO_STRATEGY
+        }  # fmt: skip
+        map_reader = None
+        if run.system2 == "map":
+            head = load_map_head(path, model.config.get_text_config().hidden_size)
+            image_token = processor.tokenizer.convert_tokens_to_ids(processor.image_token)
+            map_reader = MapHeadReader(model, head, image_token)
+    except FreqCacheError:
+        raise
+    except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
+        raise checkpoint_error(path, error) from error
+    system2 = System2(model, processor, run.blank, run.prompt, run.history, run.blank_current)
+    return Loaded(model, processor, controllers, system2, map_reader)
+
+
+def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) -> dict[str, Any]:
+    """One episode driven by strategy ``name``: its record (see docs/navigation.md)."""
+    from freqcache_hf.timing import timed_call
+    from freqcache_nav.pilot import Pilot, PilotSettings
+    from freqcache_nav.rollout import goal_fields, run_episode, score
+    from freqcache_nav.task import make_episode
+    from freqcache_nav.world import TOKEN_GRID, world
+
+    episode = make_episode(run.split, index, run.level)
+    controller = loaded.controllers.get(name)
+    if controller is not None:
+        controller.reset()
+    pilot = Pilot(episode.goal_names, TOKEN_GRID, PilotSettings(**run.pilot))
+    system2, device = loaded.system2, loaded.model.device
+    system2.reset(episode.seed)  # every strategy draws the same phrases on the same steps
+    steps: list[dict[str, float]] = []
+    first_change: dict[str, Any] = {}  # where the strategy's answer first differed from stock's
+
+    def answer(generate: Any, inputs: Any) -> Any:
+        if loaded.map_reader is not None:
+            return loaded.map_reader.answer(inputs)
+        return system2.answer(generate, inputs)
+
+    def policy(state: Any) -> int:
+        inputs = system2.inputs(state.frames, pilot.goal_name)
+        generate = controller.generate if controller is not None else loaded.model.generate
+        reading, ms = timed_call(lambda: answer(generate, inputs), device)
+        if controller is None:
+            steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "agree": 1.0})
+            return pilot.act(reading, state.frames[-1])
+        stock_reading, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
+        record = controller.last_step
+        current = record.images[-1]  # the current frame: the tokens the strategy plans
+        steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,
+                      "current_reuse": current.n_reused / current.n_tokens,
+                      "agree": float(reading.sighting == stock_reading.sighting)})  # fmt: skip
+        if reading.sighting != stock_reading.sighting and not first_change:
+            first_change.update(where_changed(record, len(steps) - 1))
+        return pilot.act(reading, state.frames[-1])
+
+    fields = goal_fields(episode)
+    trajectory = run_episode(world(), episode, policy, run.max_steps, fields)
+    metrics = score(episode, trajectory.poses, trajectory.stopped, fields)
+    return {
+        "type": "episode", "strategy": name, "split": run.split, "level": run.level, "index": index,
+        "seed": episode.seed, "instruction": episode.instruction, "two_step": len(episode.goals) > 1,
+        "success": metrics["success"], "spl": metrics["spl"], "ne": metrics["ne"], "os": metrics["os"],
+        "steps": metrics["steps"], "stopped": trajectory.stopped,
+        "mean_reuse": statistics.mean(s["reuse"] for s in steps),
+        "current_reuse": statistics.mean(s["current_reuse"] for s in steps),
+        "agreement": statistics.mean(s["agree"] for s in steps),
+        "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
+        "decisions": len(steps), "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
+        "history": system2.history, "first_change": first_change or None,
+    }  # fmt: skip
+
+
+def where_changed(record: Any, decision: int) -> dict[str, Any]:
+    """Where an answer that differs from stock's came from: the decision's index, the deepest
+    approximation among the prompt's K/V, and the reused tokens by source (``exact``, ``last
+    prompt``, ``store``, ``strategy``: the current view) with the current view's depth."""
+    reused: dict[str, int] = {}
+    for image in record.images:
+        if image.n_reused:
+            reused[image.source] = reused.get(image.source, 0) + image.n_reused
+    current = record.images[-1]
+    return {"decision": decision, "depth": max(image.depth for image in record.images), "reused": reused,
+            "current_reused": current.n_reused, "current_depth": current.depth}  # fmt: skip
+
+
+def run_episodes(run: EvalRun, progress: Callable[[int, int], None] | None = None) -> list[dict[str, Any]] | None:
+    """Every (episode, strategy) record, gathered from all processes in episode order; None on
+    processes other than the main one."""
+    import torch
+    from accelerate import PartialState
+    from accelerate.utils import gather_object
+
+    state = PartialState(cpu=run.device == "cpu")
+    if state.num_processes > 1 and run.device != "cpu":
+        run = dataclasses.replace(run, device=str(state.device))  # one accelerator per process
+    if run.device == "cpu":
+        torch.set_num_threads(run.threads)  # one per process ran 3-5x faster on a 2-core machine
+    loaded = load(run)
+    records = []
+    indices = list(range(run.seed, run.seed + run.episodes))
+    try:
+        with torch.no_grad(), state.split_between_processes(indices) as mine:
+            for done, index in enumerate(mine):
+                for name in run.names:
+                    records.append(run_strategy_episode(loaded, name, index, run))
+                if progress is not None and state.is_main_process:
+                    progress(done + 1, len(mine))
+        gathered = gather_object(records) if state.num_processes > 1 else records
+    finally:
+        # A gloo group left for interpreter exit can abort the process ("terminate called without
+        # an active exception"): 4 of 15 two-process runs here, none of 20 after this.
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    if not state.is_main_process:
+        return None
+    order = {name: k for k, name in enumerate(run.names)}
+    return sorted(gathered, key=lambda r: (r["index"], order[r["strategy"]]))
+
+
+def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:
+    """One summary record per strategy: SR, SPL, NE, OS (overall and by instruction kind), mean
+    reuse and agreement over all decisions, latency ratio, ΔSR against ``none`` with its paired
+    95 % bootstrap interval."""
+    from freqcache_nav.stats import mcnemar_exact_p, paired_bootstrap_ci
+
+    by_name = {name: [r for r in records if r["strategy"] == name] for name in names}
+    reference = [float(r["success"]) for r in by_name[NO_STRATEGY]]
+    summaries = []
+    for name, rows in by_name.items():
+        decisions = sum(r["decisions"] for r in rows)
+        success = [float(r["success"]) for r in rows]
+        single = [float(r["success"]) for r in rows if not r["two_step"]]
+        double = [float(r["success"]) for r in rows if r["two_step"]]
+        summaries.append({
+            "type": "summary", "strategy": name, "episodes": len(rows),
+            "sr": statistics.mean(success), "spl": statistics.mean(r["spl"] for r in rows),
+            "ne": statistics.mean(r["ne"] for r in rows), "os": statistics.mean(float(r["os"]) for r in rows),
+            "sr_single": statistics.mean(single) if single else None,
+            "sr_two_step": statistics.mean(double) if double else None,
+            "mean_reuse": sum(r["mean_reuse"] * r["decisions"] for r in rows) / decisions,
+            "current_reuse": sum(r["current_reuse"] * r["decisions"] for r in rows) / decisions,
+            "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
+            # speedup: stock time ÷ the strategy's (higher is faster), as bench's and run --compare's.
+            "speedup": sum(r["stock_ms"] for r in rows) / sum(r["step_ms"] for r in rows),
+            "delta_sr": statistics.mean(success) - statistics.mean(reference),
+            "delta_sr_ci": list(paired_bootstrap_ci(success, reference)),
+            "mcnemar_p": mcnemar_exact_p(success, reference),
+            **first_changes(rows),
+        })  # fmt: skip
+    return summaries
+
+
+def first_changes(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Over a strategy's episodes: how many had an answer differ from stock's, the median decision
+    of the first such answer, and the sources its reused tokens came from (episodes each)."""
+    firsts = [r["first_change"] for r in rows if r.get("first_change")]
+    sources: dict[str, int] = {}
+    for first in firsts:
+        for source in first["reused"]:
+            sources[source] = sources.get(source, 0) + 1
+    return {
+        "changed_episodes": len(firsts),
+        "first_change_decision": statistics.median(f["decision"] for f in firsts) if firsts else None,
+        "first_change_depth": statistics.median(f["depth"] for f in firsts) if firsts else None,
+        "first_change_sources": sources,
+    }
