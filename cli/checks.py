@@ -204,6 +204,8 @@ def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
         label = label or strategy
         if strategy != NO_STRATEGY and strategy not in STRATEGIES:
             raise RunError(f"unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
+        if strategy == NO_STRATEGY and label != NO_STRATEGY:
+            raise RunError(f"{entry}: the stock arm takes no label (none is always run, once)")
         if label in arms and arms[label].strategy != strategy:
             raise RunError(f"two arms are labelled {label!r}: give one of them another LABEL=STRATEGY")
         arms[label] = Arm(label, strategy)

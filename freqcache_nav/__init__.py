@@ -2,7 +2,7 @@
 FreqCache does to a robot's outcome (``freqcache eval``), kept apart from ``freqcache_hf`` as
 kvpress keeps its evaluation apart. It uses only the library's public API (``freqcache_hf.prompts``,
 ``freqcache_hf.checkpoints``, ``freqcache_hf.errors``, and models patched through
-``from_pretrained``); no ``freqcache_hf`` module imports it.
+``from_pretrained``); no library module imports it, only the command line on top of both.
 
 ``task`` (seeded episodes at three levels of distractors, actions, geometry) and ``geodesic``
 (shortest paths) are numpy; ``expert`` is the scripted teacher that drives the training data;

@@ -277,6 +277,8 @@ class FreqCacheController(CacheSettings):
         for session in self.sessions.values():
             session.store.config = self.config
             session.store.shrink()
+            session.vision.budget = self.config.max_vision_frames
+            session.vision.shrink()
 
     # --- sessions -------------------------------------------------------------------------
 

@@ -51,6 +51,20 @@ class StockController(CacheSettings):
         """A no-op: a stock model writes no step records to count into."""
         yield None
 
+    def configure(self, **settings: Any) -> Any:
+        """The KV engine's settings checked as FreqCache's controller checks them; a strategy's
+        settings (``alpha_max``, ``threshold``, ...) checked by name, since there is no strategy
+        to check their values against: both then change nothing here."""
+        from freqcache_hf.kv.config import split_settings
+        from freqcache_hf.selection import STRATEGIES, strategy_setting_names
+
+        strategy_part, cache = split_settings(settings)
+        known = {name for strategy in STRATEGIES for name in strategy_setting_names(strategy)}
+        unknown = [name for name in strategy_part if name not in known]
+        if unknown:
+            raise FreqCacheError(f"unknown setting {unknown[0]!r}: no cache strategy reads it")
+        return super().configure(**cache)
+
     def settings(self) -> dict[str, Any]:
         """As FreqCache's controller reports them: no strategy, the (unused) cache config."""
         import dataclasses

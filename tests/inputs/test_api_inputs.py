@@ -231,3 +231,20 @@ def test_one_mapping_configures_strategy_and_cache_and_serialises(tiny_model_dir
     with pytest.raises(FreqCacheError, match="max_depth must be at least 0"):
         model.freqcache.configure(alpha_max=0.3, max_depth=-1)
     assert model.freqcache.strategy.config.alpha_max == 0.4
+
+
+def test_the_stock_arm_takes_a_strategy_setting_by_name_and_ignores_it(tiny_model_dir):
+    stock = load(tiny_model_dir, strategy="none")
+    stock.freqcache.configure(alpha_max=0.7, threshold=0.5, max_depth=3)
+    assert stock.freqcache.config.max_depth == 3
+    with pytest.raises(FreqCacheError, match="unknown setting 'speed': no cache strategy reads it"):
+        stock.freqcache.configure(speed=2)
+
+
+def test_a_smaller_vision_budget_evicts_at_once(tiny_model_dir, processor, frames):
+    model = load(tiny_model_dir)
+    for index in (0, 3, 6):
+        model.generate(**inputs_of(processor, frames.image(index, size=(336, 392))), max_new_tokens=1)
+    assert len(model.freqcache.sessions["default"].vision) == 3  # each frame had tokens recomputed
+    model.freqcache.max_vision_frames = 1
+    assert len(model.freqcache.sessions["default"].vision) == 1

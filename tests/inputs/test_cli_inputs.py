@@ -195,7 +195,8 @@ def test_miniworld_says_nothing_about_multisampling(rendering):
     [(["none", "freqcache", "visual"], {"alpha_max": 0.4}, "strategy 'visual' does not read 'alpha_max'"),
      (["none", "a=freqcache", "a=visual"], {}, "two arms are labelled 'a'"),
      (["none", "d2=freqcache"], {"d2.max_depth": -1}, "max_depth must be at least 0"),
-     (["none", "x=fast"], {}, "unknown strategy 'fast'")],
+     (["none", "x=fast"], {}, "unknown strategy 'fast'"),
+     (["none", "stock=none"], {}, "the stock arm takes no label")],
 )  # fmt: skip
 def test_bad_arms_are_one_line(entries, settings, fragment):
     from freqcache_hf.cli.checks import RunError, parse_arms
