@@ -179,13 +179,16 @@ class Arm:
     settings: dict[str, Any] = field(default_factory=dict)
     cache: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def config(self) -> dict[str, Any]:
+        """The strategy's and the engine's settings in the one mapping the library takes."""
+        return {**self.settings, **self.cache}
+
     def controller(self, model: Any, checkpoint: Path) -> Any:
         """A FreqCache controller of ``model`` for this arm (not for ``none``)."""
         from freqcache_hf.models.qwen2_5_vl import make_controller
 
-        controller = make_controller(model, self.strategy, self.settings, checkpoint)
-        controller.configure(**self.cache)
-        return controller
+        return make_controller(model, self.strategy, self.config, checkpoint)
 
 
 def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
@@ -194,8 +197,9 @@ def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
     ``LABEL.KEY=VALUE`` to that arm alone. A key is the strategy's setting or the KV engine's
     (``max_depth``, ``max_bytes``, ...). A setting that no arm would read, or that an arm it goes
     to does not read, is refused (never silently unused); the values are checked too."""
-    from freqcache_hf.kv.config import CacheConfig
+    from freqcache_hf.errors import FreqCacheError
     from freqcache_hf.kv.config import setting_names as cache_names
+    from freqcache_hf.models.qwen2_5_vl import check_settings
     from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, strategy_names, strategy_setting_names
 
     arms: dict[str, Arm] = {}
@@ -231,10 +235,9 @@ def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
                     f"{', '.join(cache_names())}){hint}"
                 )
     for arm in cached:
-        check_strategy(arm.strategy, arm.settings)
         try:
-            CacheConfig().replace(arm.cache)
-        except ValueError as error:
+            check_settings(arm.strategy, arm.config)  # the library's one check of both parts
+        except FreqCacheError as error:
             raise RunError(str(error)) from error
     return arms
 
@@ -249,21 +252,3 @@ def check_answer_length(path: Path, max_new_tokens: int) -> None:
             f"--max-new-tokens {max_new_tokens} passes the model's {positions} positions (max_position_embeddings), "
             "with none left for the prompt"
         )
-
-
-def check_strategy(strategy: str, settings: dict[str, Any]) -> None:
-    """The strategy exists and takes these settings (the name selects the preset:
-    ``freqcache`` the measured default, ``freqcache-paper`` the paper's)."""
-    from freqcache_hf import FreqCacheError
-    from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, make_strategy, strategy_names
-
-    if strategy == NO_STRATEGY:
-        if settings:
-            raise RunError("--set needs a cache strategy other than none")
-        return
-    if strategy not in STRATEGIES:
-        raise RunError(f"unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
-    try:
-        make_strategy(strategy, settings)
-    except FreqCacheError as error:
-        raise RunError(str(error)) from error

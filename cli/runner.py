@@ -20,7 +20,6 @@ from freqcache_hf.cli.checks import (
     check_checkpoint,
     check_output_dir,
     check_output_file,
-    check_strategy,
     parse_arms,
     parse_device,
     pixel_range,
@@ -59,8 +58,7 @@ class RunOptions:
     instruction: str
     model: Path | None = None
     strategy: str = "freqcache"
-    settings: dict[str, Any] = field(default_factory=dict)  # the strategy's (``--set``, split by check_options)
-    cache: dict[str, Any] = field(default_factory=dict)  # the KV engine's (``--set max_depth=...``)
+    settings: dict[str, Any] = field(default_factory=dict)  # ``--set``: the strategy's and the cache's
     stride: int = 1
     max_steps: int | None = None
     max_new_tokens: int = 8
@@ -95,9 +93,8 @@ def check_options(options: RunOptions) -> None:
         raise RunError("--history needs --prompt-template internnav or internvla-n1")
     if options.dtype not in DTYPES:
         raise RunError(f"unknown dtype {options.dtype!r}; choose one of: {', '.join(DTYPES)}")
-    check_strategy(options.strategy, {})  # the name, before its settings are shared out
     arm = parse_arms([options.strategy], options.settings)[options.strategy]
-    options.settings, options.cache = arm.settings, arm.cache
+    options.settings = arm.config
     if options.save_masks is not None and options.strategy == "none":
         raise RunError("--save-masks needs a cache strategy other than none")
     if options.model is not None:
@@ -131,8 +128,6 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
         raise RunError(str(checkpoint_error(path, error))) from error
     model = model.to(options.device).eval()
-    if options.cache:
-        model.freqcache.configure(**options.cache)  # checked with the options
     return model, processor, path
 
 
