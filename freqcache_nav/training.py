@@ -371,7 +371,10 @@ def batch_histories(settings: TrainSettings, index: int, size: int) -> list[tupl
 
 class _Progress:
     """The batches done and the history, saved and loaded with accelerate's state; a state saved
-    under other settings is refused (the batches and schedule would not be the ones resumed)."""
+    under other settings is refused (the batches and schedule would not be the ones resumed),
+    except ``batches``: a run may be resumed with its schedule shortened or lengthened (past the
+    batches done), the cosine decay then following the new length; the change is kept in the
+    history, so the policy's ``training.json`` says how it was trained."""
 
     def __init__(self, settings: dict) -> None:
         self.settings, self.done = settings, 0
@@ -381,11 +384,17 @@ class _Progress:
         return {"settings": self.settings, "done": self.done, "history": self.history}
 
     def load_state_dict(self, state: dict) -> None:
-        differ = [k for k in self.settings if state["settings"].get(k) != self.settings[k]]
+        saved = state["settings"]
+        differ = [k for k in self.settings if k != "batches" and saved.get(k) != self.settings[k]]
         if differ:
-            theirs = ", ".join(f"{k}={state['settings'].get(k)}" for k in differ)
+            theirs = ", ".join(f"{k}={saved.get(k)}" for k in differ)
             raise FreqCacheError(f"the training state was saved with {theirs}; resume with the same settings")
         self.done, self.history = int(state["done"]), list(state["history"])
+        if saved["batches"] != self.settings["batches"]:
+            if self.settings["batches"] <= self.done:
+                raise FreqCacheError(f"the training state has {self.done} batches done: batches must be more")
+            self.history.append({"batch": self.done, "schedule_from": saved["batches"],
+                                 "schedule_to": self.settings["batches"]})  # fmt: skip
 
 
 def train(

@@ -3,6 +3,7 @@ where MiniWorld or its headless EGL is missing (the ``rendering`` fixture, tests
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -222,6 +223,28 @@ def test_a_resumed_run_trains_the_weights_an_unbroken_one_does(policy_model_dir,
         torch.testing.assert_close(weights[name], weights2[name], rtol=0, atol=0, msg=name)
     torch.testing.assert_close(head["weight"], head2["weight"], rtol=0, atol=0)
     assert [h["batch"] for h in history2] == [2, 4] and history2[-1]["answer_loss"] == history[-1]["answer_loss"]
+
+
+def test_a_resumed_run_may_change_its_schedule_length_and_says_so(policy_model_dir, tmp_path):
+    """The schedule's length (``batches``) may change on resume, past the batches done, and the
+    history records it; any other setting changed is refused."""
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_nav.training import TrainSettings, train
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
+    settings = TrainSettings(batches=6, batch_size=4, warmup=2, save_every=2)
+    train(model, processor, synthetic_demos(), settings, tmp_path, log=lambda _: None, until=2)
+    for changed, message in (({"batches": 2}, "2 batches done: batches must be more"),
+                             ({"lr": 0.5}, "saved with lr=0.001")):  # fmt: skip
+        with pytest.raises(FreqCacheError, match=message):
+            train(model, processor, synthetic_demos(), dataclasses.replace(settings, **changed), tmp_path,
+                  resume=True, log=lambda _: None)  # fmt: skip
+    _, history = train(model, processor, synthetic_demos(), dataclasses.replace(settings, batches=4), tmp_path,
+                       resume=True, log=lambda _: None)  # fmt: skip
+    assert [h["batch"] for h in history] == [2, 2, 4]
+    assert history[1] == {"batch": 2, "schedule_from": 6, "schedule_to": 4}
 
 
 def test_resuming_without_a_state_is_refused(policy_model_dir, tmp_path):
