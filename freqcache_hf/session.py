@@ -10,6 +10,7 @@ from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.layout import PromptLayout
 from freqcache_hf.kv.lru import Lru
 from freqcache_hf.kv.store import FrameStore
+from freqcache_hf.timing import SECTIONS
 
 
 @dataclass
@@ -31,8 +32,11 @@ class ImageRecord:
             restart (``first step``, ``text changed``), ``history off``, ``store miss`` (in
             neither the last prompt nor the frame store), ``size changed`` or ``no earlier
             frame`` (the current frame had nothing of its size to be planned against), ``depth
-            bound``, ``age bound``, ``flushed`` (the strategy saw a scene cut) or ``strategy``
-            (the strategy did not pick them). Empty when all its tokens were reused.
+            bound``, ``age bound``, ``flushed`` (the strategy saw a scene cut), ``strategy``
+            (the strategy did not pick them), or one of the model-aware checks
+            (:mod:`freqcache_hf.selection.checks`): ``feature changed``, ``kv deviation``, ``low
+            margin`` (the step again in full), ``after low margin`` (the step after one). Empty
+            when all its tokens were reused.
         flushed, shift, sim_freq, entropy, alpha, n_candidates: the strategy's analysis
             (current frame only).
     """
@@ -78,6 +82,8 @@ class StepRecord:
         latency_ms: ``analysis`` (FreqCache's own work before the model runs: image identities,
             prompt matching, the strategy's plan), ``vision``, ``prefill``, ``decode``, ``total``.
         prefill_flops: the prefill's FLOPs, inside ``controller.counting_flops()`` (else None).
+        answer_margin: the first answer token's logit margin (top 1 less top 2), measured when
+            the strategy's margin check is on (else None).
     """
 
     step: int
@@ -101,6 +107,7 @@ class StepRecord:
     store_bytes: int = 0
     latency_ms: dict[str, float | None] = field(default_factory=dict)
     prefill_flops: int | None = None
+    answer_margin: float | None = None
 
     @classmethod
     def stock(cls, step: int, n_tokens: int, n_prompt: int, total_ms: float) -> StepRecord:
@@ -110,7 +117,7 @@ class StepRecord:
             step=step, session="", strategy="none", n_tokens=n_tokens, n_reused=0, n_recomputed=n_prompt,
             n_prefix_reused=0, n_prompt=n_prompt, full_recompute=None, follow_up=False, flushed=False, shift=None,
             sim_freq=None, entropy=None, alpha=None, n_candidates=None, images=[],
-            latency_ms={"analysis": None, "vision": None, "prefill": None, "decode": None, "total": total_ms},
+            latency_ms={**dict.fromkeys(SECTIONS), "total": total_ms},
         )  # fmt: skip
 
     @property
@@ -169,6 +176,8 @@ class KeptStep:
     ages: torch.Tensor | None
     plan: object | None
     follow_up: bool
+    inputs: torch.Tensor | None = None
+    full_next: bool = False
 
 
 @dataclass
@@ -192,6 +201,9 @@ class Session:
             the depth its numbers had when computed (see :mod:`freqcache_hf.kv.depth`).
         sequence: the last ``generate``'s output ids ``(L,)`` (the prompt and its answer).
         store: every image's K/V computed in this session, by picture.
+        base_inputs: ``(h * w, hidden)`` the inputs behind the K/V of the base's current-view
+            tokens (kept while a model-aware check reads them; else None).
+        full_next: the margin check (``next``) asked the next step to reuse nothing.
     """
 
     name: str
@@ -202,6 +214,8 @@ class Session:
     base_length: int = 0
     base_frame: torch.Tensor | None = None
     base_ages: torch.Tensor | None = None
+    base_inputs: torch.Tensor | None = None
+    full_next: bool = False
     current_frame: torch.Tensor | None = None
     vision: Lru[torch.Tensor] = field(default_factory=lambda: Lru(CacheConfig().max_vision_frames))
     depth: torch.Tensor | None = None
@@ -220,6 +234,8 @@ class Session:
         self.prompt_length, self.depth, self.origin = step.prompt_length, step.depth, step.origin
         if not step.follow_up:
             self.base_length, self.base_frame, self.base_ages = step.prompt_length, step.frame, step.ages
+            self.base_inputs = step.inputs
+        self.full_next = step.full_next
         self.current_frame, self.last_plan = step.frame, step.plan
 
     def record(self, step: StepRecord) -> None:
@@ -229,7 +245,8 @@ class Session:
 
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""
-        self.cached = self.kv = self.base_frame = self.base_ages = self.current_frame = None
+        self.cached = self.kv = self.base_frame = self.base_ages = self.current_frame = self.base_inputs = None
+        self.full_next = False
         self.depth = self.origin = self.sequence = None
         self.prompt_length = self.base_length = 0
         self.vision = Lru(self.vision.budget)

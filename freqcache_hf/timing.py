@@ -11,7 +11,7 @@ from typing import TypeVar
 import torch
 
 T = TypeVar("T")
-SECTIONS = ("analysis", "vision", "prefill", "decode")  # a FreqCache step's latency split
+SECTIONS = ("analysis", "vision", "checks", "prefill", "decode")  # a FreqCache step's latency split
 
 
 class Clock:

@@ -53,7 +53,7 @@ def test_happy_path_on_the_example_folder(runner, tiny_model_dir, tmp_path):
     assert [r["type"] for r in records] == ["step", "step", "step", "summary"]
     for record in records[:-1]:
         assert set(record) >= STEP_FIELDS
-        assert set(record["latency_ms"]) == {"analysis", "vision", "prefill", "decode", "total"}
+        assert set(record["latency_ms"]) == {"analysis", "vision", "checks", "prefill", "decode", "total"}
         assert record["strategy"] == "freqcache" and record["n_tokens"] > 0
         assert record["reuse_ratio"] == pytest.approx(record["n_reused"] / record["n_tokens"])
         assert isinstance(record["compare"]["agree"], bool)

@@ -228,7 +228,7 @@ def test_step_record_fields(frames, processor, tiny_model_dir):
     for name in ("n_tokens", "n_reused", "n_recomputed", "flushed", "shift", "sim_freq", "entropy", "alpha",
                  "n_candidates", "latency_ms", "reuse_ratio"):  # fmt: skip
         assert name in record
-    assert set(record["latency_ms"]) == {"analysis", "vision", "prefill", "decode", "total"}
+    assert set(record["latency_ms"]) == {"analysis", "vision", "checks", "prefill", "decode", "total"}
     assert record["latency_ms"]["total"] >= record["latency_ms"]["prefill"] > 0
 
 

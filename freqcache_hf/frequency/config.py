@@ -17,6 +17,7 @@ from freqcache_hf.frequency.spectra import WindowKind
 from freqcache_hf.validate import check_type
 
 EntropyNorm = Literal["raw", "log_n", "calibrated"]
+MarginAction = Literal["now", "next"]
 PresetName = Literal["default", "paper"]
 
 
@@ -66,6 +67,18 @@ class FrequencyConfig:
             before it is recomputed (not in the paper: a reused token's K/V came from an older
             frame's context, and each reuse carries that approximation one step further);
             ``None`` for no bound. Applied by the KV engine's caller, which knows each token's age.
+        min_feature_cosine: the embedding check (not in the paper; ``None``: off): a planned
+            reuse is kept only where the token's vision-encoder output (the language model's
+            input) has at least this cosine similarity, in [-1, 1], with the input its cached
+            K/V were computed from. The vision tower then runs on the current view every step.
+        kv_recompute_share: the first-layer deviation check (CacheBlend's selection; 0: off): of
+            the planned reuses, this share with the largest first-layer K/V deviation (new K/V
+            against the cached ones' inputs through layer 0's projections) is recomputed.
+        min_answer_margin: the margin check (Gated VLA-Cache; ``None``: off): a step that reused
+            visual tokens and whose first answer token's logit margin (top 1 less top 2, after
+            the call's logits processors) is below this is recomputed in full.
+        margin_action: what the margin check does: ``now`` (the step again in full: its answer
+            is full compute's) or ``next`` (the answer stands, the next step runs in full).
         preset_name: the preset the other fields started from (``default`` or ``paper``); not
             a setting of its own: a strategy refuses a config of another preset than its own.
 
@@ -96,6 +109,10 @@ class FrequencyConfig:
     edge_refresh: bool = True
     fixed_alpha: float | None = None
     max_reuse_age: int | None = None
+    min_feature_cosine: float | None = None
+    kv_recompute_share: float = 0.0
+    min_answer_margin: float | None = None
+    margin_action: MarginAction = "now"
     preset_name: PresetName = "default"
 
     def __post_init__(self) -> None:
@@ -128,6 +145,18 @@ class FrequencyConfig:
             raise ValueError(f"max_reuse_age must be at least 1 (or None for no bound), got {self.max_reuse_age}")
         if self.dct_cutoff is not None and not 1 <= self.dct_cutoff <= self.block_size:
             raise ValueError(f"dct_cutoff must lie in [1, block_size], got {self.dct_cutoff}")
+        self._check_model_checks()
+
+    def _check_model_checks(self) -> None:
+        cosine, share, margin = self.min_feature_cosine, self.kv_recompute_share, self.min_answer_margin
+        if cosine is not None and not -1.0 <= cosine <= 1.0:
+            raise ValueError(f"min_feature_cosine is a cosine, in [-1, 1] (or None: off), got {cosine}")
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"kv_recompute_share is a share of the planned reuses, in [0, 1], got {share}")
+        if margin is not None and margin < 0:
+            raise ValueError(f"min_answer_margin is a logit margin, 0 or more (or None: off), got {margin}")
+        if self.margin_action not in ("now", "next"):
+            raise ValueError(f"margin_action must be now or next, got {self.margin_action!r}")
 
     @classmethod
     def paper(cls, **overrides: object) -> FrequencyConfig:
@@ -190,6 +219,8 @@ class FrequencyConfig:
             (not self.token_gate, "token_gate is off", ("token_change_max", "min_match_share")),
             (self.window != "tukey", f"window is {self.window!r}", ("window_taper",)),
             (not self.migration, "migration is off", ("subpixel",)),
+            (self.min_answer_margin is None, "min_answer_margin is not set (the margin check is off)",
+             ("margin_action",)),
         ]  # fmt: skip
         return {name: reason for on, reason, names in switches if on for name in names}
 

@@ -56,6 +56,17 @@ from freqcache_hf.models.pixels import frames_from_pixel_values, image_key, imag
 from freqcache_hf.models.settings import CacheSettings
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy, strategy_setting_names
 from freqcache_hf.selection.age import bound_reuse_age
+from freqcache_hf.selection.checks import (
+    AFTER_LOW_MARGIN,
+    FEATURE_CHANGED,
+    KV_DEVIATION,
+    LOW_MARGIN,
+    answer_margin,
+    deviation_check,
+    feature_gate,
+    kv_deviation,
+    source_rows,
+)
 from freqcache_hf.session import ImageRecord, KeptStep, Session, StepRecord
 from freqcache_hf.timing import Clock
 
@@ -345,15 +356,27 @@ class FreqCacheController(CacheSettings):
             step = self._read(request)
             self._match(session, step)
             self._plan(session, step)
-        with clock.section("vision"):
-            self._vision_features(session, step)
-        with clock.section("prefill"):
-            buffers = self._prefill(session, step)
-        with clock.section("decode"):
-            output, cache = self._decode(step, buffers, kwargs)
+        output, cache = self._compute(session, step, kwargs, clock)
+        if self._low_margin(step):
+            if self.strategy.checks.margin_action == "now":  # the step again, in full: full compute's answer
+                step = self._restarted(session, step, LOW_MARGIN)
+                output, cache = self._compute(session, step, kwargs, clock)
+            else:
+                step.full_next = True
         self._remember(session, step, cache, output)
         session.record(self._step_record(session, step, clock))
         return output
+
+    def _compute(self, session: Session, step: _Step, kwargs: dict[str, Any], clock: Clock) -> tuple[Any, Any]:
+        """The stages that run the model on a planned step: vision, checks, prefill, decode."""
+        with clock.section("vision"):
+            self._vision_features(session, step)
+        with clock.section("checks"):
+            self._check(session, step)
+        with clock.section("prefill"):
+            buffers = self._prefill(session, step)
+        with clock.section("decode"):
+            return self._decode(step, buffers, kwargs)
 
     # --- the stages of a step, each filling its part of ``_Step`` -------------------------
 
@@ -365,7 +388,11 @@ class FreqCacheController(CacheSettings):
         return _Step(request, slices, layout, rope_deltas, self._current_frame(slices[-1]))
 
     def _match(self, session: Session, step: _Step) -> None:
-        """Stage 3, match: the prompt against the session's cache, reuses past the depth bound dropped."""
+        """Stage 3, match: the prompt against the session's cache, reuses past the depth bound
+        dropped; after a low-margin step whose check said ``next``, nothing is reused."""
+        if session.full_next:
+            step.match = Match(restart=AFTER_LOW_MARGIN)
+            return
         rules = MatchRules(self._markers, self.config.max_text_edit, self.config.reuse_history)
         match = match_prompt(session.cached, session.prompt_length, session.base_length, step.layout, rules,
                              session.store)  # fmt: skip
@@ -374,12 +401,17 @@ class FreqCacheController(CacheSettings):
     def _plan(self, session: Session, step: _Step) -> None:
         """Stage 4, plan: the strategy's plan of the current frame (bounded by age and depth) and
         every prefill position's source, checked against the plan's invariants."""
-        match, layout = step.match, step.layout
+        match = step.match
         if match.current is not None:
             plan = self.strategy.plan(session.base_frame, step.frame)
             plan, ages = bound_reuse_age(plan, session.base_ages, self.strategy.max_reuse_age)
             step.plan, step.ages = self._bound_token_depth(session, match, plan, ages)
-        plan = step.plan
+        self._sources(session, step)
+
+    def _sources(self, session: Session, step: _Step) -> None:
+        """Every prefill position's source under the step's match and plan, checked against the
+        plan's invariants, and the positions to recompute."""
+        match, layout, plan = step.match, step.layout, step.plan
         current = None if plan is None else torch.where(plan.reuse_mask, plan.source_index, -1).flatten()
         step.source = build_sources(_moved_from_the_cache(match, step.stored), layout, layout.length - 1, current)
         check_sources(step.source, layout, session.cached, match.n_exact)
@@ -387,6 +419,12 @@ class FreqCacheController(CacheSettings):
         for k in step.stored:
             taken[layout.images[k].start : layout.images[k].end] = True
         step.recompute = torch.nonzero(~taken).flatten()
+
+    def _restarted(self, session: Session, step: _Step, reason: str) -> _Step:
+        """``step`` planned again with nothing reused (a restart for ``reason``)."""
+        again = _Step(step.request, step.slices, step.layout, step.rope_deltas, step.frame, match=Match(restart=reason))
+        self._plan(session, again)
+        return again
 
     @torch.no_grad()
     def generate_latents(
@@ -511,6 +549,9 @@ class FreqCacheController(CacheSettings):
         layout = step.layout
         needed = torch.zeros(layout.length, dtype=torch.bool, device=step.recompute.device)
         needed[step.recompute] = True
+        checks = self.strategy.checks
+        if checks is not None and checks.needs_features:  # the checks read the current view's
+            needed[layout.images[-1].start : layout.images[-1].end] = True
         wanted = [k for k, span in enumerate(layout.images) if bool(needed[span.start : span.end].any())]
         session.vision.budget = self.config.max_vision_frames
         missing = [k for k in wanted if layout.images[k].key not in session.vision]
@@ -525,6 +566,51 @@ class FreqCacheController(CacheSettings):
         for k in wanted:
             session.vision.put(layout.images[k].key, step.features[k])
         step.computed = [k in missing for k in range(len(layout.images))]
+
+    def _check(self, session: Session, step: _Step) -> None:
+        """Stage 6, checks: the strategy's model-aware checks take planned reuses of the current
+        view away (:mod:`freqcache_hf.selection.checks`); then the current view's inputs behind
+        its K/V (the cached ones' where reused, its features elsewhere) are kept for the next step."""
+        checks = self.strategy.checks
+        if checks is None or not checks.needs_features:
+            return
+        current, plan, base = step.features[len(step.layout.images) - 1], step.plan, session.base_inputs
+        if plan is not None and plan.n_reused:
+            if base is None:  # nothing to compare with (the checks came on after the base view)
+                plan = feature_gate(plan, current, None, 1.0)
+            elif checks.min_feature_cosine is not None:
+                plan = feature_gate(plan, current, base, checks.min_feature_cosine)
+            if checks.kv_recompute_share > 0 and plan.n_reused:
+                plan = deviation_check(plan, self._kv_deviation(plan, current, base), checks.kv_recompute_share)
+            if plan is not step.plan:
+                step.plan, step.ages = plan, torch.where(plan.reuse_mask.to(step.ages.device), step.ages, 0)
+                self._sources(session, step)
+        reused = None if plan is None else plan.reuse_mask.flatten().to(current.device)[:, None]
+        step.inputs = current if reused is None or not bool(reused.any()) else torch.where(
+            reused, source_rows(plan, base).to(current.dtype), current)  # fmt: skip
+
+    def _kv_deviation(self, plan: TokenPlan, current: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+        """Per current-view token, its first-layer K/V deviation from its source's (0 where it
+        reuses nothing); only the planned reuses go through layer 0's projections."""
+        decoder = engine.Decoder(backend().text_model(self.model), None)
+        rows = torch.nonzero(plan.reuse_mask.flatten()).flatten().to(current.device)
+        deviation = torch.zeros(current.shape[0], device=current.device)
+        new = engine.first_layer_kv(decoder, current[rows])
+        cached = engine.first_layer_kv(decoder, source_rows(plan, base)[rows].to(current.dtype))
+        deviation[rows] = kv_deviation(new, cached)
+        return deviation
+
+    def _low_margin(self, step: _Step) -> bool:
+        """Whether the margin check fires: on, visual tokens reused, the first answer token's
+        margin below ``min_answer_margin``."""
+        checks = self.strategy.checks
+        if checks is None or checks.min_answer_margin is None or step.margin is None:
+            return False
+        visual = torch.zeros(step.layout.length, dtype=torch.bool, device=step.recompute.device)
+        for span in step.layout.images:
+            visual[span.start : span.end] = True
+        n_reused = int(visual[: step.source.shape[0]].sum()) - int(visual[step.recompute].sum())
+        return n_reused > 0 and step.margin < checks.min_answer_margin
 
     def _prefill(self, session: Session, step: _Step) -> engine.KV:
         """Stage 6, prefill: K/V of the prompt positions 0 .. L-2, reused ones gathered from the
@@ -563,9 +649,14 @@ class FreqCacheController(CacheSettings):
         cache = backend().make_cache(self.model, buffers)
         backend().set_rope_deltas(self.model, step.rope_deltas)
         input_ids = step.request.input_ids
+        checks = self.strategy.checks
+        first: list[torch.Tensor] = []
+        if checks is not None and checks.min_answer_margin is not None:  # the margin check reads the first scores
+            kwargs = {**kwargs, "logits_processor": _with_first_scores(kwargs.get("logits_processor"), first)}
         output = self._stock_generate(
             input_ids=input_ids, attention_mask=torch.ones_like(input_ids), **backend().generate_kwargs(cache), **kwargs
         )
+        step.margin = answer_margin(first[0]) if first else None
         return output, cache
 
     def _remember(self, session: Session, step: _Step, cache: Any, output: Any) -> None:
@@ -579,7 +670,7 @@ class FreqCacheController(CacheSettings):
         session.keep(KeptStep(
             cached=layout.extend(sequences[0, layout.length : n_cached]), kv=kv, sequence=sequences[0],
             prompt_length=layout.length, depth=depth, origin=origin, frame=step.frame, ages=step.ages,
-            plan=step.plan, follow_up=match.follow_up,
+            plan=step.plan, follow_up=match.follow_up, inputs=step.inputs, full_next=step.full_next,
         ))  # fmt: skip
         for index, span in enumerate(layout.images):
             moved = index in match.carried or index in match.stored or span.end <= match.n_exact
@@ -614,6 +705,7 @@ class FreqCacheController(CacheSettings):
             store_bytes=session.store.nbytes,
             latency_ms=clock.total(),
             prefill_flops=self._prefill_flops,
+            answer_margin=step.margin,
         )
 
 
@@ -635,6 +727,9 @@ class _Step:
     recompute: torch.Tensor | None = None  # the prefill positions that go through the decoder
     features: dict[int, torch.Tensor] = field(default_factory=dict)  # vision features by image index
     computed: list[bool] = field(default_factory=list)  # images that went through the vision tower
+    inputs: torch.Tensor | None = None  # the current view's inputs behind its K/V (with the checks on)
+    margin: float | None = None  # the first answer token's logit margin (with the margin check on)
+    full_next: bool = False  # the margin check asks the next step to run in full
 
 
 @dataclass
@@ -727,6 +822,26 @@ def check_generation(model: Qwen2_5_VLForConditionalGeneration, kwargs: dict[str
         )
 
 
+class _FirstScores:
+    """A logits processor that keeps the scores it is given first (the first answer token's,
+    after the processors before it) and changes nothing."""
+
+    def __init__(self, into: list[torch.Tensor]) -> None:
+        self.into = into
+
+    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+        if not self.into:
+            self.into.append(scores.detach().clone())
+        return scores
+
+
+def _with_first_scores(given: Any, into: list[torch.Tensor]) -> Any:
+    """The call's logits processors (a copy) with ``_FirstScores`` last."""
+    from transformers import LogitsProcessorList
+
+    return LogitsProcessorList([*(given or []), _FirstScores(into)])
+
+
 def _merged(given: FrequencyConfig | dict[str, object], more: dict[str, object]) -> dict[str, object]:
     """Strategy settings so far (a dict, or a ``FrequencyConfig`` as the fields that differ from
     its preset) with ``more`` on top."""
@@ -802,7 +917,8 @@ def _image_records(
 
 def _strategy_record(plan: TokenPlan, n_tokens: int) -> ImageRecord:
     record = ImageRecord(n_tokens=n_tokens, n_reused=plan.n_reused, flushed=plan.flushed, source="strategy")
-    bounded = {AGE_BOUND: int(plan.stats.get("aged_out", 0)), DEPTH_BOUND: int(plan.stats.get("too_deep", 0))}
+    bounded = {AGE_BOUND: int(plan.stats.get("aged_out", 0)), DEPTH_BOUND: int(plan.stats.get("too_deep", 0)),
+               **{reason: int(plan.stats.get(reason, 0)) for reason in (FEATURE_CHANGED, KV_DEVIATION)}}  # fmt: skip
     by_strategy = n_tokens - plan.n_reused - sum(bounded.values())
     counts = {FLUSHED if plan.flushed else BY_STRATEGY: by_strategy, **bounded}
     record.recomputed = {reason: count for reason, count in counts.items() if count}

@@ -8,11 +8,14 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import torch
 
 from freqcache_hf.frequency import FrequencyPlan
+
+if TYPE_CHECKING:
+    from freqcache_hf.selection.checks import ModelChecks
 
 
 @dataclass
@@ -53,6 +56,12 @@ class ReuseStrategy(ABC):
     def max_reuse_age(self) -> int | None:
         """Consecutive steps a token may be reused before it is recomputed (None: no bound);
         see :func:`freqcache_hf.selection.age.bound_reuse_age`."""
+        return None
+
+    @property
+    def checks(self) -> ModelChecks | None:
+        """The model-aware checks the controller applies to this strategy's plans
+        (:mod:`freqcache_hf.selection.checks`); None: none."""
         return None
 
     @abstractmethod

@@ -9,6 +9,7 @@ import torch
 
 from freqcache_hf.frequency import FrequencyConfig, analyze
 from freqcache_hf.selection.base import ReuseStrategy, TokenPlan
+from freqcache_hf.selection.checks import ModelChecks
 
 
 class FreqCacheStrategy(ReuseStrategy):
@@ -46,6 +47,10 @@ class FreqCacheStrategy(ReuseStrategy):
     @property
     def max_reuse_age(self) -> int | None:
         return self.config.max_reuse_age
+
+    @property
+    def checks(self) -> ModelChecks:
+        return ModelChecks.from_config(self.config)
 
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
         analysis = analyze(prev_frame, cur_frame, self.config)

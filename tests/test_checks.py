@@ -1,0 +1,154 @@
+"""The model-aware checks: each takes planned reuses away as specified, and with every check off
+(or at its permissive end) the plan is the frequency modules' own."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from transformers import Qwen2_5_VLForConditionalGeneration
+
+import freqcache_hf  # noqa: F401
+from freqcache_hf.frequency import FrequencyConfig
+from freqcache_hf.prompts import navigation_messages
+from freqcache_hf.selection import make_strategy
+from freqcache_hf.selection.base import TokenPlan
+from freqcache_hf.selection.checks import answer_margin, deviation_check, feature_gate, kv_deviation
+
+# The frequency modules at their most permissive, so the checks decide: every aligned token reused.
+REUSE_ALL = {"token_change_max": 1.0, "fixed_alpha": 1.0, "edge_refresh": False}
+
+
+def plan_of(mask: list[list[bool]], source: list[list[int]]) -> TokenPlan:
+    return TokenPlan(torch.tensor(mask), torch.tensor(source), flushed=False)
+
+
+def test_the_feature_gate_recomputes_a_token_whose_input_changed():
+    plan = plan_of([[True, True, False]], [[0, 1, -1]])
+    base = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    current = torch.tensor([[1.0, 0.01], [1.0, 0.0], [5.0, 5.0]])  # token 1 turned by 90 degrees
+    gated = feature_gate(plan, current, base, 0.9)
+    assert gated.reuse_mask.tolist() == [[True, False, False]]
+    assert gated.stats["feature changed"] == 1
+    assert feature_gate(plan, current, base, -1.0).reuse_mask.tolist() == [[True, True, False]]
+    assert not bool(feature_gate(plan, current, None, -1.0).reuse_mask.any())  # nothing to compare with
+
+
+def test_the_deviation_check_recomputes_the_share_of_largest_deviation():
+    plan = plan_of([[True, True, True, False]], [[0, 1, 2, -1]])
+    deviation = torch.tensor([0.1, 0.9, 0.5, 5.0])  # the last reuses nothing: never counted
+    assert deviation_check(plan, deviation, 0.0) is plan
+    checked = deviation_check(plan, deviation, 0.5)  # ceil(0.5 * 3) = 2
+    assert checked.reuse_mask.tolist() == [[True, False, False, False]]
+    assert checked.stats["kv deviation"] == 2
+    new = torch.randn(4, 8)
+    assert torch.allclose(kv_deviation(new, new), torch.zeros(4))
+    assert torch.allclose(kv_deviation(new, torch.zeros(4, 8)), torch.ones(4))
+
+
+def test_the_answer_margin_is_over_the_tokens_left_possible():
+    assert answer_margin(torch.tensor([[1.0, 3.5, float("-inf"), 2.0]])) == pytest.approx(1.5)
+    assert answer_margin(torch.tensor([[float("-inf"), 2.0]])) == math.inf
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"min_feature_cosine": 1.5}, "min_feature_cosine is a cosine, in \\[-1, 1\\]"),
+        ({"kv_recompute_share": -0.1}, "kv_recompute_share is a share"),
+        ({"min_answer_margin": -1}, "min_answer_margin is a logit margin"),
+        ({"min_answer_margin": 1, "margin_action": "later"}, "margin_action"),
+        ({"margin_action": "next"}, "does not read margin_action: min_answer_margin is not set"),
+    ],
+)
+def test_bad_check_settings_are_refused_in_one_line(settings, message):
+    with pytest.raises(ValueError, match=message) as caught:
+        make_strategy("freqcache", settings)
+    assert "\n" not in str(caught.value)
+
+
+def test_every_check_is_off_by_default_in_both_presets():
+    for preset in ("default", "paper"):
+        config = FrequencyConfig.preset(preset)
+        assert config.min_feature_cosine is None and config.kv_recompute_share == 0
+        assert config.min_answer_margin is None
+
+
+def walk(tiny_model_dir, processor, frames, steps: int, settings: dict, paint: bool = False) -> tuple[list, list]:
+    """A robot standing still (each picture new by one pixel; with ``paint`` a block of the third
+    step painted over): each step's answer ids and record (with its plan as ``plan``)."""
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config=settings
+    ).eval()
+    text = processor.apply_chat_template(navigation_messages("Wait here.", "qwen"), add_generation_prompt=True)
+    answers, records = [], []
+    for step in range(steps):
+        still = np.asarray(frames.image(0)).copy()
+        still[0, 0, 0] = step
+        if paint and step == 2:
+            still[56:84, 84:112] = 255 - still[56:84, 84:112]  # token (2, 3), in a 28-pixel grid
+        inputs = processor(text=[text], images=[Image.fromarray(still)], return_tensors="pt")
+        output = model.generate(**inputs, max_new_tokens=3, do_sample=False)
+        answers.append(output[0, inputs["input_ids"].shape[1] :].tolist())
+        records.append(model.freqcache.last_step)
+        records[-1].plan = model.freqcache.last_plan
+    return answers, records
+
+
+def stock_answers(stock_model, processor, frames, steps: int) -> list:
+    text = processor.apply_chat_template(navigation_messages("Wait here.", "qwen"), add_generation_prompt=True)
+    answers = []
+    for step in range(steps):
+        still = np.asarray(frames.image(0)).copy()
+        still[0, 0, 0] = step
+        inputs = processor(text=[text], images=[Image.fromarray(still)], return_tensors="pt")
+        output = stock_model.generate(**inputs, max_new_tokens=3, do_sample=False)
+        answers.append(output[0, inputs["input_ids"].shape[1] :].tolist())
+    return answers
+
+
+def test_permissive_checks_leave_the_plan_as_it_was(tiny_model_dir, processor, frames):
+    off_answers, off = walk(tiny_model_dir, processor, frames, 3, REUSE_ALL)
+    on_answers, on = walk(tiny_model_dir, processor, frames, 3, {**REUSE_ALL, "min_feature_cosine": -1.0})
+    assert off[2].n_reused > 0
+    assert [r.n_reused for r in on] == [r.n_reused for r in off]
+    assert on_answers == off_answers
+    assert off[2].latency_ms["checks"] < 1.0  # off: the stage does nothing
+
+
+def test_a_token_whose_embedding_changed_is_recomputed(tiny_model_dir, processor, frames):
+    _, unchecked = walk(tiny_model_dir, processor, frames, 3, REUSE_ALL, paint=True)
+    _, checked = walk(tiny_model_dir, processor, frames, 3, {**REUSE_ALL, "min_feature_cosine": 0.9}, paint=True)
+    assert unchecked[2].n_reused == unchecked[2].n_tokens  # the pixels alone reuse the painted token too
+    assert checked[2].images[-1].recomputed == {"feature changed": 1}
+    assert not bool(checked[2].plan.reuse_mask[2, 3])  # the painted token
+    assert checked[1].n_reused == checked[1].n_tokens  # an unchanged step keeps every reuse
+
+
+def test_the_deviation_check_recomputes_its_share(tiny_model_dir, processor, frames):
+    _, records = walk(tiny_model_dir, processor, frames, 2, {**REUSE_ALL, "kv_recompute_share": 0.25})
+    n = records[1].n_tokens
+    assert records[1].images[-1].recomputed["kv deviation"] == math.ceil(0.25 * n)
+    assert records[1].n_reused == n - math.ceil(0.25 * n)
+
+
+def test_a_low_margin_step_is_recomputed_in_full_and_equals_stock(tiny_model_dir, processor, frames, stock_model):
+    settings = {**REUSE_ALL, "min_answer_margin": 1e9}  # every margin is low
+    answers, records = walk(tiny_model_dir, processor, frames, 3, settings)
+    assert answers == stock_answers(stock_model, processor, frames, 3)
+    for record in records[1:]:
+        assert record.n_reused == 0 and record.recomputed == {"low margin": record.n_tokens}
+        assert record.answer_margin is not None
+    _, never = walk(tiny_model_dir, processor, frames, 2, {**REUSE_ALL, "min_answer_margin": 0.0})
+    assert never[1].n_reused == never[1].n_tokens  # a margin is never below 0
+
+
+def test_a_low_margin_with_next_recomputes_the_following_step(tiny_model_dir, processor, frames):
+    settings = {**REUSE_ALL, "min_answer_margin": 1e9, "margin_action": "next"}
+    _, records = walk(tiny_model_dir, processor, frames, 4, settings)
+    assert records[1].n_reused == records[1].n_tokens  # its answer stands
+    assert records[2].n_reused == 0 and records[2].recomputed == {"after low margin": records[2].n_tokens}
+    assert records[3].n_reused == records[3].n_tokens  # planned again against the full step
