@@ -1,18 +1,21 @@
 """Benchmark of real KV reuse (not a test): `none` vs `freqcache` on the office walk.
 
-    python benchmarks/bench_engine.py [--steps 30] [--stride 3] [--model DIR] [--device cpu]
+    python benchmarks/bench_engine.py [--steps 30] [--stride 3] [--model DIR] [--device cpu] [--set KEY=VALUE ...]
 
 The `mini` random checkpoint (12 layers, hidden 512, GQA) answers an InternVLA-N1-style single-frame
 navigation prompt on every `stride`-th frame at 392x392. Each step runs, interleaved on the same
 inputs: the stock model (`none`), FreqCache in its own session, and FreqCache reset before every
 step (a full prefill through the same engine, for the prefill baseline). Prints per-step figures and
 a summary: median step-latency ratio, mean reuse, prefill FLOPs ratio, and the achieved speedup as a
-share of the ideal one implied by the recomputed-token fraction.
+share of the ideal one implied by the recomputed-token fraction, and the median milliseconds of
+each stage of a FreqCache step. ``--set`` gives FreqCache a setting (``--set min_feature_cosine=0.97``;
+values are read as JSON, else kept as text).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import tempfile
@@ -56,13 +59,21 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None, help="checkpoint folder (default: a fresh `mini`)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--new-tokens", type=int, default=4)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a FreqCache setting")
     args = parser.parse_args()
+    settings = dict(setting(item) for item in args.set)
 
     device = torch.device(args.device)
     model_dir = args.model or save_tiny_model(Path(tempfile.mkdtemp()) / "mini", size="mini", seed=0)
     processor = AutoProcessor.from_pretrained(model_dir)
     stock = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir).to(device).eval()
-    fast = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, cache_strategy="freqcache").to(device).eval()
+    fast = (
+        Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            model_dir, cache_strategy="freqcache", freqcache_config=settings
+        )
+        .to(device)
+        .eval()
+    )
     walk = OfficeWalk()
     gen = {"max_new_tokens": args.new_tokens, "min_new_tokens": args.new_tokens, "do_sample": False}
     frames = [walk.image(i * args.stride) for i in range(args.steps)]
@@ -147,6 +158,19 @@ def main() -> None:
         f"share {prefill_speedup / ideal_prefill:.2f})"
     )
     print(f"median analysis share of the step:        {analysis_share * 100:.2f} %")
+    for label, key in (("median ms per stage:", "record"), ("  the full prefill's:", "full")):
+        names = steady[0][key].latency_ms
+        medians = {name: statistics.median(r[key].latency_ms[name] for r in steady) for name in names}
+        print(f"{label:<24}" + "  ".join(f"{name} {ms:.2f}" for name, ms in medians.items()))
+
+
+def setting(item: str) -> tuple[str, object]:
+    """``KEY=VALUE`` with the value read as JSON (numbers, true/false, null), else as text."""
+    key, _, value = item.partition("=")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 if __name__ == "__main__":

@@ -22,10 +22,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from PIL import Image, ImageDraw, ImageFont
+from PIL import Image, ImageDraw
 
 from freqcache_hf.cli.evaluate import EvalOptions
 from freqcache_hf.cli.plot import COLOURS, HEIGHT, MARGIN, WIDTH, _axes
+from freqcache_hf.cli.plot import font as plot_font
 from freqcache_hf.frequency import FrequencyConfig, analyze
 from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.testing import OfficeWalk, find_office_dir
@@ -78,14 +79,14 @@ def choose(summaries: list[dict[str, Any]]) -> dict[str, Any] | None:
 
 
 def figure(summaries: list[dict[str, Any]]) -> Image.Image:
-    font = ImageFont.load_default()
+    font = plot_font(11)
     image = Image.new("RGB", (2 * WIDTH, HEIGHT), "white")  # two panels, as the bench figure
     draw = ImageDraw.Draw(image)
     points = [s for s in summaries if s["strategy"] != "none"]
     for panel, (key, title) in enumerate((("sr", "SR against reuse (val)"), ("agreement", "answer agreement"))):
         box = (panel * WIDTH + MARGIN + 20, 48, (panel + 1) * WIDTH - 20, HEIGHT - MARGIN)
         low = min(0.9, min(s[key] for s in summaries)) if key == "agreement" else 0.0
-        to_pixel = _axes(draw, box, title, "mean reuse of visual tokens", key, (0.0, 1.0), (low, 1.0), font)
+        to_pixel = _axes(draw, box, title, "mean reuse of visual tokens", key, (0.0, 1.0), (low, 1.0))
         for index, s in enumerate(points):
             x, y = to_pixel(s["mean_reuse"], s[key])
             colour = COLOURS[index % len(COLOURS)]

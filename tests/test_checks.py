@@ -19,7 +19,7 @@ from freqcache_hf.selection.base import TokenPlan
 from freqcache_hf.selection.checks import answer_margin, deviation_check, feature_gate, kv_deviation
 
 # The frequency modules at their most permissive, so the checks decide: every aligned token reused.
-REUSE_ALL = {"token_change_max": 1.0, "fixed_alpha": 1.0, "edge_refresh": False}
+REUSE_ALL = {"token_change_max": 1.0, "fixed_alpha": 1.0, "edge_refresh": False, "min_feature_cosine": None}
 
 
 def plan_of(mask: list[list[bool]], source: list[list[int]]) -> TokenPlan:
@@ -70,11 +70,11 @@ def test_bad_check_settings_are_refused_in_one_line(settings, message):
     assert "\n" not in str(caught.value)
 
 
-def test_every_check_is_off_by_default_in_both_presets():
-    for preset in ("default", "paper"):
-        config = FrequencyConfig.preset(preset)
-        assert config.min_feature_cosine is None and config.kv_recompute_share == 0
-        assert config.min_answer_margin is None
+def test_the_paper_preset_has_no_check_and_the_default_the_embedding_check():
+    paper, default = FrequencyConfig.paper(), FrequencyConfig.default()
+    assert paper.min_feature_cosine is None and paper.kv_recompute_share == 0 and paper.min_answer_margin is None
+    assert default.min_feature_cosine == 0.97  # chosen on val (docs/default-preset.md)
+    assert default.kv_recompute_share == 0 and default.min_answer_margin is None
 
 
 def walk(tiny_model_dir, processor, frames, steps: int, settings: dict, paint: bool = False) -> tuple[list, list]:

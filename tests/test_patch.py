@@ -102,9 +102,9 @@ def test_freqcache_attaches_through_every_loader(tiny_model_dir, loader):
 
 def test_config_is_passed_to_the_strategy(tiny_model_dir):
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        tiny_model_dir, cache_strategy="freqcache", freqcache_config=FrequencyConfig.default(alpha_max=0.3)
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config=FrequencyConfig.default(alpha_max=0.7)
     )
-    assert model.freqcache.strategy.config.alpha_max == 0.3
+    assert model.freqcache.strategy.config.alpha_max == 0.7
     paper = Qwen2_5_VLForConditionalGeneration.from_pretrained(
         tiny_model_dir, cache_strategy="freqcache-paper", freqcache_config={"edge_lambda": 0.5}
     )
@@ -120,7 +120,7 @@ def test_a_config_of_another_preset_is_refused_before_loading(tiny_model_dir, mo
     monkeypatch.setattr(PreTrainedModel, freqcache_hf.models.patch._ORIGINAL, no_loading)
     with pytest.raises(FreqCacheError, match="strategy 'freqcache-paper' uses the 'paper' preset"):
         Qwen2_5_VLForConditionalGeneration.from_pretrained(
-            tiny_model_dir, cache_strategy="freqcache-paper", freqcache_config=FrequencyConfig.default(alpha_max=0.3)
+            tiny_model_dir, cache_strategy="freqcache-paper", freqcache_config=FrequencyConfig.default(alpha_max=0.7)
         )
     with pytest.raises(FreqCacheError, match="FreqCache setting tau_mig must be a finite number, got 'abc'"):
         Qwen2_5_VLForConditionalGeneration.from_pretrained(

@@ -119,9 +119,9 @@ def test_freqcache_settings_are_checked(settings, message):
 @pytest.mark.parametrize("name", ["freqcache", "freqcache-paper", "freqcache-no-edge"])
 def test_a_strategy_keeps_its_own_preset(name):
     # The config actually used, not the label: settings apply on top of the strategy's preset.
-    strategy = make_strategy(name, {"alpha_max": 0.4})
+    strategy = make_strategy(name, {"alpha_max": 0.6})
     preset = STRATEGIES[name].preset
-    assert strategy.config == FrequencyConfig.preset(preset, alpha_max=0.4).replace(**STRATEGIES[name].overrides)
+    assert strategy.config == FrequencyConfig.preset(preset, alpha_max=0.6).replace(**STRATEGIES[name].overrides)
     other = FrequencyConfig.paper() if preset == "default" else FrequencyConfig.default()
     with pytest.raises(FreqCacheError, match=f"strategy '{name}' uses the '{preset}' preset"):
         make_strategy(name, other)

@@ -196,8 +196,9 @@ class _Spectra:
 
 @dataclass(frozen=True)
 class _Gate:
-    """The per-token gate's outcome: tokens aligned and unchanged, the share of aligned ones that
-    passed, their change (None with the gate off), and the flush a scene cut seen per token adds."""
+    """The per-token gate's outcome: tokens aligned and unchanged, the share of aligned ones
+    within ``cut_change_max``, their change (None with the gate off), and the flush a scene cut
+    seen per token adds."""
 
     matched: torch.Tensor
     match_share: torch.Tensor
@@ -216,5 +217,6 @@ def _token_gate(pooled: torch.Tensor, source: torch.Tensor, config: FrequencyCon
     gate_block = config.block_size // config.spectrum_scale
     change = token_change(to_blocks(pooled[:batch], gate_block), to_blocks(pooled[batch:], gate_block), source)
     matched = aligned & (change <= config.token_change_max)
-    match_share = matched.flatten(1).sum(1) / aligned.flatten(1).sum(1).clamp_min(1)
+    unchanged = aligned & (change <= config.cut_change_max)  # the scene-cut test's own threshold
+    match_share = unchanged.flatten(1).sum(1) / aligned.flatten(1).sum(1).clamp_min(1)
     return _Gate(matched, match_share, change, match_share < config.min_match_share)

@@ -2,7 +2,8 @@
 
 Every number that changes a reuse decision lives here. ``FrequencyConfig.paper()`` applies the
 paper's formulas and values literally; ``FrequencyConfig.default()`` holds the choices measured
-on the HoloLens office walk (see ``docs/default-preset.md`` for the measurements).
+on the HoloLens office walk, with the budget, the pixel gate and the embedding check chosen by
+outcome on the navigation task's val episodes (see ``docs/default-preset.md`` for both).
 """
 
 from __future__ import annotations
@@ -46,8 +47,11 @@ class FrequencyConfig:
             ``token_change_max`` (mean absolute luminance difference, after matching the frame
             means). It also absorbs the residual of a shift that is not a whole block.
         token_change_max: threshold of the per-token gate, luminance units in [0, 1].
-        min_match_share: flush when fewer than this share of the aligned tokens pass the gate
-            (a scene cut seen per token; only with ``token_gate``).
+        cut_change_max: the scene-cut test's own per-token threshold: ``min_match_share`` is a
+            share of the aligned tokens that changed by at most this. Apart from
+            ``token_change_max`` so that a looser gate for candidates leaves the cut as strict.
+        min_match_share: flush when fewer than this share of the aligned tokens change by at
+            most ``cut_change_max`` (a scene cut seen per token; only with ``token_gate``).
         dct_cutoff: the low-frequency quadrant that H(u, v) zeroes (Eq. 3-4); ``None`` means the
             paper's max(1, floor(P / 4)).
         edge_lambda: lambda of the refresh mask E > mu_E + lambda * sigma_E (Eq. 4-3).
@@ -96,20 +100,21 @@ class FrequencyConfig:
     pc_lowpass_sigma: float | None = 0.05
     subpixel: bool = True
     token_gate: bool = True
-    token_change_max: float = 0.08
+    token_change_max: float = 0.3
+    cut_change_max: float = 0.08
     min_match_share: float = 0.1
     dct_cutoff: int | None = None
     edge_lambda: float = 0.25
     entropy_norm: EntropyNorm = "calibrated"
     entropy_ref: float = 0.40
     entropy_temperature: float = 0.06
-    alpha_min: float = 0.08
-    alpha_max: float = 0.5
+    alpha_min: float = 0.5
+    alpha_max: float = 0.9
     migration: bool = True
     edge_refresh: bool = True
     fixed_alpha: float | None = None
     max_reuse_age: int | None = None
-    min_feature_cosine: float | None = None
+    min_feature_cosine: float | None = 0.97
     kv_recompute_share: float = 0.0
     min_answer_margin: float | None = None
     margin_action: MarginAction = "now"
@@ -123,14 +128,17 @@ class FrequencyConfig:
         if self.block_size < 2:
             raise ValueError(f"block_size must be at least 2, got {self.block_size}")
         if not 0.0 <= self.alpha_min <= self.alpha_max <= 1.0:
-            raise ValueError(f"need 0 <= alpha_min <= alpha_max <= 1, got {self.alpha_min}, {self.alpha_max}")
+            raise ValueError(f"need 0 <= alpha_min <= alpha_max <= 1, got alpha_min {self.alpha_min}, "
+                             f"alpha_max {self.alpha_max} (the default's alpha_min is 0.5: give both to lower "
+                             "the budget)")  # fmt: skip
         if self.entropy_norm not in ("raw", "log_n", "calibrated"):
             raise ValueError(f"entropy_norm must be raw, log_n or calibrated, got {self.entropy_norm!r}")
         if self.spectrum_scale < 1 or self.block_size % self.spectrum_scale:
             raise ValueError(f"spectrum_scale must be a divisor of block_size, got {self.spectrum_scale}")
         if self.window not in ("none", "hann", "tukey"):
             raise ValueError(f"window must be none, hann or tukey, got {self.window!r}")
-        for name in ("tau_mig", "min_confidence", "min_match_share", "token_change_max", "window_taper", "entropy_ref"):
+        shares = ("tau_mig", "min_confidence", "min_match_share", "token_change_max", "cut_change_max")
+        for name in (*shares, "window_taper", "entropy_ref"):
             if not 0.0 <= getattr(self, name) <= 1.0:  # each compares a value that lies in [0, 1]
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.pc_lowpass_sigma is not None and self.pc_lowpass_sigma <= 0:
@@ -175,6 +183,7 @@ class FrequencyConfig:
             entropy_norm="raw",
             alpha_min=0.08,
             alpha_max=0.5,
+            min_feature_cosine=None,  # the paper has no model-aware check
             preset_name="paper",
         )
         values.update(overrides)
@@ -216,7 +225,7 @@ class FrequencyConfig:
             (self.fixed_alpha is None and self.entropy_norm != "calibrated",
              f"entropy_norm is {self.entropy_norm!r}", ("entropy_ref", "entropy_temperature")),
             (not self.edge_refresh, "edge_refresh is off", ("edge_lambda",)),
-            (not self.token_gate, "token_gate is off", ("token_change_max", "min_match_share")),
+            (not self.token_gate, "token_gate is off", ("token_change_max", "cut_change_max", "min_match_share")),
             (self.window != "tukey", f"window is {self.window!r}", ("window_taper",)),
             (not self.migration, "migration is off", ("subpixel",)),
             (self.min_answer_margin is None, "min_answer_margin is not set (the margin check is off)",

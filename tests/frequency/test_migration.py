@@ -113,6 +113,14 @@ def test_unrelated_frames_flush(office):
     assert not plan.reuse_mask.any()
 
 
+def test_the_scene_cut_keeps_its_own_threshold(office):
+    # The default's candidate gate is loose (token_change_max 0.3); counted at that threshold the
+    # same scene cut would pass for a step, so the cut counts at cut_change_max (0.08).
+    config = FrequencyConfig.default()
+    assert config.token_change_max > config.cut_change_max
+    assert not analyze(office.frame(25), office.frame(157), config.replace(cut_change_max=0.3)).flushed
+
+
 @pytest.mark.slow
 def test_flush_rates_on_the_walk(office):
     # Measured rates of the default preset (docs/default-preset.md): frames 150 apart, in other

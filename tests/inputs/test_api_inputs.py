@@ -138,7 +138,7 @@ def test_engine_settings_are_checked_as_attributes_and_through_configure(model, 
     [("visual", {"threshold": 1.5}, "would reuse nothing"), ("naive-freq", {"threshold": 2}, "would reuse nothing"),
      ("visual", {"alpha_max": 0.5}, "unknown setting 'alpha_max'"), ("freqcache", {"tau_mig": 1.2}, "tau_mig"),
      ("freqcache", {"token_change_max": -0.1}, "token_change_max"),
-     ("freqcache-fixed-budget", {"alpha_max": 0.3}, "does not read alpha_max: fixed_alpha is set"),
+     ("freqcache-fixed-budget", {"alpha_max": 0.95}, "does not read alpha_max: fixed_alpha is set"),
      ("freqcache-paper", {"token_change_max": 0.1}, "does not read token_change_max: token_gate is off"),
      ("freqcache-no-edge", {"edge_lambda": 1.0}, "does not read edge_lambda: edge_refresh is off")],
 )  # fmt: skip
@@ -175,7 +175,7 @@ def test_a_flush_and_the_strategys_choice_are_told_apart(tiny_model_dir, frames)
     step = model.freqcache.last_step
     reasons = step.recomputed
     assert sum(reasons.values()) == step.n_tokens - step.n_reused
-    assert set(reasons) <= {"strategy", "flushed"} and ("flushed" in reasons) == step.flushed
+    assert set(reasons) <= {"strategy", "flushed", "feature changed"} and ("flushed" in reasons) == step.flushed
     model.generate(**inputs_of(processor, Image_grey(frames)), max_new_tokens=1)
     step = model.freqcache.last_step
     assert step.flushed and step.recomputed == {"flushed": step.n_tokens}
@@ -215,12 +215,12 @@ def test_history_images_say_store_miss_history_off_and_depth_bound(tiny_model_di
 def test_one_mapping_configures_strategy_and_cache_and_serialises(tiny_model_dir):
     import json
 
-    model = load(tiny_model_dir, config={"alpha_max": 0.4, "max_depth": 2})
-    assert model.freqcache.strategy.config.alpha_max == 0.4 and model.freqcache.config.max_depth == 2
+    model = load(tiny_model_dir, config={"alpha_max": 0.7, "max_depth": 2})
+    assert model.freqcache.strategy.config.alpha_max == 0.7 and model.freqcache.config.max_depth == 2
     model.freqcache.configure(alpha_min=0.1, max_bytes=0)
-    assert model.freqcache.strategy.config.alpha_min == 0.1 and model.freqcache.strategy.config.alpha_max == 0.4
+    assert model.freqcache.strategy.config.alpha_min == 0.1 and model.freqcache.strategy.config.alpha_max == 0.7
     settings = json.loads(json.dumps(model.freqcache.settings()))
-    assert settings["strategy"] == {"alpha_max": 0.4, "alpha_min": 0.1} and settings["cache"]["max_bytes"] == 0
+    assert settings["strategy"] == {"alpha_max": 0.7, "alpha_min": 0.1} and settings["cache"]["max_bytes"] == 0
     again = load(
         tiny_model_dir, strategy=settings["cache_strategy"], config={**settings["strategy"], **settings["cache"]}
     )
@@ -230,7 +230,7 @@ def test_one_mapping_configures_strategy_and_cache_and_serialises(tiny_model_dir
     assert model.freqcache.config.max_depth == 2  # a refused call changes nothing
     with pytest.raises(FreqCacheError, match="max_depth must be at least 0"):
         model.freqcache.configure(alpha_max=0.3, max_depth=-1)
-    assert model.freqcache.strategy.config.alpha_max == 0.4
+    assert model.freqcache.strategy.config.alpha_max == 0.7
 
 
 def test_the_stock_arm_takes_a_strategy_setting_by_name_and_ignores_it(tiny_model_dir):

@@ -192,7 +192,7 @@ def test_miniworld_says_nothing_about_multisampling(rendering):
 
 @pytest.mark.parametrize(
     ("entries", "settings", "fragment"),
-    [(["none", "freqcache", "visual"], {"alpha_max": 0.4}, "strategy 'visual' does not read 'alpha_max'"),
+    [(["none", "freqcache", "visual"], {"alpha_max": 0.6}, "strategy 'visual' does not read 'alpha_max'"),
      (["none", "a=freqcache", "a=visual"], {}, "two arms are labelled 'a'"),
      (["none", "d2=freqcache"], {"d2.max_depth": -1}, "max_depth must be at least 0"),
      (["none", "x=fast"], {}, "unknown strategy 'fast'"),
@@ -209,9 +209,9 @@ def test_a_labelled_arm_gets_its_own_cache_settings():
     from freqcache_hf.cli.checks import parse_arms
 
     arms = parse_arms(["none", "freqcache", "store-off=freqcache", "d2=freqcache"],
-                      {"store-off.max_bytes": 0, "d2.max_depth": 2, "alpha_max": 0.4})  # fmt: skip
+                      {"store-off.max_bytes": 0, "d2.max_depth": 2, "alpha_max": 0.6})  # fmt: skip
     assert list(arms) == ["none", "freqcache", "store-off", "d2"]
     assert arms["store-off"].strategy == "freqcache" and arms["store-off"].cache == {"max_bytes": 0}
     assert arms["d2"].cache == {"max_depth": 2} and arms["freqcache"].cache == {}
-    assert all(arms[name].settings == {"alpha_max": 0.4} for name in ("freqcache", "store-off", "d2"))
+    assert all(arms[name].settings == {"alpha_max": 0.6} for name in ("freqcache", "store-off", "d2"))
     assert arms["none"].settings == {} and arms["none"].cache == {}
