@@ -251,3 +251,18 @@ def test_run_layers_is_the_stock_decoder(stock_model, processor):
     for (keys, values), (stock_keys, stock_values) in zip(buffers, stock_kv, strict=True):
         torch.testing.assert_close(keys, stock_keys, atol=1e-5, rtol=1e-4)
         torch.testing.assert_close(values, stock_values, atol=1e-5, rtol=1e-4)
+
+
+def test_first_layer_kv_is_the_stock_first_layer_before_rope(stock_model, processor):
+    """The deviation check's K/V: the stock model's layer-0 values, and its keys at position 0
+    (where RoPE rotates nothing)."""
+    from freqcache_hf.kv.engine import first_layer_kv
+
+    text_model = backend().text_model(stock_model)
+    ids = processor.tokenizer("Walk on.", return_tensors="pt")["input_ids"][:, :1]
+    embeds = text_model.embed_tokens(ids)
+    with torch.no_grad():
+        stock = text_model(inputs_embeds=embeds, position_ids=torch.zeros(3, 1, 1, dtype=torch.long), use_cache=True)
+        ours = first_layer_kv(text_model, embeds[0])
+    keys, values = backend().cache_kv(stock.past_key_values)[0]
+    torch.testing.assert_close(ours, torch.cat([keys[0, :, 0].flatten(), values[0, :, 0].flatten()])[None])

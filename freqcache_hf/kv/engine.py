@@ -197,10 +197,10 @@ def run_layers(
     return text_model.norm(hidden)
 
 
-def first_layer_kv(decoder: Decoder, inputs: torch.Tensor) -> torch.Tensor:
-    """``(n, k_dim + v_dim)``: layer 0's keys (before RoPE) and values of ``n`` positions whose
-    inputs are ``inputs`` ``(n, hidden)``. At layer 0 they depend on a position's input alone
-    (RoPE only rotates the keys by position), so no attention is needed."""
-    layer = decoder.text_model.layers[0]
+def first_layer_kv(text_model: torch.nn.Module, inputs: torch.Tensor) -> torch.Tensor:
+    """``(n, k_dim + v_dim)``: the first decoder layer's keys (before RoPE) and values of ``n``
+    positions whose inputs are ``inputs`` ``(n, hidden)``. At layer 0 they depend on a
+    position's input alone (RoPE only rotates the keys by position), so no attention is needed."""
+    layer = text_model.layers[0]
     normed = layer.input_layernorm(inputs)
     return torch.cat([layer.self_attn.k_proj(normed), layer.self_attn.v_proj(normed)], dim=-1)

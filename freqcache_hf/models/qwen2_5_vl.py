@@ -568,7 +568,7 @@ class FreqCacheController(CacheSettings):
         step.computed = [k in missing for k in range(len(layout.images))]
 
     def _check(self, session: Session, step: _Step) -> None:
-        """Stage 6, checks: the strategy's model-aware checks take planned reuses of the current
+        """Stage 5b, checks: the strategy's model-aware checks take planned reuses of the current
         view away (:mod:`freqcache_hf.selection.checks`); then the current view's inputs behind
         its K/V (the cached ones' where reused, its features elsewhere) are kept for the next step."""
         checks = self.strategy.checks
@@ -592,11 +592,11 @@ class FreqCacheController(CacheSettings):
     def _kv_deviation(self, plan: TokenPlan, current: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
         """Per current-view token, its first-layer K/V deviation from its source's (0 where it
         reuses nothing); only the planned reuses go through layer 0's projections."""
-        decoder = engine.Decoder(backend().text_model(self.model), None)
+        text_model = backend().text_model(self.model)
         rows = torch.nonzero(plan.reuse_mask.flatten()).flatten().to(current.device)
         deviation = torch.zeros(current.shape[0], device=current.device)
-        new = engine.first_layer_kv(decoder, current[rows])
-        cached = engine.first_layer_kv(decoder, source_rows(plan, base)[rows].to(current.dtype))
+        new = engine.first_layer_kv(text_model, current[rows])
+        cached = engine.first_layer_kv(text_model, source_rows(plan, base)[rows].to(current.dtype))
         deviation[rows] = kv_deviation(new, cached)
         return deviation
 
