@@ -79,12 +79,10 @@ def figure(summaries: dict[str, dict[str, Any]], title: str) -> Image.Image:
     draw.line([(box[0], y98), (box[2], y98)], fill=(170, 170, 170))
     for index, (curve, points) in enumerate(CURVES.items()):
         colour = COLOURS[index % len(COLOURS)]
-        xy = [to_pixel(summaries[p]["current_reuse"], summaries[p]["agreement"]) for p in points]
-        xy.sort()
-        if len(xy) > 1:
-            draw.line(xy, fill=colour, width=2)
-        for label, (x, y) in zip(points, [to_pixel(summaries[p]["current_reuse"], summaries[p]["agreement"])
-                                           for p in points], strict=True):  # fmt: skip
+        placed = {p: to_pixel(summaries[p]["current_reuse"], summaries[p]["agreement"]) for p in points}
+        if len(placed) > 1:
+            draw.line(sorted(placed.values()), fill=colour, width=2)
+        for label, (x, y) in placed.items():
             draw.ellipse([x - 4, y - 4, x + 4, y + 4], fill=colour)
             draw.text((x + 5, y - 12), label, fill=colour, font=font)
         draw.text((box[0] + 6, box[3] - 14 - 12 * index), curve, fill=colour, font=font)

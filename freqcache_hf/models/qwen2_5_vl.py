@@ -606,10 +606,8 @@ class FreqCacheController(CacheSettings):
         checks = self.strategy.checks
         if checks is None or checks.min_answer_margin is None or step.margin is None:
             return False
-        visual = torch.zeros(step.layout.length, dtype=torch.bool, device=step.recompute.device)
-        for span in step.layout.images:
-            visual[span.start : span.end] = True
-        n_reused = int(visual[: step.source.shape[0]].sum()) - int(visual[step.recompute].sum())
+        recomputed = step.layout.input_ids[step.recompute] == self.model.config.image_token_id
+        n_reused = step.layout.n_visual - int(recomputed.sum())
         return n_reused > 0 and step.margin < checks.min_answer_margin
 
     def _prefill(self, session: Session, step: _Step) -> engine.KV:

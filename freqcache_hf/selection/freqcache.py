@@ -39,6 +39,7 @@ class FreqCacheStrategy(ReuseStrategy):
             if name in changed and getattr(config, name) != value:
                 raise ValueError(f"strategy {self.name!r} sets {name}={value!r}; it cannot be changed")
         self.config = config.replace(**self.overrides) if self.overrides else config
+        self._checks = ModelChecks.from_config(self.config)
         unread = self.config.unread()
         for name in sorted(changed - set(self.overrides)):
             if name in unread:
@@ -50,7 +51,7 @@ class FreqCacheStrategy(ReuseStrategy):
 
     @property
     def checks(self) -> ModelChecks:
-        return ModelChecks.from_config(self.config)
+        return self._checks
 
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
         analysis = analyze(prev_frame, cur_frame, self.config)
