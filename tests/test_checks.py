@@ -73,7 +73,7 @@ def test_bad_check_settings_are_refused_in_one_line(settings, message):
 def test_the_paper_preset_has_no_check_and_the_default_the_embedding_check():
     paper, default = FrequencyConfig.paper(), FrequencyConfig.default()
     assert paper.min_feature_cosine is None and paper.kv_recompute_share == 0 and paper.min_answer_margin is None
-    assert default.min_feature_cosine == 0.97  # chosen on val (docs/default-preset.md)
+    assert default.min_feature_cosine == 0.99  # chosen on 45 val episodes (docs/default-preset.md)
     assert default.kv_recompute_share == 0 and default.min_answer_margin is None
 
 

@@ -114,7 +114,7 @@ class FrequencyConfig:
     edge_refresh: bool = True
     fixed_alpha: float | None = None
     max_reuse_age: int | None = None
-    min_feature_cosine: float | None = 0.97
+    min_feature_cosine: float | None = 0.99
     kv_recompute_share: float = 0.0
     min_answer_margin: float | None = None
     margin_action: MarginAction = "now"
