@@ -15,7 +15,6 @@ values are read as JSON, else kept as text).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import tempfile
@@ -26,6 +25,7 @@ from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
 from freqcache_hf.checkpoints import save_tiny_model
+from freqcache_hf.cli.checks import RunError, parse_settings
 from freqcache_hf.testing import OfficeWalk
 from freqcache_hf.timing import timed_call
 
@@ -61,7 +61,10 @@ def main() -> None:
     parser.add_argument("--new-tokens", type=int, default=4)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a FreqCache setting")
     args = parser.parse_args()
-    settings = dict(setting(item) for item in args.set)
+    try:
+        settings = parse_settings(args.set)
+    except RunError as error:
+        parser.error(str(error))
 
     device = torch.device(args.device)
     model_dir = args.model or save_tiny_model(Path(tempfile.mkdtemp()) / "mini", size="mini", seed=0)
@@ -162,15 +165,6 @@ def main() -> None:
         names = steady[0][key].latency_ms
         medians = {name: statistics.median(r[key].latency_ms[name] for r in steady) for name in names}
         print(f"{label:<24}" + "  ".join(f"{name} {ms:.2f}" for name, ms in medians.items()))
-
-
-def setting(item: str) -> tuple[str, object]:
-    """``KEY=VALUE`` with the value read as JSON (numbers, true/false, null), else as text."""
-    key, _, value = item.partition("=")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
 
 
 if __name__ == "__main__":
