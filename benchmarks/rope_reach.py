@@ -32,11 +32,12 @@ FILLER = (400, 880)  # ids drawn as filler (no goal, no special token)
 
 def policy_with_theta(theta: float, seed: int) -> torch.nn.Module:
     """The shipped policy's architecture with random weights and the given rope_theta."""
-    folder = save_untrained_policy(Path(tempfile.mkdtemp()) / "policy", seed=seed)
-    config = json.loads((folder / "config.json").read_text())
-    config["rope_theta"] = theta
-    (folder / "config.json").write_text(json.dumps(config))
-    return Qwen2_5_VLForConditionalGeneration.from_pretrained(folder)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = save_untrained_policy(Path(tmp) / "policy", seed=seed)
+        config = json.loads((folder / "config.json").read_text())
+        config["rope_theta"] = theta
+        (folder / "config.json").write_text(json.dumps(config))
+        return Qwen2_5_VLForConditionalGeneration.from_pretrained(folder)
 
 
 def batch(size: int, reach: tuple[int, int], generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
