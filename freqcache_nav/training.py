@@ -27,9 +27,14 @@ head, optimiser and schedule are kept every ``save_every`` batches with accelera
 
 History frames (``prompt="internnav"``): each sample is shown, before its view, the history
 InternNav would show at that step of its episode (``sample_history`` over the earlier views),
-with the count drawn per sample from 0 to ``max_history`` and the phrase before the current view
-drawn at random, so that one policy serves every history setting up to ``max_history``. The
-labels stay the current view's: a history frame never answers for it.
+with the count drawn from 0 to ``max_history`` and the phrase before the current view drawn at
+random per sample, so that one policy serves every history setting up to ``max_history``. The
+count is drawn once per batch: every sample still sees each count equally often, and a batch's
+prompts then have one length (drawn per sample, 32 prompts padded to the longest cost 1.6x the
+compute). The labels stay the current view's: a history frame never answers for it.
+
+``freeze_vision`` keeps the vision tower and its merger as ``--init`` gave them (a stage that
+teaches the language model a new prompt; the tower's backward is skipped).
 
 Inputs are built as ``policy.System2.inputs`` builds them at evaluation; the image patches are cut
 here in torch (``patchify``, checked against the processor by the tests) because running
@@ -85,6 +90,7 @@ class TrainSettings:
     save_every: int = 250  # batches between resumable states
     prompt: str = "goal"  # System 2's prompt (policy.PROMPTS): the goal and the view, or InternNav's
     max_history: int = 0  # history frames per sample drawn from 0 .. this (internnav only)
+    freeze_vision: bool = False  # train the language model (and heads) only, the vision tower as given
 
     def __post_init__(self) -> None:
         for name in ("noise", "mirror"):
@@ -359,14 +365,15 @@ def batch_plan(settings: TrainSettings, samples: list[int], index: int) -> tuple
 
 
 def batch_histories(settings: TrainSettings, index: int, size: int) -> list[tuple[int, int]]:
-    """Per sample of batch ``index``: the history views it is shown (drawn from 0 ..
-    ``max_history``) and the seed of the phrase before its view; a function of ``(seed, index)``
-    alone, drawn apart from the batch's samples and flips (a run without history sees the
-    batches it saw before)."""
+    """Per sample of batch ``index``: the history views it is shown (one count for the batch,
+    drawn from 0 .. ``max_history``: see the module docstring) and the seed of the phrase before
+    its view; a function of ``(seed, index)`` alone, drawn apart from the batch's samples and
+    flips (a run without history sees the batches it saw before)."""
     if settings.prompt == "goal":
         return [(0, 0)] * size
     draws = random.Random(settings.seed * 1_000_003 + 104_729 * (index + 1))
-    return [(draws.randint(0, settings.max_history), draws.randrange(2**31)) for _ in range(size)]
+    count = draws.randint(0, settings.max_history)
+    return [(count, draws.randrange(2**31)) for _ in range(size)]
 
 
 class _Progress:
@@ -423,7 +430,11 @@ def train(
     # The kind head reads the vision tokens as the language model receives them; training only.
     kind_head = torch.nn.Linear(head.in_features, len(KINDS)) if settings.kind_weight > 0 else None
     heads = [head] + ([kind_head] if kind_head is not None else [])
-    parameters = list(model.parameters()) + [p for h in heads for p in h.parameters()]
+    for name, parameter in model.named_parameters():
+        if settings.freeze_vision and "visual." in name:  # model.visual (4.51) or model.model.visual (5)
+            parameter.requires_grad_(False)
+    trained = [p for p in model.parameters() if p.requires_grad]
+    parameters = trained + [p for h in heads for p in h.parameters()]
     optimiser = torch.optim.AdamW(parameters, lr=settings.lr, weight_decay=settings.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: _rate(i, settings))
     model, optimiser, schedule, *heads = accelerator.prepare(model, optimiser, schedule, *heads)

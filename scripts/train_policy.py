@@ -52,7 +52,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads on a CPU.")
     parser.add_argument("--init", type=Path, default=None, help="Start from this saved policy, not random weights.")
     for item in dataclasses.fields(TrainSettings):
-        parser.add_argument(f"--{item.name.replace('_', '-')}", type=type(item.default), default=item.default)
+        flag = f"--{item.name.replace('_', '-')}"
+        if isinstance(item.default, bool):  # argparse's type=bool would read "False" as true
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=item.default)
+        else:
+            parser.add_argument(flag, type=type(item.default), default=item.default)
     args = parser.parse_args()
     try:
         settings = TrainSettings(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainSettings)})

@@ -101,11 +101,13 @@ def test_history_batches_are_what_system2_gives(processor):
     assert batch["cell_positions"][0].tolist() == image_positions[-36:].tolist()  # the current view's tokens
 
 
-def test_history_counts_are_drawn_per_sample_and_none_without_history():
+def test_history_counts_are_drawn_per_batch_phrases_per_sample_and_none_without_history():
     from freqcache_nav.training import TrainSettings, batch_histories
 
-    drawn = [n for b in range(20) for n, _ in batch_histories(TrainSettings(prompt="internnav", max_history=8), b, 32)]
-    assert set(drawn) == set(range(9))
+    batches = [batch_histories(TrainSettings(prompt="internnav", max_history=8), b, 32) for b in range(60)]
+    assert {n for batch in batches for n, _ in batch} == set(range(9))
+    assert all(len({n for n, _ in batch}) == 1 for batch in batches)  # one prompt length per batch
+    assert all(len({phrase for _, phrase in batch}) > 1 for batch in batches)
     assert batch_histories(TrainSettings(), 3, 4) == [(0, 0)] * 4
     assert batch_histories(TrainSettings(prompt="internnav", max_history=8), 3, 4) == batch_histories(
         TrainSettings(prompt="internnav", max_history=8), 3, 4

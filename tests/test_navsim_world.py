@@ -247,6 +247,24 @@ def test_a_resumed_run_may_change_its_schedule_length_and_says_so(policy_model_d
     assert history[1] == {"batch": 2, "schedule_from": 6, "schedule_to": 4}
 
 
+def test_freeze_vision_trains_the_language_model_and_keeps_the_vision_tower(policy_model_dir):
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_nav.training import TrainSettings, train
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
+    before = {name: tensor.clone() for name, tensor in model.state_dict().items()}
+    settings = TrainSettings(batches=2, batch_size=4, warmup=1, freeze_vision=True)
+    train(model, processor, synthetic_demos(), settings, log=lambda _: None)
+    after = model.state_dict()
+    vision = [name for name in before if "visual." in name]
+    language = [name for name in before if "visual." not in name]
+    assert vision and language
+    assert all(torch.equal(before[name], after[name]) for name in vision)
+    assert not all(torch.equal(before[name], after[name]) for name in language)
+
+
 def test_resuming_without_a_state_is_refused(policy_model_dir, tmp_path):
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
