@@ -33,6 +33,13 @@ count is drawn once per batch: every sample still sees each count equally often,
 prompts then have one length (drawn per sample, 32 prompts padded to the longest cost 1.6x the
 compute). The labels stay the current view's: a history frame never answers for it.
 
+``goal_weight`` aims at the failure of the fine-tunes on InternNav's prompt, a plateau where the
+answer ignores the instruction (docs/navigation.md): there the goal's words sit 95-177 positions
+before the answer, against 15 on the ``goal`` prompt. It adds the cross-entropy of the named
+object's colour and kind, read by a linear head (training only) at every position after the
+instruction, from the hidden state after ``GOAL_LAYER`` decoder layers: so the goal is carried
+along the sequence, and the current view's tokens and the answer find it close by.
+
 ``freeze_vision`` keeps the vision tower and its merger as ``--init`` gave them (a stage that
 teaches the language model a new prompt; the tower's backward is skipped).
 
@@ -61,10 +68,11 @@ from freqcache_nav.expert import Expert
 from freqcache_nav.policy import MAP_HEAD_FILE, MAX_HISTORY, PROMPTS, system2_messages
 from freqcache_nav.rollout import goal_fields, run_episode
 from freqcache_nav.sighting import answer_text, sighting_from_map
-from freqcache_nav.task import FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
+from freqcache_nav.task import COLOURS, FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
 
 # What a look-alike may share with the named object, as indices into (colour, kind).
 LOOKALIKES = {"colour": (0,), "kind": (1,), "either": (0, 1)}
+GOAL_LAYER = 2  # the goal head reads the hidden state after this many decoder layers
 
 
 @dataclass(frozen=True)
@@ -90,6 +98,7 @@ class TrainSettings:
     save_every: int = 250  # batches between resumable states
     prompt: str = "goal"  # System 2's prompt (policy.PROMPTS): the goal and the view, or InternNav's
     max_history: int = 0  # history frames per sample drawn from 0 .. this (internnav only)
+    goal_weight: float = 0.0  # weight of the goal head's loss after the instruction (0: no goal head)
     freeze_vision: bool = False  # train the language model (and heads) only, the vision tower as given
 
     def __post_init__(self) -> None:
@@ -99,7 +108,7 @@ class TrainSettings:
         for name in ("episodes", "batches", "batch_size", "save_every", "lookalike_repeat"):
             if getattr(self, name) < 1:
                 raise FreqCacheError(f"{name} must be at least 1, not {getattr(self, name)}")
-        for name in ("map_weight", "none_weight", "kind_weight"):
+        for name in ("map_weight", "none_weight", "kind_weight", "goal_weight"):
             if getattr(self, name) < 0:
                 raise FreqCacheError(f"{name} must be 0 or more, not {getattr(self, name)}")
         if self.lookalike not in LOOKALIKES:
@@ -237,19 +246,30 @@ class Batches:
         # Transformers 5 computes M-RoPE's 2-D image positions only when told which tokens are
         # image tokens; without mm_token_type_ids a forward silently falls back to 1-D positions.
         self.token_types = "mm_token_type_ids" in processor.model_input_names
-        self._prompts: dict[tuple[str, int, int], list[int]] = {}
+        self._prompts: dict[tuple[str, int, int], tuple[list[int], int]] = {}
         self.kind_maps = kind_maps(demos)
 
     def prompt_ids(self, name: str, n_history: int = 0, phrase_seed: int = 0) -> list[int]:
         """Token ids of the prompt asking for ``name`` over ``n_history`` history views and the
         current one, the phrase before it drawn from ``phrase_seed`` (cached: they depend on
         nothing else)."""
+        return self._prompt(name, n_history, phrase_seed)[0]
+
+    def instruction_end(self, name: str, n_history: int = 0, phrase_seed: int = 0) -> int:
+        """Index in ``prompt_ids`` of the first token after the instruction's goal name."""
+        return self._prompt(name, n_history, phrase_seed)[1]
+
+    def _prompt(self, name: str, n_history: int, phrase_seed: int) -> tuple[list[int], int]:
         key = (name, n_history, phrase_seed)
         if key not in self._prompts:
             messages = system2_messages(name, self.prompt, n_history, random.Random(phrase_seed))
             text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
             pad = self.processor.image_token * (self.rows * self.cols)
-            self._prompts[key] = self.tokenizer(text.replace(self.processor.image_token, pad))["input_ids"]
+            encoded = self.tokenizer(text.replace(self.processor.image_token, pad), return_offsets_mapping=True)
+            # The instruction precedes every image, so its offsets are the same in ``text``.
+            name_end = text.index(f"go to the {name}") + len(f"go to the {name}")
+            end = next(i for i, (start, _) in enumerate(encoded["offset_mapping"]) if start >= name_end)
+            self._prompts[key] = (encoded["input_ids"], end)
         return self._prompts[key]
 
     def answer_ids(self, goal_map: np.ndarray) -> list[int]:
@@ -261,7 +281,7 @@ class Batches:
         sample's views and goal map are flipped left-right (its answer follows from the map);
         ``histories``: per sample, how many history views it is shown and the seed of the phrase
         before its view (none and 0 when not given)."""
-        views, rows, maps, kind_rows = [], [], [], []
+        views, rows, maps, kind_rows, goals = [], [], [], [], []
         for index, flip, (n_history, phrase) in zip(chosen, mirrored, histories or [(0, 0)] * len(chosen), strict=True):
             episode, view_index, name = self.demos.samples[index]
             shown = [*sample_history(view_index, n_history), view_index]
@@ -275,6 +295,8 @@ class Batches:
             rows.append((prompt, answer))
             maps.append(goal_map.reshape(-1))
             kind_rows.append(kinds.reshape(-1, len(KINDS)))
+            colour, kind = colour_and_kind(name)
+            goals.append((self.instruction_end(name, len(shown) - 1, phrase), COLOURS.index(colour), KINDS.index(kind)))
         length = max(len(p) + len(a) for p, a in rows)
         input_ids = torch.full((len(rows), length), self.pad)
         attention = torch.zeros((len(rows), length), dtype=torch.long)
@@ -296,6 +318,8 @@ class Batches:
             "cell_positions": torch.stack([torch.nonzero(row)[-n_cells:, 0] for row in image]),
             "goal_maps": torch.from_numpy(np.stack(maps)).float(),
             "kind_maps": torch.from_numpy(np.stack(kind_rows)).float(),
+            # Per prompt: the first position after the instruction, the goal's colour and kind.
+            "goals": torch.tensor(goals),
         }
         if self.token_types:
             batch["mm_token_type_ids"] = image.long()
@@ -429,7 +453,8 @@ def train(
         head = torch.nn.Linear(model.get_output_embeddings().in_features, 1)
     # The kind head reads the vision tokens as the language model receives them; training only.
     kind_head = torch.nn.Linear(head.in_features, len(KINDS)) if settings.kind_weight > 0 else None
-    heads = [head] + ([kind_head] if kind_head is not None else [])
+    goal_head = torch.nn.Linear(head.in_features, len(COLOURS) + len(KINDS)) if settings.goal_weight > 0 else None
+    heads = [head] + [h for h in (kind_head, goal_head) if h is not None]
     for name, parameter in model.named_parameters():
         if settings.freeze_vision and "visual." in name:  # model.visual (4.51) or model.model.visual (5)
             parameter.requires_grad_(False)
@@ -438,7 +463,9 @@ def train(
     optimiser = torch.optim.AdamW(parameters, lr=settings.lr, weight_decay=settings.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: _rate(i, settings))
     model, optimiser, schedule, *heads = accelerator.prepare(model, optimiser, schedule, *heads)
-    head, kind_head = heads[0], (heads[1] if len(heads) > 1 else None)
+    head, extra = heads[0], iter(heads[1:])
+    kind_head = next(extra) if kind_head is not None else None
+    goal_head = next(extra) if goal_head is not None else None
     progress = _Progress(asdict(settings))
     accelerator.register_for_checkpointing(progress)
     if resume:
@@ -448,31 +475,29 @@ def train(
         log(f"resumed at batch {progress.done} from {state_dir}")
     batches, samples = Batches(demos, processor, settings.prompt), epoch_samples(demos, settings)
     model.train()
-    sums, begin = {"answer": 0.0, "map": 0.0, "kind": 0.0, "exact": 0.0, "n": 0}, time.time()
+    sums, begin = dict.fromkeys((*TERMS, "exact", "n"), 0.0), time.time()
     while progress.done < min(settings.batches, until or settings.batches):
         chosen, flips = batch_plan(settings, samples, progress.done)
         histories = batch_histories(settings, progress.done, len(chosen))
         made = batches.make(chosen, flips, histories)
         batch = {name: tensor.to(accelerator.device) for name, tensor in made.items()}
-        answer, goal_map, kind, exact = losses(model, head, batches, batch, settings.none_weight, kind_head)
-        loss = answer + settings.map_weight * goal_map + settings.kind_weight * kind
+        terms = losses(model, head, batches, batch, settings.none_weight, kind_head, goal_head)
+        loss = terms["answer"] + sum(getattr(settings, f"{name}_weight") * terms[name] for name in TERMS[1:])
         optimiser.zero_grad()
         accelerator.backward(loss)
         torch.nn.utils.clip_grad_norm_(parameters, 1.0)
         optimiser.step()
         schedule.step()
         progress.done += 1
-        for name, value in zip(("answer", "map", "kind"), (answer, goal_map, kind), strict=True):
-            sums[name] += value.item()
-        sums["exact"] += exact
+        for name in (*TERMS, "exact"):
+            sums[name] += torch.as_tensor(terms[name]).item()
         sums["n"] += 1
         if progress.done % settings.save_every == 0 or progress.done == settings.batches:
             n = sums["n"]
-            progress.history.append({"batch": progress.done, "answer_loss": sums["answer"] / n,
-                                     "map_loss": sums["map"] / n, "kind_loss": sums["kind"] / n,
-                                     "answer_exact": sums["exact"] / n, "seconds": time.time() - begin})  # fmt: skip
+            record = {"batch": progress.done, **{f"{name}_loss": sums[name] / n for name in TERMS}}
+            progress.history.append(record | {"answer_exact": sums["exact"] / n, "seconds": time.time() - begin})
             log(json.dumps(progress.history[-1]))
-            sums, begin = {"answer": 0.0, "map": 0.0, "kind": 0.0, "exact": 0.0, "n": 0}, time.time()
+            sums, begin = dict.fromkeys((*TERMS, "exact", "n"), 0.0), time.time()
             if state_dir is not None:
                 accelerator.save_state(str(state_dir))
     model.eval()
@@ -486,6 +511,9 @@ def _rate(i: int, settings: TrainSettings) -> float:
     return 0.5 * (1 + math.cos(math.pi * (i - settings.warmup) / max(1, settings.batches - settings.warmup)))
 
 
+TERMS = ("answer", "map", "kind", "goal")  # the loss's terms; each but the answer has a ``*_weight`` setting
+
+
 def losses(
     model: Any,
     head: torch.nn.Module,
@@ -493,10 +521,13 @@ def losses(
     batch: dict,
     none_weight: float = 1.0,
     kind_head: torch.nn.Module | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
-    """The answer's cross-entropy (the tokens of a ``none`` answer weighted ``none_weight``), the
-    map head's BCE, the kind head's BCE on the vision tokens as the language model receives them
-    (0 without a kind head) and the share of answers exactly right under teacher forcing."""
+    goal_head: torch.nn.Module | None = None,
+) -> dict[str, Any]:
+    """``TERMS``: the answer's cross-entropy (the tokens of a ``none`` answer weighted
+    ``none_weight``), the map head's BCE, the kind head's BCE on the vision tokens as the language
+    model receives them, the goal head's cross-entropy of the goal's colour and kind after the
+    instruction (each 0 without its head); and ``exact``, the share of answers exactly right
+    under teacher forcing."""
     outputs = model(**batches.model_inputs(batch), output_hidden_states=True)
     targets = batch["targets"]
     per_token = torch.nn.functional.cross_entropy(
@@ -514,9 +545,26 @@ def losses(
         vision = outputs.hidden_states[0][rows, batch["cell_positions"]]
         kind_targets = batch["kind_maps"].to(scores.dtype)
         kind = torch.nn.functional.binary_cross_entropy_with_logits(kind_head(vision), kind_targets)
+    goal = torch.zeros((), device=scores.device)
+    if goal_head is not None:
+        goal = goal_loss(goal_head, outputs.hidden_states[GOAL_LAYER], batch["goals"], batch["attention_mask"])
     predicted = outputs.logits.argmax(-1)
     wrong = ((predicted != targets) & (targets != -100)).any(-1)
-    return answer, goal_map, kind, float((~wrong).float().mean())
+    exact = float((~wrong).float().mean())
+    return {"answer": answer, "map": goal_map, "kind": kind, "goal": goal, "exact": exact}
+
+
+def goal_loss(
+    goal_head: torch.nn.Module, states: torch.Tensor, goals: torch.Tensor, attention: torch.Tensor
+) -> torch.Tensor:
+    """The mean cross-entropy of the goal's colour and kind, from ``goal_head`` on ``states`` at
+    every attended position from the instruction's end (``goals[:, 0]``) on."""
+    positions = torch.arange(states.shape[1], device=states.device)
+    after = (positions[None] >= goals[:, :1]) & attention.bool()
+    logits = goal_head(states[after])
+    rows = goals[:, None].expand(-1, states.shape[1], -1)[after]
+    colour = torch.nn.functional.cross_entropy(logits[:, : len(COLOURS)], rows[:, 1])
+    return colour + torch.nn.functional.cross_entropy(logits[:, len(COLOURS) :], rows[:, 2])
 
 
 def save_policy(

@@ -311,9 +311,9 @@ def test_none_weight_scales_the_answers_where_the_goal_is_not_in_view(policy_mod
     batches = Batches(demos, processor)
     head = torch.nn.Linear(256, 1)
     with torch.no_grad():
-        seen_only, _, _, _ = losses(model, head, batches, batches.make([0, 2], [False, False]))
-        mixed, _, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4), none_weight=0.0)
-        unweighted, _, _, _ = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4))
+        seen_only = losses(model, head, batches, batches.make([0, 2], [False, False]))["answer"]
+        mixed = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4), none_weight=0.0)["answer"]
+        unweighted = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4))["answer"]
     torch.testing.assert_close(mixed, seen_only)
     assert not torch.isclose(unweighted, seen_only)
 
@@ -337,9 +337,45 @@ def test_the_kind_loss_labels_each_vision_token_with_the_kinds_it_shows_mirrored
     assert batch["kind_maps"][..., KINDS.index("key")].sum() == 0
     head, kind_head = torch.nn.Linear(256, 1), torch.nn.Linear(256, len(KINDS))
     with torch.no_grad():
-        _, _, without, _ = losses(model, head, batches, batch)
-        _, _, kind, _ = losses(model, head, batches, batch, kind_head=kind_head)
+        without = losses(model, head, batches, batch)["kind"]
+        kind = losses(model, head, batches, batch, kind_head=kind_head)["kind"]
     assert float(without) == 0.0 and float(kind) > 0.0
+
+
+@pytest.mark.parametrize(("prompt", "n_history"), [("goal", 0), ("internnav", 0), ("internnav", 3)])
+def test_the_goal_targets_start_right_after_the_goal_name_and_name_its_colour_and_kind(
+    policy_model_dir, prompt, n_history
+):
+    from transformers import AutoProcessor
+
+    from freqcache_nav.task import COLOURS, KINDS
+    from freqcache_nav.training import Batches
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    batches = Batches(synthetic_demos(), processor, prompt)
+    batch = batches.make([0, 1], [False, False], [(n_history, 5), (n_history, 6)] if prompt == "internnav" else None)
+    for row, (end, colour, kind) in enumerate(batch["goals"].tolist()):
+        name = ("red box", "blue key")[row]
+        ids = batch["input_ids"][row].tolist()
+        assert processor.tokenizer.decode(ids[:end]).endswith(f"go to the {name}")
+        assert not processor.tokenizer.decode(ids[: end - 1]).endswith(f"go to the {name}")
+        assert (COLOURS[colour], KINDS[kind]) == tuple(name.split())
+
+
+def test_the_goal_head_is_trained_only_with_its_weight_and_learns_the_goal(policy_model_dir):
+    """With ``goal_weight`` 0 the goal term is 0; with it, the goal head's loss falls."""
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_nav.training import TrainSettings, train
+
+    processor = AutoProcessor.from_pretrained(policy_model_dir)
+    histories = {}
+    for weight in (0.0, 1.0):
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
+        settings = TrainSettings(batches=20, batch_size=8, warmup=2, save_every=10, lr=2e-3, goal_weight=weight)
+        _, histories[weight] = train(model, processor, synthetic_demos(), settings, log=lambda _: None)
+    assert all(h["goal_loss"] == 0.0 for h in histories[0.0])
+    assert histories[1.0][-1]["goal_loss"] < histories[1.0][0]["goal_loss"] / 2
 
 
 def test_a_further_stage_starts_from_the_given_map_head_and_records_its_start(policy_model_dir, tmp_path):
