@@ -1,6 +1,7 @@
 """How well System 2 sees: its answer on held-out val views, and where its false sightings come from.
 
     .venv/bin/python benchmarks/system2_probe.py [--model DIR] [--demos FILE.npz] [--samples 1200]
+        [--history N]
 
 The views are the noisy expert's on val episodes (training's collection, ``--episodes`` of them,
 kept in ``--demos`` when given), each asked about every object of its room. For every sampled
@@ -14,7 +15,9 @@ not, which says how well it tells them apart whatever its leaning to ``none``; t
 precision and recall at 0.5; and how much of an object's colour and kind a linear probe reads
 from the vision tower's merged tokens (the language model's input at the image; tokens showing
 exactly one object; fitted on even val episodes, scored on odd ones, beside the majority class's
-share).
+share). The prompt is the one the policy was trained on (``policy_prompt``), with ``--history``
+history views before the current one (default: the most it was trained with), sampled as
+InternNav samples them.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import numpy as np
 import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-from freqcache_nav.policy import answer_token_ids, load_map_head
+from freqcache_nav.policy import answer_token_ids, load_map_head, policy_prompt
 from freqcache_nav.sighting import NONE_WORD, sighting_from_map
 from freqcache_nav.task import colour_and_kind
 from freqcache_nav.training import (
@@ -52,16 +55,22 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--samples", type=int, default=1200)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--history", type=int, default=None, help="History views (default: the most trained).")
     args = parser.parse_args()
+    prompt, most = policy_prompt(args.model)
+    history = most if args.history is None else args.history
+    if not 0 <= history <= most:
+        parser.error(f"--history {history}: the policy at {args.model} was trained with 0 to {most}")
     torch.set_num_threads(1)
     demos = val_views(args.demos, args.episodes)
     processor = AutoProcessor.from_pretrained(args.model)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(args.model).eval()
     head = load_map_head(args.model, model.config.get_text_config().hidden_size)
     chosen = np.random.default_rng(args.seed).choice(len(demos.samples), args.samples, replace=False).tolist()
-    counts = probe(model, processor, head, demos, chosen)
+    counts = probe(model, head, Batches(demos, processor, prompt), chosen, history)
     report(counts)
-    for attribute, (accuracy, majority) in token_decodability(model, processor, demos, chosen).items():
+    print(f"(prompt {prompt}, {history} history views)")
+    for attribute, (accuracy, majority) in token_decodability(model, Batches(demos, processor), chosen).items():
         print(f"{attribute} from one vision token: linear probe {accuracy:.2f} (majority class {majority:.2f})")
 
 
@@ -87,18 +96,18 @@ def relation(name: str, others: set[str]) -> str:
 
 
 @torch.no_grad()
-def probe(model, processor, head, demos: Demonstrations, chosen: list[int]) -> collections.Counter:
-    ids = answer_token_ids(processor.tokenizer, TOKEN_GRID)
+def probe(model, head, batches: Batches, chosen: list[int], history: int) -> collections.Counter:
+    demos = batches.demos
+    ids = answer_token_ids(batches.tokenizer, TOKEN_GRID)
     first_ids = [ids[str(r)] for r in range(TOKEN_GRID[0])] + [ids[NONE_WORD]]
     column_ids = [ids[str(c)] for c in range(TOKEN_GRID[1])]
     in_view = {
         view: {name for name, goal_map in maps.items() if goal_map.any()} for view, maps in view_maps(demos).items()
     }
-    batches, counts = Batches(demos, processor), collections.Counter()
-    scores_by = collections.defaultdict(list)
+    counts, scores_by = collections.Counter(), collections.defaultdict(list)
     for start in range(0, len(chosen), 32):
         part = chosen[start : start + 32]
-        batch = batches.make(part, [False] * len(part))
+        batch = batches.make(part, [False] * len(part), [(history, start + i) for i in range(len(part))])
         outputs = model(**batches.model_inputs(batch), output_hidden_states=True)
         for i, k in enumerate(part):
             answer = (batch["targets"][i] != -100).nonzero()[:, 0]
@@ -138,12 +147,12 @@ def auc(positives: list[float], negatives: list[float]) -> float:
 
 
 @torch.no_grad()
-def vision_tokens(
-    model, processor, demos: Demonstrations, chosen: list[int]
-) -> tuple[torch.Tensor, list[str], list[int]]:
-    """The merged vision token of every cell that shows exactly one object, its name and episode."""
+def vision_tokens(model, batches: Batches, chosen: list[int]) -> tuple[torch.Tensor, list[str], list[int]]:
+    """The merged vision token of every cell that shows exactly one object, its name and episode
+    (the language model's input at the image: the same under any prompt)."""
+    demos = batches.demos
     maps = view_maps(demos)
-    batches, features, names, episodes = Batches(demos, processor), [], [], []
+    features, names, episodes = [], [], []
     views = sorted({demos.samples[k][:2] for k in chosen})
     first = {}
     for k, sample in enumerate(demos.samples):
@@ -161,9 +170,9 @@ def vision_tokens(
     return torch.stack(features), names, episodes
 
 
-def token_decodability(model, processor, demos: Demonstrations, chosen: list[int]) -> dict[str, tuple[float, float]]:
+def token_decodability(model, batches: Batches, chosen: list[int]) -> dict[str, tuple[float, float]]:
     """Held-out accuracy of a linear probe for colour and kind, and the majority class's share."""
-    features, names, episodes = vision_tokens(model, processor, demos, chosen)
+    features, names, episodes = vision_tokens(model, batches, chosen)
     fit = torch.tensor([e % 2 == 0 for e in episodes])
     features = (features - features[fit].mean(0)) / (features[fit].std(0) + 1e-6)
     out = {}
