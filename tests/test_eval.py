@@ -131,11 +131,12 @@ def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, 
     assert len(one) == 3 * 2 + 2
 
 
-def test_the_shipped_policy_is_what_the_readmes_four_train_policy_stages_make():
-    """The bundled System 2 fits its budget, carries its map head, and records the four stages
+def test_the_shipped_policy_is_what_the_docs_five_train_policy_stages_make():
+    """The bundled System 2 fits its budget, carries its map head, and records the five stages
     of docs/navigation.md's commands (4,000 batches with the kind loss from random weights, then three
-    ``--init`` stages, the last two with look-alike repeats), so ``scripts/train_policy.py``
-    reproduces it."""
+    ``--init`` stages, the last two with look-alike repeats, on the ``goal`` prompt; then one on
+    InternNav's prompt with 0-8 history frames, the goal head and the vision tower frozen), so
+    ``scripts/train_policy.py`` reproduces it."""
     import dataclasses
 
     from freqcache_nav.bundled import DEFAULT_POLICY
@@ -147,7 +148,9 @@ def test_the_shipped_policy_is_what_the_readmes_four_train_policy_stages_make():
     first = dataclasses.replace(TrainSettings(), batches=4000, kind_weight=3.0)
     second = dataclasses.replace(first, batches=1500, warmup=100, lr=3e-4)
     lookalikes = dataclasses.replace(second, batches=750, warmup=50, lookalike_repeat=3, lookalike="either")
-    stages = [first, second, lookalikes, lookalikes]
+    internnav = dataclasses.replace(lookalikes, batches=1200, lr=5e-4, kind_weight=0.0, save_every=50,
+                                    prompt="internnav", max_history=8, goal_weight=1.0, freeze_vision=True)  # fmt: skip
+    stages = [first, second, lookalikes, lookalikes, internnav]
     record = json.loads((DEFAULT_POLICY / "training.json").read_text())
     for settings in reversed(stages):
         assert TrainSettings(**record["settings"]) == settings  # settings added since take their defaults
