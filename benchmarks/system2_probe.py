@@ -67,10 +67,11 @@ def main() -> None:
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(args.model).eval()
     head = load_map_head(args.model, model.config.get_text_config().hidden_size)
     chosen = np.random.default_rng(args.seed).choice(len(demos.samples), args.samples, replace=False).tolist()
-    counts = probe(model, head, Batches(demos, processor, prompt), chosen, history)
+    batches = Batches(demos, processor, prompt)
+    counts = probe(model, head, batches, chosen, history)
     report(counts)
     print(f"(prompt {prompt}, {history} history views)")
-    for attribute, (accuracy, majority) in token_decodability(model, Batches(demos, processor), chosen).items():
+    for attribute, (accuracy, majority) in token_decodability(model, batches, chosen).items():
         print(f"{attribute} from one vision token: linear probe {accuracy:.2f} (majority class {majority:.2f})")
 
 

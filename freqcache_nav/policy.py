@@ -43,9 +43,14 @@ PROMPTS = ("goal", "internnav")  # see the module docstring
 MAX_HISTORY = 8  # InternNav's default num_history
 
 
+def goal_instruction(goal_name: str) -> str:
+    """The instruction System 2 is given for one goal, under either prompt."""
+    return f"go to the {goal_name}"
+
+
 def goal_messages(goal_name: str) -> list[dict]:
     """The ``goal`` prompt: the goal, then the current view."""
-    return [{"role": "user", "content": [{"type": "text", "text": f"go to the {goal_name}"}, {"type": "image"}]}]
+    return [{"role": "user", "content": [{"type": "text", "text": goal_instruction(goal_name)}, {"type": "image"}]}]
 
 
 def system2_messages(goal_name: str, prompt: str, n_history: int, rng: random.Random) -> list[dict]:
@@ -56,7 +61,7 @@ def system2_messages(goal_name: str, prompt: str, n_history: int, rng: random.Ra
             raise FreqCacheError("the goal prompt has no history frames: a policy trained on it sees the current view")
         return goal_messages(goal_name)
     if prompt == "internnav":
-        return internnav_messages(f"go to the {goal_name}", n_history, rng)
+        return internnav_messages(goal_instruction(goal_name), n_history, rng)
     raise FreqCacheError(f"unknown System 2 prompt {prompt!r}; choose one of: {', '.join(PROMPTS)}")
 
 

@@ -65,7 +65,7 @@ import torch
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.prompts import sample_history
 from freqcache_nav.expert import Expert
-from freqcache_nav.policy import MAP_HEAD_FILE, MAX_HISTORY, PROMPTS, system2_messages
+from freqcache_nav.policy import MAP_HEAD_FILE, MAX_HISTORY, PROMPTS, goal_instruction, system2_messages
 from freqcache_nav.rollout import goal_fields, run_episode
 from freqcache_nav.sighting import answer_text, sighting_from_map
 from freqcache_nav.task import COLOURS, FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
@@ -267,7 +267,8 @@ class Batches:
             pad = self.processor.image_token * (self.rows * self.cols)
             encoded = self.tokenizer(text.replace(self.processor.image_token, pad), return_offsets_mapping=True)
             # The instruction precedes every image, so its offsets are the same in ``text``.
-            name_end = text.index(f"go to the {name}") + len(f"go to the {name}")
+            instruction = goal_instruction(name)
+            name_end = text.index(instruction) + len(instruction)
             end = next(i for i, (start, _) in enumerate(encoded["offset_mapping"]) if start >= name_end)
             self._prompts[key] = (encoded["input_ids"], end)
         return self._prompts[key]
