@@ -227,6 +227,29 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
                       f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]", f"{s['mcnemar_p']:.2f}",
                       change_cell(s))  # fmt: skip
     Console(width=170).print(table)
+    print_stages(summaries)
+
+
+def print_stages(summaries: list[dict[str, Any]]) -> None:
+    """Each strategy's System-2 time per decision by section, beside stock's on the same prompts:
+    where a strategy's own work goes (``other``: its bookkeeping after the decode)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from freqcache_hf.timing import SECTIONS
+
+    timed = [s for s in summaries if s["stage_ms"] is not None]
+    if not timed:
+        return
+    table = Table(title="System 2, ms per decision (mean)")
+    for column in ("strategy", "stock", "strategy total", *SECTIONS, "other"):
+        table.add_column(column, justify="left" if column == "strategy" else "right")
+    for s in timed:
+        stages = s["stage_ms"]
+        other = s["step_ms"] - sum(stages.values())
+        table.add_row(s["strategy"], f"{s['stock_ms']:.1f}", f"{s['step_ms']:.1f}",
+                      *(f"{stages[name]:.1f}" for name in SECTIONS), f"{other:.1f}")  # fmt: skip
+    Console(width=170).print(table)
 
 
 def change_cell(summary: dict[str, Any]) -> str:

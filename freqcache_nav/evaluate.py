@@ -95,7 +95,7 @@ def load(run: EvalRun) -> Loaded:
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) -> dict[str, Any]:
     """One episode driven by strategy ``name``: its record (see docs/navigation.md)."""
-    from freqcache_hf.timing import timed_call
+    from freqcache_hf.timing import SECTIONS, timed_call
     from freqcache_nav.pilot import Pilot, PilotSettings
     from freqcache_nav.rollout import goal_fields, run_episode, score
     from freqcache_nav.task import make_episode
@@ -128,7 +128,8 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         current = record.images[-1]  # the current frame: the tokens the strategy plans
         steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,
                       "current_reuse": current.n_reused / current.n_tokens,
-                      "agree": float(reading.sighting == stock_reading.sighting)})  # fmt: skip
+                      "agree": float(reading.sighting == stock_reading.sighting),
+                      **{f"{name}_ms": record.latency_ms[name] for name in SECTIONS}})  # fmt: skip
         if reading.sighting != stock_reading.sighting and not first_change:
             first_change.update(where_changed(record, len(steps) - 1))
         return pilot.act(reading, state.frames[-1])
@@ -147,6 +148,7 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
         "decisions": len(steps), "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
         "history": system2.history, "first_change": first_change or None,
+        "stage_ms": None if controller is None else {name: sum(s[f"{name}_ms"] for s in steps) for name in SECTIONS},
     }  # fmt: skip
 
 
@@ -222,12 +224,25 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
             # speedup: stock time ÷ the strategy's (higher is faster), as bench's and run --compare's.
             "speedup": sum(r["stock_ms"] for r in rows) / sum(r["step_ms"] for r in rows),
+            "stock_ms": sum(r["stock_ms"] for r in rows) / decisions,  # per decision, as the stages
+            "step_ms": sum(r["step_ms"] for r in rows) / decisions,
+            "stage_ms": stage_means(rows, decisions),
             "delta_sr": statistics.mean(success) - statistics.mean(reference),
             "delta_sr_ci": list(paired_bootstrap_ci(success, reference)),
             "mcnemar_p": mcnemar_exact_p(success, reference),
             **first_changes(rows),
         })  # fmt: skip
     return summaries
+
+
+def stage_means(rows: list[dict[str, Any]], decisions: int) -> dict[str, float] | None:
+    """A strategy's time per decision in each section of its steps (``freqcache_hf.timing.SECTIONS``:
+    FreqCache's analysis, the vision tower, the checks, the prefill, the decode), None for ``none``."""
+    from freqcache_hf.timing import SECTIONS
+
+    if any(r.get("stage_ms") is None for r in rows):
+        return None
+    return {name: sum(r["stage_ms"][name] for r in rows) / decisions for name in SECTIONS}
 
 
 def first_changes(rows: list[dict[str, Any]]) -> dict[str, Any]:

@@ -19,11 +19,12 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, r
 
 EPISODE_FIELDS = {"type", "strategy", "split", "level", "index", "seed", "instruction", "two_step", "success", "spl",
                   "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "agreement", "step_ms", "stock_ms",
-                  "decisions", "path", "history", "first_change"}  # fmt: skip
+                  "decisions", "path", "history", "first_change", "stage_ms"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
                   "current_reuse", "agreement", "speedup", "delta_sr", "delta_sr_ci", "mcnemar_p", "changed_episodes",
-                  "first_change_decision", "first_change_depth", "first_change_sources"}  # fmt: skip
-TIMINGS = {"step_ms", "stock_ms", "speedup"}
+                  "first_change_decision", "first_change_depth", "first_change_sources", "stock_ms", "step_ms",
+                  "stage_ms"}  # fmt: skip
+TIMINGS = {"step_ms", "stock_ms", "speedup", "stage_ms"}
 
 
 def records(path) -> list[dict]:
@@ -51,11 +52,19 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, ren
     mine = [e for e in episodes if e["strategy"] == "freqcache"]
     stock_ms, step_ms = sum(e["stock_ms"] for e in mine), sum(e["step_ms"] for e in mine)
     assert freqcache["speedup"] == pytest.approx(stock_ms / step_ms)
+    decisions = sum(e["decisions"] for e in mine)
+    assert freqcache["step_ms"] == pytest.approx(step_ms / decisions)
+    # The sections of a step lie inside its timed call: together no longer than the step.
+    assert none["stage_ms"] is None
+    assert set(freqcache["stage_ms"]) == {"analysis", "vision", "checks", "prefill", "decode"}
+    assert 0 < sum(freqcache["stage_ms"].values()) <= freqcache["step_ms"]
+    assert all(e["stage_ms"] is None for e in episodes if e["strategy"] == "none")
     assert freqcache["mean_reuse"] > 0.0  # the second step onwards reuses the last frame
     low, high = freqcache["delta_sr_ci"]
     assert low <= freqcache["delta_sr"] <= high
     assert (out / "eval.png").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
     assert "freqcache" in result.stdout and "ΔSR" in result.stdout and "speedup" in result.stdout
+    assert "ms per decision" in result.stdout and "prefill" in result.stdout
 
 
 @pytest.mark.parametrize(
