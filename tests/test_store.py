@@ -136,7 +136,7 @@ def test_depth_bound_0_approximates_nothing_and_equals_stock(frames, processor, 
 
 
 def test_the_depth_bound_holds_over_an_episode(frames, processor, tiny_model_dir):
-    unbounded, bounded = load(tiny_model_dir), load(tiny_model_dir, max_depth=2)
+    unbounded, bounded = load(tiny_model_dir, max_depth=None), load(tiny_model_dir, max_depth=2)
     deepest, reused = 0, 0
     for inputs in episode(processor, frames, 10):
         unbounded.generate(**inputs, **GEN)

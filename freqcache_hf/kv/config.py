@@ -41,7 +41,7 @@ class CacheConfig:
 
     max_bytes: int = DEFAULT_MAX_BYTES
     location: Location = "device"
-    max_depth: int | None = None
+    max_depth: int | None = 8
     reuse_history: bool = True
     max_text_edit: int = 16
     max_vision_frames: int = 256
