@@ -110,7 +110,12 @@ def main() -> None:
     parser.add_argument("--history", type=int, default=8)
     parser.add_argument("--follow-up-every", type=int, default=3)
     parser.add_argument("--n-query", type=int, default=4, help="latent queries (InternNav's default: 4)")
-    parser.add_argument("--max-depth", type=int, default=None, help="the store's depth bound (default: none)")
+    parser.add_argument(
+        "--max-depth",
+        type=int,
+        default=None,
+        help="the depth bound (default: none, unlike the engine's 8: docs/ report it unbounded)",
+    )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
 
