@@ -135,6 +135,11 @@ def test_depth_bound_0_approximates_nothing_and_equals_stock(frames, processor, 
         assert all(image.source == "exact" or image.n_reused == 0 for image in record.images)
 
 
+def test_the_default_bounds_depth_at_8(tiny_model_dir):
+    # Chosen on val at 8 history frames (docs/default-preset.md, section 9).
+    assert CacheConfig().max_depth == 8 and load(tiny_model_dir).freqcache.config.max_depth == 8
+
+
 def test_the_depth_bound_holds_over_an_episode(frames, processor, tiny_model_dir):
     unbounded, bounded = load(tiny_model_dir, max_depth=None), load(tiny_model_dir, max_depth=2)
     deepest, reused = 0, 0
