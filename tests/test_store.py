@@ -44,7 +44,7 @@ def max_logit_difference(a, b) -> float:
 @pytest.mark.parametrize(
     "settings",
     [{"max_bytes": -1}, {"max_bytes": "1GB"}, {"max_bytes": True}, {"location": "gpu"}, {"max_depth": -1},
-     {"max_depth": 1.5}],
+     {"max_depth": 1.5}, {"depth_action": "frame"}],
 )  # fmt: skip
 def test_bad_store_settings_are_one_line_errors(settings, tiny_model_dir):
     with pytest.raises(ValueError, match="cache setting"):
@@ -151,6 +151,40 @@ def test_the_depth_bound_holds_over_an_episode(frames, processor, tiny_model_dir
         reused += bounded.freqcache.last_step.n_reused
     assert deepest > 2  # without the bound the chain grows: each step reads the last one's frame
     assert reused > 0
+
+
+def test_the_image_action_leaves_recomputed_images_at_the_bound(frames, processor, tiny_model_dir):
+    # A recomputed image is as deep as what precedes it, so once the chain reaches the bound,
+    # images recomputed for it come out at the bound (what "prompt" avoids).
+    model = load(tiny_model_dir, max_depth=2)
+    assert model.freqcache.config.depth_action == "image"  # the default (docs/default-preset.md, section 10)
+    at_the_bound = 0
+    for inputs in episode(processor, frames, 10):
+        model.generate(**inputs, **GEN)
+        images = model.freqcache.last_step.images
+        at_the_bound += sum(image.n_reused == 0 and image.depth == 2 for image in images)
+    assert at_the_bound > 0
+
+
+def test_the_prompt_action_starts_depths_again_at_0(frames, processor, tiny_model_dir):
+    # A step whose reuse would pass the bound recomputes from the first approximate position:
+    # every image from there is recomputed at depth 0, and the next step reuses them again.
+    model = load(tiny_model_dir, max_depth=2, depth_action="prompt")
+    hits, reused_after = 0, 0
+    hit_last = False
+    for inputs in episode(processor, frames, 12):
+        model.generate(**inputs, **GEN)
+        record = model.freqcache.last_step
+        assert all(image.depth <= 2 for image in record.images)
+        if hit_last:
+            reused_after += record.n_reused
+        hit_last = any("depth bound" in image.recomputed for image in record.images)
+        if hit_last:
+            hits += 1
+            recomputed = [image for image in record.images if image.source != "exact"]
+            assert all(image.n_reused == 0 and image.depth == 0 for image in recomputed)
+            assert all(image.depth == 0 for image in record.images)
+    assert hits > 0 and reused_after > 0
 
 
 def test_the_store_keeps_to_its_budget_and_0_turns_it_off(frames, processor, tiny_model_dir):

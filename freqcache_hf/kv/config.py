@@ -19,6 +19,7 @@ from freqcache_hf.validate import check_type
 # for a 196-token frame: 4 GiB hold about 370 frames, and fit beside the 15 GB of weights on a 24 GB card.
 DEFAULT_MAX_BYTES = 4 * 2**30
 Location = Literal["device", "host"]
+DepthAction = Literal["image", "prompt"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,11 @@ class CacheConfig:
         location: ``"device"`` (the store beside the model) or ``"host"`` (host memory, pinned on CUDA).
         max_depth: the deepest approximation a reused image or token may reach (see
             :mod:`freqcache_hf.kv.depth`); past it, it is recomputed. None: no bound.
+        depth_action: what a reuse past ``max_depth`` recomputes: ``"image"`` (that image, or
+            those current-view tokens, alone: they come out as deep as what precedes them, so
+            once the chain reaches the bound they are recomputed at every later step) or
+            ``"prompt"`` (everything from the first approximate position, so depths start again
+            at 0: more reuse, and more changed answers on the closed loop; docs/default-preset.md).
         reuse_history: move images seen earlier in the session to their new position (off: only
             the exact prefix and the current frame are reused).
         max_text_edit: text may change by this many tokens beside an image without a restart
@@ -42,6 +48,7 @@ class CacheConfig:
     max_bytes: int = DEFAULT_MAX_BYTES
     location: Location = "device"
     max_depth: int | None = 8
+    depth_action: DepthAction = "image"
     reuse_history: bool = True
     max_text_edit: int = 16
     max_vision_frames: int = 256

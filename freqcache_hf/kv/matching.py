@@ -50,7 +50,7 @@ HISTORY_OFF = "history off"  # reuse_history is off: only the exact prefix and t
 STORE_MISS = "store miss"  # in neither the last prompt nor the frame store
 SIZE_CHANGED = "size changed"  # the current frame's grid differs from the base's current frame
 NO_EARLIER_FRAME = "no earlier frame"  # the base has no image to plan the current frame against
-DEPTH_BOUND = "depth bound"  # its reuse would pass the store's max_depth (set by the controller)
+DEPTH_BOUND = "depth bound"  # a reuse in the prompt would pass max_depth (set by the controller)
 
 
 @dataclass
