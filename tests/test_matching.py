@@ -7,11 +7,15 @@ import torch
 
 from freqcache_hf.kv.layout import ImageSpan, PromptLayout
 from freqcache_hf.kv.matching import (
+    DEPTH_BOUND,
     FIRST_STEP,
+    STORE_MISS,
     TEXT_CHANGED,
+    Match,
     MatchRules,
     build_sources,
     check_sources,
+    cut_to_exact_depth_0,
     exact_prefix,
     match_prompt,
 )
@@ -168,3 +172,21 @@ def test_sources_follow_the_match_and_check_their_invariants():
     source[current.end] = 0  # a text token taking the system prompt's first token: wrong
     with pytest.raises(RuntimeError, match="reuses another token's K/V"):
         check_sources(source, new, old, result.n_exact)
+
+
+def test_the_cut_keeps_the_depth_0_prefix_and_recomputes_every_image_after_it():
+    # depth_action "prompt": frame a is exact at depth 0, frame b in the exact prefix is depth 2,
+    # so the cut falls at b's start; b and everything after are recomputed, c keeps its own miss.
+    new = layout(*step_parts(["a", "b", "c"], "d"))
+    a, b, c, _ = new.images
+    depth = torch.zeros(new.length, dtype=torch.long)
+    depth[b.start + 1 : b.end] = 2  # the cut lands inside b: it moves to b's start
+    given = Match(n_exact=c.start - 1, misses={2: STORE_MISS})
+    cut = cut_to_exact_depth_0(given, depth, new)
+    assert cut.n_exact == b.start and cut.restart is None
+    assert cut.misses == {1: DEPTH_BOUND, 2: STORE_MISS, 3: DEPTH_BOUND}
+    assert not cut.carried and not cut.stored and cut.current is None
+    depth[a.start] = 1  # the cut at a: the text before the first image stays exact
+    assert cut_to_exact_depth_0(given, depth, new).n_exact == a.start
+    depth[0] = 1  # no depth-0 prefix at all: a restart
+    assert cut_to_exact_depth_0(given, depth, new).restart == DEPTH_BOUND

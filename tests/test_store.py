@@ -162,7 +162,8 @@ def test_the_image_action_leaves_recomputed_images_at_the_bound(frames, processo
     for inputs in episode(processor, frames, 10):
         model.generate(**inputs, **GEN)
         images = model.freqcache.last_step.images
-        at_the_bound += sum(image.n_reused == 0 and image.depth == 2 for image in images)
+        at_the_bound += sum(image.n_reused == 0 and image.depth == 2 and "depth bound" in image.recomputed
+                            for image in images)  # fmt: skip
     assert at_the_bound > 0
 
 

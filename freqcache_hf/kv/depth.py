@@ -9,7 +9,9 @@ largest depth before it; its origin depth is the same. The exact prefix keeps bo
 
 Two per-position tensors are kept with the cached sequence: ``depth`` (how approximate the K/V
 are where they sit) and ``origin`` (the depth of the numbers when they were computed, which a
-later reuse adds one to). A reuse whose depth would pass ``max_depth`` is recomputed instead.
+later reuse adds one to). A reuse whose depth would pass ``max_depth`` is recomputed instead:
+that image alone, or with ``depth_action="prompt"`` everything after the exact prefix's depth-0
+part, so that depths start again at 0.
 """
 
 from __future__ import annotations

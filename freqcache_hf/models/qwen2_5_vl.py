@@ -48,7 +48,15 @@ from freqcache_hf.kv.config import CacheConfig, split_settings
 from freqcache_hf.kv.config import setting_names as cache_setting_names
 from freqcache_hf.kv.depth import fill_computed, reuse_allowed
 from freqcache_hf.kv.layout import PromptLayout, find_images
-from freqcache_hf.kv.matching import DEPTH_BOUND, Match, MatchRules, build_sources, check_sources, match_prompt
+from freqcache_hf.kv.matching import (
+    DEPTH_BOUND,
+    Match,
+    MatchRules,
+    build_sources,
+    check_sources,
+    cut_to_exact_depth_0,
+    match_prompt,
+)
 from freqcache_hf.kv.rope import check_rotary_is_a_rotation
 from freqcache_hf.kv.store import FrameStore, StoredImage
 from freqcache_hf.models.backends import backend
@@ -398,7 +406,7 @@ class FreqCacheController(CacheSettings):
                              session.store)  # fmt: skip
         step.match, step.stored = self._bound_image_depth(session, match)
         if self.config.depth_action == "prompt" and DEPTH_BOUND in step.match.misses.values():
-            step.match, step.stored = self._recompute_from_approximate(session, step.layout, match), {}
+            step.match, step.stored = cut_to_exact_depth_0(match, session.depth, step.layout), {}
 
     def _plan(self, session: Session, step: _Step) -> None:
         """Stage 4, plan: the strategy's plan of the current frame (bounded by age and depth) and
@@ -409,7 +417,7 @@ class FreqCacheController(CacheSettings):
             plan, ages = bound_reuse_age(plan, session.base_ages, self.strategy.max_reuse_age)
             step.plan, step.ages = self._bound_token_depth(session, match, plan, ages)
             if self.config.depth_action == "prompt" and step.plan.stats.get("too_deep"):
-                step.match, step.stored = self._recompute_from_approximate(session, step.layout, match), {}
+                step.match, step.stored = cut_to_exact_depth_0(match, session.depth, step.layout), {}
                 step.plan = step.ages = None
         self._sources(session, step)
 
@@ -506,17 +514,6 @@ class FreqCacheController(CacheSettings):
             misses={**match.misses, **dict.fromkeys(too_deep, DEPTH_BOUND)},
         )
         return bounded, {k: entry for k, entry in stored.items() if k not in too_deep}
-
-    def _recompute_from_approximate(self, session: Session, layout: PromptLayout, match: Match) -> Match:
-        """``depth_action="prompt"``: ``match`` cut to its exact prefix's depth-0 part, every
-        image after it recomputed (its miss ``depth bound``), so that depths start again at 0
-        rather than every later computed position inheriting the bound."""
-        approximate = torch.nonzero(session.depth[: match.n_exact] > 0).flatten()
-        n_exact = int(approximate[0]) if approximate.numel() else match.n_exact
-        # An image is recomputed whole: a cut inside one moves to its start.
-        n_exact = next((span.start for span in layout.images if span.start < n_exact < span.end), n_exact)
-        misses = {k: DEPTH_BOUND for k, span in enumerate(layout.images) if span.end > n_exact}
-        return Match(n_exact=n_exact, misses=misses)
 
     def _bound_token_depth(
         self, session: Session, match: Match, plan: TokenPlan, ages: torch.Tensor
