@@ -406,7 +406,7 @@ class FreqCacheController(CacheSettings):
                              session.store)  # fmt: skip
         step.match, step.stored = self._bound_image_depth(session, match)
         if self.config.depth_action == "prompt" and DEPTH_BOUND in step.match.misses.values():
-            step.match, step.stored = cut_to_exact_depth_0(match, session.depth, step.layout), {}
+            self._cut_at_the_bound(session, step, match)
 
     def _plan(self, session: Session, step: _Step) -> None:
         """Stage 4, plan: the strategy's plan of the current frame (bounded by age and depth) and
@@ -417,9 +417,14 @@ class FreqCacheController(CacheSettings):
             plan, ages = bound_reuse_age(plan, session.base_ages, self.strategy.max_reuse_age)
             step.plan, step.ages = self._bound_token_depth(session, match, plan, ages)
             if self.config.depth_action == "prompt" and step.plan.stats.get("too_deep"):
-                step.match, step.stored = cut_to_exact_depth_0(match, session.depth, step.layout), {}
-                step.plan = step.ages = None
+                self._cut_at_the_bound(session, step, match)
         self._sources(session, step)
+
+    def _cut_at_the_bound(self, session: Session, step: _Step, match: Match) -> None:
+        """``depth_action="prompt"``: ``match`` cut to its exact prefix's depth-0 part, nothing
+        moved or planned after it (see :func:`~freqcache_hf.kv.matching.cut_to_exact_depth_0`)."""
+        step.match, step.stored = cut_to_exact_depth_0(match, session.depth, step.layout), {}
+        step.plan = step.ages = None
 
     def _sources(self, session: Session, step: _Step) -> None:
         """Every prefill position's source under the step's match and plan, checked against the

@@ -31,8 +31,8 @@ class CacheSettings:
     def configure(self, **settings: Any) -> CacheConfig:
         """Change the KV engine's settings (see :class:`~freqcache_hf.kv.config.CacheConfig`:
         the frame store's ``max_bytes`` and ``location``, ``max_depth``, ``depth_action``,
-        ``reuse_history``, ``max_text_edit``, ``max_vision_frames``) for every session. An unknown name or a bad
-        value raises FreqCacheError and changes nothing."""
+        ``reuse_history``, ``max_text_edit``, ``max_vision_frames``) for every session. An
+        unknown name or a bad value raises FreqCacheError and changes nothing."""
         try:
             self.config = self.config.replace(settings)
         except ValueError as error:
