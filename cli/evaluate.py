@@ -227,6 +227,12 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
                       f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]", f"{s['mcnemar_p']:.2f}",
                       change_cell(s))  # fmt: skip
     Console(width=170).print(table)
+    for s in summaries:
+        if s["blended"]:
+            print(
+                f"{s['strategy']}: of the {s['mean_reuse']:.3f} reused, {s['blended']:.3f} of the visual tokens had "
+                "their first two layers' K/V recomputed by the blend"
+            )
     print_stages(summaries)
 
 

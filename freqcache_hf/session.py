@@ -26,6 +26,9 @@ class ImageRecord:
             current frame, planned against the last one), or ``None`` (recomputed).
         depth: the deepest approximation among its tokens' K/V (0: what stock would compute;
             see :mod:`freqcache_hf.kv.depth`).
+        n_blended: of its reused tokens, how many the blend corrected (``blend_share`` set: their
+            first two layers' K/V computed fresh in this prompt, the later layers' reused); those
+            it recomputed in full count under ``recomputed["blend"]``.
         vision_cached: the vision tower did not run on it at this step (its features were in the
             session's cache, or every token reused its K/V).
         recomputed: why its other tokens were recomputed, with how many for each reason: a
@@ -35,7 +38,8 @@ class ImageRecord:
             bound``, ``age bound``, ``flushed`` (the strategy saw a scene cut), ``strategy``
             (the strategy did not pick them), or one of the model-aware checks
             (:mod:`freqcache_hf.selection.checks`): ``feature changed``, ``kv deviation``, ``low
-            margin`` (the step again in full), ``after low margin`` (the step after one). Empty
+            margin`` (the step again in full), ``after low margin`` (the step after one); ``blend``
+            (reused, then recomputed in full by the blend). Empty
             when all its tokens were reused.
         flushed, shift, sim_freq, entropy, alpha, n_candidates: the strategy's analysis
             (current frame only).
@@ -47,6 +51,7 @@ class ImageRecord:
     role: str = "current"
     source: str | None = None
     depth: int = 0
+    n_blended: int = 0
     vision_cached: bool = False
     recomputed: dict[str, int] = field(default_factory=dict)
     shift: tuple[int, int] | None = None

@@ -121,13 +121,14 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         generate = controller.generate if controller is not None else loaded.model.generate
         reading, ms = timed_call(lambda: answer(generate, inputs), device)
         if controller is None:
-            steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "agree": 1.0})
+            steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "blended": 0.0, "agree": 1.0})
             return pilot.act(reading, state.frames[-1])
         stock_reading, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
         record = controller.last_step
         current = record.images[-1]  # the current frame: the tokens the strategy plans
         steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,
                       "current_reuse": current.n_reused / current.n_tokens,
+                      "blended": sum(image.n_blended for image in record.images) / record.n_tokens,
                       "agree": float(reading.sighting == stock_reading.sighting),
                       **{f"{name}_ms": record.latency_ms[name] for name in SECTIONS}})  # fmt: skip
         if reading.sighting != stock_reading.sighting and not first_change:
@@ -144,6 +145,7 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         "steps": metrics["steps"], "stopped": trajectory.stopped,
         "mean_reuse": statistics.mean(s["reuse"] for s in steps),
         "current_reuse": statistics.mean(s["current_reuse"] for s in steps),
+        "blended": statistics.mean(s["blended"] for s in steps),
         "agreement": statistics.mean(s["agree"] for s in steps),
         "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
         "decisions": len(steps), "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
@@ -221,6 +223,7 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             "sr_two_step": statistics.mean(double) if double else None,
             "mean_reuse": sum(r["mean_reuse"] * r["decisions"] for r in rows) / decisions,
             "current_reuse": sum(r["current_reuse"] * r["decisions"] for r in rows) / decisions,
+            "blended": sum(r["blended"] * r["decisions"] for r in rows) / decisions,
             "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
             # speedup: stock time ÷ the strategy's (higher is faster), as bench's and run --compare's.
             "speedup": sum(r["stock_ms"] for r in rows) / sum(r["step_ms"] for r in rows),

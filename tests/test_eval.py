@@ -18,12 +18,12 @@ from freqcache_hf.cli.app import app
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, reason="needs the sim extra")
 
 EPISODE_FIELDS = {"type", "strategy", "split", "level", "index", "seed", "instruction", "two_step", "success", "spl",
-                  "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "agreement", "step_ms", "stock_ms",
-                  "decisions", "path", "history", "first_change", "stage_ms"}  # fmt: skip
+                  "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "blended", "agreement", "step_ms",
+                  "stock_ms", "decisions", "path", "history", "first_change", "stage_ms"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
-                  "current_reuse", "agreement", "speedup", "delta_sr", "delta_sr_ci", "mcnemar_p", "changed_episodes",
-                  "first_change_decision", "first_change_depth", "first_change_sources", "stock_ms", "step_ms",
-                  "stage_ms"}  # fmt: skip
+                  "current_reuse", "blended", "agreement", "speedup", "delta_sr", "delta_sr_ci", "mcnemar_p",
+                  "changed_episodes", "first_change_decision", "first_change_depth", "first_change_sources", "stock_ms",
+                  "step_ms", "stage_ms"}  # fmt: skip
 TIMINGS = {"step_ms", "stock_ms", "speedup", "stage_ms"}
 
 

@@ -37,6 +37,11 @@ class CacheConfig:
             once the chain reaches the bound they are recomputed at every later step) or
             ``"prompt"`` (everything from the first approximate position, so depths start again
             at 0: more reuse, and more changed answers on the closed loop; docs/default-preset.md).
+        blend_share: correct the reused K/V computed in another context, as CacheBlend does
+            (:func:`freqcache_hf.kv.engine.blend_prefill`): every reused position after the exact
+            prefix runs through the first layer, and this share of them, those whose second
+            layer's K/V moved most, through every layer. None: off (reused K/V are used as they
+            are); 0: the second layer's K/V corrected, nothing recomputed in full; 1: full compute.
         reuse_history: move images seen earlier in the session to their new position (off: only
             the exact prefix and the current frame are reused).
         max_text_edit: text may change by this many tokens beside an image without a restart
@@ -49,6 +54,7 @@ class CacheConfig:
     location: Location = "device"
     max_depth: int | None = 8
     depth_action: DepthAction = "image"
+    blend_share: float | None = None
     reuse_history: bool = True
     max_text_edit: int = 16
     max_vision_frames: int = 256
@@ -62,6 +68,8 @@ class CacheConfig:
             value = getattr(self, name)
             if value is not None and value < low:
                 raise ValueError(f"cache setting {name} must be at least {low}, got {value}")
+        if self.blend_share is not None and not 0.0 <= self.blend_share <= 1.0:
+            raise ValueError(f"cache setting blend_share must be between 0 and 1, got {self.blend_share}")
 
     def replace(self, settings: Mapping[str, object]) -> CacheConfig:
         """A copy with ``settings`` applied, every name and value checked."""

@@ -14,6 +14,11 @@ which computes its logits and decodes as usual from the cache this engine fills)
    nothing here. In the last layer only K/V are needed (nothing reads that layer's output for
    these positions), so its attention and MLP are skipped, for full and partial prefill alike.
 
+3. ``blend_prefill`` (the cache setting ``blend_share``): reused K/V computed in another prompt's
+   context corrected as CacheBlend does (Yao et al. 2024). Those positions run through the first
+   layer beside the recomputed ones, so their second layer's K/V are this prompt's; the share of
+   them whose second-layer K/V moved most go through every later layer as well.
+
 ``run_layers`` is that layer loop; InternVLA-N1's latent pass calls it with the last layer in, on
 a few positions appended to a cached sequence.
 
@@ -25,6 +30,7 @@ function ``rotary(like, positions) -> (cos, sin)`` (see ``freqcache_hf.models.ba
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -166,35 +172,97 @@ def run_layers(
     rows: torch.Tensor,
     buffers: KV,
     return_hidden: bool = False,
+    start: int = 0,
+    stop: int | None = None,
 ) -> torch.Tensor:
-    """Positions ``rows`` ``(R,)`` (sorted) through every decoder layer over ``buffers``.
+    """Positions ``rows`` ``(R,)`` (sorted) through decoder layers ``start .. stop - 1`` (every
+    layer by default) over ``buffers``.
 
-    ``hidden`` ``(1, R, hidden)`` are their input embeddings and ``positions`` ``(3, R)`` their
-    M-RoPE positions; their K/V are written into ``buffers`` at ``rows``, and each attends to
-    every buffer index up to its own. With ``return_hidden`` the final norm's output ``(1, R,
-    hidden)`` is returned, as the model's last hidden state; without it (a prefill, whose
-    outputs nothing reads) the last layer stops once its K/V are written, skipping its attention
-    and MLP, and what is returned is that layer's input."""
+    ``hidden`` ``(1, R, hidden)`` are their inputs to layer ``start`` and ``positions`` ``(3, R)``
+    their M-RoPE positions; their K/V are written into ``buffers`` at ``rows``, and each attends
+    to every buffer index up to its own. What is returned is the input to layer ``stop`` when
+    the run stops early; else, with ``return_hidden``, the final norm's output ``(1, R, hidden)``
+    (the model's last hidden state); without it (a prefill, whose outputs nothing reads) the last
+    layer stops once its K/V are written, skipping its attention and MLP, and what is returned is
+    that layer's input."""
     text_model = decoder.text_model
     length = buffers[0][0].shape[2]
     cos, sin = decoder.rotary(hidden, positions)
     mask = causal_mask(rows, length)
     last = len(text_model.layers) - 1
+    stop = len(text_model.layers) if stop is None else stop
 
-    for index, layer in enumerate(text_model.layers):
+    for index in range(start, stop):
+        layer = text_model.layers[index]
         attn = layer.self_attn
         keys, values = buffers[index]
         normed = layer.input_layernorm(hidden)
-        shape = (1, rows.numel(), -1, attn.head_dim)
-        keys[:, :, rows] = rotate(attn.k_proj(normed).view(shape).transpose(1, 2), cos, sin)
-        values[:, :, rows] = attn.v_proj(normed).view(shape).transpose(1, 2)
+        keys[:, :, rows], values[:, :, rows] = layer_kv(layer, normed, cos, sin)
         if index == last and not return_hidden:
             return hidden  # only this layer's K/V are read later (by the last prompt token and the decode)
+        shape = (1, rows.numel(), -1, attn.head_dim)
         query_states = rotate(attn.q_proj(normed).view(shape).transpose(1, 2), cos, sin)
         # The layer's own scaling (Transformers 5 keeps it as attn.scaling; 4.51 uses 1/sqrt(d) inline).
         hidden = hidden + attn.o_proj(attend(query_states, keys, values, mask, getattr(attn, "scaling", None)))
         hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))
-    return text_model.norm(hidden)
+    return hidden if stop <= last or not return_hidden else text_model.norm(hidden)
+
+
+def layer_kv(
+    layer: torch.nn.Module, normed: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A decoder layer's keys (after RoPE) and values ``(1, kv_heads, R, head_dim)`` of ``R``
+    positions whose normed inputs are ``normed`` ``(1, R, hidden)``."""
+    attn = layer.self_attn
+    shape = (1, normed.shape[1], -1, attn.head_dim)
+    keys = rotate(attn.k_proj(normed).view(shape).transpose(1, 2), cos, sin)
+    return keys, attn.v_proj(normed).view(shape).transpose(1, 2)
+
+
+def blend_prefill(
+    decoder: Decoder,
+    inputs_embeds: torch.Tensor,
+    positions: torch.Tensor,
+    recompute: torch.Tensor,
+    approximate: torch.Tensor,
+    buffers: KV,
+    share: float,
+) -> torch.Tensor:
+    """``partial_prefill`` that also corrects the reused K/V computed in another context
+    (CacheBlend's selective recompute, Yao et al. 2024).
+
+    The ``approximate`` positions ``(A,)`` (sorted; reused, but not in the exact prefix) run
+    through the first layer with the recomputed ones, so their second layer's K/V are computed
+    fresh in this prompt's context (their first layer's K/V need no context and are exact after
+    re-rotation; they are written fresh too). The ``ceil(share * A)`` of them whose second-layer
+    K/V moved most from the reused ones (squared distance over heads, keys and values) are then
+    recomputed through every later layer with the recomputed positions; the others keep their
+    reused K/V from the third layer on. ``share`` 1 is a full prefill.
+
+    Returns:
+        The approximate positions recomputed in full ``(S,)``, sorted.
+    """
+    layers = decoder.text_model.layers
+    if approximate.numel() == 0 or len(layers) < 2:  # nothing to correct, or no layer past the first
+        everything = torch.cat([recompute, approximate]).sort().values
+        partial_prefill(decoder, inputs_embeds, positions, everything, buffers)
+        return approximate
+    rows = torch.cat([recompute, approximate]).sort().values
+    hidden = run_layers(decoder, inputs_embeds[:, rows], positions[:, rows], rows, buffers, stop=1)
+    at = torch.searchsorted(rows, approximate)
+    keys, values = buffers[1]
+    cos, sin = decoder.rotary(hidden, positions[:, approximate])
+    fresh_keys, fresh_values = layer_kv(layers[1], layers[1].input_layernorm(hidden[:, at]), cos, sin)
+    deviation = (fresh_keys - keys[:, :, approximate]).float().pow(2).sum(dim=(0, 1, 3))
+    deviation += (fresh_values - values[:, :, approximate]).float().pow(2).sum(dim=(0, 1, 3))
+    keys[:, :, approximate], values[:, :, approximate] = fresh_keys, fresh_values
+    n_selected = math.ceil(share * approximate.numel())
+    selected = approximate[deviation.topk(n_selected).indices].sort().values
+    keep = torch.isin(rows, recompute) | torch.isin(rows, selected)
+    if bool(keep.any()):
+        kept = rows[keep]
+        run_layers(decoder, hidden[:, keep], positions[:, kept], kept, buffers, start=1)
+    return selected
 
 
 def first_layer_kv(text_model: torch.nn.Module, inputs: torch.Tensor) -> torch.Tensor:

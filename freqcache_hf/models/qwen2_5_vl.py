@@ -83,6 +83,7 @@ DEFAULT_SESSION = "default"
 FLUSHED = "flushed"  # the strategy saw a scene cut
 BY_STRATEGY = "strategy"  # the strategy did not pick them (not aligned, an edge, past the budget)
 AGE_BOUND = "age bound"  # their reuse would pass the strategy's max_reuse_age
+BLENDED = "blend"  # reused, then recomputed in full by the blend (the cache setting blend_share)
 FOLLOW_UP = "follow-up turn"  # new in a turn that continues the last prompt (computed, nothing planned)
 
 
@@ -437,6 +438,8 @@ class FreqCacheController(CacheSettings):
         for k in step.stored:
             taken[layout.images[k].start : layout.images[k].end] = True
         step.recompute = torch.nonzero(~taken).flatten()
+        if self.config.blend_share is not None:  # every reuse after the exact prefix, for the blend
+            step.approximate = match.n_exact + torch.nonzero(taken[match.n_exact :]).flatten()
 
     def _restarted(self, session: Session, step: _Step, reason: str) -> _Step:
         """``step`` planned again with nothing reused (a restart for ``reason``)."""
@@ -567,6 +570,8 @@ class FreqCacheController(CacheSettings):
         layout = step.layout
         needed = torch.zeros(layout.length, dtype=torch.bool, device=step.recompute.device)
         needed[step.recompute] = True
+        if step.approximate is not None:  # the blend runs them through the first layer
+            needed[step.approximate] = True
         checks = self.strategy.checks
         if checks is not None and checks.needs_features:  # the checks read the current view's
             needed[layout.images[-1].start : layout.images[-1].end] = True
@@ -653,11 +658,23 @@ class FreqCacheController(CacheSettings):
             from torch.utils.flop_counter import FlopCounterMode
 
             with FlopCounterMode(display=False) as counter:
-                engine.partial_prefill(decoder, inputs_embeds, positions, step.recompute, buffers)
+                self._run_prefill(decoder, inputs_embeds, positions, step, buffers)
             self._prefill_flops = counter.get_total_flops()
         else:
-            engine.partial_prefill(decoder, inputs_embeds, positions, step.recompute, buffers)
+            self._run_prefill(decoder, inputs_embeds, positions, step, buffers)
         return buffers
+
+    def _run_prefill(
+        self, decoder: engine.Decoder, embeds: torch.Tensor, positions: torch.Tensor, step: _Step, buffers: engine.KV
+    ) -> None:
+        """The recomputed positions through the decoder; with ``blend_share`` set, the reused
+        positions after the exact prefix blended in (``step.blended``: those recomputed in full)."""
+        if step.approximate is None:
+            engine.partial_prefill(decoder, embeds, positions, step.recompute, buffers)
+            return
+        step.blended = engine.blend_prefill(
+            decoder, embeds, positions, step.recompute, step.approximate, buffers, self.config.blend_share
+        )
 
     def _decode(self, step: _Step, buffers: engine.KV, kwargs: dict[str, Any]) -> tuple[Any, Any]:
         """Stage 7, decode: the stock ``generate`` from the filled cache; it computes the last
@@ -698,6 +715,8 @@ class FreqCacheController(CacheSettings):
         """The step's record: what was reused, from where, why the rest was not, and the time."""
         layout, match = step.layout, step.match
         images = _image_records(layout, match, step.plan, step.computed, session.depth)
+        if step.approximate is not None:
+            _count_blended(images, layout, step.approximate, step.blended)
         current = images[-1]
         return StepRecord(
             step=session.steps,
@@ -705,7 +724,7 @@ class FreqCacheController(CacheSettings):
             strategy=self.strategy_name,
             n_tokens=layout.n_visual,
             n_reused=sum(record.n_reused for record in images),
-            n_recomputed=int(step.recompute.numel()),
+            n_recomputed=int(step.recompute.numel()) + (0 if step.blended is None else int(step.blended.numel())),
             n_prefix_reused=match.n_exact,
             n_prompt=layout.length,
             full_recompute=match.restart,
@@ -744,6 +763,8 @@ class _Step:
     features: dict[int, torch.Tensor] = field(default_factory=dict)  # vision features by image index
     computed: list[bool] = field(default_factory=list)  # images that went through the vision tower
     inputs: torch.Tensor | None = None  # the current view's inputs behind its K/V (with the checks on)
+    approximate: torch.Tensor | None = None  # reused positions after the exact prefix (with the blend on)
+    blended: torch.Tensor | None = None  # those of them the blend recomputed in full
     margin: float | None = None  # the first answer token's logit margin (with the margin check on)
     full_next: bool = False  # the margin check asks the next step to run in full
 
@@ -929,6 +950,20 @@ def _image_records(
         record.vision_cached = not computed[index]
         records.append(record)
     return records
+
+
+def _count_blended(
+    images: list[ImageRecord], layout: PromptLayout, approximate: torch.Tensor, blended: torch.Tensor
+) -> None:
+    """The blend in each image's record: its reused tokens after the exact prefix (their first
+    two layers' K/V computed fresh) in ``n_blended``, those recomputed in full no longer reused."""
+    for record, span in zip(images, layout.images, strict=True):
+        n_recomputed = int(((blended >= span.start) & (blended < span.end)).sum())
+        n_approximate = int(((approximate >= span.start) & (approximate < span.end)).sum())
+        record.n_reused -= n_recomputed
+        record.n_blended = n_approximate - n_recomputed
+        if n_recomputed:
+            record.recomputed[BLENDED] = n_recomputed
 
 
 def _strategy_record(plan: TokenPlan, n_tokens: int) -> ImageRecord:

@@ -31,7 +31,7 @@ class CacheSettings:
     def configure(self, **settings: Any) -> CacheConfig:
         """Change the KV engine's settings (see :class:`~freqcache_hf.kv.config.CacheConfig`:
         the frame store's ``max_bytes`` and ``location``, ``max_depth``, ``depth_action``,
-        ``reuse_history``, ``max_text_edit``, ``max_vision_frames``) for every session. An
+        ``blend_share``, ``reuse_history``, ``max_text_edit``, ``max_vision_frames``) for every session. An
         unknown name or a bad value raises FreqCacheError and changes nothing."""
         try:
             self.config = self.config.replace(settings)
@@ -53,6 +53,7 @@ class CacheSettings:
     location = _setting("location")
     max_depth = _setting("max_depth")
     depth_action = _setting("depth_action")
+    blend_share = _setting("blend_share")
     reuse_history = _setting("reuse_history")
     max_text_edit = _setting("max_text_edit")
     max_vision_frames = _setting("max_vision_frames")

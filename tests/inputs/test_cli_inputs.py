@@ -196,6 +196,7 @@ def test_miniworld_says_nothing_about_multisampling(rendering):
      (["none", "a=freqcache", "a=visual"], {}, "two arms are labelled 'a'"),
      (["none", "d2=freqcache"], {"d2.max_depth": -1}, "max_depth must be at least 0"),
      (["none", "img=freqcache"], {"img.depth_action": "frame"}, "depth_action must be one of"),
+     (["none", "b=freqcache"], {"b.blend_share": 2}, "blend_share must be between 0 and 1"),
      (["none", "x=fast"], {}, "unknown strategy 'fast'"),
      (["none", "stock=none"], {}, "the stock arm takes no label")],
 )  # fmt: skip
