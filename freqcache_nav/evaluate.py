@@ -223,7 +223,8 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             "sr_two_step": statistics.mean(double) if double else None,
             "mean_reuse": sum(r["mean_reuse"] * r["decisions"] for r in rows) / decisions,
             "current_reuse": sum(r["current_reuse"] * r["decisions"] for r in rows) / decisions,
-            "blended": sum(r["blended"] * r["decisions"] for r in rows) / decisions,
+            # Episode records written before the blend (merge_eval reads old files) have no "blended".
+            "blended": sum(r.get("blended", 0.0) * r["decisions"] for r in rows) / decisions,
             "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
             # speedup: stock time ÷ the strategy's (higher is faster), as bench's and run --compare's.
             "speedup": sum(r["stock_ms"] for r in rows) / sum(r["step_ms"] for r in rows),

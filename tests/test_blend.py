@@ -11,7 +11,7 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
 from freqcache_hf.kv.config import CacheConfig
-from freqcache_hf.kv.engine import Decoder, blend_prefill
+from freqcache_hf.kv.engine import Decoder, blend_first_layer, blend_rest, most_deviating
 from freqcache_hf.models.backends import backend
 from freqcache_hf.prompts import InternNavPrompts
 
@@ -118,7 +118,9 @@ def test_the_positions_whose_second_layer_moved_most_are_recomputed(deep):
             values[:, :, 7] -= 3.0
         recompute, approximate = torch.arange(0, 3), torch.arange(3, length)
         decoder = Decoder(text_model, functools.partial(backend().rotary, stock_model))
-        selected = blend_prefill(decoder, embeds, positions, recompute, approximate, buffers, 1 / approximate.numel())
+        blend = blend_first_layer(decoder, embeds, positions, recompute, approximate, buffers)
+        selected = most_deviating(approximate, blend.deviation, 1 / approximate.numel())
+        blend_rest(decoder, blend, recompute, selected, buffers)
     assert selected.tolist() == [7]
     for (keys, values), (stock_keys, stock_values) in zip(buffers, stock, strict=True):
         torch.testing.assert_close(keys, stock_keys, atol=1e-5, rtol=1e-4)

@@ -38,7 +38,7 @@ class CacheConfig:
             ``"prompt"`` (everything from the first approximate position, so depths start again
             at 0: more reuse, and more changed answers on the closed loop; docs/default-preset.md).
         blend_share: correct the reused K/V computed in another context, as CacheBlend does
-            (:func:`freqcache_hf.kv.engine.blend_prefill`): every reused position after the exact
+            (:func:`freqcache_hf.kv.engine.blend_first_layer`): every reused position after the exact
             prefix runs through the first layer, and this share of them, those whose second
             layer's K/V moved most, through every layer. None: off (reused K/V are used as they
             are); 0: the second layer's K/V corrected, nothing recomputed in full; 1: full compute.

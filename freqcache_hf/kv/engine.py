@@ -14,7 +14,8 @@ which computes its logits and decodes as usual from the cache this engine fills)
    nothing here. In the last layer only K/V are needed (nothing reads that layer's output for
    these positions), so its attention and MLP are skipped, for full and partial prefill alike.
 
-3. ``blend_prefill`` (the cache setting ``blend_share``): reused K/V computed in another prompt's
+3. the blend (the cache setting ``blend_share``: ``blend_first_layer``, ``most_deviating``,
+   ``blend_rest``): reused K/V computed in another prompt's
    context corrected as CacheBlend does (Yao et al. 2024). Those positions run through the first
    layer beside the recomputed ones, so their second layer's K/V are this prompt's; the share of
    them whose second-layer K/V moved most go through every later layer as well.
@@ -165,6 +166,28 @@ def partial_prefill(
     run_layers(decoder, inputs_embeds[:, recompute], positions[:, recompute], recompute, buffers)
 
 
+class Rows(NamedTuple):
+    """The prompt indices ``(R,)`` (sorted) that go through a layer, with their rotation and
+    causal mask over the ``L`` buffer positions."""
+
+    index: torch.Tensor
+    cos: torch.Tensor
+    sin: torch.Tensor
+    mask: torch.Tensor
+
+    @classmethod
+    def at(
+        cls, decoder: Decoder, like: torch.Tensor, positions: torch.Tensor, index: torch.Tensor, length: int
+    ) -> Rows:
+        """``index`` whose M-RoPE positions are ``positions`` ``(3, R)``, over ``length`` positions."""
+        cos, sin = decoder.rotary(like, positions)
+        return cls(index, cos, sin, causal_mask(index, length))
+
+    def subset(self, keep: torch.Tensor) -> Rows:
+        """The rows where ``keep`` ``(R,)`` is true."""
+        return Rows(self.index[keep], self.cos[:, keep], self.sin[:, keep], self.mask[:, :, keep])
+
+
 def run_layers(
     decoder: Decoder,
     hidden: torch.Tensor,
@@ -172,40 +195,41 @@ def run_layers(
     rows: torch.Tensor,
     buffers: KV,
     return_hidden: bool = False,
-    start: int = 0,
-    stop: int | None = None,
 ) -> torch.Tensor:
-    """Positions ``rows`` ``(R,)`` (sorted) through decoder layers ``start .. stop - 1`` (every
-    layer by default) over ``buffers``.
+    """Positions ``rows`` ``(R,)`` (sorted) through every decoder layer over ``buffers``.
 
-    ``hidden`` ``(1, R, hidden)`` are their inputs to layer ``start`` and ``positions`` ``(3, R)``
-    their M-RoPE positions; their K/V are written into ``buffers`` at ``rows``, and each attends
-    to every buffer index up to its own. What is returned is the input to layer ``stop`` when
-    the run stops early; else, with ``return_hidden``, the final norm's output ``(1, R, hidden)``
-    (the model's last hidden state); without it (a prefill, whose outputs nothing reads) the last
-    layer stops once its K/V are written, skipping its attention and MLP, and what is returned is
-    that layer's input."""
+    ``hidden`` ``(1, R, hidden)`` are their input embeddings and ``positions`` ``(3, R)`` their
+    M-RoPE positions; their K/V are written into ``buffers`` at ``rows``, and each attends to
+    every buffer index up to its own. With ``return_hidden`` the final norm's output ``(1, R,
+    hidden)`` is returned, as the model's last hidden state; without it (a prefill, whose
+    outputs nothing reads) the last layer stops once its K/V are written, skipping its attention
+    and MLP, and what is returned is that layer's input."""
     text_model = decoder.text_model
-    length = buffers[0][0].shape[2]
-    cos, sin = decoder.rotary(hidden, positions)
-    mask = causal_mask(rows, length)
+    through = Rows.at(decoder, hidden, positions, rows, buffers[0][0].shape[2])
     last = len(text_model.layers) - 1
-    stop = len(text_model.layers) if stop is None else stop
+    for index, layer in enumerate(text_model.layers):
+        # Only the last layer's K/V are read later (by the last prompt token and the decode).
+        hidden = layer_forward(layer, hidden, through, buffers[index], kv_only=index == last and not return_hidden)
+    return text_model.norm(hidden) if return_hidden else hidden
 
-    for index in range(start, stop):
-        layer = text_model.layers[index]
-        attn = layer.self_attn
-        keys, values = buffers[index]
-        normed = layer.input_layernorm(hidden)
-        keys[:, :, rows], values[:, :, rows] = layer_kv(layer, normed, cos, sin)
-        if index == last and not return_hidden:
-            return hidden  # only this layer's K/V are read later (by the last prompt token and the decode)
-        shape = (1, rows.numel(), -1, attn.head_dim)
-        query_states = rotate(attn.q_proj(normed).view(shape).transpose(1, 2), cos, sin)
-        # The layer's own scaling (Transformers 5 keeps it as attn.scaling; 4.51 uses 1/sqrt(d) inline).
-        hidden = hidden + attn.o_proj(attend(query_states, keys, values, mask, getattr(attn, "scaling", None)))
-        hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))
-    return hidden if stop <= last or not return_hidden else text_model.norm(hidden)
+
+def layer_forward(
+    layer: torch.nn.Module, hidden: torch.Tensor, rows: Rows, kv: tuple[torch.Tensor, torch.Tensor], kv_only: bool
+) -> torch.Tensor:
+    """One decoder layer for ``rows``: their K/V written into the layer's buffers ``kv`` at
+    ``rows.index``, then attention over the buffers and the MLP; the layer's output ``(1, R,
+    hidden)``, or with ``kv_only`` its input once the K/V are written."""
+    attn = layer.self_attn
+    keys, values = kv
+    normed = layer.input_layernorm(hidden)
+    keys[:, :, rows.index], values[:, :, rows.index] = layer_kv(layer, normed, rows.cos, rows.sin)
+    if kv_only:
+        return hidden
+    shape = (1, rows.index.numel(), -1, attn.head_dim)
+    query_states = rotate(attn.q_proj(normed).view(shape).transpose(1, 2), rows.cos, rows.sin)
+    # The layer's own scaling (Transformers 5 keeps it as attn.scaling; 4.51 uses 1/sqrt(d) inline).
+    hidden = hidden + attn.o_proj(attend(query_states, keys, values, rows.mask, getattr(attn, "scaling", None)))
+    return hidden + layer.mlp(layer.post_attention_layernorm(hidden))
 
 
 def layer_kv(
@@ -219,50 +243,65 @@ def layer_kv(
     return keys, attn.v_proj(normed).view(shape).transpose(1, 2)
 
 
-def blend_prefill(
+# --- the blend (the cache setting blend_share): selection apart from the compute it steers -----
+
+
+class Blend(NamedTuple):
+    """The blend after the first layer: the rows that went through it (recomputed and
+    approximate), their second layer's input, and each approximate position's second-layer
+    K/V deviation from the reused K/V ``(A,)``."""
+
+    rows: Rows
+    hidden: torch.Tensor
+    deviation: torch.Tensor
+
+
+def blend_first_layer(
     decoder: Decoder,
     inputs_embeds: torch.Tensor,
     positions: torch.Tensor,
     recompute: torch.Tensor,
     approximate: torch.Tensor,
     buffers: KV,
-    share: float,
-) -> torch.Tensor:
-    """``partial_prefill`` that also corrects the reused K/V computed in another context
-    (CacheBlend's selective recompute, Yao et al. 2024).
-
-    The ``approximate`` positions ``(A,)`` (sorted; reused, but not in the exact prefix) run
-    through the first layer with the recomputed ones, so their second layer's K/V are computed
-    fresh in this prompt's context (their first layer's K/V need no context and are exact after
-    re-rotation; they are written fresh too). The ``ceil(share * A)`` of them whose second-layer
-    K/V moved most from the reused ones (squared distance over heads, keys and values) are then
-    recomputed through every later layer with the recomputed positions; the others keep their
-    reused K/V from the third layer on. ``share`` 1 is a full prefill.
-
-    Returns:
-        The approximate positions recomputed in full ``(S,)``, sorted.
-    """
+) -> Blend:
+    """The first step of CacheBlend's selective recompute (Yao et al. 2024) on ``partial_prefill``'s
+    inputs: the recomputed positions and the ``approximate`` ones ``(A,)`` (sorted; reused, but
+    not in the exact prefix, so computed in another prompt's context) run through the first layer
+    together (the approximate ones' first-layer K/V need no context and are exact after the
+    re-rotation; they are written fresh too); then the approximate positions' second-layer K/V,
+    this prompt's, replace the reused ones, and how far they moved (squared distance over heads,
+    keys and values) is each one's deviation. The model needs a second layer."""
+    rows_index = torch.cat([recompute, approximate]).sort().values
+    rows = Rows.at(decoder, inputs_embeds, positions[:, rows_index], rows_index, buffers[0][0].shape[2])
     layers = decoder.text_model.layers
-    if approximate.numel() == 0 or len(layers) < 2:  # nothing to correct, or no layer past the first
-        everything = torch.cat([recompute, approximate]).sort().values
-        partial_prefill(decoder, inputs_embeds, positions, everything, buffers)
-        return approximate
-    rows = torch.cat([recompute, approximate]).sort().values
-    hidden = run_layers(decoder, inputs_embeds[:, rows], positions[:, rows], rows, buffers, stop=1)
-    at = torch.searchsorted(rows, approximate)
+    hidden = layer_forward(layers[0], inputs_embeds[:, rows_index], rows, buffers[0], kv_only=False)
+    at = torch.searchsorted(rows_index, approximate)
     keys, values = buffers[1]
-    cos, sin = decoder.rotary(hidden, positions[:, approximate])
-    fresh_keys, fresh_values = layer_kv(layers[1], layers[1].input_layernorm(hidden[:, at]), cos, sin)
+    fresh_keys, fresh_values = layer_kv(layers[1], layers[1].input_layernorm(hidden[:, at]), rows.cos[:, at],
+                                        rows.sin[:, at])  # fmt: skip
     deviation = (fresh_keys - keys[:, :, approximate]).float().pow(2).sum(dim=(0, 1, 3))
     deviation += (fresh_values - values[:, :, approximate]).float().pow(2).sum(dim=(0, 1, 3))
     keys[:, :, approximate], values[:, :, approximate] = fresh_keys, fresh_values
+    return Blend(rows, hidden, deviation)
+
+
+def most_deviating(approximate: torch.Tensor, deviation: torch.Tensor, share: float) -> torch.Tensor:
+    """The ``ceil(share * A)`` of the approximate positions ``(A,)`` of largest ``deviation``, sorted."""
     n_selected = math.ceil(share * approximate.numel())
-    selected = approximate[deviation.topk(n_selected).indices].sort().values
-    keep = torch.isin(rows, recompute) | torch.isin(rows, selected)
-    if bool(keep.any()):
-        kept = rows[keep]
-        run_layers(decoder, hidden[:, keep], positions[:, kept], kept, buffers, start=1)
-    return selected
+    return approximate[deviation.topk(n_selected).indices].sort().values
+
+
+def blend_rest(decoder: Decoder, blend: Blend, recompute: torch.Tensor, selected: torch.Tensor, buffers: KV) -> None:
+    """The recomputed positions and the ``selected`` approximate ones through the layers after
+    the first (the second layer's K/V written again, the same values); the other approximate
+    positions keep their reused K/V from the third layer on."""
+    keep = torch.isin(blend.rows.index, recompute) | torch.isin(blend.rows.index, selected)
+    if not bool(keep.any()):
+        return
+    rows, hidden = blend.rows.subset(keep), blend.hidden[:, keep]
+    layers = decoder.text_model.layers
+    for index in range(1, len(layers)):
+        hidden = layer_forward(layers[index], hidden, rows, buffers[index], kv_only=index == len(layers) - 1)
 
 
 def first_layer_kv(text_model: torch.nn.Module, inputs: torch.Tensor) -> torch.Tensor:

@@ -672,9 +672,14 @@ class FreqCacheController(CacheSettings):
         if step.approximate is None:
             engine.partial_prefill(decoder, embeds, positions, step.recompute, buffers)
             return
-        step.blended = engine.blend_prefill(
-            decoder, embeds, positions, step.recompute, step.approximate, buffers, self.config.blend_share
-        )
+        if not step.approximate.numel() or len(decoder.text_model.layers) < 2:  # one layer: a blend is full compute
+            step.blended = step.approximate
+            everything = torch.cat([step.recompute, step.approximate]).sort().values
+            engine.partial_prefill(decoder, embeds, positions, everything, buffers)
+            return
+        blend = engine.blend_first_layer(decoder, embeds, positions, step.recompute, step.approximate, buffers)
+        step.blended = engine.most_deviating(step.approximate, blend.deviation, self.config.blend_share)
+        engine.blend_rest(decoder, blend, step.recompute, step.blended, buffers)
 
     def _decode(self, step: _Step, buffers: engine.KV, kwargs: dict[str, Any]) -> tuple[Any, Any]:
         """Stage 7, decode: the stock ``generate`` from the filled cache; it computes the last
