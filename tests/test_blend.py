@@ -76,6 +76,17 @@ def test_share_1_recomputes_every_reuse_after_the_exact_prefix_and_equals_stock(
     assert blended > 0  # moved frames were found, then recomputed by the blend
 
 
+def test_share_1_equals_stock_on_a_deeper_model(frames, deep, policy_model_dir):
+    stock_model, processor = deep
+    model = load(policy_model_dir, blend_share=1.0)
+    for inputs in episode(processor, frames, 4):
+        got = model.generate(**inputs, **GEN)
+        expected = stock_model.generate(**inputs, **GEN)
+        assert torch.equal(got.sequences, expected.sequences)
+        assert max((a - b).abs().max().item() for a, b in zip(got.logits, expected.logits, strict=True)) < 1e-4
+    assert model.freqcache.last_step.recomputed.get("blend", 0) > 0
+
+
 def test_share_0_makes_the_first_two_layers_exact_and_reuses_the_rest(frames, deep, policy_model_dir):
     # Every position's first layer K/V are exact; the blend computes the second layer's of the
     # reused positions in this prompt, so they are exact too; from the third layer on the reused

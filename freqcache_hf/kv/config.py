@@ -42,6 +42,9 @@ class CacheConfig:
             prefix runs through the first layer, and this share of them, those whose second
             layer's K/V moved most, through every layer. None: off (reused K/V are used as they
             are); 0: the second layer's K/V corrected, nothing recomputed in full; 1: full compute.
+            Depths (``max_depth``) count every blended position as reused, so the bound stays
+            conservative. Off by default: at 8 history frames it changed as many answers
+            (docs/default-preset.md, section 11).
         reuse_history: move images seen earlier in the session to their new position (off: only
             the exact prefix and the current frame are reused).
         max_text_edit: text may change by this many tokens beside an image without a restart

@@ -566,7 +566,8 @@ class FreqCacheController(CacheSettings):
 
         The vision tower sees each image alone, so a frame's features do not depend on the rest
         of the prompt: they are kept per session (up to ``max_vision_frames``, least recently
-        used dropped) and computed once. An image whose tokens all reuse K/V needs none."""
+        used dropped) and computed once. An image whose tokens all reuse K/V needs none, unless
+        the blend (``blend_share``) runs them through the first layer."""
         layout = step.layout
         needed = torch.zeros(layout.length, dtype=torch.bool, device=step.recompute.device)
         needed[step.recompute] = True
@@ -629,7 +630,8 @@ class FreqCacheController(CacheSettings):
         checks = self.strategy.checks
         if checks is None or checks.min_answer_margin is None or step.margin is None:
             return False
-        recomputed = step.layout.input_ids[step.recompute] == self.model.config.image_token_id
+        computed = step.recompute if step.blended is None else torch.cat([step.recompute, step.blended])
+        recomputed = step.layout.input_ids[computed] == self.model.config.image_token_id
         n_reused = step.layout.n_visual - int(recomputed.sum())
         return n_reused > 0 and step.margin < checks.min_answer_margin
 
