@@ -630,8 +630,7 @@ class FreqCacheController(CacheSettings):
         checks = self.strategy.checks
         if checks is None or checks.min_answer_margin is None or step.margin is None:
             return False
-        computed = step.recompute if step.blended is None else torch.cat([step.recompute, step.blended])
-        recomputed = step.layout.input_ids[computed] == self.model.config.image_token_id
+        recomputed = step.layout.input_ids[step.computed_in_full] == self.model.config.image_token_id
         n_reused = step.layout.n_visual - int(recomputed.sum())
         return n_reused > 0 and step.margin < checks.min_answer_margin
 
@@ -731,7 +730,7 @@ class FreqCacheController(CacheSettings):
             strategy=self.strategy_name,
             n_tokens=layout.n_visual,
             n_reused=sum(record.n_reused for record in images),
-            n_recomputed=int(step.recompute.numel()) + (0 if step.blended is None else int(step.blended.numel())),
+            n_recomputed=int(step.computed_in_full.numel()),
             n_prefix_reused=match.n_exact,
             n_prompt=layout.length,
             full_recompute=match.restart,
@@ -774,6 +773,12 @@ class _Step:
     blended: torch.Tensor | None = None  # those of them the blend recomputed in full
     margin: float | None = None  # the first answer token's logit margin (with the margin check on)
     full_next: bool = False  # the margin check asks the next step to run in full
+
+    @property
+    def computed_in_full(self) -> torch.Tensor:
+        """The prefill positions that went through every decoder layer: the recomputed ones and
+        those the blend recomputed in full."""
+        return self.recompute if self.blended is None else torch.cat([self.recompute, self.blended])
 
 
 @dataclass
