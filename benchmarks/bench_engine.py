@@ -24,7 +24,7 @@ import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
-from freqcache_hf.checkpoints import save_tiny_model
+from freqcache_hf.checkpoints import random_weight_settings, save_tiny_model
 from freqcache_hf.cli.checks import RunError, parse_settings
 from freqcache_hf.testing import OfficeWalk
 from freqcache_hf.timing import timed_call
@@ -72,7 +72,9 @@ def main() -> None:
     stock = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir).to(device).eval()
     fast = (
         Qwen2_5_VLForConditionalGeneration.from_pretrained(
-            model_dir, cache_strategy="freqcache", freqcache_config=settings
+            model_dir,
+            cache_strategy="freqcache",
+            freqcache_config=settings if args.model else random_weight_settings("freqcache", settings),
         )
         .to(device)
         .eval()

@@ -17,7 +17,8 @@ are 4 tokens long (a trained policy answers in a few tokens; random weights woul
 max_new_tokens). Stock's stages are timed apart too: the vision tower over the prompt's images,
 `generate` of one token (vision, prefill and the first token's logits; less vision: the prefill),
 and the rest of the 4-token `generate` (the decode). `--max-depth N` bounds how approximate reused
-K/V may get (`freqcache_hf.kv.depth`), in both FreqCache arms.
+K/V may get (`freqcache_hf.kv.depth`), in both FreqCache arms. The margin check is off: random
+weights tie on nearly every answer token (`freqcache_hf.checkpoints.random_weight_settings`).
 
 Prints per-step figures, then over steps 2.. and the look-down turns: mean reuse of visual
 tokens, median speed-up against stock, token agreement with stock, images by source; the latent
@@ -38,6 +39,7 @@ import torch
 from transformers import AutoProcessor
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.backends import backend
 from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.prompts import InternNavPrompts
@@ -114,7 +116,7 @@ def main() -> None:
         "--max-depth",
         type=int,
         default=None,
-        help="the depth bound (default: none, unlike the engine's 8: docs/ report it unbounded)",
+        help="the depth bound (default: none, as the engine's)",
     )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
@@ -123,8 +125,9 @@ def main() -> None:
     model_dir = save_tiny_internvla(Path(tempfile.mkdtemp()) / "mini", size="mini", n_query=args.n_query)
     processor = AutoProcessor.from_pretrained(model_dir)
     model = InternVLAN1Shaped.from_pretrained(model_dir).to(device).eval()
-    arms = {"on": make_controller(model, "freqcache", None, model_dir),
-            "off": make_controller(model, "freqcache", None, model_dir)}  # fmt: skip
+    settings = random_weight_settings("freqcache", None)  # random weights: the margin check off
+    arms = {"on": make_controller(model, "freqcache", settings, model_dir),
+            "off": make_controller(model, "freqcache", settings, model_dir)}  # fmt: skip
     arms["off"].configure(max_bytes=0, max_depth=args.max_depth)
     arms["on"].configure(max_depth=args.max_depth)
     walk = OfficeWalk()

@@ -24,7 +24,7 @@ import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
-from freqcache_hf.checkpoints import save_tiny_model
+from freqcache_hf.checkpoints import random_weight_settings, save_tiny_model
 from freqcache_hf.prompts import InternNavPrompts
 from freqcache_hf.testing import OfficeWalk
 
@@ -50,7 +50,9 @@ def main() -> None:
 
     model_dir = save_tiny_model(Path(tempfile.mkdtemp()) / "mini", size="mini", seed=0)
     processor = AutoProcessor.from_pretrained(model_dir)
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, cache_strategy="freqcache").eval()
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        model_dir, cache_strategy="freqcache", freqcache_config=random_weight_settings("freqcache", None)
+    ).eval()
     budget = int(args.store_mb * 2**20)
     model.freqcache.configure(max_bytes=budget)
     walk = OfficeWalk()

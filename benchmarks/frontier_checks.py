@@ -30,17 +30,18 @@ from PIL import Image, ImageDraw
 from freqcache_hf.cli.plot import COLOURS, HEIGHT, MARGIN, WIDTH, _axes
 from freqcache_hf.cli.plot import font as plot_font
 
-OPEN = {"alpha_min": 0.5, "alpha_max": 0.9}
+OPEN = {"alpha_min": 0.5, "alpha_max": 0.9, "min_answer_margin": None}  # one gate at a time decides
 LOOSE = {**OPEN, "token_change_max": 0.3}
+FIRST = {"margin_tokens": 1}  # these points read the first answer token alone, as measured
 CURVES: dict[str, dict[str, dict[str, Any]]] = {
     "default": {"default": {}},
     "pixel gate": {f"px{round(t * 100):02d}": {**OPEN, "token_change_max": t} for t in (0.08, 0.16, 0.3)},
     "embedding": {f"cos{round(c * 100)}": {**LOOSE, "min_feature_cosine": c} for c in (0.95, 0.97, 0.99)},
     "kv deviation": {f"kv{round(s * 100)}": {**LOOSE, "kv_recompute_share": s} for s in (0.25, 0.5)},
-    "margin": {f"m{m}": {**LOOSE, "min_answer_margin": m} for m in (1, 2, 4)},
-    "margin next": {"m2next": {**LOOSE, "min_answer_margin": 2, "margin_action": "next"}},
-    "embedding+margin": {"cos97m1": {**LOOSE, "min_feature_cosine": 0.97, "min_answer_margin": 1},
-                         "cos95m2": {**LOOSE, "min_feature_cosine": 0.95, "min_answer_margin": 2}},
+    "margin": {f"m{m}": {**LOOSE, **FIRST, "min_answer_margin": m} for m in (1, 2, 4)},
+    "margin next": {"m2next": {**LOOSE, **FIRST, "min_answer_margin": 2, "margin_action": "next"}},
+    "embedding+margin": {"cos97m1": {**LOOSE, **FIRST, "min_feature_cosine": 0.97, "min_answer_margin": 1},
+                         "cos95m2": {**LOOSE, **FIRST, "min_feature_cosine": 0.95, "min_answer_margin": 2}},
 }  # fmt: skip
 
 

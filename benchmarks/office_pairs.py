@@ -21,7 +21,7 @@ from bench_engine import build_prompt
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
-from freqcache_hf.checkpoints import save_tiny_model
+from freqcache_hf.checkpoints import random_weight_settings, save_tiny_model
 from freqcache_hf.testing import OfficeWalk
 
 OPENED = {"alpha_min": 0.5, "alpha_max": 0.9, "token_change_max": 0.3, "min_feature_cosine": None}
@@ -45,7 +45,7 @@ def main() -> None:
         pairs = [(i, i + gap) for i in range(0, len(walk) - gap, step)][: args.pairs]
         for name, settings in ARMS.items():
             model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-                model_dir, cache_strategy="freqcache", freqcache_config=settings
+                model_dir, cache_strategy="freqcache", freqcache_config=random_weight_settings("freqcache", settings)
             ).eval()
             shares = []
             for first, second in pairs:

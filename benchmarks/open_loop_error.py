@@ -7,7 +7,8 @@ its prompt and history count); every arm then answers the same prompts in order,
 per episode, so no arm's own answers steer what it sees. Printed per arm: the share of answers
 equal to stock's (the changed ones split into a cell against ``none``, the
 neighbouring cell, a cell further off), the mean absolute change of the first answer token's log-odds ("a cell"
-against ``none``), and the mean reuse. ``--arms`` maps a label to settings of the ``freqcache``
+against ``none``), the mean reuse and the share of steps the margin check computed again in
+full. ``--arms`` maps a label to settings of the ``freqcache``
 strategy and the KV engine (``{"hb0": {"fixed_alpha": 0, "max_depth": null, "blend_share": 0}}``).
 """
 
@@ -18,6 +19,7 @@ import json
 
 import torch
 
+from freqcache_hf.selection.checks import LOW_MARGIN
 from freqcache_nav.bundled import DEFAULT_POLICY
 from freqcache_nav.evaluate import EvalRun, load
 from freqcache_nav.pilot import Pilot, PilotSettings
@@ -28,10 +30,10 @@ from freqcache_nav.world import TOKEN_GRID, world
 
 ARMS = {
     "default": {},
-    "unbounded": {"max_depth": None},
-    "blend 0": {"max_depth": None, "blend_share": 0.0},
-    "blend 0.5": {"max_depth": None, "blend_share": 0.5},
-    "blend 1": {"max_depth": None, "blend_share": 1.0},
+    "no margin check": {"min_answer_margin": None},
+    "bound 8, no check": {"max_depth": 8, "min_answer_margin": None},  # the default before section 12
+    "blend 0, no check": {"blend_share": 0.0, "min_answer_margin": None},
+    "blend 1": {"blend_share": 1.0},
 }
 
 
@@ -72,7 +74,8 @@ def main() -> None:
     run = EvalRun(DEFAULT_POLICY, {"none": ("none", {}), **{name: ("freqcache", s) for name, s in arms.items()}},
                   split="val", prompt=prompt, history=history)  # fmt: skip
     loaded = load(run)
-    totals = {name: {"steps": 0, "agree": 0, "change": 0.0, "reuse": 0.0, **dict.fromkeys(KINDS, 0)} for name in arms}
+    zero = {"steps": 0, "agree": 0, "change": 0.0, "reuse": 0.0, "full": 0, **dict.fromkeys(KINDS, 0)}
+    totals = {name: dict(zero) for name in arms}
     for index in (int(i) for i in args.episodes.split(",")):
         prompts = stock_prompts(loaded, index)
         for name, controller in loaded.controllers.items():
@@ -86,13 +89,15 @@ def main() -> None:
                     total[change_kind(got.sighting, stock.sighting)] += 1
                 total["change"] += abs(got.log_odds - stock.log_odds)
                 total["reuse"] += controller.last_step.reuse_ratio
+                total["full"] += LOW_MARGIN in controller.last_step.recomputed
     print(f"val episodes {args.episodes}, history {history}")
-    print(f"{'arm':<20} {'steps':>5} {'agree':>6} {'none':>5} {'next':>5} {'far':>5} {'|Δ log-odds|':>13} {'reuse':>6}")
+    print(f"{'arm':<20} {'steps':>5} {'agree':>6} {'none':>5} {'next':>5} {'far':>5} {'|Δ log-odds|':>13} "
+          f"{'reuse':>6} {'in full':>7}")  # fmt: skip
     for name, total in totals.items():
         n = total["steps"]
         kinds = " ".join(f"{total[kind]:>5}" for kind in KINDS)
         print(f"{name:<20} {n:>5} {total['agree'] / n:>6.3f} {kinds} {total['change'] / n:>13.4f} "
-              f"{total['reuse'] / n:>6.3f}")  # fmt: skip
+              f"{total['reuse'] / n:>6.3f} {total['full'] / n:>7.3f}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from freqcache_hf.cli.checks import Arm, RunError, check_output_dir, parse_arms
+from freqcache_hf.cli.checks import RANDOM_WEIGHTS_NOTE, Arm, RunError, check_output_dir, parse_arms
 from freqcache_hf.cli.runner import (
     DEFAULT_RESIZE,
     RunOptions,
@@ -85,6 +85,19 @@ def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float
     return {"kl": max(kl, 0.0), "agreement": agreement, "hidden_cosine": cosine}
 
 
+def margin_off_on_random_weights(arms: dict[str, Arm], log: Callable[[str], None]) -> None:
+    """The arms' settings for the embedded random checkpoint (``random_weight_settings``), said once."""
+    from freqcache_hf.checkpoints import random_weight_settings
+
+    changed = False
+    for arm in arms.values():
+        settings = random_weight_settings(arm.strategy, arm.settings)
+        changed |= settings is not arm.settings
+        arm.settings = dict(settings)
+    if changed:
+        log(RANDOM_WEIGHTS_NOTE)
+
+
 def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, Any]:
     """Run the benchmark and write JSON, CSV and PNG into ``options.out_dir``; return the results."""
     from freqcache_hf.cli.frames import open_source
@@ -92,6 +105,8 @@ def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, An
     from freqcache_hf.timing import timed_call
 
     run_options, arms = options.check()
+    if options.model is None:
+        margin_off_on_random_weights(arms, log)
     names = list(arms)
     source = open_source(options.source, log)
     log(f"input: {source.description}")

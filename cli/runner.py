@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from freqcache_hf.cli.checks import (
+    RANDOM_WEIGHTS_NOTE,
     RunError,
     check_answer_length,
     check_checkpoint,
@@ -107,12 +108,17 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     import torch
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
+    from freqcache_hf.checkpoints import random_weight_settings
     from freqcache_hf.errors import FreqCacheError, checkpoint_error
     from freqcache_hf.models.backends import backend
 
     if options.model is None:
         path = default_model_dir()
         log(f"model: the embedded {DEFAULT_SIZE} random Qwen2.5-VL checkpoint ({path})")
+        settings = random_weight_settings(options.strategy, options.settings)
+        if settings is not options.settings:
+            log(RANDOM_WEIGHTS_NOTE)
+            options.settings = settings
     else:
         path = options.model
     check_answer_length(path, options.max_new_tokens)

@@ -11,7 +11,7 @@ under 5.27 and the other way round, through exactly the ``from_pretrained`` path
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,16 @@ from transformers import GenerationConfig, Qwen2_5_VLConfig, Qwen2_5_VLForCondit
 
 from freqcache_hf.models.pixels import CLIP_MEAN, CLIP_STD
 
-__all__ = ["QWEN25VL_CHAT_TEMPLATE", "SIZES", "SPECIAL_TOKENS", "save_checkpoint", "save_tiny_model"]
+__all__ = [
+    "QWEN25VL_CHAT_TEMPLATE",
+    "SIZES",
+    "SPECIAL_TOKENS",
+    "random_weight_settings",
+    "save_checkpoint",
+    "save_tiny_model",
+]
+
+MARGIN_SETTINGS = ("min_answer_margin", "margin_action", "margin_tokens")
 
 # Qwen2.5-VL's special tokens, in the order (and hence relative id order) of the real tokenizer (151643...).
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -381,3 +390,22 @@ def save_checkpoint(
     _write_json(out / "chat_template.json", {"chat_template": QWEN25VL_CHAT_TEMPLATE})
     (out / "chat_template.jinja").write_text(QWEN25VL_CHAT_TEMPLATE)
     return out
+
+
+def random_weight_settings(strategy: str, settings: Any) -> Any:
+    """A strategy's settings (a mapping or None) for a random-weight checkpoint: the margin check
+    off where the strategy's preset has it on and no margin setting was given, since random
+    weights put a near tie on nearly every answer token and the check would compute every
+    reusing step twice; ``settings`` itself where nothing changes (a ``FrequencyConfig`` too)."""
+    from freqcache_hf.frequency import FrequencyConfig
+    from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, strategy_setting_names
+
+    if settings is not None and not isinstance(settings, Mapping):
+        return settings
+    if strategy == NO_STRATEGY or "min_answer_margin" not in strategy_setting_names(strategy):
+        return settings
+    if FrequencyConfig.preset(STRATEGIES[strategy].preset).min_answer_margin is None:
+        return settings
+    if any(name in (settings or {}) for name in MARGIN_SETTINGS):
+        return settings
+    return {**(settings or {}), "min_answer_margin": None}

@@ -87,8 +87,8 @@ class StepRecord:
         latency_ms: ``analysis`` (FreqCache's own work before the model runs: image identities,
             prompt matching, the strategy's plan), ``vision``, ``prefill``, ``decode``, ``total``.
         prefill_flops: the prefill's FLOPs, inside ``controller.counting_flops()`` (else None).
-        answer_margin: the first answer token's logit margin (top 1 less top 2), measured when
-            the strategy's margin check is on (else None).
+        answer_margin: the answer's logit margin (top 1 less top 2; the smallest over its first
+            ``margin_tokens`` tokens), measured when the strategy's margin check is on (else None).
     """
 
     step: int

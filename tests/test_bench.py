@@ -45,7 +45,8 @@ def test_bench_writes_its_outputs_for_every_strategy(tiny_model_dir, tmp_path):
     assert {"none", "freqcache", "freqcache-paper", "visual", "naive-freq", "freqcache-no-edge"} <= names
     for values in data["summary"]["strategies"].values():
         assert values["speedup"] > 0.0 and "latency_ratio" not in values  # one name, one meaning
-        assert 0.0 <= values["mean_reuse"] <= 1.0 and 0.0 < values["prefill_flops_ratio"] <= 1.0
+        # At most twice stock's FLOPs: the margin check (on random weights it fires) runs a step twice.
+        assert 0.0 <= values["mean_reuse"] <= 1.0 and 0.0 < values["prefill_flops_ratio"] <= 2.0
         assert values["kl_mean"] >= 0.0 and 0.0 <= values["token_agreement"] <= 1.0
     with (tmp_path / "out" / "bench.csv").open() as handle:
         assert {row["strategy"] for row in csv.DictReader(handle)} == names
@@ -103,9 +104,11 @@ def test_bench_rejects_an_unknown_strategy(tiny_model_dir, tmp_path):
 
 
 def test_bench_with_history_frames(tiny_model_dir, tmp_path):
+    # Random weights tie on nearly every answer token: the margin check off, so the reuse shows.
     options = BenchOptions(source=EXAMPLES, strategies=["none", "freqcache"], instruction="Go.",
                            model=Path(tiny_model_dir), max_steps=4, max_new_tokens=2, prompt_template="internvla-n1",
-                           history=8, resize=None, out_dir=tmp_path / "out")  # fmt: skip
+                           history=8, resize=None, out_dir=tmp_path / "out",
+                           settings={"min_answer_margin": None})  # fmt: skip
     run_bench(options, quiet)
     rows = [row for row in json.loads((tmp_path / "out" / "bench.json").read_text())["steps"]
             if row["strategy"] == "freqcache"]  # fmt: skip

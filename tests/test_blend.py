@@ -10,6 +10,7 @@ import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.engine import Decoder, blend_first_layer, blend_rest, most_deviating
 from freqcache_hf.models.backends import backend
@@ -20,7 +21,9 @@ GEN = {"max_new_tokens": 3, "do_sample": False, "output_logits": True, "return_d
 
 
 def load(model_dir, **cache):
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, cache_strategy="freqcache").eval()
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        model_dir, cache_strategy="freqcache", freqcache_config=random_weight_settings("freqcache", None)
+    ).eval()
     model.freqcache.configure(**cache)
     return model
 

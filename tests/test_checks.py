@@ -12,6 +12,7 @@ from PIL import Image
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.prompts import navigation_messages
 from freqcache_hf.selection import make_strategy
@@ -19,7 +20,13 @@ from freqcache_hf.selection.base import TokenPlan
 from freqcache_hf.selection.checks import answer_margin, deviation_check, feature_gate, kv_deviation
 
 # The frequency modules at their most permissive, so the checks decide: every aligned token reused.
-REUSE_ALL = {"token_change_max": 1.0, "fixed_alpha": 1.0, "edge_refresh": False, "min_feature_cosine": None}
+REUSE_ALL = {
+    "token_change_max": 1.0,
+    "fixed_alpha": 1.0,
+    "edge_refresh": False,
+    "min_feature_cosine": None,
+    "min_answer_margin": None,
+}
 
 
 def plan_of(mask: list[list[bool]], source: list[list[int]]) -> TokenPlan:
@@ -61,7 +68,9 @@ def test_the_answer_margin_is_over_the_tokens_left_possible():
         ({"kv_recompute_share": -0.1}, "kv_recompute_share is a share"),
         ({"min_answer_margin": -1}, "min_answer_margin is a logit margin"),
         ({"min_answer_margin": 1, "margin_action": "later"}, "margin_action"),
-        ({"margin_action": "next"}, "does not read margin_action: min_answer_margin is not set"),
+        ({"min_answer_margin": None, "margin_action": "next"}, "does not read margin_action: min_answer_margin is"),
+        ({"min_answer_margin": 1, "margin_tokens": 0}, "margin_tokens is a count of answer tokens"),
+        ({"min_answer_margin": None, "margin_tokens": 1}, "does not read margin_tokens: min_answer_margin is not"),
     ],
 )
 def test_bad_check_settings_are_refused_in_one_line(settings, message):
@@ -70,11 +79,13 @@ def test_bad_check_settings_are_refused_in_one_line(settings, message):
     assert "\n" not in str(caught.value)
 
 
-def test_the_paper_preset_has_no_check_and_the_default_the_embedding_check():
+def test_the_paper_preset_has_no_check_and_the_default_the_embedding_and_margin_checks():
     paper, default = FrequencyConfig.paper(), FrequencyConfig.default()
     assert paper.min_feature_cosine is None and paper.kv_recompute_share == 0 and paper.min_answer_margin is None
     assert default.min_feature_cosine == 0.99  # chosen on 45 val episodes (docs/default-preset.md)
-    assert default.kv_recompute_share == 0 and default.min_answer_margin is None
+    assert default.kv_recompute_share == 0
+    # chosen on 60 val episodes at 8 history frames (docs/default-preset.md, section 12)
+    assert (default.min_answer_margin, default.margin_tokens, default.margin_action) == (0.15, 2, "now")
 
 
 def walk(tiny_model_dir, processor, frames, steps: int, settings: dict, paint: bool = False) -> tuple[list, list]:
@@ -144,6 +155,39 @@ def test_a_low_margin_step_is_recomputed_in_full_and_equals_stock(tiny_model_dir
         assert record.answer_margin is not None
     _, never = walk(tiny_model_dir, processor, frames, 2, {**REUSE_ALL, "min_answer_margin": 0.0})
     assert never[1].n_reused == never[1].n_tokens  # a margin is never below 0
+
+
+@pytest.mark.parametrize("n_tokens", [1, 2, 3])
+def test_the_margin_is_the_smallest_of_the_first_answer_tokens(tiny_model_dir, processor, frames, stock_model,
+                                                                n_tokens):  # fmt: skip
+    _, records = walk(tiny_model_dir, processor, frames, 1, {"min_answer_margin": 0.0, "margin_tokens": n_tokens})
+    text = processor.apply_chat_template(navigation_messages("Wait here.", "qwen"), add_generation_prompt=True)
+    still = np.asarray(frames.image(0)).copy()
+    still[0, 0, 0] = 0
+    inputs = processor(text=[text], images=[Image.fromarray(still)], return_tensors="pt")
+    output = stock_model.generate(**inputs, max_new_tokens=3, do_sample=False, output_scores=True,
+                                  return_dict_in_generate=True)  # fmt: skip
+    margins = [answer_margin(scores) for scores in output.scores]
+    assert margins[1] < margins[0]  # the second token is the nearer tie here, so reading it shows
+    assert records[0].answer_margin == pytest.approx(min(margins[:n_tokens]), abs=1e-4)
+
+
+@pytest.mark.parametrize("action", ["now", "next"])
+def test_a_streamer_is_refused_where_the_margin_check_may_decode_twice(tiny_model_dir, processor, frames, action):
+    from transformers import TextStreamer
+
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config={"margin_action": action}
+    ).eval()
+    text = processor.apply_chat_template(navigation_messages("Wait here.", "qwen"), add_generation_prompt=True)
+    inputs = processor(text=[text], images=[frames.image(0)], return_tensors="pt")
+    streamer = TextStreamer(processor.tokenizer)
+    if action == "now":
+        with pytest.raises(FreqCacheError, match="a streamer would print two answers"):
+            model.generate(**inputs, max_new_tokens=2, streamer=streamer)
+    else:
+        model.generate(**inputs, max_new_tokens=2, streamer=streamer)
+        assert model.freqcache.last_step is not None
 
 
 def test_a_low_margin_with_next_recomputes_the_following_step(tiny_model_dir, processor, frames):

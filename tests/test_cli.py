@@ -20,6 +20,10 @@ STEP_FIELDS = {"type", "step", "frame", "session", "strategy", "flushed", "shift
                "n_tokens", "n_candidates", "n_reused", "reuse_ratio", "n_recomputed", "n_prefix_reused", "n_prompt",
                "full_recompute", "follow_up", "images", "latency_ms", "output"}  # fmt: skip
 
+# The tiny checkpoint's random weights tie on nearly every answer token, so the default's margin
+# check would compute every reusing step twice: the tests of reuse records switch it off.
+NO_MARGIN_CHECK = ("--set", "min_answer_margin=null")
+
 
 @pytest.fixture()
 def runner() -> CliRunner:
@@ -46,7 +50,7 @@ def json_records(text: str) -> list[dict]:
 def test_happy_path_on_the_example_folder(runner, tiny_model_dir, tmp_path):
     out = tmp_path / "run.jsonl"
     result = invoke(runner, tiny_model_dir, EXAMPLES, "-i", "Walk to the door.", "--max-steps", 3, "--json", out,
-                    "--compare", "--save-masks", tmp_path / "masks")  # fmt: skip
+                    "--compare", "--save-masks", tmp_path / "masks", *NO_MARGIN_CHECK)  # fmt: skip
     assert result.exit_code == 0, result.stderr
     assert "freqcache run" in result.stdout and "reused/N" in result.stdout and "mean reuse" in result.stdout
     records = json_records(out.read_text())
@@ -97,7 +101,7 @@ def test_stride_and_strategy_none(runner, tiny_model_dir, tmp_path):
 
 def test_history_frames_in_the_json_records(runner, tiny_model_dir, tmp_path):
     result = invoke(runner, tiny_model_dir, frames_folder(tmp_path, 4), "-i", "Go.", "--format", "json",
-                    "--prompt-template", "internvla-n1", "--history", 8)  # fmt: skip
+                    "--prompt-template", "internvla-n1", "--history", 8, *NO_MARGIN_CHECK)  # fmt: skip
     assert result.exit_code == 0, result.stderr
     steps = [r for r in json_records(result.stdout) if r["type"] == "step"]
     assert [len(r["images"]) for r in steps] == [1, 2, 3, 4]
@@ -255,8 +259,33 @@ def test_default_model_is_built_once_without_network(runner, tmp_path, monkeypat
     assert result.exit_code == 0, result.stderr
     built = tmp_path / "home" / "mini-seed0" / "config.json"
     assert built.is_file() and "embedded mini" in result.stderr
+    assert "the margin check is off (random weights" in result.stderr
     stamp = built.stat().st_mtime_ns
-    assert runner.invoke(app, args).exit_code == 0 and built.stat().st_mtime_ns == stamp
+    again = runner.invoke(app, [*args, "--set", "min_answer_margin=0.15"])
+    assert again.exit_code == 0 and built.stat().st_mtime_ns == stamp
+    assert "the margin check is off" not in again.stderr
+
+
+@pytest.mark.parametrize(
+    ("strategy", "settings", "margin"),
+    [
+        ("freqcache", {}, None),  # random weights: off
+        ("freqcache-no-edge", {"max_depth": 2}, None),  # an ablation of the default preset too
+        ("freqcache", {"margin_tokens": 1}, "unchanged"),  # a margin setting given: as given
+        ("freqcache", {"min_answer_margin": 0.5}, "unchanged"),
+        ("freqcache-paper", {}, "unchanged"),  # the paper preset has no margin check
+        ("visual", {}, "unchanged"),  # a strategy without the check
+        ("none", {}, "unchanged"),
+    ],
+)
+def test_the_margin_check_is_off_on_random_weights_unless_set(strategy, settings, margin):
+    from freqcache_hf.checkpoints import random_weight_settings
+
+    got = random_weight_settings(strategy, settings)
+    if margin == "unchanged":
+        assert got is settings
+    else:
+        assert got == {**settings, "min_answer_margin": None}
 
 
 # --- bad input: one line, exit code 2, before the model loads ----------------------------------

@@ -11,6 +11,7 @@ import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.kv import rotate
 from freqcache_hf.models.backends import backend
 from freqcache_hf.testing import stock_kv
@@ -29,7 +30,7 @@ def prompt(processor, image, instruction=INSTRUCTION):
 
 def load(tiny_model_dir, config=None, strategy="freqcache"):
     return Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        tiny_model_dir, cache_strategy=strategy, freqcache_config=config
+        tiny_model_dir, cache_strategy=strategy, freqcache_config=random_weight_settings(strategy, config)
     ).eval()
 
 

@@ -33,9 +33,10 @@ def records(path) -> list[dict]:
 
 def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, rendering):
     out = tmp_path / "figures"
+    # Random weights tie on nearly every answer token: the margin check off, so reuse shows.
     result = CliRunner().invoke(app, ["eval", "--model", policy_model_dir, "--episodes", "2", "--max-steps", "3",
                                       "--split", "val", "--seed", "5", "--json", str(tmp_path / "eval.jsonl"),
-                                      "--out", str(out)])  # fmt: skip
+                                      "--out", str(out), "--set", "min_answer_margin=null"])  # fmt: skip
     assert result.exit_code == 0, result.stderr
     rows = records(tmp_path / "eval.jsonl")
     episodes = [r for r in rows if r["type"] == "episode"]

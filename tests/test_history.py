@@ -7,6 +7,7 @@ import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.backends import backend
 from freqcache_hf.prompts import navigation_messages, sample_history
 from freqcache_hf.testing import stock_kv
@@ -29,7 +30,7 @@ def episode_inputs(processor, frames, steps: int, max_history: int = 3, stride: 
 
 def load(tiny_model_dir, config=None):
     return Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        tiny_model_dir, cache_strategy="freqcache", freqcache_config=config
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config=random_weight_settings("freqcache", config)
     ).eval()
 
 

@@ -11,6 +11,7 @@ import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.backends import backend
 from freqcache_hf.prompts import InternNavPrompts, internnav_messages
 
@@ -25,7 +26,10 @@ INTERNNAV_GEN = {
 
 def load(tiny_model_dir, config=None, **kwargs):
     return Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        tiny_model_dir, cache_strategy="freqcache", freqcache_config=config, **kwargs
+        tiny_model_dir,
+        cache_strategy="freqcache",
+        freqcache_config=random_weight_settings("freqcache", config),
+        **kwargs,
     ).eval()
 
 

@@ -7,6 +7,7 @@ import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.backends import backend
 from freqcache_hf.models.qwen2_5_vl import has_latent_pass
 from freqcache_hf.prompts import InternNavPrompts
@@ -28,7 +29,10 @@ def stock(internvla_dir):
 
 
 def load(internvla_dir, config=None):
-    return InternVLAN1Shaped.from_pretrained(internvla_dir, cache_strategy="freqcache", freqcache_config=config).eval()
+    settings = random_weight_settings("freqcache", config)
+    return InternVLAN1Shaped.from_pretrained(
+        internvla_dir, cache_strategy="freqcache", freqcache_config=settings
+    ).eval()
 
 
 def steps(internvla_dir, frames, n: int):

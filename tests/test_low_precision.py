@@ -8,6 +8,7 @@ import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.backends import backend
 from freqcache_hf.prompts import InternNavPrompts
 from freqcache_hf.testing import stock_kv
@@ -19,6 +20,9 @@ LAST_MOVE = 98  # 98 % 5 == 3: see messages_with_a_moving_image
 # The largest relative error of a key after one rotation in the dtype (measured: bf16 0.6-1.3 %,
 # fp16 0.1-0.2 %); moved step by step from the last prompt, 98 moves reach 20 % and 2.4 %.
 ONE_ROTATION = {torch.bfloat16: 0.02, torch.float16: 0.005}
+
+
+RANDOM_WEIGHTS = random_weight_settings("freqcache", None)
 
 
 def load(tiny_model_dir, dtype, **kwargs):
@@ -39,7 +43,7 @@ def relative_error(got: torch.Tensor, expected: torch.Tensor) -> float:
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_with_nothing_approximated_the_tokens_are_stocks(tiny_model_dir, processor, frames, dtype):
     stock = load(tiny_model_dir, dtype)
-    model = load(tiny_model_dir, dtype, cache_strategy="freqcache")
+    model = load(tiny_model_dir, dtype, cache_strategy="freqcache", freqcache_config=RANDOM_WEIGHTS)
     model.freqcache.configure_store(max_depth=0)  # the exact prefix only
     prompts = InternNavPrompts(INSTRUCTION, num_history=3, seed=0)
     for t in range(5):
@@ -66,7 +70,7 @@ def test_a_moved_image_keeps_its_keys_through_a_hundred_moves(tiny_model_dir, pr
     # (where the image sits 2 words' tokens further than where its K/V were computed, not 1 as
     # after the first move: another rotation, not a repeat of a position seen before).
     stock = load(tiny_model_dir, dtype)
-    model = load(tiny_model_dir, dtype, cache_strategy="freqcache")
+    model = load(tiny_model_dir, dtype, cache_strategy="freqcache", freqcache_config=RANDOM_WEIGHTS)
     fixed = frames.image(33)
     errors = []
     for step in range(LAST_MOVE + 1):

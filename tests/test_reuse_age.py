@@ -12,6 +12,7 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
 from freqcache_hf import FreqCacheError
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.prompts import navigation_messages
 from freqcache_hf.selection.age import bound_reuse_age
@@ -56,7 +57,9 @@ def test_an_unbounded_default_and_the_setting_by_name():
 def static_scene_masks(frames, processor, tiny_model_dir, max_age: int | None, steps: int = 4) -> list[torch.Tensor]:
     """The current frame's reuse mask at each step of a robot standing still."""
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        tiny_model_dir, cache_strategy="freqcache", freqcache_config={"max_reuse_age": max_age}
+        tiny_model_dir,
+        cache_strategy="freqcache",
+        freqcache_config=random_weight_settings("freqcache", {"max_reuse_age": max_age}),
     ).eval()
     text = processor.apply_chat_template(navigation_messages("Wait here.", "qwen"), add_generation_prompt=True)
     still = np.asarray(frames.image(0)).copy()

@@ -8,6 +8,7 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
 from freqcache_hf import FreqCacheError
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.depth import fill_computed, reuse_allowed
 from freqcache_hf.kv.store import FrameStore
@@ -21,7 +22,7 @@ FRAME_TOKENS = 196  # the bundled frames at 392x392
 
 def load(tiny_model_dir, config=None, **store):
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        tiny_model_dir, cache_strategy="freqcache", freqcache_config=config
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config=random_weight_settings("freqcache", config)
     ).eval()
     if store:
         model.freqcache.configure_store(**store)
@@ -135,9 +136,9 @@ def test_depth_bound_0_approximates_nothing_and_equals_stock(frames, processor, 
         assert all(image.source == "exact" or image.n_reused == 0 for image in record.images)
 
 
-def test_the_default_bounds_depth_at_8(tiny_model_dir):
-    # Chosen on val at 8 history frames (docs/default-preset.md, section 9).
-    assert CacheConfig().max_depth == 8 and load(tiny_model_dir).freqcache.config.max_depth == 8
+def test_the_default_has_no_depth_bound(tiny_model_dir):
+    # Chosen on val at 8 history frames with the margin check on (docs/default-preset.md, section 12).
+    assert CacheConfig().max_depth is None and load(tiny_model_dir).freqcache.config.max_depth is None
 
 
 def test_the_depth_bound_holds_over_an_episode(frames, processor, tiny_model_dir):

@@ -79,8 +79,15 @@ class FrequencyConfig:
             the planned reuses, this share with the largest first-layer K/V deviation (new K/V
             against the cached ones' inputs through layer 0's projections) is recomputed.
         min_answer_margin: the margin check (Gated VLA-Cache; ``None``: off): a step that reused
-            visual tokens and whose first answer token's logit margin (top 1 less top 2, after
-            the call's logits processors) is below this is recomputed in full.
+            visual tokens from another context and whose answer margin (the smallest logit
+            margin, top 1 less top 2 after the call's own logits processors and before sampling's
+            temperature or top-k/top-p, of its first ``margin_tokens`` tokens) is below this is
+            recomputed in full. A margin is a log-probability ratio, so 0.1 means the
+            two likeliest tokens lie within 10 % of each other, whatever the model.
+        margin_tokens: how many of the answer's first tokens the margin check reads (1: the first
+            alone; 2, the default: a navigation answer's row and column, a near tie in either).
+            On by default at 0.15 over 2 tokens, chosen on 60 val episodes at 8 history frames
+            (docs/default-preset.md, section 12).
         margin_action: what the margin check does: ``now`` (the step again in full: its answer
             is full compute's) or ``next`` (the answer stands, the next step runs in full).
         preset_name: the preset the other fields started from (``default`` or ``paper``); not
@@ -116,8 +123,9 @@ class FrequencyConfig:
     max_reuse_age: int | None = None
     min_feature_cosine: float | None = 0.99
     kv_recompute_share: float = 0.0
-    min_answer_margin: float | None = None
+    min_answer_margin: float | None = 0.15
     margin_action: MarginAction = "now"
+    margin_tokens: int = 2
     preset_name: PresetName = "default"
 
     def __post_init__(self) -> None:
@@ -165,6 +173,8 @@ class FrequencyConfig:
             raise ValueError(f"min_answer_margin is a logit margin, 0 or more (or None: off), got {margin}")
         if self.margin_action not in ("now", "next"):
             raise ValueError(f"margin_action must be now or next, got {self.margin_action!r}")
+        if self.margin_tokens < 1:
+            raise ValueError(f"margin_tokens is a count of answer tokens, at least 1, got {self.margin_tokens}")
 
     @classmethod
     def paper(cls, **overrides: object) -> FrequencyConfig:
@@ -184,6 +194,7 @@ class FrequencyConfig:
             alpha_min=0.08,
             alpha_max=0.5,
             min_feature_cosine=None,  # the paper has no model-aware check
+            min_answer_margin=None,
             preset_name="paper",
         )
         values.update(overrides)
@@ -229,7 +240,7 @@ class FrequencyConfig:
             (self.window != "tukey", f"window is {self.window!r}", ("window_taper",)),
             (not self.migration, "migration is off", ("subpixel",)),
             (self.min_answer_margin is None, "min_answer_margin is not set (the margin check is off)",
-             ("margin_action",)),
+             ("margin_action", "margin_tokens")),
         ]  # fmt: skip
         return {name: reason for on, reason, names in switches if on for name in names}
 

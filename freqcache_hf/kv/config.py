@@ -31,7 +31,8 @@ class CacheConfig:
             then carried, from the last prompt's K/V).
         location: ``"device"`` (the store beside the model) or ``"host"`` (host memory, pinned on CUDA).
         max_depth: the deepest approximation a reused image or token may reach (see
-            :mod:`freqcache_hf.kv.depth`); past it, it is recomputed. None: no bound.
+            :mod:`freqcache_hf.kv.depth`); past it, it is recomputed. None, the default: no bound
+            (the strategy's margin check keeps the answers instead: docs/default-preset.md, section 12).
         depth_action: what a reuse past ``max_depth`` recomputes: ``"image"`` (that image, or
             those current-view tokens, alone: they come out as deep as what precedes them, so
             once the chain reaches the bound they are recomputed at every later step) or
@@ -55,7 +56,7 @@ class CacheConfig:
 
     max_bytes: int = DEFAULT_MAX_BYTES
     location: Location = "device"
-    max_depth: int | None = 8
+    max_depth: int | None = None
     depth_action: DepthAction = "image"
     blend_share: float | None = None
     reuse_history: bool = True

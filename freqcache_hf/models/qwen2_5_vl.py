@@ -359,6 +359,7 @@ class FreqCacheController(CacheSettings):
             return self._stock_generate(**request.model_inputs(), **kwargs)
 
         check_generation(self.model, kwargs, request.input_ids.shape[1])
+        self._check_streamer(kwargs)
         session = self._session(self._current)
         clock = Clock(request.input_ids.device)
         with clock.section("analysis"):  # everything FreqCache adds before the model runs
@@ -368,13 +369,29 @@ class FreqCacheController(CacheSettings):
         output, cache = self._compute(session, step, kwargs, clock)
         if self._low_margin(step):
             if self.strategy.checks.margin_action == "now":  # the step again, in full: full compute's answer
+                margin, flops = step.margin, self._prefill_flops
                 step = self._restarted(session, step, LOW_MARGIN)
                 output, cache = self._compute(session, step, kwargs, clock)
+                step.margin = margin  # the record keeps the margin that fired, and both prefills' FLOPs
+                if flops is not None:
+                    self._prefill_flops += flops
             else:
                 step.full_next = True
         self._remember(session, step, cache, output)
         session.record(self._step_record(session, step, clock))
         return output
+
+    def _check_streamer(self, kwargs: dict[str, Any]) -> None:
+        """Refuse a streamer where the margin check may decode a step twice (``now``): the
+        streamer would print the reused step's answer and then full compute's."""
+        checks = self.strategy.checks
+        if kwargs.get("streamer") is None or checks is None or checks.min_answer_margin is None:
+            return
+        if checks.margin_action == "now":
+            raise FreqCacheError(
+                "the margin check (margin_action 'now') may decode a step twice, so a streamer would print two "
+                "answers; set margin_action='next' or min_answer_margin=None to stream"
+            )
 
     def _compute(self, session: Session, step: _Step, kwargs: dict[str, Any], clock: Clock) -> tuple[Any, Any]:
         """The stages that run the model on a planned step: vision, checks, prefill, decode."""
@@ -625,14 +642,16 @@ class FreqCacheController(CacheSettings):
         return deviation
 
     def _low_margin(self, step: _Step) -> bool:
-        """Whether the margin check fires: on, visual tokens reused, the first answer token's
-        margin below ``min_answer_margin``."""
+        """Whether the margin check fires: on, visual tokens reused from another context (after
+        the exact prefix), the answer's margin (the smallest of its first ``margin_tokens``)
+        below ``min_answer_margin``."""
         checks = self.strategy.checks
         if checks is None or checks.min_answer_margin is None or step.margin is None:
             return False
-        recomputed = step.layout.input_ids[step.computed_in_full] == self.model.config.image_token_id
-        n_reused = step.layout.n_visual - int(recomputed.sum())
-        return n_reused > 0 and step.margin < checks.min_answer_margin
+        approximate = step.layout.input_ids == self.model.config.image_token_id
+        approximate[: step.match.n_exact] = False  # the exact prefix holds stock's own K/V
+        approximate[step.computed_in_full.to(approximate.device)] = False
+        return bool(approximate.any()) and step.margin < checks.min_answer_margin
 
     def _prefill(self, session: Session, step: _Step) -> engine.KV:
         """Stage 6, prefill: K/V of the prompt positions 0 .. L-2, reused ones gathered from the
@@ -691,11 +710,12 @@ class FreqCacheController(CacheSettings):
         checks = self.strategy.checks
         first: list[torch.Tensor] = []
         if checks is not None and checks.min_answer_margin is not None:  # the margin check reads the first scores
-            kwargs = {**kwargs, "logits_processor": _with_first_scores(kwargs.get("logits_processor"), first)}
+            keep = _FirstScores(first, checks.margin_tokens)
+            kwargs = {**kwargs, "logits_processor": _with_last(kwargs.get("logits_processor"), keep)}
         output = self._stock_generate(
             input_ids=input_ids, attention_mask=torch.ones_like(input_ids), **backend().generate_kwargs(cache), **kwargs
         )
-        step.margin = answer_margin(first[0]) if first else None
+        step.margin = min(answer_margin(scores) for scores in first) if first else None
         return output, cache
 
     def _remember(self, session: Session, step: _Step, cache: Any, output: Any) -> None:
@@ -771,7 +791,7 @@ class _Step:
     inputs: torch.Tensor | None = None  # the current view's inputs behind its K/V (with the checks on)
     approximate: torch.Tensor | None = None  # reused positions after the exact prefix (with the blend on)
     blended: torch.Tensor | None = None  # those of them the blend recomputed in full
-    margin: float | None = None  # the first answer token's logit margin (with the margin check on)
+    margin: float | None = None  # the answer's logit margin (with the margin check on: see _low_margin)
     full_next: bool = False  # the margin check asks the next step to run in full
 
     @property
@@ -872,23 +892,23 @@ def check_generation(model: Qwen2_5_VLForConditionalGeneration, kwargs: dict[str
 
 
 class _FirstScores:
-    """A logits processor that keeps the scores it is given first (the first answer token's,
-    after the processors before it) and changes nothing."""
+    """A logits processor that keeps the first ``n`` scores it is given (the first answer
+    tokens', after the processors before it) and changes nothing."""
 
-    def __init__(self, into: list[torch.Tensor]) -> None:
-        self.into = into
+    def __init__(self, into: list[torch.Tensor], n: int) -> None:
+        self.into, self.n = into, n
 
     def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
-        if not self.into:
+        if len(self.into) < self.n:
             self.into.append(scores.detach().clone())
         return scores
 
 
-def _with_first_scores(given: Any, into: list[torch.Tensor]) -> Any:
-    """The call's logits processors (a copy) with ``_FirstScores`` last."""
+def _with_last(given: Any, processor: Any) -> Any:
+    """The call's logits processors (a copy) with ``processor`` last."""
     from transformers import LogitsProcessorList
 
-    return LogitsProcessorList([*(given or []), _FirstScores(into)])
+    return LogitsProcessorList([*(given or []), processor])
 
 
 def _merged(given: FrequencyConfig | dict[str, object], more: dict[str, object]) -> dict[str, object]:

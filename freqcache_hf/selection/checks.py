@@ -9,8 +9,9 @@ controller computes and hands over, so selection stays apart from the compute th
 - ``deviation_check``: the first decoder layer's K/V of each token against the cached ones'
   (CacheBlend recomputes the tokens of highest deviation). At layer 0 a token's K/V depend on
   its input alone, so the controller gets them from two projections, without attention;
-- ``answer_margin``: the first answer token's logit margin, which the controller compares with
-  ``min_answer_margin`` after the decode (Gated VLA-Cache recomputes a low-margin step).
+- ``answer_margin``: an answer token's logit margin; the smallest of the first ``margin_tokens``
+  the controller compares with ``min_answer_margin`` after the decode (Gated VLA-Cache
+  recomputes a low-margin step).
 
 The reasons they give the tokens they take away are the step records' ``recomputed`` keys.
 """
@@ -39,11 +40,12 @@ class ModelChecks(NamedTuple):
     kv_recompute_share: float = 0.0
     min_answer_margin: float | None = None
     margin_action: str = "now"
+    margin_tokens: int = 2
 
     @classmethod
     def from_config(cls, config: FrequencyConfig) -> ModelChecks:
         return cls(config.min_feature_cosine, config.kv_recompute_share, config.min_answer_margin,
-                   config.margin_action)  # fmt: skip
+                   config.margin_action, config.margin_tokens)  # fmt: skip
 
     @property
     def needs_features(self) -> bool:
@@ -96,8 +98,8 @@ def deviation_check(plan: TokenPlan, deviation: torch.Tensor, share: float) -> T
 
 
 def answer_margin(scores: torch.Tensor) -> float:
-    """The first answer token's margin: its top score less the runner-up's, over the tokens the
-    logits processors left possible (``inf`` where one token is left)."""
+    """An answer token's margin: its top score less the runner-up's, over the tokens the logits
+    processors left possible (``inf`` where one token is left)."""
     finite = scores[0].float()
     finite = finite[torch.isfinite(finite)]
     if finite.numel() < 2:

@@ -1,7 +1,7 @@
 """Test and benchmark helpers: tiny random checkpoints, the office walk, stock references."""
 
-from freqcache_hf.checkpoints import save_tiny_model
+from freqcache_hf.checkpoints import random_weight_settings, save_tiny_model
 from freqcache_hf.testing.office import OfficeWalk, find_office_dir
 from freqcache_hf.testing.stock import stock_kv
 
-__all__ = ["OfficeWalk", "find_office_dir", "save_tiny_model", "stock_kv"]
+__all__ = ["OfficeWalk", "find_office_dir", "random_weight_settings", "save_tiny_model", "stock_kv"]

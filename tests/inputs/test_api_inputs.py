@@ -11,6 +11,7 @@ from transformers import AutoProcessor, GenerationConfig, Qwen2_5_VLForCondition
 
 import freqcache_hf  # noqa: F401
 from freqcache_hf import FreqCacheError
+from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.qwen2_5_vl import FreqCacheController
 from freqcache_hf.models.stock import StockController
 from freqcache_hf.prompts import InternNavPrompts
@@ -21,7 +22,7 @@ INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 
 def load(path, strategy="freqcache", config=None):
     return Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        path, cache_strategy=strategy, freqcache_config=config
+        path, cache_strategy=strategy, freqcache_config=random_weight_settings(strategy, config)
     ).eval()
 
 
@@ -220,7 +221,8 @@ def test_one_mapping_configures_strategy_and_cache_and_serialises(tiny_model_dir
     model.freqcache.configure(alpha_min=0.1, max_bytes=0)
     assert model.freqcache.strategy.config.alpha_min == 0.1 and model.freqcache.strategy.config.alpha_max == 0.7
     settings = json.loads(json.dumps(model.freqcache.settings()))
-    assert settings["strategy"] == {"alpha_max": 0.7, "alpha_min": 0.1} and settings["cache"]["max_bytes"] == 0
+    given = {"alpha_max": 0.7, "alpha_min": 0.1, "min_answer_margin": None}  # None (load's) goes through JSON too
+    assert settings["strategy"] == given and settings["cache"]["max_bytes"] == 0
     again = load(
         tiny_model_dir, strategy=settings["cache_strategy"], config={**settings["strategy"], **settings["cache"]}
     )
