@@ -2,8 +2,8 @@
 
 Every number that changes a reuse decision lives here. ``FrequencyConfig.paper()`` applies the
 paper's formulas and values literally; ``FrequencyConfig.default()`` holds the choices measured
-on the HoloLens office walk, with the budget, the pixel gate and the embedding check chosen by
-outcome on the navigation task's val episodes (see ``docs/default-preset.md`` for both).
+on the HoloLens office walk, with the budget, the pixel gate, the embedding check and the margin
+check chosen by outcome on the navigation task's val episodes (see ``docs/default-preset.md``).
 """
 
 from __future__ import annotations
