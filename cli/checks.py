@@ -192,7 +192,7 @@ class Arm:
 
 
 RANDOM_WEIGHTS_NOTE = (
-    "the margin check is off (random weights are near ties on every token, so it would compute every step "
+    "the margin check is off (random weights tie on nearly every token, so it would compute most steps "
     "twice; --set min_answer_margin=0.15 turns it on)"
 )
 
