@@ -157,19 +157,41 @@ def test_a_low_margin_step_is_recomputed_in_full_and_equals_stock(tiny_model_dir
     assert never[1].n_reused == never[1].n_tokens  # a margin is never below 0
 
 
+class TieTheSecondToken:
+    """A logits processor that makes the second answer token an exact tie (its runner-up given the
+    top score), so the second token's margin is 0 whatever the random weights."""
+
+    def __init__(self, prompt_length: int) -> None:
+        self.prompt_length = prompt_length
+
+    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+        if input_ids.shape[1] != self.prompt_length + 1:
+            return scores
+        top = torch.topk(scores, 2, dim=-1)
+        tied = scores.clone()
+        tied[0, top.indices[0, 1]] = top.values[0, 0]
+        return tied
+
+
 @pytest.mark.parametrize("n_tokens", [1, 2, 3])
 def test_the_margin_is_the_smallest_of_the_first_answer_tokens(tiny_model_dir, processor, frames, stock_model,
                                                                 n_tokens):  # fmt: skip
-    _, records = walk(tiny_model_dir, processor, frames, 1, {"min_answer_margin": 0.0, "margin_tokens": n_tokens})
+    from transformers import LogitsProcessorList
+
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir,
+        cache_strategy="freqcache",
+        freqcache_config={"min_answer_margin": 0.0, "margin_tokens": n_tokens},
+    ).eval()  # a margin is never below 0: the check reads, never fires
     text = processor.apply_chat_template(navigation_messages("Wait here.", "qwen"), add_generation_prompt=True)
-    still = np.asarray(frames.image(0)).copy()
-    still[0, 0, 0] = 0
-    inputs = processor(text=[text], images=[Image.fromarray(still)], return_tensors="pt")
-    output = stock_model.generate(**inputs, max_new_tokens=3, do_sample=False, output_scores=True,
-                                  return_dict_in_generate=True)  # fmt: skip
+    inputs = processor(text=[text], images=[frames.image(0)], return_tensors="pt")
+    gen = {"max_new_tokens": 3, "do_sample": False,
+           "logits_processor": LogitsProcessorList([TieTheSecondToken(inputs["input_ids"].shape[1])])}  # fmt: skip
+    output = stock_model.generate(**inputs, **gen, output_scores=True, return_dict_in_generate=True)
     margins = [answer_margin(scores) for scores in output.scores]
-    assert margins[1] < margins[0]  # the second token is the nearer tie here, so reading it shows
-    assert records[0].answer_margin == pytest.approx(min(margins[:n_tokens]), abs=1e-4)
+    assert margins[0] > 0 and margins[1] == 0  # the tie is in the second token alone
+    model.generate(**inputs, **gen)
+    assert model.freqcache.last_step.answer_margin == pytest.approx(min(margins[:n_tokens]), abs=1e-4)
 
 
 @pytest.mark.parametrize("action", ["now", "next"])
