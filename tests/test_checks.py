@@ -157,6 +157,27 @@ def test_a_low_margin_step_is_recomputed_in_full_and_equals_stock(tiny_model_dir
     assert never[1].n_reused == never[1].n_tokens  # a margin is never below 0
 
 
+def test_a_low_margin_step_keeps_its_exact_prefix_of_stock_kv(tiny_model_dir, processor, frames, stock_model):
+    """History prompts: the frame that stays first in the history is in the exact prefix. Once a
+    fired step has computed it as stock does (depth 0), the next fired step reuses it and
+    recomputes only what follows, and its answer is still stock's."""
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config={**REUSE_ALL, "min_answer_margin": 1e9}
+    ).eval()
+    images = [frames.image(3 * t) for t in range(3)]
+    for t in range(3):  # history [], [0], [0, 1]: frame 0 stays first once it is history
+        messages = navigation_messages("Go to the door.", "internvla-n1", n_history=t)
+        text = processor.apply_chat_template(messages, add_generation_prompt=True)
+        inputs = processor(text=[text], images=images[: t + 1], return_tensors="pt")
+        reused = model.generate(**inputs, max_new_tokens=3, do_sample=False)
+        assert torch.equal(reused, stock_model.generate(**inputs, max_new_tokens=3, do_sample=False))
+    record = model.freqcache.last_step
+    first, *others = record.images
+    assert (first.source, first.depth, first.n_reused) == ("exact", 0, first.n_tokens)  # stock's K/V since step 1
+    assert all(image.recomputed == {"low margin": image.n_tokens} for image in others)
+    assert record.n_reused == first.n_tokens
+
+
 class TieTheSecondToken:
     """A logits processor that makes the second answer token an exact tie (its runner-up given the
     top score), so the second token's margin is 0 whatever the random weights."""

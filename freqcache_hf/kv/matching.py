@@ -226,17 +226,18 @@ def match_prompt(
     return match
 
 
-def cut_to_exact_depth_0(match: Match, depth: torch.Tensor, new: PromptLayout) -> Match:
+def cut_to_exact_depth_0(match: Match, depth: torch.Tensor, new: PromptLayout, reason: str = DEPTH_BOUND) -> Match:
     """``match`` cut to the part of its exact prefix whose cached ``depth`` is 0 (moved back to
     the start of an image it would cut inside), with every image after the cut recomputed (its
-    miss ``DEPTH_BOUND`` unless it had another): the KV engine's ``depth_action="prompt"``, so
-    that depths start again at 0. A cut at 0 is a restart."""
+    miss ``reason`` unless it had another). Depth-0 K/V are stock's own, so what follows the cut
+    is computed as full compute computes it: the KV engine's ``depth_action="prompt"`` (reason
+    ``DEPTH_BOUND``) and the margin check's second pass. A cut at 0 is a restart for ``reason``."""
     approximate = torch.nonzero(depth[: match.n_exact] > 0).flatten()
     n_exact = int(approximate[0]) if approximate.numel() else match.n_exact
     n_exact = next((span.start for span in new.images if span.start < n_exact < span.end), n_exact)
     if n_exact == 0:
-        return Match(restart=DEPTH_BOUND)
-    misses = {k: match.misses.get(k, DEPTH_BOUND) for k, span in enumerate(new.images) if span.end > n_exact}
+        return Match(restart=reason)
+    misses = {k: match.misses.get(k, reason) for k, span in enumerate(new.images) if span.end > n_exact}
     return Match(n_exact=n_exact, misses=misses)
 
 

@@ -368,9 +368,9 @@ class FreqCacheController(CacheSettings):
             self._plan(session, step)
         output, cache = self._compute(session, step, kwargs, clock)
         if self._low_margin(step):
-            if self.strategy.checks.margin_action == "now":  # the step again, in full: full compute's answer
+            if self.strategy.checks.margin_action == "now":  # the step again from stock's K/V: full compute's answer
                 margin, flops = step.margin, self._prefill_flops
-                step = self._restarted(session, step, LOW_MARGIN)
+                step = self._from_stock_kv(session, step)
                 output, cache = self._compute(session, step, kwargs, clock)
                 step.margin = margin  # the record keeps the margin that fired, and both prefills' FLOPs
                 if flops is not None:
@@ -458,9 +458,12 @@ class FreqCacheController(CacheSettings):
         if self.config.blend_share is not None:  # every reuse after the exact prefix, for the blend
             step.approximate = match.n_exact + torch.nonzero(taken[match.n_exact :]).flatten()
 
-    def _restarted(self, session: Session, step: _Step, reason: str) -> _Step:
-        """``step`` planned again with nothing reused (a restart for ``reason``)."""
-        again = _Step(step.request, step.slices, step.layout, step.rope_deltas, step.frame, match=Match(restart=reason))
+    def _from_stock_kv(self, session: Session, step: _Step) -> _Step:
+        """``step`` planned again for the margin check (``now``): only the part of its exact prefix
+        at depth 0 reused, which is stock's own K/V, and everything after it recomputed
+        (``low margin``), so the answer is full compute's at less than a full step's cost."""
+        match = cut_to_exact_depth_0(step.match, session.depth, step.layout, LOW_MARGIN)
+        again = _Step(step.request, step.slices, step.layout, step.rope_deltas, step.frame, match=match)
         self._plan(session, again)
         return again
 
