@@ -233,6 +233,8 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
                 f"{s['strategy']}: of the {s['mean_reuse']:.3f} reused, {s['blended']:.3f} of the visual tokens had "
                 "their first two layers' K/V recomputed by the blend"
             )
+        if s["margin_fired"]:
+            print(f"{s['strategy']}: the margin check ran {s['margin_fired']:.3f} of the decisions again")
     print_stages(summaries)
 
 

@@ -38,7 +38,7 @@ class ImageRecord:
             bound``, ``age bound``, ``flushed`` (the strategy saw a scene cut), ``strategy``
             (the strategy did not pick them), or one of the model-aware checks
             (:mod:`freqcache_hf.selection.checks`): ``feature changed``, ``kv deviation``, ``low
-            margin`` (the step again in full), ``after low margin`` (the step after one); ``blend``
+            margin`` (the step again from stock's K/V), ``after low margin`` (the step after one); ``blend``
             (reused, then recomputed in full by the blend). Empty
             when all its tokens were reused.
         flushed, shift, sim_freq, entropy, alpha, n_candidates: the strategy's analysis

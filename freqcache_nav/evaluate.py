@@ -95,6 +95,7 @@ def load(run: EvalRun) -> Loaded:
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) -> dict[str, Any]:
     """One episode driven by strategy ``name``: its record (see docs/navigation.md)."""
+    from freqcache_hf.selection.checks import LOW_MARGIN
     from freqcache_hf.timing import SECTIONS, timed_call
     from freqcache_nav.pilot import Pilot, PilotSettings
     from freqcache_nav.rollout import goal_fields, run_episode, score
@@ -121,7 +122,8 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         generate = controller.generate if controller is not None else loaded.model.generate
         reading, ms = timed_call(lambda: answer(generate, inputs), device)
         if controller is None:
-            steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "blended": 0.0, "agree": 1.0})
+            steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "blended": 0.0, "agree": 1.0,
+                          "fired": 0.0})  # fmt: skip
             return pilot.act(reading, state.frames[-1])
         stock_reading, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
         record = controller.last_step
@@ -130,6 +132,7 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
                       "current_reuse": current.n_reused / current.n_tokens,
                       "blended": sum(image.n_blended for image in record.images) / record.n_tokens,
                       "agree": float(reading.sighting == stock_reading.sighting),
+                      "fired": float(LOW_MARGIN in record.recomputed),  # the margin check ran it again
                       **{f"{name}_ms": record.latency_ms[name] for name in SECTIONS}})  # fmt: skip
         if reading.sighting != stock_reading.sighting and not first_change:
             first_change.update(where_changed(record, len(steps) - 1))
@@ -147,6 +150,7 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         "current_reuse": statistics.mean(s["current_reuse"] for s in steps),
         "blended": statistics.mean(s["blended"] for s in steps),
         "agreement": statistics.mean(s["agree"] for s in steps),
+        "margin_fired": statistics.mean(s["fired"] for s in steps),
         "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
         "decisions": len(steps), "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
         "history": system2.history, "first_change": first_change or None,
@@ -226,6 +230,7 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             # Episode records written before the blend (merge_eval reads old files) have no "blended".
             "blended": sum(r.get("blended", 0.0) * r["decisions"] for r in rows) / decisions,
             "agreement": sum(r["agreement"] * r["decisions"] for r in rows) / decisions,
+            "margin_fired": margin_fired(rows, decisions),
             # speedup: stock time ÷ the strategy's (higher is faster), as bench's and run --compare's.
             "speedup": sum(r["stock_ms"] for r in rows) / sum(r["step_ms"] for r in rows),
             "stock_ms": sum(r["stock_ms"] for r in rows) / decisions,  # per decision, as the stages
@@ -247,6 +252,14 @@ def stage_means(rows: list[dict[str, Any]], decisions: int) -> dict[str, float] 
     if any(r.get("stage_ms") is None for r in rows):
         return None
     return {name: sum(r["stage_ms"][name] for r in rows) / decisions for name in SECTIONS}
+
+
+def margin_fired(rows: list[dict[str, Any]], decisions: int) -> float | None:
+    """The share of a strategy's decisions that the margin check ran again; None where an episode
+    record predates the count (merge_eval reads old files)."""
+    if any("margin_fired" not in r for r in rows):
+        return None
+    return sum(r["margin_fired"] * r["decisions"] for r in rows) / decisions
 
 
 def first_changes(rows: list[dict[str, Any]]) -> dict[str, Any]:

@@ -18,12 +18,13 @@ from freqcache_hf.cli.app import app
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, reason="needs the sim extra")
 
 EPISODE_FIELDS = {"type", "strategy", "split", "level", "index", "seed", "instruction", "two_step", "success", "spl",
-                  "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "blended", "agreement", "step_ms",
-                  "stock_ms", "decisions", "path", "history", "first_change", "stage_ms"}  # fmt: skip
+                  "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "blended", "agreement",
+                  "margin_fired", "step_ms", "stock_ms", "decisions", "path", "history", "first_change",
+                  "stage_ms"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
-                  "current_reuse", "blended", "agreement", "speedup", "delta_sr", "delta_sr_ci", "mcnemar_p",
-                  "changed_episodes", "first_change_decision", "first_change_depth", "first_change_sources", "stock_ms",
-                  "step_ms", "stage_ms"}  # fmt: skip
+                  "current_reuse", "blended", "agreement", "margin_fired", "speedup", "delta_sr", "delta_sr_ci",
+                  "mcnemar_p", "changed_episodes", "first_change_decision", "first_change_depth",
+                  "first_change_sources", "stock_ms", "step_ms", "stage_ms"}  # fmt: skip
 TIMINGS = {"step_ms", "stock_ms", "speedup", "stage_ms"}
 
 
@@ -61,11 +62,26 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, ren
     assert 0 < sum(freqcache["stage_ms"].values()) <= freqcache["step_ms"]
     assert all(e["stage_ms"] is None for e in episodes if e["strategy"] == "none")
     assert freqcache["mean_reuse"] > 0.0  # the second step onwards reuses the last frame
+    assert none["margin_fired"] == freqcache["margin_fired"] == 0.0  # the check is off
     low, high = freqcache["delta_sr_ci"]
     assert low <= freqcache["delta_sr"] <= high
     assert (out / "eval.png").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
     assert "freqcache" in result.stdout and "ΔSR" in result.stdout and "speedup" in result.stdout
     assert "ms per decision" in result.stdout and "prefill" in result.stdout
+
+
+def test_eval_counts_the_steps_the_margin_check_ran_again(policy_model_dir, tmp_path, rendering):
+    result = CliRunner().invoke(app, ["eval", "--model", policy_model_dir, "--episodes", "2", "--max-steps", "3",
+                                      "--split", "val", "--seed", "5", "--json", str(tmp_path / "eval.jsonl"),
+                                      "--set", "min_answer_margin=1e9"])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    freqcache = next(r for r in records(tmp_path / "eval.jsonl") if r["type"] == "summary" and r["strategy"] != "none")
+    # Every margin is below 1e9: each step that reused the last frame (as it does with the check
+    # off, above) ran again from stock's K/V, so its answer is stock's and the current view is
+    # recomputed.
+    assert freqcache["margin_fired"] > 0.0
+    assert freqcache["agreement"] == 1.0 and freqcache["current_reuse"] == 0.0
+    assert "the margin check ran" in result.stdout
 
 
 @pytest.mark.parametrize(

@@ -82,14 +82,15 @@ class FrequencyConfig:
             visual tokens from another context and whose answer margin (the smallest logit
             margin, top 1 less top 2 after the call's own logits processors and before sampling's
             temperature or top-k/top-p, of its first ``margin_tokens`` tokens) is below this is
-            recomputed in full. A margin is a log-probability ratio, so 0.1 means the
+            computed again from stock's own K/V. A margin is a log-probability ratio, so 0.1 means the
             two likeliest tokens lie within 10 % of each other, whatever the model.
         margin_tokens: how many of the answer's first tokens the margin check reads (1: the first
             alone; 2, the default: a navigation answer's row and column, a near tie in either).
             On by default at 0.15 over 2 tokens, chosen on 60 val episodes at 8 history frames
             (docs/default-preset.md, section 12).
-        margin_action: what the margin check does: ``now`` (the step again in full: its answer
-            is full compute's) or ``next`` (the answer stands, the next step runs in full).
+        margin_action: what the margin check does: ``now`` (the step again, only its exact
+            prefix's depth-0 K/V reused, which are stock's own: its answer is full compute's) or
+            ``next`` (the answer stands, the next step runs in full).
         preset_name: the preset the other fields started from (``default`` or ``paper``); not
             a setting of its own: a strategy refuses a config of another preset than its own.
 

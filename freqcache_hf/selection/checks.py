@@ -29,7 +29,7 @@ from freqcache_hf.selection.base import TokenPlan
 
 FEATURE_CHANGED = "feature changed"  # the embedding check took the reuse away
 KV_DEVIATION = "kv deviation"  # the first-layer deviation check took it away
-LOW_MARGIN = "low margin"  # the margin check recomputed the step in full
+LOW_MARGIN = "low margin"  # the margin check recomputed the step after its exact depth-0 prefix
 AFTER_LOW_MARGIN = "after low margin"  # the margin check (``next``) recomputes the step after one
 
 
