@@ -7,8 +7,8 @@ its prompt and history count); every arm then answers the same prompts in order,
 per episode, so no arm's own answers steer what it sees. Printed per arm: the share of answers
 equal to stock's (the changed ones split into a cell against ``none``, the
 neighbouring cell, a cell further off), the mean absolute change of the first answer token's log-odds ("a cell"
-against ``none``), the mean reuse and the share of steps the margin check computed again in
-full. ``--arms`` maps a label to settings of the ``freqcache``
+against ``none``), the mean reuse and the share of steps the margin check computed again
+(``fired``). ``--arms`` maps a label to settings of the ``freqcache``
 strategy and the KV engine (``{"hb0": {"fixed_alpha": 0, "max_depth": null, "blend_share": 0}}``).
 """
 
@@ -74,7 +74,7 @@ def main() -> None:
     run = EvalRun(DEFAULT_POLICY, {"none": ("none", {}), **{name: ("freqcache", s) for name, s in arms.items()}},
                   split="val", prompt=prompt, history=history)  # fmt: skip
     loaded = load(run)
-    zero = {"steps": 0, "agree": 0, "change": 0.0, "reuse": 0.0, "full": 0, **dict.fromkeys(KINDS, 0)}
+    zero = {"steps": 0, "agree": 0, "change": 0.0, "reuse": 0.0, "fired": 0, **dict.fromkeys(KINDS, 0)}
     totals = {name: dict(zero) for name in arms}
     for index in (int(i) for i in args.episodes.split(",")):
         prompts = stock_prompts(loaded, index)
@@ -89,15 +89,15 @@ def main() -> None:
                     total[change_kind(got.sighting, stock.sighting)] += 1
                 total["change"] += abs(got.log_odds - stock.log_odds)
                 total["reuse"] += controller.last_step.reuse_ratio
-                total["full"] += LOW_MARGIN in controller.last_step.recomputed
+                total["fired"] += LOW_MARGIN in controller.last_step.recomputed
     print(f"val episodes {args.episodes}, history {history}")
     print(f"{'arm':<20} {'steps':>5} {'agree':>6} {'none':>5} {'next':>5} {'far':>5} {'|Δ log-odds|':>13} "
-          f"{'reuse':>6} {'in full':>7}")  # fmt: skip
+          f"{'reuse':>6} {'fired':>7}")  # fmt: skip
     for name, total in totals.items():
         n = total["steps"]
         kinds = " ".join(f"{total[kind]:>5}" for kind in KINDS)
         print(f"{name:<20} {n:>5} {total['agree'] / n:>6.3f} {kinds} {total['change'] / n:>13.4f} "
-              f"{total['reuse'] / n:>6.3f} {total['full'] / n:>7.3f}")  # fmt: skip
+              f"{total['reuse'] / n:>6.3f} {total['fired'] / n:>7.3f}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -146,7 +146,7 @@ def test_the_deviation_check_recomputes_its_share(tiny_model_dir, processor, fra
     assert records[1].n_reused == n - math.ceil(0.25 * n)
 
 
-def test_a_low_margin_step_is_recomputed_in_full_and_equals_stock(tiny_model_dir, processor, frames, stock_model):
+def test_a_low_margin_step_is_computed_again_and_equals_stock(tiny_model_dir, processor, frames, stock_model):
     settings = {**REUSE_ALL, "min_answer_margin": 1e9}  # every margin is low
     answers, records = walk(tiny_model_dir, processor, frames, 3, settings)
     assert answers == stock_answers(stock_model, processor, frames, 3)

@@ -114,6 +114,47 @@ def test_a_follow_up_turn_reuses_everything_before_it_exactly(frames, processor,
     assert record.images[-1].source == "strategy" and not record.flushed
 
 
+class SetTheMargin:
+    """A logits processor that leaves every other token at least ``margin`` below the top score at
+    each answer token (0: the runner-up tied with it), so the margin check reads ``margin``
+    whatever the random weights."""
+
+    def __init__(self, margin: float) -> None:
+        self.margin = margin
+
+    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+        top = torch.topk(scores, 2, dim=-1)
+        scores = torch.minimum(scores, top.values[:, :1] - self.margin)
+        scores[0, top.indices[0, 0]] = top.values[0, 0]
+        scores[0, top.indices[0, 1]] = top.values[0, 0] - self.margin
+        return scores
+
+
+def test_a_follow_up_over_approximated_kv_is_checked_and_falls_back_to_stock(frames, processor, stock_model,
+                                                                             tiny_model_dir):  # fmt: skip
+    """A follow-up reuses the last prompt exactly, but that prompt's moved history frames are
+    approximate (depth 1 and more): a near tie there fires the margin check like any reuse, and
+    the answer is stock's."""
+    from transformers import LogitsProcessorList
+
+    model = load(tiny_model_dir, {"min_answer_margin": 0.5})
+    sure = {**GEN, "logits_processor": LogitsProcessorList([SetTheMargin(5.0)])}
+    episode = internnav_episode(processor, frames, 3)
+    for _, _, inputs in episode:
+        output = model.generate(**inputs, **sure)
+    assert model.freqcache.last_step.images[0].depth > 0  # moved: not stock's own K/V
+    prompts, _, inputs = episode[-1]
+    answer = processor.decode(output.sequences[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True)
+    follow_up = inputs_for(processor, *prompts.follow_up(answer, frames.image(33)))
+    tied = {**GEN, "logits_processor": LogitsProcessorList([SetTheMargin(0.0)])}
+    got = model.generate(**follow_up, **tied)
+    record = model.freqcache.last_step
+    assert record.answer_margin == 0.0 and "low margin" in record.recomputed
+    expected = stock_model.generate(**follow_up, **tied)
+    assert torch.equal(got.sequences, expected.sequences)
+    assert max_logit_difference(got, expected) < 1e-5
+
+
 def causal_without_a_mask(module, query, key, value, attention_mask, **kwargs):
     """A stand-in for FlashAttention-2's contract: no mask is read; queries are aligned to the end
     of the keys (bottom-right causal), or see everything where ``is_causal=False`` (vision)."""

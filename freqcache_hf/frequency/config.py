@@ -78,12 +78,13 @@ class FrequencyConfig:
         kv_recompute_share: the first-layer deviation check (CacheBlend's selection; 0: off): of
             the planned reuses, this share with the largest first-layer K/V deviation (new K/V
             against the cached ones' inputs through layer 0's projections) is recomputed.
-        min_answer_margin: the margin check (Gated VLA-Cache; ``None``: off): a step that reused
-            visual tokens from another context and whose answer margin (the smallest logit
-            margin, top 1 less top 2 after the call's own logits processors and before sampling's
-            temperature or top-k/top-p, of its first ``margin_tokens`` tokens) is below this is
-            computed again from stock's own K/V. A margin is a log-probability ratio, so 0.1 means the
-            two likeliest tokens lie within 10 % of each other, whatever the model.
+        min_answer_margin: the margin check (Gated VLA-Cache; ``None``: off): a step whose
+            prompt holds visual K/V that are not stock's own and whose answer margin (the
+            smallest logit margin, top 1 less top 2 after the call's own logits processors and
+            before sampling's temperature or top-k/top-p, of its first ``margin_tokens`` tokens)
+            is below this is computed again from stock's own K/V. A margin is a log-probability
+            ratio, so 0.1 means the two likeliest tokens lie within 10 % of each other, whatever
+            the model.
         margin_tokens: how many of the answer's first tokens the margin check reads (1: the first
             alone; 2, the default: a navigation answer's row and column, a near tie in either).
             On by default at 0.15 over 2 tokens, chosen on 60 val episodes at 8 history frames

@@ -367,7 +367,7 @@ class FreqCacheController(CacheSettings):
             self._match(session, step)
             self._plan(session, step)
         output, cache = self._compute(session, step, kwargs, clock)
-        if self._low_margin(step):
+        if self._low_margin(session, step):
             if self.strategy.checks.margin_action == "now":  # the step again from stock's K/V: full compute's answer
                 margin, flops = step.margin, self._prefill_flops
                 step = self._from_stock_kv(session, step)
@@ -644,15 +644,18 @@ class FreqCacheController(CacheSettings):
         deviation[rows] = kv_deviation(new, cached)
         return deviation
 
-    def _low_margin(self, step: _Step) -> bool:
-        """Whether the margin check fires: on, visual tokens reused from another context (after
-        the exact prefix), the answer's margin (the smallest of its first ``margin_tokens``)
-        below ``min_answer_margin``."""
+    def _low_margin(self, session: Session, step: _Step) -> bool:
+        """Whether the margin check fires: on, visual K/V in the prompt that are not stock's own
+        (reused from another context, or in the exact prefix at a depth above 0: approximated at
+        an earlier step), the answer's margin (the smallest of its first ``margin_tokens``) below
+        ``min_answer_margin``."""
         checks = self.strategy.checks
         if checks is None or checks.min_answer_margin is None or step.margin is None:
             return False
         approximate = step.layout.input_ids == self.model.config.image_token_id
-        approximate[: step.match.n_exact] = False  # the exact prefix holds stock's own K/V
+        n_exact = step.match.n_exact
+        if n_exact:
+            approximate[:n_exact] &= session.depth[:n_exact].to(approximate.device) > 0
         approximate[step.computed_in_full.to(approximate.device)] = False
         return bool(approximate.any()) and step.margin < checks.min_answer_margin
 
