@@ -18,6 +18,7 @@ from freqcache_hf.prompts import navigation_messages
 from freqcache_hf.selection import make_strategy
 from freqcache_hf.selection.base import TokenPlan
 from freqcache_hf.selection.checks import answer_margin, deviation_check, feature_gate, kv_deviation
+from freqcache_hf.testing import SetTheMargin
 
 # The frequency modules at their most permissive, so the checks decide: every aligned token reused.
 REUSE_ALL = {
@@ -178,22 +179,6 @@ def test_a_low_margin_step_keeps_its_exact_prefix_of_stock_kv(tiny_model_dir, pr
     assert record.n_reused == first.n_tokens
 
 
-class TieTheSecondToken:
-    """A logits processor that makes the second answer token an exact tie (its runner-up given the
-    top score), so the second token's margin is 0 whatever the random weights."""
-
-    def __init__(self, prompt_length: int) -> None:
-        self.prompt_length = prompt_length
-
-    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
-        if input_ids.shape[1] != self.prompt_length + 1:
-            return scores
-        top = torch.topk(scores, 2, dim=-1)
-        tied = scores.clone()
-        tied[0, top.indices[0, 1]] = top.values[0, 0]
-        return tied
-
-
 @pytest.mark.parametrize("n_tokens", [1, 2, 3])
 def test_the_margin_is_the_smallest_of_the_first_answer_tokens(tiny_model_dir, processor, frames, stock_model,
                                                                 n_tokens):  # fmt: skip
@@ -206,8 +191,8 @@ def test_the_margin_is_the_smallest_of_the_first_answer_tokens(tiny_model_dir, p
     ).eval()  # a margin is never below 0: the check reads, never fires
     text = processor.apply_chat_template(navigation_messages("Wait here.", "qwen"), add_generation_prompt=True)
     inputs = processor(text=[text], images=[frames.image(0)], return_tensors="pt")
-    gen = {"max_new_tokens": 3, "do_sample": False,
-           "logits_processor": LogitsProcessorList([TieTheSecondToken(inputs["input_ids"].shape[1])])}  # fmt: skip
+    second_token = SetTheMargin(0.0, at_length=inputs["input_ids"].shape[1] + 1)  # a tie there, whatever the weights
+    gen = {"max_new_tokens": 3, "do_sample": False, "logits_processor": LogitsProcessorList([second_token])}
     output = stock_model.generate(**inputs, **gen, output_scores=True, return_dict_in_generate=True)
     margins = [answer_margin(scores) for scores in output.scores]
     assert margins[0] > 0 and margins[1] == 0  # the tie is in the second token alone

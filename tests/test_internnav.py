@@ -14,6 +14,7 @@ import freqcache_hf  # noqa: F401
 from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.backends import backend
 from freqcache_hf.prompts import InternNavPrompts, internnav_messages
+from freqcache_hf.testing import SetTheMargin
 
 INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 GEN = {"max_new_tokens": 3, "do_sample": False, "output_logits": True, "return_dict_in_generate": True}
@@ -112,22 +113,6 @@ def test_a_follow_up_turn_reuses_everything_before_it_exactly(frames, processor,
     record = model.freqcache.last_step
     assert not record.follow_up and record.full_recompute is None
     assert record.images[-1].source == "strategy" and not record.flushed
-
-
-class SetTheMargin:
-    """A logits processor that leaves every other token at least ``margin`` below the top score at
-    each answer token (0: the runner-up tied with it), so the margin check reads ``margin``
-    whatever the random weights."""
-
-    def __init__(self, margin: float) -> None:
-        self.margin = margin
-
-    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
-        top = torch.topk(scores, 2, dim=-1)
-        scores = torch.minimum(scores, top.values[:, :1] - self.margin)
-        scores[0, top.indices[0, 0]] = top.values[0, 0]
-        scores[0, top.indices[0, 1]] = top.values[0, 0] - self.margin
-        return scores
 
 
 def test_a_follow_up_over_approximated_kv_is_checked_and_falls_back_to_stock(frames, processor, stock_model,
