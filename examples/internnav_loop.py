@@ -27,7 +27,7 @@ from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy on from_pretrained)
 from freqcache_hf.bundled import DEMO_FRAMES
-from freqcache_hf.checkpoints import random_weight_settings, save_tiny_model
+from freqcache_hf.checkpoints import save_tiny_model
 from freqcache_hf.prompts import InternNavPrompts
 
 FRAMES = DEMO_FRAMES
@@ -40,14 +40,11 @@ def main() -> None:
     processor = AutoProcessor.from_pretrained(model_dir)
     dtype = torch.bfloat16 if device == "cuda" else torch.float32
     dtype_keyword = "torch_dtype" if transformers.__version__.startswith("4.") else "dtype"  # renamed in 5.0
-    # Random weights tie on nearly every answer token: the margin check off for them, on for a real checkpoint.
-    config = None if len(sys.argv) > 1 else random_weight_settings("freqcache", None)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
         model_dir,
         **{dtype_keyword: dtype},
         device_map={"": device},
         cache_strategy="freqcache",
-        freqcache_config=config,
     ).eval()
 
     def ask(messages: list[dict], images: list[Image.Image]) -> str:

@@ -20,7 +20,7 @@ from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy on from_pretrained)
 from freqcache_hf.bundled import DEMO_FRAMES
-from freqcache_hf.checkpoints import random_weight_settings, save_tiny_model
+from freqcache_hf.checkpoints import save_tiny_model
 
 FRAMES = DEMO_FRAMES
 
@@ -28,11 +28,7 @@ FRAMES = DEMO_FRAMES
 def main() -> None:
     model_dir = sys.argv[1] if len(sys.argv) > 1 else save_tiny_model(Path(tempfile.mkdtemp()) / "tiny")
     processor = AutoProcessor.from_pretrained(model_dir)
-    # Random weights tie on nearly every answer token: the margin check off for them, on for a real checkpoint.
-    config = None if len(sys.argv) > 1 else random_weight_settings("freqcache", None)
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-        model_dir, cache_strategy="freqcache", freqcache_config=config
-    ).eval()
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(model_dir, cache_strategy="freqcache").eval()
 
     instruction = "Walk along the corridor and stop at the second door on your left."
     for step, path in enumerate(sorted(FRAMES.glob("*.jpg"))):

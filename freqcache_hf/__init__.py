@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.errors import FreqCacheError, FreqCacheWarning
 from freqcache_hf.models.patch import disable, enable, enable_on_import
 
 __version__ = "0.1.0"
@@ -19,6 +19,7 @@ enable_on_import()
 
 __all__ = [
     "FreqCacheError",
+    "FreqCacheWarning",
     "FrequencyConfig",
     "__version__",
     "attached",

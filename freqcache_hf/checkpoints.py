@@ -11,7 +11,7 @@ under 5.27 and the other way round, through exactly the ``from_pretrained`` path
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,7 @@ from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, normalize
 from transformers import GenerationConfig, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
 from freqcache_hf.models.pixels import CLIP_MEAN, CLIP_STD
+from freqcache_hf.random_weights import RANDOM_WEIGHTS_KEY, random_weight_settings
 
 __all__ = [
     "QWEN25VL_CHAT_TEMPLATE",
@@ -30,8 +31,6 @@ __all__ = [
     "save_checkpoint",
     "save_tiny_model",
 ]
-
-MARGIN_SETTINGS = ("min_answer_margin", "margin_action", "margin_tokens")
 
 # Qwen2.5-VL's special tokens, in the order (and hence relative id order) of the real tokenizer (151643...).
 SPECIAL_TOKENS: tuple[str, ...] = (
@@ -71,6 +70,9 @@ QWEN25VL_CHAT_TEMPLATE = (
 )
 
 _BPE_VOCAB_SIZE = 1000
+# Qwen2.5-VL's own ids: its special tokens from 151643 on (SPECIAL_TOKENS's order), its embedding's rows.
+QWEN_FIRST_SPECIAL_ID = 151643
+QWEN_VOCAB_SIZE = 151936
 # Qwen2's pre-tokenisation pattern (as in its tokenizer.json).
 PRETOKENIZE_REGEX = (
     r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
@@ -227,10 +229,12 @@ _MIN_PIXELS = 56 * 56
 _MAX_PIXELS = 28 * 28 * 1280
 
 
-def _build_tokenizer(extra_corpus: Sequence[str] = ()) -> Tokenizer:
+def _build_tokenizer(extra_corpus: Sequence[str] = (), qwen_ids: bool = False) -> Tokenizer:
     """Train a ~1000-token byte-level BPE with Qwen2's normaliser, pre-tokeniser and decoder, and add
-    Qwen2.5-VL's special tokens right after its vocabulary, in Qwen's order (``<|endoftext|>`` first).
-    ``extra_corpus``: more training text (a task's own words, learnt as whole tokens)."""
+    Qwen2.5-VL's special tokens right after its vocabulary, in Qwen's order (``<|endoftext|>`` first),
+    or, with ``qwen_ids``, at Qwen's own ids (151643 on: code that hard-codes them, as InternNav's
+    ``IMAGE_TOKEN_INDEX = 151655`` does, runs on it). ``extra_corpus``: more training text (a
+    task's own words, learnt as whole tokens)."""
     raw = Tokenizer(models.BPE())
     raw.normalizer = normalizers.NFC()
     raw.pre_tokenizer = pre_tokenizers.Sequence(
@@ -249,8 +253,19 @@ def _build_tokenizer(extra_corpus: Sequence[str] = ()) -> Tokenizer:
     )
     corpus = _corpus() + list(extra_corpus)
     raw.train_from_iterator(corpus, trainer=trainer)
+    if qwen_ids:
+        raw = _padded_to(raw, QWEN_FIRST_SPECIAL_ID)
     raw.add_special_tokens([AddedToken(token, special=True, normalized=False) for token in SPECIAL_TOKENS])
     return raw
+
+
+def _padded_to(tokenizer: Tokenizer, size: int) -> Tokenizer:
+    """``tokenizer`` with unused entries filling its vocabulary up to ``size`` ids, so that the
+    tokens added next get ids from ``size`` on. No merge leads to a filler, so no text encodes to one."""
+    spec = json.loads(tokenizer.to_str())
+    vocab = spec["model"]["vocab"]
+    vocab.update({f"<|unused_{index}|>": index for index in range(len(vocab), size)})
+    return Tokenizer.from_str(json.dumps(spec))
 
 
 def _tokenizer_config() -> dict[str, Any]:
@@ -293,9 +308,10 @@ def _preprocessor_config() -> dict[str, Any]:
     }
 
 
-def _flat_config(size: str, ids: dict[str, int]) -> dict[str, Any]:
+def _flat_config(size: str, ids: dict[str, int], vocab_size: int | None = None) -> dict[str, Any]:
     """``config.json`` of the given size in the checkpoints' flat form (text settings at the top level,
-    ``vision_config`` nested): Transformers 4.51 reads only that form, 5.27 reads it too."""
+    ``vision_config`` nested): Transformers 4.51 reads only that form, 5.27 reads it too. The
+    vocabulary: ``vocab_size`` rows, or as many as the tokenizer's ids need."""
     spec = SIZES[size]
     text = spec["text"]
     vision = {**_VISION_COMMON, **spec["vision"], "out_hidden_size": text["hidden_size"], "initializer_range": 0.02}
@@ -303,7 +319,7 @@ def _flat_config(size: str, ids: dict[str, int]) -> dict[str, Any]:
         "architectures": ["Qwen2_5_VLForConditionalGeneration"],
         "model_type": "qwen2_5_vl",
         **text,
-        "vocab_size": max(ids.values()) + 1,
+        "vocab_size": vocab_size or max(ids.values()) + 1,
         "hidden_act": "silu",
         "rms_norm_eps": 1e-6,
         "initializer_range": 0.02,
@@ -329,7 +345,9 @@ def _write_json(path: Path, values: dict[str, Any]) -> None:
     path.write_text(json.dumps(values, indent=2, ensure_ascii=False) + "\n")
 
 
-def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0, extra_corpus: Sequence[str] = ()) -> Path:
+def save_tiny_model(
+    path: str | Path, size: str = "tiny", seed: int = 0, extra_corpus: Sequence[str] = (), *, qwen_ids: bool = False
+) -> Path:
     """Write a complete offline Qwen2.5-VL checkpoint folder with random weights.
 
     Args:
@@ -340,11 +358,15 @@ def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0, extra_c
             Transformers line (their initialisation code differs between lines).
         extra_corpus: more text for the tokenizer to learn (the navigation harness gives its
             goal names and answer words: ``freqcache_nav.checkpoint``).
+        qwen_ids: the special tokens at Qwen2.5-VL's own ids (``<|image_pad|>`` 151655, ...) and
+            its 151,936-row vocabulary, for code that hard-codes them (InternNav's); the
+            embedding and the language-model head are then most of the weights (tiny: 78 MB).
 
     Returns:
         The folder as a :class:`Path`, loadable with ``Qwen2_5_VLForConditionalGeneration.from_pretrained``,
         ``AutoModelForImageTextToText.from_pretrained`` and ``AutoProcessor.from_pretrained``, under
-        Transformers 4.51 and 5.27 alike.
+        Transformers 4.51 and 5.27 alike. Its ``config.json`` says the weights are random
+        (:data:`~freqcache_hf.random_weights.RANDOM_WEIGHTS_KEY`).
 
     Raises:
         ValueError: If ``size`` is not one of :data:`SIZES`.
@@ -354,27 +376,36 @@ def save_tiny_model(path: str | Path, size: str = "tiny", seed: int = 0, extra_c
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
 
-    tokenizer = _build_tokenizer(extra_corpus)
+    tokenizer = _build_tokenizer(extra_corpus, qwen_ids)
     ids = {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS}
-    config = Qwen2_5_VLConfig.from_dict(_flat_config(size, ids))
+    config = Qwen2_5_VLConfig.from_dict(_flat_config(size, ids, QWEN_VOCAB_SIZE if qwen_ids else None))
     # fork_rng: seed the init without clobbering the caller's global RNG state.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = Qwen2_5_VLForConditionalGeneration(config).to(torch.float32).eval()
-    return save_checkpoint(model, out, size, extra_corpus)
+    return save_checkpoint(model, out, size, extra_corpus, random_weights=True, qwen_ids=qwen_ids)
 
 
 def save_checkpoint(
-    model: Qwen2_5_VLForConditionalGeneration, path: str | Path, size: str, extra_corpus: Sequence[str] = ()
+    model: Qwen2_5_VLForConditionalGeneration,
+    path: str | Path,
+    size: str,
+    extra_corpus: Sequence[str] = (),
+    *,
+    random_weights: bool = False,
+    qwen_ids: bool = False,
 ) -> Path:
     """Write ``model`` (of architecture ``size``, e.g. after training) as a checkpoint folder with
     this project's own JSON files, so it loads under Transformers 4.51 and 5.27 alike;
-    ``extra_corpus`` as the model was built with (the tokenizer is rebuilt from it)."""
+    ``extra_corpus`` and ``qwen_ids`` as the model was built with (the tokenizer is rebuilt from
+    them); ``random_weights``: the config says the weights were never trained."""
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
-    tokenizer = _build_tokenizer(extra_corpus)  # deterministic: the same tokenizer the model was built with
+    tokenizer = _build_tokenizer(extra_corpus, qwen_ids)  # deterministic: the tokenizer the model was built with
     ids = {token: tokenizer.token_to_id(token) for token in SPECIAL_TOKENS}
-    flat = _flat_config(size, ids)
+    flat = _flat_config(size, ids, QWEN_VOCAB_SIZE if qwen_ids else None)
+    if random_weights:
+        flat[RANDOM_WEIGHTS_KEY] = True
     model.save_pretrained(out)  # the weights; every JSON file is (re)written below
     _write_json(out / "config.json", flat)
     # Greedy by default (real checkpoints ship sampling defaults, which would make tests nondeterministic).
@@ -390,22 +421,3 @@ def save_checkpoint(
     _write_json(out / "chat_template.json", {"chat_template": QWEN25VL_CHAT_TEMPLATE})
     (out / "chat_template.jinja").write_text(QWEN25VL_CHAT_TEMPLATE)
     return out
-
-
-def random_weight_settings(strategy: str, settings: Any) -> Any:
-    """A strategy's settings (a mapping or None) for a random-weight checkpoint: the margin check
-    off where the strategy's preset has it on and no margin setting was given, since random
-    weights put a near tie on nearly every answer token and the check would compute every
-    reusing step twice; ``settings`` itself where nothing changes (a ``FrequencyConfig`` too)."""
-    from freqcache_hf.frequency import FrequencyConfig
-    from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, strategy_setting_names
-
-    if settings is not None and not isinstance(settings, Mapping):
-        return settings
-    if strategy == NO_STRATEGY or "min_answer_margin" not in strategy_setting_names(strategy):
-        return settings
-    if FrequencyConfig.preset(STRATEGIES[strategy].preset).min_answer_margin is None:
-        return settings
-    if any(name in (settings or {}) for name in MARGIN_SETTINGS):
-        return settings
-    return {**(settings or {}), "min_answer_margin": None}

@@ -2,3 +2,6 @@
 
 # The ``cache_strategy`` that leaves a model stock: not a strategy, never in the registry.
 NO_STRATEGY = "none"
+
+# The session ``generate`` runs in outside a ``session(name)`` block: always known to ``reset``.
+DEFAULT_SESSION = "default"

@@ -4,7 +4,9 @@ The patch is installed once and only pops two keyword arguments: without ``cache
 loading is stock; with ``"none"`` (or ``None``) too, and the model gets a do-nothing
 ``model.freqcache`` (:class:`~freqcache_hf.models.stock.StockController`) so that a loop written
 for FreqCache runs unchanged on it. With a strategy it checks the Transformers version and the model
-family, then attaches a :class:`~freqcache_hf.models.qwen2_5_vl.FreqCacheController`.
+family, then attaches a :class:`~freqcache_hf.models.qwen2_5_vl.FreqCacheController`. With either,
+a Qwen2.5-VL class (a subclass too) loads its checkpoint as the stock class does on every line,
+and a load that left part of the language model or the vision tower random is refused.
 
 ``import freqcache_hf`` calls :func:`enable_on_import`: if Transformers' model code is loaded
 already the patch goes in at once, otherwise an import hook puts it in right after
@@ -39,10 +41,11 @@ def _from_pretrained(cls, *args: Any, cache_strategy: Any = _ABSENT, freqcache_c
     if cache_strategy is _ABSENT or cache_strategy is None or cache_strategy == NO_STRATEGY:
         if freqcache_config is not None:
             raise FreqCacheError("freqcache_config was given without a cache_strategy")
-        model = stock(cls, *args, **kwargs)
-        if cache_strategy is not _ABSENT:
-            model.freqcache = StockController(model)
-        return model
+        if cache_strategy is _ABSENT:
+            return stock(cls, *args, **kwargs)
+        loaded = _load(stock, cls, args, kwargs)
+        _model_of(loaded).freqcache = StockController(_model_of(loaded))
+        return loaded
     from freqcache_hf.models.backends import check_transformers_version
     from freqcache_hf.selection.registry import make_strategy
 
@@ -61,10 +64,53 @@ def _from_pretrained(cls, *args: Any, cache_strategy: Any = _ABSENT, freqcache_c
         )
     from freqcache_hf.models.qwen2_5_vl import attach
 
-    model = stock(cls, *args, **kwargs)
+    loaded = _load(stock, cls, args, kwargs)
     source = args[0] if args else kwargs.get("pretrained_model_name_or_path")
-    attach(model, cache_strategy, freqcache_config, checkpoint=source)
-    return model
+    attach(_model_of(loaded), cache_strategy, freqcache_config, checkpoint=source)
+    return loaded
+
+
+def _model_of(loaded: Any) -> Any:
+    """The model of what ``from_pretrained`` returned (a ``(model, loading_info)`` pair when asked)."""
+    return loaded[0] if isinstance(loaded, tuple) else loaded
+
+
+def _load(stock: Any, cls: type, args: tuple, kwargs: dict[str, Any]) -> Any:
+    """The stock ``from_pretrained``; for a Qwen2.5-VL class on a supported line, with the line's
+    keywords for subclasses (``Backend.load_keywords``) and refused, in one line, where the
+    checkpoint left part of the language model or the vision tower randomly initialised."""
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
+    from freqcache_hf.models.backends import backend, check_transformers_version
+
+    if not issubclass(cls, Qwen2_5_VLForConditionalGeneration):
+        return stock(cls, *args, **kwargs)
+    try:
+        check_transformers_version()
+    except FreqCacheError:  # cache_strategy="none" on another line: loaded as it is
+        return stock(cls, *args, **kwargs)
+    wants_info = kwargs.pop("output_loading_info", False)
+    model, info = stock(cls, *args, **{**backend().load_keywords(cls), **kwargs}, output_loading_info=True)
+    check_loaded(model, info["missing_keys"])
+    return (model, info) if wants_info else model
+
+
+def check_loaded(model: Any, missing_keys: Any) -> None:
+    """Refuse a model whose checkpoint lacked weights of its language model's or vision tower's
+    modules (Transformers initialised them at random and only logged it): its answers would be
+    noise. Parameters a subclass adds of its own (InternVLA-N1's ``latent_queries``) are its concern."""
+    from freqcache_hf.models.backends import backend
+
+    owned = (backend().text_model(model), backend().vision_tower(model))
+    prefixes = [name for name, module in model.named_modules() if any(module is part for part in owned)]
+    lacking = [key for key in missing_keys for prefix in prefixes
+               if key.startswith(prefix + ".") and "." in key[len(prefix) + 1 :]]  # fmt: skip
+    if lacking:
+        raise FreqCacheError(
+            f"{type(model).__name__} loaded without {len(lacking)} weights of its language model and vision tower "
+            f"(e.g. {lacking[0]}), which would be random: the checkpoint's names do not match the class's modules "
+            f"under Transformers {backend().line}"
+        )
 
 
 _from_pretrained.freqcache_patch = True

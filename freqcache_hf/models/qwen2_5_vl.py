@@ -33,6 +33,7 @@ import dataclasses
 import functools
 import inspect
 import sys
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +42,7 @@ from typing import Any
 import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.errors import FreqCacheError, FreqCacheWarning, check_session_known
 from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.kv import engine
 from freqcache_hf.kv.config import CacheConfig, split_settings
@@ -62,6 +63,8 @@ from freqcache_hf.kv.store import FrameStore, StoredImage
 from freqcache_hf.models.backends import backend
 from freqcache_hf.models.pixels import frames_from_pixel_values, image_key, image_slices, normalisation
 from freqcache_hf.models.settings import CacheSettings
+from freqcache_hf.names import DEFAULT_SESSION
+from freqcache_hf.random_weights import RANDOM_WEIGHTS_NOTE, has_random_weights, random_weight_settings
 from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy, strategy_setting_names
 from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.selection.checks import (
@@ -78,7 +81,6 @@ from freqcache_hf.selection.checks import (
 from freqcache_hf.session import ImageRecord, KeptStep, Session, StepRecord
 from freqcache_hf.timing import Clock
 
-DEFAULT_SESSION = "default"
 # Why the strategy's current frame has recomputed tokens (``ImageRecord.recomputed``).
 FLUSHED = "flushed"  # the strategy saw a scene cut
 BY_STRATEGY = "strategy"  # the strategy did not pick them (not aligned, an edge, past the budget)
@@ -160,6 +162,7 @@ def make_controller(
     ``FrequencyConfig`` of the strategy's preset), checked by :func:`check_settings`."""
     if not isinstance(model, Qwen2_5_VLForConditionalGeneration):
         raise FreqCacheError(f"FreqCache needs a Qwen2.5-VL model; got {type(model).__name__}")
+    config = for_random_weights(model, strategy_name, config)
     strategy_settings, cache = check_settings(strategy_name, config)
     strategy = make_strategy(strategy_name, strategy_settings)
     check_token_size(model, strategy)
@@ -171,6 +174,19 @@ def make_controller(
     controller = FreqCacheController(model, strategy_name, strategy, (mean, std), strategy_settings)
     controller.configure(**cache)
     return controller
+
+
+def for_random_weights(
+    model: Qwen2_5_VLForConditionalGeneration, strategy_name: str, config: FrequencyConfig | dict | None
+) -> FrequencyConfig | dict | None:
+    """``config`` with the margin check off where ``model``'s config says its weights are random
+    and no margin setting was given (:mod:`freqcache_hf.random_weights`), said once."""
+    if not has_random_weights(model.config):
+        return config
+    settings = random_weight_settings(strategy_name, config)
+    if settings is not config:
+        warnings.warn(RANDOM_WEIGHTS_NOTE, FreqCacheWarning, stacklevel=2)
+    return settings
 
 
 def check_settings(
@@ -232,6 +248,8 @@ class FreqCacheController(CacheSettings):
         config = model.config
         self._markers = {config.vision_start_token_id, config.vision_end_token_id}
         self.config = CacheConfig()
+        self._margin_tally = MarginTally(strategy_name)
+        self._names: set[str] = set()  # every session that has run, for reset
 
     def detach(self) -> None:
         """Give the model back what ``attach`` replaced (its own ``generate``, and
@@ -314,10 +332,14 @@ class FreqCacheController(CacheSettings):
     def _session(self, name: str) -> Session:
         if name not in self.sessions:
             self.sessions[name] = Session(name, store=FrameStore(self.config))
+            self._names.add(name)
         return self.sessions[name]
 
     def reset(self, name: str | None = None) -> None:
-        """Forget the history of session ``name``, or of every session."""
+        """Forget the history of session ``name``, or of every session. A name no session has ever
+        run under is refused (a typo would leave the robot's history in place): a new session
+        starts empty and needs no reset; ``"default"``, the implicit one, is always known."""
+        check_session_known(name, self._names)
         if name is None:
             self.sessions.clear()
         elif name in self.sessions:
@@ -367,7 +389,9 @@ class FreqCacheController(CacheSettings):
             self._match(session, step)
             self._plan(session, step)
         output, cache = self._compute(session, step, kwargs, clock)
-        if self._low_margin(session, step):
+        fired = self._low_margin(session, step)
+        self._margin_tally.count(fired)
+        if fired:
             if self.strategy.checks.margin_action == "now":  # the step again from stock's K/V: full compute's answer
                 margin, flops = step.margin, self._prefill_flops
                 step = self._from_stock_kv(session, step)
@@ -644,20 +668,22 @@ class FreqCacheController(CacheSettings):
         deviation[rows] = kv_deviation(new, cached)
         return deviation
 
-    def _low_margin(self, session: Session, step: _Step) -> bool:
-        """Whether the margin check fires: on, visual K/V in the prompt that are not stock's own
-        (reused from another context, or in the exact prefix at a depth above 0: approximated at
-        an earlier step), the answer's margin (the smallest of its first ``margin_tokens``) below
-        ``min_answer_margin``."""
+    def _low_margin(self, session: Session, step: _Step) -> bool | None:
+        """Whether the margin check fires: the answer's margin (the smallest of its first
+        ``margin_tokens``) below ``min_answer_margin``; None where it cannot: the check is off,
+        or every visual K/V of the prompt is stock's own (none reused from another context, none
+        in the exact prefix at a depth above 0, i.e. approximated at an earlier step)."""
         checks = self.strategy.checks
         if checks is None or checks.min_answer_margin is None or step.margin is None:
-            return False
+            return None
         approximate = step.layout.input_ids == self.model.config.image_token_id
         n_exact = step.match.n_exact
         if n_exact:
             approximate[:n_exact] &= session.depth[:n_exact].to(approximate.device) > 0
         approximate[step.computed_in_full.to(approximate.device)] = False
-        return bool(approximate.any()) and step.margin < checks.min_answer_margin
+        if not bool(approximate.any()):
+            return None
+        return step.margin < checks.min_answer_margin
 
     def _prefill(self, session: Session, step: _Step) -> engine.KV:
         """Stage 6, prefill: K/V of the prompt positions 0 .. L-2, reused ones gathered from the
@@ -894,6 +920,37 @@ def check_generation(model: Qwen2_5_VLForConditionalGeneration, kwargs: dict[str
         raise FreqCacheError(
             f"a {prompt_length}-token prompt and {new_tokens} new tokens pass the model's {positions} positions "
             "(max_position_embeddings)"
+        )
+
+
+class MarginTally:
+    """How often the margin check fired on the steps it could fire on; said once (a
+    ``FreqCacheWarning``) when that is nearly every one of them: a model unsure of nearly every
+    answer (random weights, or a threshold above its margins) gets no reuse, only a second
+    prefill, and its user should hear which setting changes that."""
+
+    AFTER = 8  # steps the check could fire on, before a share is worth a word
+    NEARLY_ALL = 0.9
+
+    def __init__(self, strategy_name: str) -> None:
+        self.strategy_name = strategy_name
+        self.armed = self.fired = 0
+        self.said = False
+
+    def count(self, fired: bool | None) -> None:
+        """One step's outcome of ``_low_margin`` (None: the check could not fire)."""
+        if fired is None:
+            return
+        self.armed, self.fired = self.armed + 1, self.fired + int(fired)
+        if self.said or self.armed < self.AFTER or self.fired < self.NEARLY_ALL * self.armed:
+            return
+        self.said = True
+        warnings.warn(
+            f"the margin check (strategy {self.strategy_name!r}) computed {self.fired} of {self.armed} reusing steps "
+            "again: this model's answers are near ties at min_answer_margin, so it pays for a second prefill "
+            "instead of reusing; min_answer_margin=None turns the check off, a smaller min_answer_margin fires it less",
+            FreqCacheWarning,
+            stacklevel=2,
         )
 
 

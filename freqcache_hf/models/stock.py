@@ -1,7 +1,8 @@
 """``model.freqcache`` for a model loaded with ``cache_strategy="none"`` (or ``None``): the model
 stays stock, and every call a navigation loop makes on FreqCache's controller still works, so an
 A/B loop of stock against FreqCache runs the same code on both arms. Settings are checked as
-FreqCache's controller checks them (a bad one fails on both arms) and change nothing here."""
+FreqCache's controller checks them (a bad one fails on both arms) and change nothing here, and
+``reset`` refuses a session name that never ran, as FreqCache's controller does."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import contextlib
 from collections.abc import Iterator
 from typing import Any
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_hf.errors import FreqCacheError, check_session_known
 from freqcache_hf.models.settings import CacheSettings
 from freqcache_hf.names import NO_STRATEGY
 
@@ -37,14 +38,17 @@ class StockController(CacheSettings):
         self.config = CacheConfig()
         self.sessions: dict[str, Any] = {}
         self.latent_start_ids: list[int] = []
+        self._names: set[str] = set()  # every session block entered, for reset
 
     @contextlib.contextmanager
     def session(self, name: str) -> Iterator[None]:
-        """A no-op: a stock model keeps no history."""
+        """Nothing is kept (a stock model has no history); the name is remembered for ``reset``."""
+        self._names.add(name)
         yield None
 
     def reset(self, name: str | None = None) -> None:
-        """A no-op: a stock model keeps no history."""
+        """Nothing to forget; a name no ``session`` block has used is refused, as on FreqCache's arm."""
+        check_session_known(name, self._names)
 
     @contextlib.contextmanager
     def counting_flops(self) -> Iterator[None]:
@@ -52,17 +56,15 @@ class StockController(CacheSettings):
         yield None
 
     def configure(self, **settings: Any) -> Any:
-        """The KV engine's settings checked as FreqCache's controller checks them; a strategy's
-        settings (``alpha_max``, ``threshold``, ...) checked by name, since there is no strategy
-        to check their values against: both then change nothing here."""
+        """Settings checked as FreqCache's controller checks them, then unused: the KV engine's
+        by :class:`~freqcache_hf.kv.config.CacheConfig`, each of a strategy's (``alpha_max``,
+        ``threshold``, ...) against the strategies that read it, one of which must take its value.
+        A bad name or value raises FreqCacheError on both arms of an A/B loop."""
         from freqcache_hf.kv.config import split_settings
-        from freqcache_hf.selection import STRATEGIES, strategy_setting_names
 
         strategy_part, cache = split_settings(settings)
-        known = {name for strategy in STRATEGIES for name in strategy_setting_names(strategy)}
-        unknown = [name for name in strategy_part if name not in known]
-        if unknown:
-            raise FreqCacheError(f"unknown setting {unknown[0]!r}: no cache strategy reads it")
+        for name, value in strategy_part.items():
+            _check_strategy_setting(name, value)
         return super().configure(**cache)
 
     def settings(self) -> dict[str, Any]:
@@ -92,3 +94,20 @@ class StockController(CacheSettings):
                 f"{type(self.model).__name__} has no latent pass (InternVLA-N1's generate_latents): nothing to run"
             )
         return method(*args, **kwargs)
+
+
+def _check_strategy_setting(name: str, value: Any) -> None:
+    """``name=value`` taken by at least one strategy that reads ``name`` (else the first one's error)."""
+    from freqcache_hf.selection import STRATEGIES, make_strategy, strategy_setting_names
+
+    readers = [strategy for strategy in STRATEGIES if name in strategy_setting_names(strategy)]
+    if not readers:
+        raise FreqCacheError(f"unknown setting {name!r}: no cache strategy reads it")
+    errors = []
+    for strategy in readers:
+        try:
+            make_strategy(strategy, {name: value})
+            return
+        except FreqCacheError as error:
+            errors.append(error)
+    raise errors[0]

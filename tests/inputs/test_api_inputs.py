@@ -250,3 +250,93 @@ def test_a_smaller_vision_budget_evicts_at_once(tiny_model_dir, processor, frame
     assert len(model.freqcache.sessions["default"].vision) == 3  # each frame had tokens recomputed
     model.freqcache.max_vision_frames = 1
     assert len(model.freqcache.sessions["default"].vision) == 1
+
+
+# --- the stock arm checks values; reset names a session that ran ------------------------------
+
+
+@pytest.mark.parametrize("strategy", ["none", "freqcache"])
+def test_a_strategy_setting_no_strategy_takes_is_refused_on_both_arms(tiny_model_dir, strategy):
+    arm = load(tiny_model_dir, strategy=strategy)
+    with pytest.raises(FreqCacheError, match="alpha_max 5"):
+        arm.freqcache.configure(alpha_max=5)
+
+
+@pytest.mark.parametrize("strategy", ["none", "freqcache"])
+def test_reset_of_a_session_that_never_ran_is_refused_on_both_arms(tiny_model_dir, processor, frames, strategy):
+    arm = load(tiny_model_dir, strategy=strategy)
+    with pytest.raises(FreqCacheError, match=r"reset\('nosuch'\): no session of that name has run"):
+        arm.freqcache.reset("nosuch")
+    arm.freqcache.reset("default")  # the implicit session is always known
+    with arm.freqcache.session("robot-1"):
+        arm.generate(**inputs_of(processor, frames.image(0)), max_new_tokens=1)
+    arm.freqcache.reset("robot-1")
+    arm.freqcache.reset()  # every session, then one of them again: it has run, so it is known
+    arm.freqcache.reset("robot-1")
+    with pytest.raises(FreqCacheError, match=r"sessions: .*'robot-1'"):
+        arm.freqcache.reset("robot-2")
+
+
+# --- random weights: the margin check off, and said once ----------------------------------------
+
+
+def test_a_random_weight_checkpoint_loads_with_the_margin_check_off_and_says_so(tiny_model_dir):
+    from freqcache_hf import FreqCacheWarning
+
+    with pytest.warns(FreqCacheWarning, match="the margin check is off: this checkpoint has random weights"):
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
+    assert model.freqcache.strategy.checks.min_answer_margin is None
+    assert model.freqcache.settings()["strategy"] == {"min_answer_margin": None}
+    given = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tiny_model_dir, cache_strategy="freqcache", freqcache_config={"min_answer_margin": 0.2}
+    )
+    assert given.freqcache.strategy.checks.min_answer_margin == 0.2  # a margin setting given is kept
+
+
+def test_a_margin_check_that_fires_on_nearly_every_step_is_said_once(tiny_model_dir, processor, frames):
+    import warnings
+
+    from freqcache_hf import FreqCacheWarning
+
+    model = load(tiny_model_dir, config={"min_answer_margin": 1e9})  # no answer is that sure
+    prompts = InternNavPrompts(INSTRUCTION, num_history=2, seed=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for index in range(10):  # from step 1 on, history frames reuse K/V from another context
+            messages, images = prompts.step(frames.image(3 * index))
+            text = processor.apply_chat_template(messages, add_generation_prompt=True)
+            model.generate(**processor(text=[text], images=images, return_tensors="pt"), max_new_tokens=1)
+    said = [str(w.message) for w in caught if issubclass(w.category, FreqCacheWarning)]
+    assert len(said) == 1 and "computed 8 of 8 reusing steps again" in said[0]
+    assert "min_answer_margin=None turns the check off" in said[0]
+
+
+# --- subclasses load their checkpoint as the stock class does, or are refused -------------------
+
+
+class FineTune(Qwen2_5_VLForConditionalGeneration):
+    """A user's subclass, defined outside Transformers (as InternVLA-N1's is)."""
+
+
+@pytest.mark.parametrize("strategy", ["none", "freqcache"])
+def test_a_subclass_loads_every_weight_of_the_checkpoint(tiny_model_dir, stock_model, strategy):
+    model = FineTune.from_pretrained(tiny_model_dir, cache_strategy=strategy)
+    ours, stock = model.state_dict(), stock_model.state_dict()
+    assert ours.keys() == stock.keys() and all(torch.equal(ours[k], stock[k]) for k in stock)
+
+
+def test_a_checkpoint_that_leaves_the_language_model_random_is_refused(tiny_model_dir, tmp_path):
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    copy = tmp_path / "renamed"
+    shutil.copytree(tiny_model_dir, copy)
+    weights = load_file(copy / "model.safetensors")
+    save_file({k.replace("layers.1.", "blocks.1."): v for k, v in weights.items()}, copy / "model.safetensors")
+    for strategy in ("freqcache", "none"):
+        with pytest.raises(FreqCacheError, match=r"loaded without \d+ weights of its language model"):
+            Qwen2_5_VLForConditionalGeneration.from_pretrained(copy, cache_strategy=strategy)
+    model, info = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="none",
+                                                                     output_loading_info=True)  # fmt: skip
+    assert isinstance(model.freqcache, StockController) and not list(info["missing_keys"])  # asked for: given

@@ -28,6 +28,15 @@ class Backend(ABC):
         ``rotary_emb``."""
 
     @abstractmethod
+    def vision_tower(self, model: torch.nn.Module) -> torch.nn.Module:
+        """The vision encoder (``visual``: patch embedding, blocks, merger)."""
+
+    def load_keywords(self, cls: type) -> dict[str, Any]:
+        """``from_pretrained`` keywords that load a Qwen2.5-VL checkpoint into ``cls`` (a subclass
+        too) as into the stock class: none, unless the line needs them."""
+        return {}
+
+    @abstractmethod
     def image_features(
         self, model: torch.nn.Module, pixel_values: torch.Tensor, grid_thw: torch.Tensor
     ) -> list[torch.Tensor]:

@@ -20,6 +20,9 @@ class Transformers451(Backend):
     def text_model(self, model: torch.nn.Module) -> torch.nn.Module:
         return model.model
 
+    def vision_tower(self, model: torch.nn.Module) -> torch.nn.Module:
+        return model.visual
+
     def image_features(
         self, model: torch.nn.Module, pixel_values: torch.Tensor, grid_thw: torch.Tensor
     ) -> list[torch.Tensor]:

@@ -11,6 +11,10 @@ from transformers import DynamicCache
 
 from freqcache_hf.models.backends.base import KV, Backend
 
+# The names every published Qwen2.5-VL checkpoint has (``model.layers``, ``visual``) mapped to this
+# line's modules, as Transformers maps them for its own class.
+LEGACY_LAYOUT = {r"^model\.(?!language_model\.|visual\.)": "model.language_model.", r"^visual\.": "model.visual."}
+
 
 class Transformers527(Backend):
     line = "5.27"
@@ -18,6 +22,15 @@ class Transformers527(Backend):
 
     def text_model(self, model: torch.nn.Module) -> torch.nn.Module:
         return model.model.language_model
+
+    def vision_tower(self, model: torch.nn.Module) -> torch.nn.Module:
+        return model.model.visual
+
+    def load_keywords(self, cls: type) -> dict[str, Any]:
+        # Transformers 5 converts those names only for classes of its own: a subclass defined
+        # elsewhere (InternVLA-N1's, a user's fine-tune) would load its language model as missing,
+        # randomly initialised weights.
+        return {"key_mapping": LEGACY_LAYOUT} if cls.is_custom_code() else {}
 
     def image_features(
         self, model: torch.nn.Module, pixel_values: torch.Tensor, grid_thw: torch.Tensor
