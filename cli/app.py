@@ -7,11 +7,13 @@ stderr. Bad input — a usage error included — is one line ``error: …`` on s
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
 import sys
 import textwrap
+import warnings
 from enum import Enum
 from pathlib import Path
 from typing import IO, Annotated, Any
@@ -33,7 +35,7 @@ USAGE_ERROR = 2
 RESIZE = "x".join(map(str, DEFAULT_RESIZE))  # InternVLA-N1's frame size, 384x384
 INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C (SIGINT)
 DEMO_INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
-RANDOM_WEIGHTS_NOTE = (
+AGREEMENT_NOTE = (
     "agree: the answer equals the stock model's on the same prompt; with random weights this says whether reuse "
     "flips an untrained network's greedy tokens, not whether a trained robot would still steer right"
 )
@@ -66,6 +68,34 @@ class Size(str, Enum):
     tiny = "tiny"
     mini = "mini"
     policy = "policy"
+
+
+_NOTES_SAID: set[str] = set()  # the library's notes (FreqCacheWarning) printed by this command
+_OTHER_WARNINGS: list[Any] = [warnings.showwarning]  # how the other warnings are shown
+
+
+def print_note(message: Any, category: type, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
+    """``warnings.showwarning`` for the command line: the library's notes as one ``note:`` line on
+    stderr, each once per command; any other warning as Python prints it."""
+    from freqcache_hf.errors import FreqCacheWarning
+
+    if not issubclass(category, FreqCacheWarning):
+        _OTHER_WARNINGS[0](message, category, filename, lineno, file, line)
+        return
+    if str(message) not in _NOTES_SAID:
+        _NOTES_SAID.add(str(message))
+        log(f"note: {message}")
+
+
+@app.callback()
+def start() -> None:
+    """Every command: the library's notes said once each, as ``note:`` lines."""
+    from freqcache_hf.errors import FreqCacheWarning
+
+    _NOTES_SAID.clear()
+    warnings.simplefilter("always", FreqCacheWarning)  # the command says each once, whatever said it before
+    if warnings.showwarning is not print_note:
+        _OTHER_WARNINGS[0], warnings.showwarning = warnings.showwarning, print_note
 
 
 def fail(message: str) -> None:
@@ -139,7 +169,8 @@ def run(
         int | None, typer.Option(min=0, metavar="N", help="History frames per prompt (default 8; none with qwen).")
     ] = None,
     json_file: Annotated[
-        Path | None, typer.Option("--json", metavar="FILE", help="Also write JSON records here, one per line.")
+        Path | None,
+        typer.Option("--json", metavar="FILE", help="Also write JSON records here, one per line (-: stdout)."),
     ] = None,
     output_format: Annotated[OutputFormat, typer.Option("--format", help="stdout: a table or JSON lines.")] = (
         OutputFormat.table
@@ -160,10 +191,10 @@ def run(
     if demo:
         path = DEMO_FRAMES
         instruction = instruction or DEMO_INSTRUCTION
-    from freqcache_hf.cli.jsonl import JsonSink
-    from freqcache_hf.cli.runner import RunOptions, prepare, summarise
-    from freqcache_hf.cli.runner import run as run_steps
+    from freqcache_hf.cli.jsonl import STDOUT
+    from freqcache_hf.cli.runner import RunOptions, prepare
 
+    to_stdout = json_file == STDOUT
     try:
         overrides = parse_settings(settings or [])
         overrides.update({k: v for k, v in (("alpha_max", alpha_max), ("alpha_min", alpha_min)) if v is not None})
@@ -172,42 +203,57 @@ def run(
             settings=overrides, stride=stride, max_steps=max_steps,
             max_new_tokens=max_new_tokens, device=device, dtype=dtype.value, resize=parse_size(resize),
             min_pixels=min_pixels, max_pixels=max_pixels, prompt_template=prompt_template.value, history=history,
-            compare=compare, save_masks=save_masks, json_file=json_file,
+            compare=compare, save_masks=save_masks, json_file=None if to_stdout else json_file,
         )  # fmt: skip
         prepared = prepare(options, log)
     except RunError as error:
         fail(str(error))
     except OSError as error:  # the model cache folder, a checkpoint file that cannot be read, ...
         fail(f"{error.strerror or error} ({error.filename or ''})")
+    # --json -: the JSON lines are stdout, and the table, if any, goes to stderr
+    table_out = None if output_format == OutputFormat.json else sys.stderr if to_stdout else sys.stdout
+    run_steps(prepared, table_out, json_lines=to_stdout or output_format == OutputFormat.json)
+
+
+def run_steps(prepared: Any, table_out: IO[str] | None, json_lines: bool) -> None:
+    """``freqcache run``'s loop: each step's record to the ``--json`` file, as a table row to
+    ``table_out`` and, with ``json_lines``, as a JSON line on stdout; then the summary. Ctrl-C
+    ends the loop and still writes the summary of the steps done (exit code 130)."""
+    from freqcache_hf.cli.jsonl import JsonSink
+    from freqcache_hf.cli.runner import run as run_frames
+    from freqcache_hf.cli.runner import summarise
     from freqcache_hf.cli.table import StepTable
     from freqcache_hf.errors import FreqCacheError
+    from freqcache_hf.random_weights import has_random_weights
 
-    records: list[dict[str, Any]] = []
-    sink = JsonSink(json_file)
+    options = prepared.options
+    random_weights = has_random_weights(prepared.model.config)
+    sink = JsonSink(options.json_file)
     try:
         sink.acquire()  # held for the whole run: a second run on the same file is refused
     except RunError as error:
         fail(str(error))
     table = None
-    if output_format == OutputFormat.table:
-        random_weights = options.model is None
-        table = StepTable(lambda line: print(line, flush=True), line_width(), compare, show_output=not random_weights)
+    if table_out is not None:
+        write = functools.partial(print, file=table_out, flush=True)
+        table = StepTable(write, line_width(), options.compare, show_output=not random_weights)
         note = ", answers not shown (random weights)" if random_weights else ""
-        print(f"freqcache run: strategy {strategy}, latency in ms{note}", flush=True)
+        write(f"freqcache run: strategy {options.strategy}, latency in ms{note}")
         table.header()
+    records: list[dict[str, Any]] = []
     interrupted = False
     try:
         try:
-            for record in run_steps(prepared, log):
+            for record in run_frames(prepared, log):
                 records.append(record)
                 sink.write(record)
                 if table is not None:
                     table.row(record)
-                else:
+                if json_lines:
                     print(json.dumps(record), flush=True)
         except KeyboardInterrupt:  # Ctrl-C: the steps so far still get their summary
             interrupted = True
-        summary = summarise(records, strategy, interrupted)
+        summary = summarise(records, options.strategy, interrupted)
         sink.write(summary)
     except (RunError, FreqCacheError) as error:
         fail(str(error))
@@ -215,21 +261,22 @@ def run(
         fail(f"cannot write: {error.strerror or error} ({error.filename or ''})")
     finally:
         sink.close()
-    if table is None:
+    if json_lines:
         print(json.dumps(summary), flush=True)
-    else:
-        print_summary(summary, random_weights=options.model is None)
+    if table_out is not None:
+        print_summary(summary, random_weights, table_out)
     if interrupted:
         log(f"interrupted after {plural(len(records), 'step')}: the summary covers those")
         raise typer.Exit(INTERRUPTED)
 
 
-def print_summary(summary: dict[str, Any], random_weights: bool) -> None:
+def print_summary(summary: dict[str, Any], random_weights: bool, out: IO[str]) -> None:
+    write = functools.partial(print, file=out)
     if not summary["steps"]:
-        print(f"0 steps, strategy {summary['strategy']}" + (" (interrupted)" if summary.get("interrupted") else ""))
+        write(f"0 steps, strategy {summary['strategy']}" + (" (interrupted)" if summary.get("interrupted") else ""))
         return
     latency = summary["latency_ms"]
-    print(
+    write(
         f"{plural(summary['steps'], 'step')}, strategy {summary['strategy']}: mean reuse "
         f"{100 * summary['mean_reuse_ratio']:.1f}% of visual tokens, {summary['flushes']} flushes, "
         f"{summary['restarts']} restarts"
@@ -241,9 +288,9 @@ def print_summary(summary: dict[str, Any], random_weights: bool) -> None:
             f"; vs stock: median speedup {compare['median_speedup']:.2f}x, "
             f"answers agree on {100 * compare['agreement']:.0f}% of steps"
         )
-    print(line)
+    write(line)
     if "compare" in summary and random_weights:
-        print(textwrap.fill(f"({RANDOM_WEIGHTS_NOTE})", width=min(line_width(), 100)))
+        write(textwrap.fill(f"({AGREEMENT_NOTE})", width=min(line_width(), 100)))
 
 
 @app.command()
@@ -254,22 +301,26 @@ def strategies() -> None:
 
 @app.command()
 def bench(
-    path: Annotated[Path, typer.Argument(help="A folder of frames, a video file or a saved dataset.")],
+    path: Annotated[Path, typer.Argument(metavar="PATH", help="A folder of frames, a video file or a saved dataset.")],
     strategies: Annotated[
         str, typer.Option(metavar="A,B,...", help="Comma-separated strategies (default: all registered).")
     ] = "",
     model: Annotated[
         Path | None, typer.Option(metavar="DIR", help="Checkpoint folder (default: the embedded mini model).")
     ] = None,
-    instruction: Annotated[str, typer.Option("--instruction", "-i", help="The navigation instruction.")] = (
-        "Walk along the corridor and stop at the second door on the left."
-    ),
-    stride: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
-    max_steps: Annotated[int | None, typer.Option(min=1, help="Stop after this many steps.")] = None,
-    repeat: Annotated[int, typer.Option(min=1, help="Run the episode N times; latency is the median.")] = 1,
-    max_new_tokens: Annotated[int, typer.Option(min=1, help="Tokens generated per step (fixed length).")] = 4,
+    instruction: Annotated[
+        str, typer.Option("--instruction", "-i", metavar="TEXT", help="The navigation instruction.")
+    ] = DEMO_INSTRUCTION,
+    stride: Annotated[int, typer.Option(min=1, metavar="N", help="Use every N-th frame.")] = 1,
+    max_steps: Annotated[int | None, typer.Option(min=1, metavar="N", help="Stop after this many steps.")] = None,
+    repeat: Annotated[
+        int, typer.Option(min=1, metavar="N", help="Run the episode N times; latency is the median.")
+    ] = 1,
+    max_new_tokens: Annotated[
+        int, typer.Option(min=1, metavar="N", help="Tokens generated per step (fixed length).")
+    ] = 4,
     flops_steps: Annotated[
-        int | None, typer.Option(min=2, help="Steps replayed under the FLOP counter (default: all).")
+        int | None, typer.Option(min=2, metavar="N", help="Steps replayed under the FLOP counter (default: all).")
     ] = None,
     settings: Annotated[
         list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="A setting of the FreqCache strategies.")
@@ -279,9 +330,9 @@ def bench(
         PromptTemplate.internnav
     ),
     history: Annotated[
-        int | None, typer.Option(min=0, help="History frames per prompt (default 8; none with qwen).")
+        int | None, typer.Option(min=0, metavar="N", help="History frames per prompt (default 8; none with qwen).")
     ] = None,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+    device: Annotated[str, typer.Option(metavar="DEVICE", help="auto, cpu, cuda or cuda:N.")] = "auto",
     out: Annotated[
         Path | None,
         typer.Option(metavar="DIR", help="Write bench.json, bench.csv, steps.csv and bench.png here (default: none)."),
@@ -309,24 +360,38 @@ def bench(
         fail(str(error))
     except OSError as error:
         fail(f"{error.strerror or error} ({error.filename or ''})")
+    print_bench(results)
+    if not results["steps"]:
+        log("interrupted before every strategy finished a step: nothing to compare, no files written")
+    elif out is None:
+        log("no files written (--out DIR keeps bench.json, bench.csv, steps.csv and bench.png)")
+    else:
+        log(f"wrote {out / 'bench.json'}, {out / 'bench.csv'}, {out / 'steps.csv'}, {out / 'bench.png'}")
+    if results["interrupted"]:
+        log(f"interrupted after {plural(results['steps'], 'step')}: the table covers those")
+        raise typer.Exit(INTERRUPTED)
+
+
+def print_bench(results: dict[str, Any]) -> None:
+    """``freqcache bench``'s table: a row per strategy (FLOPs ``–`` where they were not counted)."""
     from freqcache_hf.cli.table import means_caption
 
+    if not results["steps"]:
+        print("freqcache bench: 0 steps (interrupted)")
+        return
     columns = ("strategy", "reuse", "speedup", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
-    steps = results["steps"]
-    print(f"freqcache bench: {plural(steps, 'step')}, {means_caption(results)}")
+    cut = " (interrupted)" if results["interrupted"] else ""
+    print(f"freqcache bench: {plural(results['steps'], 'step')}{cut}, {means_caption(results)}")
     print(f"({SPEEDUP_NOTE}, median over the steps; FLOPs: prefill FLOPs ÷ full compute's; analysis: ms)")
     print(" ".join(f"{name:>10}" if k else f"{name:<22}" for k, name in enumerate(columns)))
     for name, values in results["strategies"].items():
+        flops = values["prefill_flops_ratio"]
         cells = [
-            f"{values['mean_reuse']:.3f}", f"{values['speedup']:.2f}x", f"{values['prefill_flops_ratio']:.3f}",
+            f"{values['mean_reuse']:.3f}", f"{values['speedup']:.2f}x", "–" if flops is None else f"{flops:.3f}",
             f"{values['kl_mean']:.2e}", f"{values['kl_max']:.2e}", f"{values['token_agreement']:.3f}",
             f"{values['hidden_cosine']:.4f}", f"{values['analysis_ms']:.2f}", str(values["flushes"]),
         ]  # fmt: skip
         print(" ".join([f"{name:<22}", *(f"{cell:>10}" for cell in cells)]))
-    if out is None:
-        log("no files written (--out DIR keeps bench.json, bench.csv, steps.csv and bench.png)")
-    else:
-        log(f"wrote {out / 'bench.json'}, {out / 'bench.csv'}, {out / 'steps.csv'}, {out / 'bench.png'}")
 
 
 @app.command("eval")
@@ -368,7 +433,8 @@ def eval_command(
         str, typer.Option(metavar="DEVICE", help="cpu (default), auto (cuda if any), cuda or cuda:N.")
     ] = "cpu",
     json_file: Annotated[
-        Path | None, typer.Option("--json", metavar="FILE", help="JSON lines: per episode, then per strategy.")
+        Path | None,
+        typer.Option("--json", metavar="FILE", help="JSON lines: per episode, then per strategy (-: stdout)."),
     ] = None,
     out: Annotated[Path | None, typer.Option(metavar="DIR", help="Folder for eval.png and trajectory.png.")] = None,
 ) -> None:
@@ -389,30 +455,40 @@ def eval_command(
         check_eval_options(options)
     except RunError as error:
         fail(str(error))
-    if processes > 1:
-        from freqcache_hf.cli.evaluate import relaunch
-
-        raise typer.Exit(relaunch(processes, sys.argv[1:]))
     from freqcache_hf.cli.evaluate import evaluate
     from freqcache_hf.errors import FreqCacheError
 
     try:
-        evaluate(options)
+        interrupted = evaluate(options, processes)
     except (RunError, FreqCacheError) as error:
         fail(str(error))
     except OSError as error:  # an --out folder that went away or filled up, ...
         fail(f"cannot write: {error.strerror or error} ({error.filename or ''})")
+    if interrupted:
+        log("interrupted: the table, the summaries and the figures cover the episodes finished")
+        raise typer.Exit(INTERRUPTED)
 
 
 @app.command("tiny-model")
 def tiny_model(
     directory: Annotated[Path, typer.Argument(help="Where to write the checkpoint folder.")],
     size: Annotated[Size, typer.Option(help="tiny (tests), mini (run's model), policy (untrained).")] = Size.tiny,
-    seed: Annotated[int, typer.Option(help="Weight seed.")] = 0,
+    seed: Annotated[int, typer.Option(metavar="S", help="Weight seed.")] = 0,
+    qwen_ids: Annotated[
+        bool,
+        typer.Option(
+            "--qwen-ids",
+            help="Special tokens at Qwen2.5-VL's own ids (<|image_pad|> 151655, ...) and its 151,936-token "
+            "vocabulary, for code that hard-codes them, as InternNav's does (tiny: 78 MB).",
+        ),
+    ] = False,
 ) -> None:
-    """Write an embedded random Qwen2.5-VL checkpoint (config, weights, tokenizer, processor)."""
+    """Write an embedded random Qwen2.5-VL checkpoint (config, weights, tokenizer, processor); its
+    config.json says the weights are random."""
     from freqcache_hf.cli.checks import check_output_dir
 
+    if qwen_ids and size == Size.policy:
+        fail("--qwen-ids is for --size tiny or mini: a policy's tokenizer and its answer words are its own")
     try:
         check_output_dir(directory, "DIRECTORY")
     except RunError as error:
@@ -426,7 +502,7 @@ def tiny_model(
         return
     from freqcache_hf.checkpoints import save_tiny_model
 
-    print(save_tiny_model(directory, size=size.value, seed=seed))
+    print(save_tiny_model(directory, size=size.value, seed=seed, qwen_ids=qwen_ids))
 
 
 @app.command()

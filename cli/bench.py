@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from freqcache_hf.cli.checks import RANDOM_WEIGHTS_NOTE, Arm, RunError, check_output_dir, parse_arms
+from freqcache_hf.cli.checks import Arm, RunError, check_output_dir, parse_arms
 from freqcache_hf.cli.runner import (
     DEFAULT_RESIZE,
     RunOptions,
@@ -85,81 +85,122 @@ def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float
     return {"kl": max(kl, 0.0), "agreement": agreement, "hidden_cosine": cosine}
 
 
-def margin_off_on_random_weights(arms: dict[str, Arm], log: Callable[[str], None]) -> None:
-    """The arms' settings for the embedded random checkpoint (``random_weight_settings``), said once."""
-    from freqcache_hf.checkpoints import random_weight_settings
+@dataclass
+class Prepared:
+    """A bench whose frames, model and arms are ready: the arms (``none`` first), the frames'
+    names and each step's processor inputs, one controller per arm but ``none`` (the stock model
+    itself), the generate settings."""
 
-    changed = False
-    for arm in arms.values():
-        settings = random_weight_settings(arm.strategy, arm.settings)
-        changed |= settings is not arm.settings
-        arm.settings = dict(settings)
-    if changed:
-        log(RANDOM_WEIGHTS_NOTE)
+    arms: dict[str, Arm]
+    frames: list[str]
+    inputs: list[Any]
+    model: Any
+    checkpoint: Path
+    controllers: dict[str, Any]
+    gen: dict[str, Any]
 
 
-def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, Any]:
-    """Run the benchmark and write JSON, CSV and PNG into ``options.out_dir``; return the results."""
+def prepare(options: BenchOptions, log: Callable[[str], None]) -> Prepared:
+    """Check the options, read the frames, load the model and build the arms, raising RunError."""
     from freqcache_hf.cli.frames import open_source
     from freqcache_hf.prompts import step_prompts
-    from freqcache_hf.timing import timed_call
 
     run_options, arms = options.check()
-    if options.model is None:
-        margin_off_on_random_weights(arms, log)
-    names = list(arms)
     source = open_source(options.source, log)
     log(f"input: {source.description}")
     frames = list(select_frames(source, options.stride, options.max_steps, options.resize))
     if not frames:
         raise RunError(f"no readable frame in {options.source}")
     model, processor, checkpoint = load_model(run_options, log)
-    device = model.device
     try:
-        controllers = {name: arms[name].controller(model, checkpoint) for name in names[1:]}
+        controllers = {name: arm.controller(model, checkpoint) for name, arm in arms.items() if name != NO_STRATEGY}
     except FreqCacheError as error:
         raise RunError(str(error)) from error
     gen = {"max_new_tokens": options.max_new_tokens, "min_new_tokens": options.max_new_tokens, "do_sample": False,
            "output_logits": True, "output_hidden_states": True, "return_dict_in_generate": True}  # fmt: skip
-
     prompts = step_prompts(options.prompt_template, options.instruction, run_options.num_history)
-    inputs_per_step = [processor_inputs(processor, *prompts.step(image), {}).to(device) for _, image in frames]
+    inputs = [processor_inputs(processor, *prompts.step(image), {}).to(model.device) for _, image in frames]
+    return Prepared(arms, [name for name, _ in frames], inputs, model, checkpoint, controllers, gen)
 
-    latency: dict[str, list[list[float]]] = {name: [[] for _ in frames] for name in names}
-    rows: list[dict[str, Any]] = []
-    for repeat in range(options.repeat):
-        for controller in controllers.values():
-            controller.reset()
-        for step, inputs in enumerate(inputs_per_step):
-            prompt_length = inputs["input_ids"].shape[1]
-            reference, ms = timed_call(lambda inputs=inputs: model.generate(**inputs, **gen), device)
-            latency[NO_STRATEGY][step].append(ms)
-            for name, controller in controllers.items():
-                output, ms = timed_call(lambda c=controller, inputs=inputs: c.generate(**inputs, **gen), device)
-                latency[name][step].append(ms)
-                if repeat == options.repeat - 1:
-                    record = controller.last_step
-                    rows.append({
-                        "strategy": name, "step": step, "frame": frames[step][0], "n_tokens": record.n_tokens,
-                        "n_reused": record.n_reused, "reuse_ratio": record.reuse_ratio,
-                        "n_recomputed": record.n_recomputed, "flushed": record.flushed,
-                        "analysis_ms": record.latency_ms["analysis"], **fidelity(reference, output, prompt_length),
-                    })  # fmt: skip
-            if repeat == options.repeat - 1:
-                n_tokens = int((inputs["input_ids"] == model.config.image_token_id).sum())  # every image
-                rows.append({"strategy": NO_STRATEGY, "step": step, "frame": frames[step][0], "n_tokens": n_tokens,
-                             "n_reused": 0, "reuse_ratio": 0.0, "n_recomputed": None, "flushed": False,
-                             "analysis_ms": 0.0, **fidelity(reference, reference, prompt_length)})  # fmt: skip
-            log(f"step {step} ({frames[step][0]}) done")
 
-    replay = {name: arms[name].controller(model, checkpoint) for name in names[1:]}
-    flops = count_prefill_flops(model, checkpoint, replay, inputs_per_step[: options.flops_steps], gen, log)
-    for row in rows:
-        row["latency_ms"] = statistics.median(latency[row["strategy"]][row["step"]])
-    results = summarise_bench(names, rows, flops)
-    if options.out_dir is not None:
+def run_bench(options: BenchOptions, log: Callable[[str], None]) -> dict[str, Any]:
+    """Run the benchmark and write JSON, CSV and PNG into ``options.out_dir``; return the results.
+    Ctrl-C ends it early: the results cover the steps every arm finished (``interrupted``), and
+    the prefill FLOPs are left uncounted (None) unless their replay was done."""
+    bench = prepare(options, log)
+    warm_up(bench)
+    rows, interrupted = timed_steps(bench, options.repeat, log)
+    flops = None
+    if rows and not interrupted:
+        replay = {name: bench.arms[name].controller(bench.model, bench.checkpoint) for name in bench.controllers}
+        try:
+            flops = count_prefill_flops(bench.model, bench.checkpoint, replay, bench.inputs[: options.flops_steps],
+                                        bench.gen, log)  # fmt: skip
+        except KeyboardInterrupt:
+            interrupted = True
+    results = summarise_bench(list(bench.arms), rows, flops, interrupted)
+    if options.out_dir is not None and rows:
         write_outputs(options.out_dir, results, rows)
     return results
+
+
+def warm_up(bench: Prepared) -> None:
+    """One untimed call of every arm on the first step's prompt, then forgotten: otherwise the first
+    arm timed pays for what the process does once (allocations, kernel and dispatch caches) and
+    every other arm reads as faster than it is."""
+    bench.model.generate(**bench.inputs[0], **bench.gen)
+    for controller in bench.controllers.values():
+        controller.generate(**bench.inputs[0], **bench.gen)
+        controller.reset()
+
+
+def timed_steps(bench: Prepared, repeat: int, log: Callable[[str], None]) -> tuple[list[dict[str, Any]], bool]:
+    """Every arm on every step, ``repeat`` times: the rows of the first run, each with its step's
+    median latency over the runs, and whether Ctrl-C cut it short (a step cut short gives
+    nothing, so the rows cover the steps every arm finished in the first run)."""
+    latency: dict[tuple[str, int], list[float]] = {}
+    rows: list[dict[str, Any]] = []
+    interrupted = False
+    try:
+        for run in range(repeat):
+            for controller in bench.controllers.values():
+                controller.reset()
+            for step in range(len(bench.inputs)):
+                step_rows, step_latency = one_step(bench, step)  # a step Ctrl-C cuts gives nothing
+                rows += step_rows if run == 0 else []
+                for key, ms in step_latency.items():
+                    latency.setdefault(key, []).append(ms)
+                log(f"step {step} ({bench.frames[step]}) done")
+    except KeyboardInterrupt:
+        interrupted = True
+    for row in rows:
+        row["latency_ms"] = statistics.median(latency[row["strategy"], row["step"]])
+    return rows, interrupted
+
+
+def one_step(bench: Prepared, step: int) -> tuple[list[dict[str, Any]], dict[tuple[str, int], float]]:
+    """Step ``step`` by every arm, none first (its output is the reference of the others'
+    fidelity): the arms' rows and their latencies."""
+    from freqcache_hf.timing import timed_call
+
+    inputs, model, device = bench.inputs[step], bench.model, bench.model.device
+    prompt_length = inputs["input_ids"].shape[1]
+    reference, ms = timed_call(lambda: model.generate(**inputs, **bench.gen), device)
+    latency = {(NO_STRATEGY, step): ms}
+    n_tokens = int((inputs["input_ids"] == model.config.image_token_id).sum())  # every image
+    rows = [{"strategy": NO_STRATEGY, "step": step, "frame": bench.frames[step], "n_tokens": n_tokens, "n_reused": 0,
+             "reuse_ratio": 0.0, "n_recomputed": None, "flushed": False, "analysis_ms": 0.0,
+             **fidelity(reference, reference, prompt_length)}]  # fmt: skip
+    for name, controller in bench.controllers.items():
+        output, latency[name, step] = timed_call(lambda c=controller: c.generate(**inputs, **bench.gen), device)
+        record = controller.last_step
+        rows.append({
+            "strategy": name, "step": step, "frame": bench.frames[step], "n_tokens": record.n_tokens,
+            "n_reused": record.n_reused, "reuse_ratio": record.reuse_ratio, "n_recomputed": record.n_recomputed,
+            "flushed": record.flushed, "analysis_ms": record.latency_ms["analysis"],
+            **fidelity(reference, output, prompt_length),
+        })  # fmt: skip
+    return rows, latency
 
 
 def count_prefill_flops(
@@ -194,13 +235,18 @@ def count_prefill_flops(
     return {NO_STRATEGY: 1.0, **{name: statistics.mean(values[1:] or values) for name, values in ratios.items()}}
 
 
-def summarise_bench(names: list[str], rows: list[dict[str, Any]], flops: dict[str, float]) -> dict[str, Any]:
-    """Per strategy: reuse, latency ratio against none, FLOPs ratio, fidelity and analysis cost.
-    Step 0 (a full recompute for every strategy) is left out of the means."""
+def summarise_bench(
+    names: list[str], rows: list[dict[str, Any]], flops: dict[str, float] | None, interrupted: bool = False
+) -> dict[str, Any]:
+    """Per strategy: reuse, latency ratio against none, FLOPs ratio (None: not counted), fidelity
+    and analysis cost. Step 0 (a full recompute for every strategy) is left out of the means."""
     by_step = {(row["strategy"], row["step"]): row for row in rows}
     steps = sorted({row["step"] for row in rows})
+    if not steps:  # cut short before every arm finished one step
+        return {"steps": 0, "measured_steps": None, "strategies": {}, "interrupted": interrupted}
     measured = steps[1:] or steps  # one step only: step 0 is all there is
-    summary: dict[str, Any] = {"steps": len(steps), "measured_steps": [measured[0], measured[-1]], "strategies": {}}
+    summary: dict[str, Any] = {"steps": len(steps), "measured_steps": [measured[0], measured[-1]], "strategies": {},
+                               "interrupted": interrupted}  # fmt: skip
     for name in names:
         mine = [by_step[(name, step)] for step in measured]
         none = [by_step[(NO_STRATEGY, step)] for step in measured]
@@ -209,7 +255,7 @@ def summarise_bench(names: list[str], rows: list[dict[str, Any]], flops: dict[st
             "mean_reuse": statistics.mean(r["reuse_ratio"] for r in mine),
             "speedup": speedup,  # none's latency ÷ the strategy's, as eval's and run --compare's speedup
             "median_latency_ms": statistics.median(r["latency_ms"] for r in mine),
-            "prefill_flops_ratio": flops[name],
+            "prefill_flops_ratio": None if flops is None else flops[name],
             "kl_mean": statistics.mean(r["kl"] for r in mine),
             "kl_max": max(r["kl"] for r in mine),
             "token_agreement": statistics.mean(r["agreement"] for r in mine),

@@ -191,12 +191,6 @@ class Arm:
         return make_controller(model, self.strategy, self.config, checkpoint)
 
 
-RANDOM_WEIGHTS_NOTE = (
-    "the margin check is off (random weights tie on nearly every token, so it would compute most steps "
-    "twice; --set min_answer_margin=0.15 turns it on)"
-)
-
-
 def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
     """The arms of ``--strategies`` (``STRATEGY``, or ``LABEL=STRATEGY`` for a second arm of one
     strategy) with ``--set`` shared out: ``KEY=VALUE`` goes to every arm but none,

@@ -5,10 +5,11 @@ harness's, ``freqcache_nav.evaluate``.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from freqcache_hf.cli.checks import (
     Arm,
@@ -19,6 +20,7 @@ from freqcache_hf.cli.checks import (
     parse_arms,
     parse_device,
 )
+from freqcache_hf.cli.jsonl import STDOUT
 from freqcache_hf.names import NO_STRATEGY
 from freqcache_nav.bundled import DEFAULT_POLICY
 from freqcache_nav.evaluate import EvalRun, summarise
@@ -126,11 +128,34 @@ def check_eval_options(options: EvalOptions) -> None:
     if options.model is None and not (default_policy_dir() / "config.json").is_file():
         raise RunError(f"the shipped policy is missing ({default_policy_dir()}); pass --model DIR")
     check_checkpoint(options.model_dir)
+    check_policy_tokenizer(options.model_dir)
     check_history(options)
-    if is_main_process():  # the only process that writes it (under accelerate, rank 0 holds its lock)
+    if options.json_file != STDOUT:
         check_output_file(options.json_file, "--json")
     check_output_dir(options.out_dir, "--out")
     options.device = parse_device(options.device)
+
+
+def check_policy_tokenizer(path: Path) -> None:
+    """A navigation policy's tokenizer holds each word of its answers as one token (read from its
+    ``tokenizer.json`` before any weights load): a plain Qwen2.5-VL checkpoint is refused here."""
+    from tokenizers import Tokenizer
+
+    from freqcache_nav.sighting import answer_words
+    from freqcache_nav.world import TOKEN_GRID
+
+    if not (path / "tokenizer.json").is_file():
+        return  # the slow tokenizer's files: the same check runs when the model loads
+    tokenizer = Tokenizer.from_file(str(path / "tokenizer.json"))
+    words = answer_words(TOKEN_GRID)
+    for word in words:
+        pieces = len(tokenizer.encode(word, add_special_tokens=False).ids)
+        if pieces != 1:
+            raise RunError(
+                f"{path} is not a navigation-policy checkpoint: its tokenizer splits the answer word {word!r} into "
+                f"{pieces} tokens, where a policy's holds each of {', '.join(map(repr, words))} as one (leave out "
+                "--model for the shipped policy; `freqcache tiny-model DIR --size policy` writes an untrained one)"
+            )
 
 
 def check_history(options: EvalOptions) -> None:
@@ -147,70 +172,82 @@ def check_history(options: EvalOptions) -> None:
         raise RunError("--blank-current needs history frames (--history 1 or more): without them it is --blank")
 
 
-def run_episodes(
-    options: EvalOptions, progress: Callable[[int, int], None] | None = None
-) -> list[dict[str, Any]] | None:
-    """The harness's episodes for these options (``freqcache_nav.evaluate.run_episodes``), its
-    errors as the command line's."""
+def run_episodes(options: EvalOptions, processes: int, on_episode: Callable[[list[dict[str, Any]]], None]) -> None:
+    """The harness's episodes for these options, in this process or in ``processes`` workers
+    (``freqcache_nav.parallel``), each finished episode handed to ``on_episode``; its errors as
+    the command line's."""
     from freqcache_hf.errors import FreqCacheError
-    from freqcache_nav.evaluate import run_episodes as run_harness
+    from freqcache_nav.evaluate import run_episodes as run_here
+    from freqcache_nav.parallel import run_in_processes
 
     try:
-        return run_harness(options.run(), progress)
+        if processes > 1:
+            run_in_processes(options.run(), processes, on_episode)
+        else:
+            run_here(options.run(), on_episode)
     except FreqCacheError as error:
         raise RunError(str(error)) from error
 
 
-def evaluate(options: EvalOptions) -> list[dict[str, Any]] | None:
-    """Run, then (main process only) print the table and write the JSON lines and figures.
-    The ``--json`` file is locked from the start (a second eval on it is refused) and written
-    at the end."""
+def evaluate(options: EvalOptions, processes: int = 1) -> bool:
+    """Run, writing each episode's records to ``--json`` as it finishes, then print the table,
+    write the summaries and draw the figures. Ctrl-C stops the run: the episodes finished by then
+    get their table, summaries (marked interrupted) and figures. Returns whether it was cut short."""
     from rich.console import Console
     from rich.progress import Progress
 
     from freqcache_hf.cli.jsonl import JsonSink
+    from freqcache_nav.evaluate import in_episode_order
     from freqcache_nav.world import world
 
     world()  # MiniWorld's start-up errors before the model loads
     sink = JsonSink(options.json_file)
+    records: list[dict[str, Any]] = []
+    interrupted = False
     try:
-        if is_main_process():
-            sink.acquire()
+        sink.acquire()
         with Progress(console=Console(stderr=True), transient=True) as bar:
-            task = bar.add_task("episodes", total=None)
+            task = bar.add_task("episodes", total=options.episodes)
 
-            def progress(done: int, total: int) -> None:
-                bar.update(task, completed=done, total=total)
+            def on_episode(episode: list[dict[str, Any]]) -> None:
+                records.extend(episode)
+                for record in episode:
+                    sink.write(record)
+                bar.advance(task)
 
-            records = run_episodes(options, progress)
-        if records is None:
-            return None
-        summaries = summarise(records, options.names)
-        print_table(summaries, options)
-        for record in [*records, *summaries]:
-            sink.write(record)
+            try:
+                run_episodes(options, processes, on_episode)
+            except KeyboardInterrupt:
+                interrupted = True
+        out = sys.stderr if options.json_file == STDOUT else sys.stdout  # the JSON lines own stdout
+        if not records:
+            print("interrupted before the first episode finished: nothing to summarise", file=out)
+            return interrupted
+        records = in_episode_order(records, options.names)
+        summaries = [{**s, "interrupted": interrupted} for s in summarise(records, options.names)]
+        print_table(summaries, options, out)
+        for summary in summaries:
+            sink.write(summary)
     finally:
         sink.close()
     if options.out_dir is not None:
         write_figures(records, summaries, options)
-    return summaries
+    return interrupted
 
 
-def is_main_process() -> bool:
-    """Rank 0 of an ``accelerate launch`` (torchrun sets ``RANK``), or a single process."""
-    import os
-
-    return os.environ.get("RANK", "0") == "0"
-
-
-def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
+def print_table(summaries: list[dict[str, Any]], options: EvalOptions, out: IO[str] | None = None) -> None:
+    """The paired table of the strategies (and the blend's, the margin check's and the stages'
+    lines) on ``out`` (default stdout); a run cut short says how many episodes it covers."""
     from rich.console import Console
     from rich.table import Table
 
     from freqcache_hf.cli.table import SPEEDUP_NOTE, plural
 
-    title = (f"{plural(options.episodes, options.split + ' episode')} from #{options.seed} at level {options.level}, "
-             f"max {plural(options.max_steps, 'step')}, System 2: {options.system2}")  # fmt: skip
+    out = out or sys.stdout
+    done = summaries[0]["episodes"] if summaries else options.episodes
+    cut = f" (interrupted: {done} of {options.episodes} done)" if summaries and summaries[0].get("interrupted") else ""
+    title = (f"{plural(options.episodes, options.split + ' episode')}{cut} from #{options.seed} at level "
+             f"{options.level}, max {plural(options.max_steps, 'step')}, System 2: {options.system2}")  # fmt: skip
     caption = f"{SPEEDUP_NOTE} (generate time, summed over the decisions)"
     controls = ", blank frames" if options.blank else ", current view blank" if options.blank_current else ""
     table = Table(title=f"{title}, {plural(options.prompt[1], 'history frame')}{controls}", caption=caption)
@@ -226,19 +263,20 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions) -> None:
                       f"{s['agreement']:.3f}",
                       f"{s['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}]", f"{s['mcnemar_p']:.2f}",
                       change_cell(s))  # fmt: skip
-    Console(width=170).print(table)
+    Console(file=out, width=170).print(table)
     for s in summaries:
         if s["blended"]:
             print(
                 f"{s['strategy']}: of the {s['mean_reuse']:.3f} reused, {s['blended']:.3f} of the visual tokens had "
-                "their first two layers' K/V recomputed by the blend"
+                "their first two layers' K/V recomputed by the blend",
+                file=out,
             )
         if s["margin_fired"]:
-            print(f"{s['strategy']}: the margin check ran {s['margin_fired']:.3f} of the decisions again")
-    print_stages(summaries)
+            print(f"{s['strategy']}: the margin check ran {s['margin_fired']:.3f} of the decisions again", file=out)
+    print_stages(summaries, out)
 
 
-def print_stages(summaries: list[dict[str, Any]]) -> None:
+def print_stages(summaries: list[dict[str, Any]], out: IO[str]) -> None:
     """Each strategy's System-2 time per decision by section, beside stock's on the same prompts:
     where a strategy's own work goes (``other``: its bookkeeping after the decode)."""
     from rich.console import Console
@@ -257,7 +295,7 @@ def print_stages(summaries: list[dict[str, Any]]) -> None:
         other = s["step_ms"] - sum(stages.values())
         table.add_row(s["strategy"], f"{s['stock_ms']:.1f}", f"{s['step_ms']:.1f}",
                       *(f"{stages[name]:.1f}" for name in SECTIONS), f"{other:.1f}")  # fmt: skip
-    Console(width=170).print(table)
+    Console(file=out, width=170).print(table)
 
 
 def change_cell(summary: dict[str, Any]) -> str:
@@ -274,7 +312,7 @@ def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]]
     from freqcache_hf.cli.plot import eval_figure, trajectory_figure
     from freqcache_nav.task import make_episode
 
-    eval_figure(summaries).save(options.out_dir / "eval.png")
+    eval_figure(summaries, figure_title(summaries, options)).save(options.out_dir / "eval.png")
     indices = sorted({r["index"] for r in records})
     outcome = {(r["index"], r["strategy"]): (r["success"], r["steps"]) for r in records}
     differs = [i for i in indices if len({outcome[i, name] for name in options.names}) > 1]
@@ -285,6 +323,18 @@ def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]]
     trajectory_figure(make_episode(options.split, chosen), paths, outcomes).save(options.out_dir / "trajectory.png")
 
 
+def figure_title(summaries: list[dict[str, Any]], options: EvalOptions) -> str:
+    """What ``eval.png`` shows: the episodes, their split and level, and a blind control by name."""
+    from freqcache_hf.cli.table import plural
+
+    done = summaries[0]["episodes"]
+    cut = f" (interrupted: {done} of {options.episodes})" if summaries[0].get("interrupted") else ""
+    control = (" - CONTROL: every frame grey" if options.blank
+               else " - CONTROL: current view grey, history real" if options.blank_current else "")  # fmt: skip
+    return (f"{plural(done, options.split + ' episode')}{cut} from #{options.seed}, level {options.level}, "
+            f"{plural(options.prompt[1], 'history frame')}{control}")  # fmt: skip
+
+
 def outcome_words(record: dict[str, Any]) -> str:
     """How an episode ended, in words for the trajectory's legend."""
     if record["success"]:
@@ -292,23 +342,3 @@ def outcome_words(record: dict[str, Any]) -> str:
     if record["stopped"]:
         return f"failure: stopped {record['ne']:.1f} m from the goal"
     return "failure: ran out of steps"
-
-
-def relaunch(processes: int, argv: list[str]) -> int:
-    """``--processes K``: the same command under ``accelerate launch`` with K processes (its
-    torchrun launcher; on a CPU each process runs gloo), without ``--processes``."""
-    import subprocess
-    import sys
-
-    args, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg == "--processes":
-            skip = True
-        elif not arg.startswith("--processes="):
-            args.append(arg)
-    command = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(processes),
-               "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
-               "-m", "freqcache_hf.cli.app", *args]  # fmt: skip
-    return subprocess.call(command)

@@ -15,7 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from freqcache_hf.bundled import DEMO_FRAMES
 from freqcache_hf.cli.checks import RunError
+from freqcache_hf.cli.table import plural
 
 if TYPE_CHECKING:  # PIL and numpy load when frames are read, not when the CLI starts
     from PIL import Image
@@ -66,8 +68,8 @@ def _folder_source(path: Path, warn: Callable[[str], None]) -> FrameSource:
     ignored = len(files) - len(images)
     if not images:
         raise FrameSourceError(f"{path} holds no image files ({', '.join(IMAGE_EXTENSIONS)})")
-    if ignored:
-        warn(f"note: ignoring {ignored} file(s) in {path} without an image extension")
+    if ignored and path.resolve() != DEMO_FRAMES:  # the bundled frames' licence and readme are not the user's
+        warn(f"note: ignoring {plural(ignored, 'file')} in {path} without an image extension")
 
     def frames() -> Iterator[tuple[str, Image.Image]]:
         from PIL import Image, UnidentifiedImageError
@@ -83,7 +85,7 @@ def _folder_source(path: Path, warn: Callable[[str], None]) -> FrameSource:
             except (UnidentifiedImageError, OSError) as error:
                 warn(f"warning: skipping {file.name}: not a readable image ({type(error).__name__})")
 
-    return FrameSource("folder", f"{len(images)} image files in {path}", frames)
+    return FrameSource("folder", f"{plural(len(images), 'image file')} in {path}", frames)
 
 
 def _video_source(path: Path) -> FrameSource:

@@ -1,4 +1,5 @@
-"""``--json FILE`` of ``freqcache run`` and ``freqcache eval``: JSON lines, one record per line.
+"""``--json FILE`` of ``freqcache run`` and ``freqcache eval``: JSON lines, one record per line
+(``--json -``: on standard output, as each record comes).
 
 The file is locked (an exclusive advisory ``flock``) while a command writes it, so a second
 freqcache process on the same file is refused with one line instead of interleaving its lines.
@@ -19,9 +20,11 @@ from typing import Any
 
 from freqcache_hf.cli.checks import RunError, busy_message, try_lock
 
+STDOUT = Path("-")
+
 
 class JsonSink:
-    """Writes records to ``path`` (nothing when ``path`` is None)."""
+    """Writes records to ``path`` (nothing when ``path`` is None, standard output when it is ``-``)."""
 
     def __init__(self, path: Path | None, option: str = "--json") -> None:
         self.path, self.option = path, option
@@ -34,7 +37,7 @@ class JsonSink:
     def acquire(self) -> None:
         """Open and lock the file (created if missing, not truncated); RunError if another
         process holds it."""
-        if self.path is None or self.handle is not None:
+        if self.path is None or self.path == STDOUT or self.handle is not None:
             return
         self.created = not self.path.exists()
         try:
@@ -48,6 +51,9 @@ class JsonSink:
 
     def write(self, record: dict[str, Any]) -> None:
         if self.path is None:
+            return
+        if self.path == STDOUT:
+            print(json.dumps(record), flush=True)
             return
         self.acquire()
         data = (json.dumps(record) + "\n").encode()

@@ -186,6 +186,7 @@ def _fidelity_panel(draw: Any, names: list[str], summary: dict, style: dict, spa
     _, y_band = to_pixel(0.0, band_top)
     for x in range(int(box[0]), int(box[2]), 8):
         draw.line([(x, y_band), (x + 4, y_band)], fill=GREY)
+    _axis_break(draw, box[0], y_band)
     draw.text((box[2] - 150, y_band + 3), f"KL < {KL_FLOOR:.0e}: equal to full compute", fill=GREY, font=font(10))
     if only_step_0:
         note = "step 0 only: every strategy computed everything, nothing to compare"
@@ -222,23 +223,32 @@ def _latency_panel(draw: Any, names: list[str], summary: dict, style: dict, span
         draw.text((x1 + 4, (y0 + y1) / 2 - 7), value, fill=BLACK, font=label_font)
 
 
-def eval_figure(summaries: list[dict[str, Any]]) -> Image.Image:
+def _axis_break(draw: Any, x: float, y: float) -> None:
+    """The y axis cut at ``y`` (a gap and two slashes across it): the log scale stops there and
+    the band below is not a decade of its own."""
+    draw.rectangle([x - 6, y - 4, x + 6, y + 4], fill="white")
+    for dy in (-4, 4):
+        draw.line([(x - 7, y + dy + 3), (x + 7, y + dy - 3)], fill=BLACK, width=2)
+
+
+def eval_figure(summaries: list[dict[str, Any]], run: str = "") -> Image.Image:
     """``freqcache eval``: success rate per strategy with ΔSR against none and its paired 95 %
-    interval (drawn around none's SR, a tick where the interval is a point), and the share of
-    visual tokens reused per strategy (all images, and the current view apart)."""
+    interval (a black bar around none's SR plus ΔSR, a diamond at the strategy's own SR, so that a
+    point interval shows too), and the share of visual tokens reused per strategy (all images,
+    and the current view apart). ``run``: what the episodes were (split, control), in the title."""
     from PIL import Image, ImageDraw
 
     image = Image.new("RGB", (2 * WIDTH, HEIGHT), "white")
     draw = ImageDraw.Draw(image)
     names = [s["strategy"] for s in summaries]
     style = _style(names)
-    episodes = summaries[0]["episodes"] if summaries else 0
     reference = next(s["sr"] for s in summaries if s["strategy"] == "none")
     label_font, ticks = font(11), nice_ticks(0.0, 1.0)
+    draw.text((150, 6), run, fill=BLACK, font=font(13))
     for panel in (0, 1):
         left = panel * WIDTH + 150
         box = (left, 56, (panel + 1) * WIDTH - (150 if panel == 0 else 30), HEIGHT - MARGIN)
-        title = f"success rate, {episodes} episodes (black: none's SR + the 95% CI of dSR)" if panel == 0 else (
+        title = "success rate (black: the 95% CI of dSR around none's SR; diamond: the strategy's)" if panel == 0 else (
             "share of visual tokens reused (dark: all images, light: current view)")  # fmt: skip
         xlabel = "success rate" if panel == 0 else "reused share"
         to_pixel = _axes(draw, box, title, xlabel, "", (0.0, 1.0), (0.0, float(len(names))), yticks=[], xticks=ticks)
@@ -273,10 +283,13 @@ def _sr_bar(draw: Any, to_pixel: Callable, s: dict, reference: float, rows: tupl
     if s["strategy"] != "none":
         low, high = (min(1.0, max(0.0, reference + d)) for d in s["delta_sr_ci"])
         xl, xh = to_pixel(low, 0)[0], to_pixel(high, 0)[0]
-        for colour, width in (((255, 255, 255), 5), (BLACK, 2)):  # a white halo keeps it visible on the bar
+        for colour, width in (((255, 255, 255), 7), (BLACK, 3)):  # a white halo keeps it visible on the bar
             draw.line([(xl, y_mid), (xh, y_mid)], fill=colour, width=width)
-            for x in (xl, xh):  # end ticks: a point interval still shows as one
-                draw.line([(x, y_mid - 9), (x, y_mid + 9)], fill=colour, width=width)
+            for x in (xl, xh):  # end caps
+                draw.line([(x, y_mid - 11), (x, y_mid + 11)], fill=colour, width=width)
+        xs = to_pixel(s["sr"], 0)[0]
+        diamond = [(xs, y_mid - 8), (xs + 8, y_mid), (xs, y_mid + 8), (xs - 8, y_mid)]
+        draw.polygon(diamond, fill=BLACK, outline=(255, 255, 255), width=2)
         d_low, d_high = s["delta_sr_ci"]
         text += f"  dSR {s['delta_sr']:+.2f} [{d_low:+.2f}, {d_high:+.2f}]"
     draw.text((right + 6, y_mid - 7), text, fill=BLACK, font=label_font)
@@ -411,11 +424,11 @@ def mask_overlay(image: Image.Image, plan: Any, block: int = 28) -> Image.Image:
 
 
 def mask_figure(
-    image: Image.Image, plan: Any, step: int, resized: tuple[int, int] | None, block: int = 28
+    image: Image.Image, plan: Any, step: int, resized: tuple[int, int] | None, block: int = 28, counts: str = ""
 ) -> Image.Image:
-    """``mask_overlay`` with a strip below: the step, the colours' legend and the size the
-    model saw (``resized``: the ``--resize`` size the frame had before the processor's own
-    resize to multiples of 28)."""
+    """``mask_overlay`` with a strip below: the step, the colours' legend, ``counts`` (what was
+    reused, in this frame and in the whole prompt) and the size the model saw (``resized``: the
+    ``--resize`` size the frame had before the processor's own resize to multiples of 28)."""
     from PIL import Image, ImageDraw
 
     overlaid = mask_overlay(image, plan, block)
@@ -424,8 +437,8 @@ def mask_figure(
     if resized is not None and tuple(resized) != image.size:
         size += f" (--resize {resized[0]}x{resized[1]}, rounded to multiples of {block})"
     measure = ImageDraw.Draw(overlaid)
-    width = max(overlaid.width, int(measure.textlength(size, font=small)) + 8, 330)
-    canvas = Image.new("RGB", (width, overlaid.height + 40), "white")
+    width = max(overlaid.width, *(int(measure.textlength(text, font=small)) + 8 for text in (size, counts)), 330)
+    canvas = Image.new("RGB", (width, overlaid.height + (56 if counts else 40)), "white")
     canvas.paste(overlaid, (0, 0))
     draw = ImageDraw.Draw(canvas)
     x = 4
@@ -436,4 +449,6 @@ def mask_figure(
         draw.text((x + 14, overlaid.height + 3), label, fill=BLACK, font=small)
         x += 22 + draw.textlength(label, font=small)
     draw.text((4, overlaid.height + 21), size, fill=GREY, font=small)
+    if counts:
+        draw.text((4, overlaid.height + 37), counts, fill=BLACK, font=small)
     return canvas

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from freqcache_hf.cli.checks import (
-    RANDOM_WEIGHTS_NOTE,
     RunError,
     check_answer_length,
     check_checkpoint,
@@ -108,17 +107,12 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     import torch
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
-    from freqcache_hf.checkpoints import random_weight_settings
     from freqcache_hf.errors import FreqCacheError, checkpoint_error
     from freqcache_hf.models.backends import backend
 
     if options.model is None:
         path = default_model_dir()
         log(f"model: the embedded {DEFAULT_SIZE} random Qwen2.5-VL checkpoint ({path})")
-        settings = random_weight_settings(options.strategy, options.settings)
-        if settings is not options.settings:
-            log(RANDOM_WEIGHTS_NOTE)
-            options.settings = settings
     else:
         path = options.model
     check_answer_length(path, options.max_new_tokens)
@@ -234,12 +228,23 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
         if options.save_masks is not None and controller.last_frame is not None:
             # One PNG per step: without a plan (step 0, a full recompute) every token is red.
             image = _as_image(controller.last_frame)
-            figure = mask_figure(image, controller.last_plan, step, options.resize, token_size(model))
+            figure = mask_figure(image, controller.last_plan, step, options.resize, token_size(model),
+                                 mask_counts(record))  # fmt: skip
             figure.save(options.save_masks / f"step{step:04d}.png")
         produced = True
         yield row
     if not produced:
         raise RunError(f"no readable frame in {options.source}")
+
+
+def mask_counts(record: Any) -> str:
+    """The mask's caption: this frame's reuse beside the whole prompt's (history frames included),
+    so that a mostly red frame and a high reuse figure read together."""
+    current = record.images[-1]
+    if len(record.images) == 1:
+        return f"this frame: {current.n_reused} of {current.n_tokens} tokens reused"
+    return (f"this frame: {current.n_reused} of {current.n_tokens} reused; the prompt: {record.n_reused} of "
+            f"{record.n_tokens} visual tokens ({len(record.images) - 1} history frames included)")  # fmt: skip
 
 
 def token_size(model: Any) -> int:

@@ -7,14 +7,13 @@ answer). At each step of an arm other than ``none`` the stock model also answers
 observation: that gives the answer agreement, where answers first changed, and, timed around
 both calls in the same step, the speedup. ``system2="map"`` reads the goal map's head instead of
 the generated answer (full compute only: reused tokens have no hidden state). Episodes are split
-across processes with accelerate (``split_between_processes``, ``gather_object``); each process
-has its own MiniWorld, as MiniWorld allows one per process. The command line
+across worker processes by ``freqcache_nav.parallel``; each process has its own MiniWorld, as
+MiniWorld allows one per process. The command line
 (``freqcache_hf.cli.evaluate``) checks the options, prints the table and draws the figures.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import statistics
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -171,38 +170,26 @@ def where_changed(record: Any, decision: int) -> dict[str, Any]:
             "current_reused": current.n_reused, "current_depth": current.depth}  # fmt: skip
 
 
-def run_episodes(run: EvalRun, progress: Callable[[int, int], None] | None = None) -> list[dict[str, Any]] | None:
-    """Every (episode, strategy) record, gathered from all processes in episode order; None on
-    processes other than the main one."""
+def run_episodes(
+    run: EvalRun, on_episode: Callable[[list[dict[str, Any]]], None], indices: Iterable[int] | None = None
+) -> None:
+    """Drive the episodes ``indices`` (default: the run's) in this process, every arm in turn,
+    handing each episode's records (one per arm, in the run's order) to ``on_episode`` as soon as
+    the episode is done; ``freqcache_nav.parallel`` splits them across processes."""
     import torch
-    from accelerate import PartialState
-    from accelerate.utils import gather_object
 
-    state = PartialState(cpu=run.device == "cpu")
-    if state.num_processes > 1 and run.device != "cpu":
-        run = dataclasses.replace(run, device=str(state.device))  # one accelerator per process
     if run.device == "cpu":
         torch.set_num_threads(run.threads)  # one per process ran 3-5x faster on a 2-core machine
     loaded = load(run)
-    records = []
-    indices = list(range(run.seed, run.seed + run.episodes))
-    try:
-        with torch.no_grad(), state.split_between_processes(indices) as mine:
-            for done, index in enumerate(mine):
-                for name in run.names:
-                    records.append(run_strategy_episode(loaded, name, index, run))
-                if progress is not None and state.is_main_process:
-                    progress(done + 1, len(mine))
-        gathered = gather_object(records) if state.num_processes > 1 else records
-    finally:
-        # A gloo group left for interpreter exit can abort the process ("terminate called without
-        # an active exception"): 4 of 15 two-process runs here, none of 20 after this.
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
-            torch.distributed.destroy_process_group()
-    if not state.is_main_process:
-        return None
-    order = {name: k for k, name in enumerate(run.names)}
-    return sorted(gathered, key=lambda r: (r["index"], order[r["strategy"]]))
+    with torch.no_grad():
+        for index in range(run.seed, run.seed + run.episodes) if indices is None else indices:
+            on_episode([run_strategy_episode(loaded, name, index, run) for name in run.names])
+
+
+def in_episode_order(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:
+    """``records`` by episode, then in the arms' order (records arrive as episodes finish)."""
+    order = {name: k for k, name in enumerate(names)}
+    return sorted(records, key=lambda r: (r["index"], order[r["strategy"]]))
 
 
 def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:

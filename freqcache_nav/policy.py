@@ -35,7 +35,7 @@ from PIL import Image
 
 from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.prompts import internnav_messages, sample_history
-from freqcache_nav.sighting import NONE_WORD, Answer, parse_answer, sighting_from_map
+from freqcache_nav.sighting import NONE_WORD, Answer, answer_words, parse_answer, sighting_from_map
 
 MAP_HEAD_FILE = "map_head.safetensors"
 MAX_ANSWER_TOKENS = 2
@@ -77,7 +77,7 @@ def answer_token_ids(tokenizer: Any, grid: tuple[int, int]) -> dict[str, int]:
     """Token id of every word of the answer's grammar (the digits of the grid and ``none``); each
     must be one token of the checkpoint's tokenizer."""
     ids = {}
-    for word in [NONE_WORD, *(str(k) for k in range(max(grid)))]:
+    for word in answer_words(grid):
         tokens = tokenizer.encode(word, add_special_tokens=False)
         if len(tokens) != 1:
             raise FreqCacheError(f"the tokenizer splits the answer word {word!r} into {len(tokens)} tokens: no policy")

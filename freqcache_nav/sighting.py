@@ -23,6 +23,12 @@ Sighting = tuple[int, int] | None  # (row, column) on the token grid, or not in 
 NONE_WORD = "none"
 
 
+def answer_words(grid: tuple[int, int]) -> list[str]:
+    """Every word of an answer on ``grid``: ``none`` and the digits of its rows and columns; a
+    policy's tokenizer holds each as one token."""
+    return [NONE_WORD, *(str(k) for k in range(max(grid)))]
+
+
 @dataclass(frozen=True)
 class Answer:
     """System 2's reading of one view: the sighting, and its log-odds of "a cell" against

@@ -174,7 +174,7 @@ def test_unreadable_image_is_skipped_with_a_warning(runner, tiny_model_dir, tmp_
     result = invoke(runner, tiny_model_dir, folder, "-i", "Go.", "--format", "json")
     assert result.exit_code == 0, result.stderr
     assert "warning: skipping frame1b.png" in result.stderr
-    assert "ignoring 1 file(s)" in result.stderr
+    assert "ignoring 1 file in" in result.stderr
     assert len([r for r in json_records(result.stdout) if r["type"] == "step"]) == 2
 
 
@@ -259,7 +259,7 @@ def test_default_model_is_built_once_without_network(runner, tmp_path, monkeypat
     assert result.exit_code == 0, result.stderr
     built = tmp_path / "home" / "mini-seed0" / "config.json"
     assert built.is_file() and "embedded mini" in result.stderr
-    assert "the margin check is off (random weights" in result.stderr
+    assert "note: the margin check is off: this checkpoint has random weights" in result.stderr
     stamp = built.stat().st_mtime_ns
     again = runner.invoke(app, [*args, "--set", "min_answer_margin=0.15"])
     assert again.exit_code == 0 and built.stat().st_mtime_ns == stamp

@@ -119,7 +119,9 @@ def fake_eval(monkeypatch):
     import freqcache_nav.world as world_module
 
     monkeypatch.setattr(world_module, "world", lambda: None)
-    monkeypatch.setattr(evaluate_module, "run_episodes", lambda options, progress=None: fake_episodes())
+    monkeypatch.setattr(
+        evaluate_module, "run_episodes", lambda options, processes, on_episode: on_episode(fake_episodes())
+    )
 
 
 @needs_dev_full
@@ -143,7 +145,7 @@ def test_eval_episodes_past_the_end_of_the_split_are_refused_up_front(runner, mo
     import freqcache_hf.cli.evaluate as evaluate_module
 
     started: list = []
-    monkeypatch.setattr(evaluate_module, "evaluate", started.append)
+    monkeypatch.setattr(evaluate_module, "evaluate", lambda options, processes: started.append(options))
     result = runner.invoke(app, ["eval", "--split", "val", "--seed", "999999", "--episodes", "2"])
     one_line_error(result, "asks for episodes 999999..1000000, but split 'val' has episodes 0..999999")
     assert not started

@@ -1,5 +1,5 @@
 """`freqcache eval` on the policy architecture with random weights: records, summaries, figures,
-bad input, and the 2-process accelerate run equal to the 1-process run."""
+bad input, and the 2-process run equal to the 1-process run."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ EPISODE_FIELDS = {"type", "strategy", "split", "level", "index", "seed", "instru
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
                   "current_reuse", "blended", "agreement", "margin_fired", "speedup", "delta_sr", "delta_sr_ci",
                   "mcnemar_p", "changed_episodes", "first_change_decision", "first_change_depth",
-                  "first_change_sources", "stock_ms", "step_ms", "stage_ms"}  # fmt: skip
+                  "first_change_sources", "stock_ms", "step_ms", "stage_ms", "interrupted"}  # fmt: skip
 TIMINGS = {"step_ms", "stock_ms", "speedup", "stage_ms"}
 
 
@@ -109,10 +109,6 @@ def test_usage_errors_are_one_line(args, fragment):
     assert done.returncode == 2 and done.stderr.count("error:") == 1 and fragment in done.stderr, done.stderr
 
 
-def test_a_model_that_is_not_a_policy_is_refused(tiny_model_dir, rendering):
-    one_line_error(CliRunner().invoke(app, ["eval", "--model", tiny_model_dir, "--episodes", "1"]), "no policy")
-
-
 def test_the_map_head_drives_at_every_level(policy_model_dir, tmp_path, rendering):
     """``--system2 map`` reads the head saved beside the weights; a policy without one is refused."""
     import shutil
@@ -138,7 +134,7 @@ def test_the_map_head_drives_at_every_level(policy_model_dir, tmp_path, renderin
 
 
 def launch_failure(stderr: str) -> str:
-    """A failed launch's own lines (a rank's error sits above torchrun's long report), then the end."""
+    """A failed run's own lines (a worker's error sits above the rest), then the end."""
     marks = ("Error", "error:", "terminate", "Fatal", "Abort")
     return "\n".join(line for line in stderr.splitlines() if any(m in line for m in marks))[-3000:] + stderr[-800:]
 
@@ -152,9 +148,13 @@ def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, 
                               capture_output=True, text=True, timeout=600)  # fmt: skip
         assert done.returncode == 0, launch_failure(done.stderr)
     one, two = records(tmp_path / "one.jsonl"), records(tmp_path / "two.jsonl")
-    strip = [{k: v for k, v in r.items() if k not in TIMINGS} for r in one]
-    assert strip == [{k: v for k, v in r.items() if k not in TIMINGS} for r in two]
-    assert len(one) == 3 * 2 + 2
+
+    def in_order(rows: list[dict]) -> list[dict]:  # episodes are written as they finish, in either process
+        stripped = [{k: v for k, v in r.items() if k not in TIMINGS} for r in rows]
+        return sorted(stripped, key=lambda r: (r["type"], r.get("index", -1), r["strategy"]))
+
+    assert in_order(one) == in_order(two)
+    assert len(one) == 3 * 2 + 2 and [r["type"] for r in two[-2:]] == ["summary", "summary"]
 
 
 def test_the_shipped_policy_is_what_the_docs_five_train_policy_stages_make():

@@ -217,3 +217,232 @@ def test_a_labelled_arm_gets_its_own_cache_settings():
     assert arms["d2"].cache == {"max_depth": 2} and arms["freqcache"].cache == {}
     assert all(arms[name].settings == {"alpha_max": 0.6} for name in ("freqcache", "store-off", "d2"))
     assert arms["none"].settings == {} and arms["none"].cache == {}
+
+
+# --- random weights: every checkpoint this project writes says so, and is run as the embedded one --
+
+
+def embedded_home(tmp_path: Path, tiny_model_dir: str, monkeypatch) -> Path:
+    """A ``FREQCACHE_HOME`` whose embedded default is the tiny checkpoint (built in seconds, not the
+    mini one's minute), so that the commands' default-model path runs as a new user's does."""
+    import shutil
+
+    home = tmp_path / "home"
+    shutil.copytree(tiny_model_dir, home / "mini-seed0")
+    monkeypatch.setenv("FREQCACHE_HOME", str(home))
+    return home
+
+
+def test_bench_runs_on_the_embedded_default_and_says_the_margin_check_is_off_once(runner, tiny_model_dir,
+                                                                                 tmp_path, monkeypatch):  # fmt: skip
+    embedded_home(tmp_path, tiny_model_dir, monkeypatch)
+    result = runner.invoke(app, ["bench", str(frames_folder(tmp_path, 2)), "--strategies", "none,freqcache,a=freqcache",
+                                 "--max-new-tokens", "1"])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    assert result.stderr.count("note: the margin check is off: this checkpoint has random weights") == 1
+    assert "freqcache bench: 2 steps" in result.stdout
+
+
+def test_a_tiny_model_checkpoint_is_run_as_the_embedded_one(runner, tiny_model_dir, tmp_path):
+    import json as json_module
+
+    assert json_module.loads((Path(tiny_model_dir) / "config.json").read_text())["freqcache_random_weights"] is True
+    result = runner.invoke(app, ["run", str(frames_folder(tmp_path, 2)), "-i", "Go.", "--model", tiny_model_dir,
+                                 "--max-new-tokens", "1", "--format", "json"])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    assert "note: the margin check is off" in result.stderr
+    steps = [json.loads(line) for line in result.stdout.splitlines()][:-1]
+    assert "low margin" not in steps[1]["recomputed"] and steps[1]["n_reused"] > 0
+
+
+def test_a_trained_checkpoint_keeps_the_margin_check():
+    from freqcache_nav.bundled import DEFAULT_POLICY
+
+    assert "freqcache_random_weights" not in json.loads((DEFAULT_POLICY / "config.json").read_text())
+
+
+# --- Ctrl-C: a long command keeps what it finished ------------------------------------------------
+
+
+def test_ctrl_c_in_bench_keeps_the_steps_every_arm_finished(runner, tiny_model_dir, tmp_path, monkeypatch):
+    import freqcache_hf.cli.bench as bench_module
+
+    real_step = bench_module.one_step
+
+    def cut_at_step_2(bench, step):
+        if step == 2:
+            raise KeyboardInterrupt
+        return real_step(bench, step)
+
+    monkeypatch.setattr(bench_module, "one_step", cut_at_step_2)
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["bench", str(frames_folder(tmp_path, 4)), "--model", tiny_model_dir, "--strategies",
+                                 "none,freqcache", "--max-new-tokens", "1", "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 130, result.stderr
+    assert "freqcache bench: 2 steps (interrupted)" in result.stdout and "interrupted after 2 steps" in result.stderr
+    data = json.loads((out / "bench.json").read_text())
+    assert data["summary"]["interrupted"] is True and {row["step"] for row in data["steps"]} == {0, 1}
+    assert data["summary"]["strategies"]["freqcache"]["prefill_flops_ratio"] is None  # the replay never ran
+    assert (out / "bench.png").is_file()
+
+
+def test_ctrl_c_in_eval_keeps_the_episodes_finished(runner, policy_model_dir, tmp_path, monkeypatch, rendering):
+    import freqcache_nav.evaluate as harness
+
+    real_episode, calls = harness.run_strategy_episode, []
+
+    def cut_in_the_second_episode(loaded, name, index, run):
+        calls.append(index)
+        if len(calls) == 3:  # episode 1's first arm: episode 0 is done
+            raise KeyboardInterrupt
+        return real_episode(loaded, name, index, run)
+
+    monkeypatch.setattr(harness, "run_strategy_episode", cut_in_the_second_episode)
+    json_path, out = tmp_path / "eval.jsonl", tmp_path / "figures"
+    result = runner.invoke(app, ["eval", "--model", policy_model_dir, "--episodes", "3", "--max-steps", "2",
+                                 "--json", str(json_path), "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 130, result.stderr
+    rows = [json.loads(line) for line in json_path.read_text().splitlines()]
+    assert [(r["type"], r["strategy"]) for r in rows] == [("episode", "none"), ("episode", "freqcache"),
+                                                          ("summary", "none"), ("summary", "freqcache")]  # fmt: skip
+    assert all(r["interrupted"] and r["episodes"] == 1 for r in rows if r["type"] == "summary")
+    assert "interrupted: 1 of 3 done" in result.stdout and (out / "eval.png").is_file()
+
+
+@pytest.mark.slow
+def test_ctrl_c_ends_a_two_process_eval_with_what_it_finished(policy_model_dir, tmp_path, rendering):
+    """A real SIGINT to the process group, as a terminal's Ctrl-C sends it to the parent and its workers."""
+    import os
+    import signal
+    import time
+
+    json_path = tmp_path / "eval.jsonl"
+    command = [sys.executable, "-m", "freqcache_hf.cli.app", "eval", "--model", policy_model_dir, "--episodes", "8",
+               "--max-steps", "30", "--processes", "2", "--json", str(json_path)]  # fmt: skip
+
+    def interruptible() -> None:  # a shell's background job starts with Ctrl-C ignored; a terminal's does not
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True, preexec_fn=interruptible)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and process.poll() is None:
+            if json_path.is_file() and len(json_path.read_text().splitlines()) >= 2:
+                break
+            time.sleep(0.5)
+        assert process.poll() is None, process.communicate()[1][-2000:]
+        os.killpg(process.pid, signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode == 130, stderr[-2000:]
+    rows = [json.loads(line) for line in json_path.read_text().splitlines()]
+    summaries = [r for r in rows if r["type"] == "summary"]
+    assert len(summaries) == 2 and all(s["interrupted"] and 1 <= s["episodes"] < 8 for s in summaries)
+    assert "interrupted" in stdout and "Traceback" not in stderr
+
+
+# --- --json -: JSON lines on stdout ---------------------------------------------------------------
+
+
+def test_run_json_dash_writes_json_lines_on_stdout_and_the_table_on_stderr(runner, tiny_model_dir, tmp_path,
+                                                                           monkeypatch):  # fmt: skip
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["run", str(frames_folder(tmp_path, 2)), "-i", "Go.", "--model", tiny_model_dir,
+                                 "--max-new-tokens", "1", "--json", "-"])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    records = [json.loads(line) for line in result.stdout.splitlines()]  # every line of stdout is JSON
+    assert [r["type"] for r in records] == ["step", "step", "summary"]
+    assert "freqcache run: strategy freqcache" in result.stderr and not (tmp_path / "-").exists()
+
+
+def test_eval_json_dash_writes_json_lines_on_stdout(runner, policy_model_dir, tmp_path, monkeypatch, rendering):
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["eval", "--model", policy_model_dir, "--episodes", "1", "--max-steps", "2",
+                                 "--json", "-"])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    assert [json.loads(line)["type"] for line in result.stdout.splitlines()] == ["episode"] * 2 + ["summary"] * 2
+    assert "SR" in result.stderr and not (tmp_path / "-").exists()
+
+
+# --- bench's timings are warm ---------------------------------------------------------------------
+
+
+def test_bench_times_every_arm_warm(runner, tiny_model_dir, tmp_path, monkeypatch):
+    """A fake clock on which the process's first generate is slow (as the first call pays for what a
+    process does once): one frame, every arm the same computation, so every speedup is 1."""
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
+    import freqcache_hf.timing as timing
+
+    calls = [0]
+    real_generate = Qwen2_5_VLForConditionalGeneration.generate
+
+    def counted(self, *args, **kwargs):
+        calls[0] += 1
+        return real_generate(self, *args, **kwargs)
+
+    def fake_clock(call, device):
+        cold = calls[0] == 0
+        return call(), 100.0 if cold else 10.0
+
+    monkeypatch.setattr(Qwen2_5_VLForConditionalGeneration, "generate", counted)
+    monkeypatch.setattr(timing, "timed_call", fake_clock)
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["bench", str(frames_folder(tmp_path, 1)), "--model", tiny_model_dir, "--strategies",
+                                 "none,freqcache,visual", "--max-new-tokens", "1", "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    speedups = {
+        name: s["speedup"] for name, s in json.loads((out / "bench.json").read_text())["summary"]["strategies"].items()
+    }
+    assert speedups == {"none": 1.0, "freqcache": 1.0, "visual": 1.0}
+
+
+# --- eval names what a policy checkpoint is ------------------------------------------------------
+
+
+def test_eval_refuses_a_plain_qwen_checkpoint_by_what_a_policy_holds(runner, tiny_model_dir, one_line_error):
+    result = runner.invoke(app, ["eval", "--model", tiny_model_dir, "--episodes", "1"])
+    one_line_error(result, "is not a navigation-policy checkpoint: its tokenizer splits the answer word 'none'")
+
+
+# --- tiny checkpoints with Qwen's own token ids ---------------------------------------------------
+
+
+def test_tiny_model_with_qwen_ids_puts_the_special_tokens_where_qwen_has_them(runner, tmp_path):
+    from transformers import AutoProcessor
+
+    result = runner.invoke(app, ["tiny-model", str(tmp_path / "qwen-ids"), "--qwen-ids"])
+    assert result.exit_code == 0, result.stderr
+    processor = AutoProcessor.from_pretrained(tmp_path / "qwen-ids")
+    ids = processor.tokenizer.convert_tokens_to_ids(["<|endoftext|>", "<|im_end|>", "<|image_pad|>", "<|video_pad|>"])
+    assert ids == [151643, 151645, 151655, 151656]  # InternNav's IMAGE_TOKEN_INDEX is 151655
+    config = json.loads((tmp_path / "qwen-ids" / "config.json").read_text())
+    assert config["vocab_size"] == 151936 and config["image_token_id"] == 151655
+    assert processor.tokenizer("Walk to the door.")["input_ids"][0] < 1000  # text keeps the small vocabulary
+
+
+def test_qwen_ids_are_not_for_a_policy(runner, tmp_path, one_line_error):
+    one_line_error(runner.invoke(app, ["tiny-model", str(tmp_path / "p"), "--size", "policy", "--qwen-ids"]),
+                   "--qwen-ids is for --size tiny or mini")  # fmt: skip
+
+
+# --- words and help --------------------------------------------------------------------------------
+
+
+def test_one_image_file_is_singular_and_the_demo_mentions_no_files_of_its_own(tmp_path):
+    from freqcache_hf.cli.frames import open_source
+
+    notes: list[str] = []
+    assert open_source(frames_folder(tmp_path, 1), notes.append).description.startswith("1 image file in ")
+    open_source(DEMO_FRAMES, notes.append)  # its LICENSE and README.md lie beside the frames
+    assert notes == []
+
+
+def test_bench_help_names_its_values_as_run_does(runner):
+    result = runner.invoke(app, ["bench", "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0
+    assert not any(word in result.stdout for word in ("<int range>", "{path}", "<str>", "INTEGER", "TEXT RANGE"))
+    assert "--max-steps N" in result.stdout and "--out DIR" in result.stdout

@@ -84,3 +84,37 @@ def test_masks_carry_their_legend_step_and_size(resized):
     strip = (0, 392, figure.width, 432)
     for colour in ((0, 200, 0), (255, 210, 0), (230, 0, 0)):
         assert has_colour(figure, colour, strip)
+
+
+def test_a_mask_says_what_its_frame_and_its_prompt_reused():
+    from types import SimpleNamespace
+
+    from freqcache_hf.cli.runner import mask_counts
+
+    history, current = SimpleNamespace(n_reused=196, n_tokens=196), SimpleNamespace(n_reused=39, n_tokens=196)
+    record = SimpleNamespace(images=[history] * 4 + [current], n_reused=823, n_tokens=980)
+    counts = mask_counts(record)
+    assert counts == "this frame: 39 of 196 reused; the prompt: 823 of 980 visual tokens (4 history frames included)"
+    frame = Image.new("RGB", (392, 392), (120, 120, 120))
+    figure = mask_figure(frame, None, step=4, resized=None, counts=counts)
+    assert figure.height == 392 + 56 and has_colour(figure, (0, 0, 0), (0, 432, figure.width, figure.height))
+
+
+def test_the_eval_figure_names_its_split_and_a_blind_control():
+    from freqcache_hf.cli.evaluate import EvalOptions, figure_title
+
+    summaries = [{"episodes": 16, "interrupted": False}]
+    options = EvalOptions(episodes=16, split="val", blank_current=True, history=8)
+    title = figure_title(summaries, options)
+    assert "16 val episodes from #0" in title and "CONTROL: current view grey" in title
+    assert "CONTROL: every frame grey" in figure_title(summaries, EvalOptions(blank=True, split="val", history=0))
+    cut = figure_title([{"episodes": 3, "interrupted": True}], EvalOptions(episodes=16, history=0))
+    assert "(interrupted: 3 of 16)" in cut
+
+
+def test_the_interval_shows_as_a_diamond_even_where_it_is_a_point():
+    summaries = [{"strategy": name, "episodes": 40, "sr": 0.0, "mean_reuse": 0.3, "current_reuse": 0.1,
+                  "delta_sr": 0.0, "delta_sr_ci": [0.0, 0.0]} for name in ("none", "freqcache")]  # fmt: skip
+    figure = eval_figure(summaries, "40 test episodes")
+    bar_row = np.asarray(figure.crop((140, 230, 170, 340)))[..., :3]  # freqcache's row, at SR 0
+    assert int((bar_row.sum(-1) == 0).sum()) >= 60  # a black diamond, not a hairline
