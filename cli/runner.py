@@ -6,6 +6,7 @@ Kept apart from the Typer app so that it can be driven (and tested) without a te
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import tempfile
@@ -36,15 +37,21 @@ DEFAULT_SIZE = "mini"  # the embedded default: a language model that dominates t
 
 def default_model_dir(size: str = DEFAULT_SIZE) -> Path:
     """The embedded random checkpoint, built on first use into ``$FREQCACHE_HOME`` (default
-    ``~/.cache/freqcache-hf``) without any network."""
+    ``~/.cache/freqcache-hf``) without any network; one built by a release whose config did not
+    yet say its weights are random is built again (the same weights)."""
+    import shutil
+
     from freqcache_hf.checkpoints import save_tiny_model
+    from freqcache_hf.random_weights import has_random_weights
 
     home = Path(os.environ.get("FREQCACHE_HOME", Path.home() / ".cache" / "freqcache-hf"))
     target = home / f"{size}-seed0"
-    if not (target / "config.json").is_file():
+    config = target / "config.json"
+    if not config.is_file() or not has_random_weights(json.loads(config.read_text())):
         home.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(dir=home, prefix=f".{size}-"))
         save_tiny_model(staging / "model", size=size, seed=0)
+        shutil.rmtree(target, ignore_errors=True)
         (staging / "model").replace(target)
         staging.rmdir()
     return target

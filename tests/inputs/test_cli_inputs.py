@@ -255,6 +255,22 @@ def test_a_tiny_model_checkpoint_is_run_as_the_embedded_one(runner, tiny_model_d
     assert "low margin" not in steps[1]["recomputed"] and steps[1]["n_reused"] > 0
 
 
+def test_an_embedded_checkpoint_built_before_the_mark_is_built_again(tiny_model_dir, tmp_path, monkeypatch):
+    import shutil
+
+    from freqcache_hf.cli.runner import default_model_dir
+
+    old = tmp_path / "home" / "tiny-seed0"
+    shutil.copytree(tiny_model_dir, old)
+    config = json.loads((old / "config.json").read_text())
+    del config["freqcache_random_weights"]
+    (old / "config.json").write_text(json.dumps(config))
+    monkeypatch.setenv("FREQCACHE_HOME", str(tmp_path / "home"))
+    assert default_model_dir("tiny") == old
+    assert json.loads((old / "config.json").read_text())["freqcache_random_weights"] is True
+    assert [p.name for p in (tmp_path / "home").iterdir()] == ["tiny-seed0"]  # no staging left behind
+
+
 def test_a_trained_checkpoint_keeps_the_margin_check():
     from freqcache_nav.bundled import DEFAULT_POLICY
 
