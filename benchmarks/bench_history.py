@@ -21,8 +21,8 @@ import torch
 from PIL import Image
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf import Settings, make_controller
 from freqcache_hf.checkpoints import random_weight_settings
-from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.prompts import navigation_messages, sample_history
 from freqcache_hf.testing import OfficeWalk
 from freqcache_hf.testing.bench import benchmark_model
@@ -43,9 +43,9 @@ def main() -> None:
     device = torch.device(args.device)
     model_dir, processor, model = benchmark_model(args.model, device)
     settings = random_weight_settings("freqcache", None) if args.model is None else None
-    current_only = make_controller(model, "freqcache", settings, model_dir)
+    current_only = make_controller(model, Settings.parse("freqcache", settings), model_dir)
     current_only.reuse_history = False
-    with_history = make_controller(model, "freqcache", settings, model_dir)
+    with_history = make_controller(model, Settings.parse("freqcache", settings), model_dir)
     walk = OfficeWalk()
     frames = [walk.image(i * args.stride, size=(384, 384)) for i in range(args.steps)]
     gen = {"max_new_tokens": 4, "min_new_tokens": 4, "do_sample": False}

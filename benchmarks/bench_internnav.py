@@ -39,9 +39,9 @@ import torch
 from transformers import AutoProcessor
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf import Settings, make_controller
 from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.backends import backend
-from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.prompts import InternNavPrompts
 from freqcache_hf.session import StepRecord
 from freqcache_hf.testing import OfficeWalk
@@ -126,8 +126,8 @@ def main() -> None:
     processor = AutoProcessor.from_pretrained(model_dir)
     model = InternVLAN1Shaped.from_pretrained(model_dir).to(device).eval()
     settings = random_weight_settings("freqcache", None)  # random weights: the margin check off
-    arms = {"on": make_controller(model, "freqcache", settings, model_dir),
-            "off": make_controller(model, "freqcache", settings, model_dir)}  # fmt: skip
+    arms = {"on": make_controller(model, Settings.parse("freqcache", settings), model_dir),
+            "off": make_controller(model, Settings.parse("freqcache", settings), model_dir)}  # fmt: skip
     arms["off"].configure(max_bytes=0, max_depth=args.max_depth)
     arms["on"].configure(max_depth=args.max_depth)
     walk = OfficeWalk()

@@ -24,11 +24,11 @@ from typing import Any
 import torch
 from PIL import Image, ImageDraw
 
+from freqcache_hf import Settings, make_controller
 from freqcache_hf.cli.evaluate import EvalOptions
 from freqcache_hf.cli.plot import COLOURS, HEIGHT, MARGIN, WIDTH, _axes
 from freqcache_hf.cli.plot import font as plot_font
 from freqcache_hf.frequency import FrequencyConfig, analyze
-from freqcache_hf.models.qwen2_5_vl import make_controller
 from freqcache_hf.testing import OfficeWalk, find_office_dir
 from freqcache_nav.evaluate import Loaded, load, run_strategy_episode, summarise
 
@@ -123,7 +123,8 @@ def main() -> None:
     base = load(run)
     labels = [label(s) for s in grid]
     controllers = {
-        lab: make_controller(base.model, "freqcache", s, options.model_dir) for lab, s in zip(labels, grid, strict=True)
+        lab: make_controller(base.model, Settings.parse("freqcache", s), options.model_dir)
+        for lab, s in zip(labels, grid, strict=True)
     }
     loaded = Loaded(base.model, base.processor, controllers, base.system2)
     torch.set_num_threads(1)

@@ -216,9 +216,10 @@ def count_prefill_flops(
     counter makes a step several times slower, so each replayed step is logged."""
     from contextlib import ExitStack
 
+    from freqcache_hf.config import Settings
     from freqcache_hf.models.qwen2_5_vl import make_controller
 
-    full = make_controller(model, "freqcache", None, checkpoint)
+    full = make_controller(model, Settings.parse("freqcache"), checkpoint)
     ratios: dict[str, list[float]] = {name: [] for name in replay}
     log(f"counting prefill FLOPs: replaying {len(steps)} step(s) for {len(replay) + 1} runs each (untimed)")
     with ExitStack() as counting:

@@ -10,9 +10,14 @@ from __future__ import annotations
 
 import json
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
+
+from freqcache_hf.names import NO_STRATEGY
+
+if TYPE_CHECKING:
+    from freqcache_hf.config import Settings
 
 try:
     import fcntl
@@ -171,38 +176,46 @@ def check_checkpoint(path: Path) -> None:
 
 @dataclass(frozen=True)
 class Arm:
-    """One arm of a comparison: its label, its strategy, the strategy's own settings and the KV
-    engine's (``CacheConfig`` fields, given to ``controller.configure``)."""
+    """One arm of a comparison: its label and its parsed settings (None: the stock model)."""
 
     label: str
-    strategy: str
-    settings: dict[str, Any] = field(default_factory=dict)
-    cache: dict[str, Any] = field(default_factory=dict)
+    settings: Settings | None
 
     @property
-    def config(self) -> dict[str, Any]:
-        """The strategy's and the engine's settings in the one mapping the library takes."""
-        return {**self.settings, **self.cache}
+    def strategy(self) -> str:
+        return NO_STRATEGY if self.settings is None else self.settings.name
 
     def controller(self, model: Any, checkpoint: Path) -> Any:
         """A FreqCache controller of ``model`` for this arm (not for ``none``)."""
         from freqcache_hf.models.qwen2_5_vl import make_controller
 
-        return make_controller(model, self.strategy, self.config, checkpoint)
+        return make_controller(model, self.settings, checkpoint)
 
 
 def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
     """The arms of ``--strategies`` (``STRATEGY``, or ``LABEL=STRATEGY`` for a second arm of one
     strategy) with ``--set`` shared out: ``KEY=VALUE`` goes to every arm but none,
-    ``LABEL.KEY=VALUE`` to that arm alone. A key is the strategy's setting or the KV engine's
-    (``max_depth``, ``max_bytes``, ...). A setting that no arm would read, or that an arm it goes
-    to does not read, is refused (never silently unused); the values are checked too."""
+    ``LABEL.KEY=VALUE`` to that arm alone. A key is one the strategy reads (its own, its checks')
+    or the KV engine's (``max_depth``, ``max_bytes``, ...). A setting that no arm would read, or
+    that an arm it goes to does not read, is refused (never silently unused); each arm's
+    settings are then parsed into one ``Settings``, values checked."""
+    from freqcache_hf.config import Settings
     from freqcache_hf.errors import FreqCacheError
-    from freqcache_hf.kv.config import setting_names as cache_names
-    from freqcache_hf.models.qwen2_5_vl import check_settings
-    from freqcache_hf.selection import NO_STRATEGY, STRATEGIES, strategy_names, strategy_setting_names
 
-    arms: dict[str, Arm] = {}
+    strategies = _arm_strategies(entries)
+    given = _shared_out(strategies, settings)
+    try:
+        return {label: Arm(label, None if strategy == NO_STRATEGY else Settings.parse(strategy, given[label]))
+                for label, strategy in strategies.items()}  # fmt: skip
+    except FreqCacheError as error:
+        raise RunError(str(error)) from error
+
+
+def _arm_strategies(entries: list[str]) -> dict[str, str]:
+    """Each arm's label and strategy, in order, each label once."""
+    from freqcache_hf.selection import STRATEGIES, strategy_names
+
+    strategies: dict[str, str] = {}
     for entry in entries:
         label, _, strategy = entry.rpartition("=")
         label = label or strategy
@@ -210,36 +223,38 @@ def parse_arms(entries: list[str], settings: dict[str, Any]) -> dict[str, Arm]:
             raise RunError(f"unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
         if strategy == NO_STRATEGY and label != NO_STRATEGY:
             raise RunError(f"{entry}: the stock arm takes no label (none is always run, once)")
-        if label in arms and arms[label].strategy != strategy:
+        if strategies.get(label, strategy) != strategy:
             raise RunError(f"two arms are labelled {label!r}: give one of them another LABEL=STRATEGY")
-        arms[label] = Arm(label, strategy)
-    cached = [arm for arm in arms.values() if arm.strategy != NO_STRATEGY]
+        strategies[label] = strategy
+    return strategies
+
+
+def _shared_out(strategies: dict[str, str], settings: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """``--set`` given to the arms it names (every arm but none, or ``LABEL.KEY`` to one), each
+    name read by every arm it goes to."""
+    from freqcache_hf.kv.config import setting_names as cache_names
+    from freqcache_hf.selection import strategy_setting_names
+
+    given: dict[str, dict[str, Any]] = {label: {} for label in strategies}
+    cached = [label for label, strategy in strategies.items() if strategy != NO_STRATEGY]
     for key, value in settings.items():
-        given = f"--set {key}={value if isinstance(value, str) else json.dumps(value)}"
+        shown = f"--set {key}={value if isinstance(value, str) else json.dumps(value)}"
         scope, dot, setting = key.rpartition(".")
-        targets = [arms[scope]] if dot and scope in arms else cached
-        if dot and scope not in arms:
-            raise RunError(f"{given}: {scope!r} is not an arm here (arms: {', '.join(arms)})")
-        if not targets or targets[0].strategy == NO_STRATEGY:
-            raise RunError(f"{given}: no arm here reads settings (none runs the stock model)")
-        for arm in targets:
-            if setting in cache_names():
-                arm.cache[setting] = value
-            elif setting in strategy_setting_names(arm.strategy):
-                arm.settings[setting] = value
-            else:
-                known = ", ".join(strategy_setting_names(arm.strategy)) or "none"
+        if dot and scope not in strategies:
+            raise RunError(f"{shown}: {scope!r} is not an arm here (arms: {', '.join(strategies)})")
+        targets = [scope] if dot else cached
+        if not targets or strategies[targets[0]] == NO_STRATEGY:
+            raise RunError(f"{shown}: no arm here reads settings (none runs the stock model)")
+        for label in targets:
+            reads = strategy_setting_names(strategies[label])
+            if setting not in reads and setting not in cache_names():
                 hint = f"; give it to one arm as LABEL.{setting}=VALUE" if len(targets) > 1 else ""
                 raise RunError(
-                    f"{given}: strategy {arm.strategy!r} does not read {setting!r} (it reads: {known}; the cache: "
-                    f"{', '.join(cache_names())}){hint}"
+                    f"{shown}: strategy {strategies[label]!r} does not read {setting!r} (it reads: "
+                    f"{', '.join(reads) or 'none'}; the cache: {', '.join(cache_names())}){hint}"
                 )
-    for arm in cached:
-        try:
-            check_settings(arm.strategy, arm.config)  # the library's one check of both parts
-        except FreqCacheError as error:
-            raise RunError(str(error)) from error
-    return arms
+            given[label][setting] = value
+    return given
 
 
 def check_answer_length(path: Path, max_new_tokens: int) -> None:

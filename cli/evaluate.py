@@ -68,7 +68,7 @@ class EvalOptions:
 
     def run(self) -> EvalRun:
         """The harness's settings of this evaluation (once ``check_eval_options`` passed)."""
-        arms = {label: (arm.strategy, arm.config) for label, arm in self.arms.items()}
+        arms = {label: arm.settings for label, arm in self.arms.items()}
         prompt, history = self.prompt
         return EvalRun(model_dir=self.model_dir, arms=arms, split=self.split, seed=self.seed, episodes=self.episodes,
                        level=self.level, max_steps=self.max_steps, pilot=dict(self.pilot), system2=self.system2,

@@ -30,6 +30,8 @@ from freqcache_hf.cli.frames import open_source
 if TYPE_CHECKING:  # PIL, torch and Transformers load when a run starts, not when the CLI does
     from PIL import Image
 
+    from freqcache_hf.config import Settings
+
 DTYPES = ("float32", "bfloat16", "float16")
 DEFAULT_RESIZE = (384, 384)  # InternVLA-N1 resizes its frames to this before the processor
 DEFAULT_SIZE = "mini"  # the embedded default: a language model that dominates the step, as in real checkpoints
@@ -66,6 +68,7 @@ class RunOptions:
     model: Path | None = None
     strategy: str = "freqcache"
     settings: dict[str, Any] = field(default_factory=dict)  # ``--set``: the strategy's and the cache's
+    parsed: Settings | None = None  # the strategy's Settings, once check_options parsed them (None: none)
     stride: int = 1
     max_steps: int | None = None
     max_new_tokens: int = 8
@@ -100,8 +103,7 @@ def check_options(options: RunOptions) -> None:
         raise RunError("--history needs --prompt-template internnav or internvla-n1")
     if options.dtype not in DTYPES:
         raise RunError(f"unknown dtype {options.dtype!r}; choose one of: {', '.join(DTYPES)}")
-    arm = parse_arms([options.strategy], options.settings)[options.strategy]
-    options.settings = arm.config
+    options.parsed = parse_arms([options.strategy], options.settings)[options.strategy].settings
     if options.save_masks is not None and options.strategy == "none":
         raise RunError("--save-masks needs a cache strategy other than none")
     if options.model is not None:
@@ -125,7 +127,7 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
     check_answer_length(path, options.max_new_tokens)
     strategy = {}
     if options.strategy != "none":
-        strategy = {"cache_strategy": options.strategy, "freqcache_config": options.settings or None}
+        strategy = {"cache_strategy": options.strategy, "freqcache_config": options.parsed}
     try:
         dtype = {backend().dtype_keyword: getattr(torch, options.dtype)}  # torch_dtype= in 4.51, dtype= in 5.27
         model = AutoModelForImageTextToText.from_pretrained(path, **dtype, **strategy)

@@ -21,10 +21,12 @@ __all__ = [
     "FreqCacheError",
     "FreqCacheWarning",
     "FrequencyConfig",
+    "Settings",
     "__version__",
     "attached",
     "disable",
     "enable",
+    "make_controller",
     "register_strategy",
     "strategy_names",
 ]
@@ -36,10 +38,14 @@ def __getattr__(name: str) -> Any:
         from freqcache_hf.frequency import FrequencyConfig
 
         return FrequencyConfig
-    if name == "attached":
-        from freqcache_hf.models.qwen2_5_vl import attached
+    if name == "Settings":
+        from freqcache_hf.config import Settings
 
-        return attached
+        return Settings
+    if name in ("attached", "make_controller"):
+        from freqcache_hf.models import qwen2_5_vl
+
+        return getattr(qwen2_5_vl, name)
     if name in ("register_strategy", "strategy_names"):
         from freqcache_hf import selection
 

@@ -18,7 +18,6 @@ from typing import Any
 from freqcache_hf.names import NO_STRATEGY
 
 RANDOM_WEIGHTS_KEY = "freqcache_random_weights"  # in config.json: the weights were never trained
-MARGIN_SETTINGS = ("min_answer_margin", "margin_action", "margin_tokens")
 RANDOM_WEIGHTS_NOTE = (
     "the margin check is off: this checkpoint has random weights (freqcache_random_weights in its config.json), "
     "which tie on nearly every token, so the check would compute most steps twice; the setting "
@@ -34,18 +33,13 @@ def has_random_weights(config: Any) -> bool:
 
 
 def random_weight_settings(strategy: str, settings: Any) -> Any:
-    """A strategy's settings (a mapping or None) for a random-weight checkpoint: the margin check
-    off where the strategy's preset has it on and no margin setting was given; ``settings``
-    itself where nothing changes (a ``FrequencyConfig`` too)."""
-    from freqcache_hf.frequency import FrequencyConfig
-    from freqcache_hf.selection import STRATEGIES, strategy_setting_names
+    """A strategy's settings mapping (or None) for a random-weight checkpoint: the margin check
+    off where it is on and no margin setting was given (``Settings.for_random_weights``);
+    ``settings`` itself where nothing changes (a ``FrequencyConfig`` too)."""
+    from freqcache_hf.config import Settings
 
-    if settings is not None and not isinstance(settings, Mapping):
+    if strategy == NO_STRATEGY or (settings is not None and not isinstance(settings, Mapping)):
         return settings
-    if strategy == NO_STRATEGY or "min_answer_margin" not in strategy_setting_names(strategy):
-        return settings
-    if FrequencyConfig.preset(STRATEGIES[strategy].preset).min_answer_margin is None:
-        return settings
-    if any(name in (settings or {}) for name in MARGIN_SETTINGS):
-        return settings
-    return {**(settings or {}), "min_answer_margin": None}
+    parsed = Settings.parse(strategy, settings)
+    changed = parsed.for_random_weights()
+    return settings if changed is parsed else dict(changed.given)

@@ -18,19 +18,22 @@ import statistics
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-NO_STRATEGY = "none"  # freqcache_hf.names.NO_STRATEGY: the stock model
+from freqcache_hf.names import NO_STRATEGY
+
+if TYPE_CHECKING:
+    from freqcache_hf.config import Settings
 
 
 @dataclass(frozen=True)
 class EvalRun:
-    """What one evaluation runs: the policy, the arms (label -> strategy and its settings, the
-    strategy's and the KV engine's in one mapping; ``none`` first), the episodes and System 2's
-    prompt and controls."""
+    """What one evaluation runs: the policy, the arms (label -> the arm's parsed settings,
+    ``freqcache_hf.config.Settings``, or None for ``none``, which comes first), the episodes and
+    System 2's prompt and controls."""
 
     model_dir: Path
-    arms: dict[str, tuple[str, dict[str, Any]]] = field(default_factory=lambda: {NO_STRATEGY: (NO_STRATEGY, {})})
+    arms: dict[str, Settings | None] = field(default_factory=lambda: {NO_STRATEGY: None})
     split: str = "test"
     seed: int = 0
     episodes: int = 20
@@ -76,8 +79,8 @@ def load(run: EvalRun) -> Loaded:
         processor = AutoProcessor.from_pretrained(path)
         answer_token_ids(processor.tokenizer, TOKEN_GRID)  # a policy's answers, before any step
         controllers = {
-            name: make_controller(model, strategy, settings, path)
-            for name, (strategy, settings) in run.arms.items() if name != NO_STRATEGY
+            name: make_controller(model, settings, path)
+            for name, settings in run.arms.items() if settings is not None
         }  # fmt: skip
         map_reader = None
         if run.system2 == "map":

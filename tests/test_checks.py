@@ -12,10 +12,9 @@ from PIL import Image
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
+from freqcache_hf.config import Settings
 from freqcache_hf.errors import FreqCacheError
-from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.prompts import navigation_messages
-from freqcache_hf.selection import make_strategy
 from freqcache_hf.selection.base import TokenPlan
 from freqcache_hf.selection.checks import answer_margin, deviation_check, feature_gate, kv_deviation
 from freqcache_hf.testing import SetTheMargin
@@ -76,12 +75,13 @@ def test_the_answer_margin_is_over_the_tokens_left_possible():
 )
 def test_bad_check_settings_are_refused_in_one_line(settings, message):
     with pytest.raises(ValueError, match=message) as caught:
-        make_strategy("freqcache", settings)
+        Settings.parse("freqcache", settings)
     assert "\n" not in str(caught.value)
 
 
 def test_the_paper_preset_has_no_check_and_the_default_the_embedding_and_margin_checks():
-    paper, default = FrequencyConfig.paper(), FrequencyConfig.default()
+    paper, default = Settings.parse("freqcache-paper").checks, Settings.parse("freqcache").checks
+    assert Settings.parse("visual").checks is None  # a baseline reads none of their settings
     assert paper.min_feature_cosine is None and paper.kv_recompute_share == 0 and paper.min_answer_margin is None
     assert default.min_feature_cosine == 0.99  # chosen on 45 val episodes (docs/default-preset.md)
     assert default.kv_recompute_share == 0

@@ -80,7 +80,7 @@ def test_the_latent_pass_equals_stock_and_computes_only_the_queries(frames, inte
     # InternNav's current latent pass, and its 2025-08/09 one with a trajectory-start token.
     stock = cls.from_pretrained(internvla_dir).eval()
     model = cls.from_pretrained(internvla_dir, cache_strategy="freqcache").eval()
-    model.freqcache.configure_store(max_depth=0)  # nothing approximated: the cache is what stock computes
+    model.freqcache.configure(max_depth=0)  # nothing approximated: the cache is what stock computes
     start = [7] if cls is InternVLAN1ShapedStartToken else []
     assert model.freqcache.latent_start_ids == start
     counter = Counter(model, monkeypatch)

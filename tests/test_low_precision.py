@@ -44,7 +44,7 @@ def relative_error(got: torch.Tensor, expected: torch.Tensor) -> float:
 def test_with_nothing_approximated_the_tokens_are_stocks(tiny_model_dir, processor, frames, dtype):
     stock = load(tiny_model_dir, dtype)
     model = load(tiny_model_dir, dtype, cache_strategy="freqcache", freqcache_config=RANDOM_WEIGHTS)
-    model.freqcache.configure_store(max_depth=0)  # the exact prefix only
+    model.freqcache.configure(max_depth=0)  # the exact prefix only
     prompts = InternNavPrompts(INSTRUCTION, num_history=3, seed=0)
     for t in range(5):
         inputs = inputs_for(processor, *prompts.step(frames.image(3 * t)))

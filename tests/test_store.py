@@ -25,7 +25,7 @@ def load(tiny_model_dir, config=None, **store):
         tiny_model_dir, cache_strategy="freqcache", freqcache_config=random_weight_settings("freqcache", config)
     ).eval()
     if store:
-        model.freqcache.configure_store(**store)
+        model.freqcache.configure(**store)
     return model
 
 
@@ -52,7 +52,7 @@ def test_bad_store_settings_are_one_line_errors(settings, tiny_model_dir):
         CacheConfig(**settings)
     model = load(tiny_model_dir)
     with pytest.raises(FreqCacheError, match="cache setting"):
-        model.freqcache.configure_store(**settings)
+        model.freqcache.configure(**settings)
     with pytest.raises(FreqCacheError, match="unknown setting 'budget' for strategy 'freqcache'"):
         model.freqcache.configure(budget=1)
 

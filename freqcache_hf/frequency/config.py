@@ -1,9 +1,10 @@
 """Hyperparameters of the frequency analysis, with the paper's and the measured default presets.
 
-Every number that changes a reuse decision lives here. ``FrequencyConfig.paper()`` applies the
-paper's formulas and values literally; ``FrequencyConfig.default()`` holds the choices measured
-on the HoloLens office walk, with the budget, the pixel gate, the embedding check and the margin
-check chosen by outcome on the navigation task's val episodes (see ``docs/default-preset.md``).
+Every number of the analysis that changes a reuse decision lives here. ``FrequencyConfig.paper()``
+applies the paper's formulas and values literally; ``FrequencyConfig.default()`` holds the choices
+measured on the HoloLens office walk, with the budget and the pixel gate chosen by outcome on the
+navigation task's val episodes (see ``docs/default-preset.md``). The model-aware checks, which
+read the model rather than the pixels, are :class:`freqcache_hf.config.CheckSettings`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from freqcache_hf.frequency.spectra import WindowKind
 from freqcache_hf.validate import check_type
 
 EntropyNorm = Literal["raw", "log_n", "calibrated"]
-MarginAction = Literal["now", "next"]
 PresetName = Literal["default", "paper"]
 
 
@@ -71,27 +71,6 @@ class FrequencyConfig:
             before it is recomputed (not in the paper: a reused token's K/V came from an older
             frame's context, and each reuse carries that approximation one step further);
             ``None`` for no bound. Applied by the KV engine's caller, which knows each token's age.
-        min_feature_cosine: the embedding check (not in the paper; ``None``: off): a planned
-            reuse is kept only where the token's vision-encoder output (the language model's
-            input) has at least this cosine similarity, in [-1, 1], with the input its cached
-            K/V were computed from. The vision tower then runs on the current view every step.
-        kv_recompute_share: the first-layer deviation check (CacheBlend's selection; 0: off): of
-            the planned reuses, this share with the largest first-layer K/V deviation (new K/V
-            against the cached ones' inputs through layer 0's projections) is recomputed.
-        min_answer_margin: the margin check (Gated VLA-Cache; ``None``: off): a step whose
-            prompt holds visual K/V that are not stock's own and whose answer margin (the
-            smallest logit margin, top 1 less top 2 after the call's own logits processors and
-            before sampling's temperature or top-k/top-p, of its first ``margin_tokens`` tokens)
-            is below this is computed again from stock's own K/V. A margin is a log-probability
-            ratio, so 0.1 means the two likeliest tokens lie within 10 % of each other, whatever
-            the model.
-        margin_tokens: how many of the answer's first tokens the margin check reads (1: the first
-            alone; 2, the default: a navigation answer's row and column, a near tie in either).
-            On by default at 0.15 over 2 tokens, chosen on 60 val episodes at 8 history frames
-            (docs/default-preset.md, section 12).
-        margin_action: what the margin check does: ``now`` (the step again, only its exact
-            prefix's depth-0 K/V reused, which are stock's own: its answer is full compute's) or
-            ``next`` (the answer stands, the next step runs in full).
         preset_name: the preset the other fields started from (``default`` or ``paper``); not
             a setting of its own: a strategy refuses a config of another preset than its own.
 
@@ -123,11 +102,6 @@ class FrequencyConfig:
     edge_refresh: bool = True
     fixed_alpha: float | None = None
     max_reuse_age: int | None = None
-    min_feature_cosine: float | None = 0.99
-    kv_recompute_share: float = 0.0
-    min_answer_margin: float | None = 0.15
-    margin_action: MarginAction = "now"
-    margin_tokens: int = 2
     preset_name: PresetName = "default"
 
     def __post_init__(self) -> None:
@@ -163,20 +137,6 @@ class FrequencyConfig:
             raise ValueError(f"max_reuse_age must be at least 1 (or None for no bound), got {self.max_reuse_age}")
         if self.dct_cutoff is not None and not 1 <= self.dct_cutoff <= self.block_size:
             raise ValueError(f"dct_cutoff must lie in [1, block_size], got {self.dct_cutoff}")
-        self._check_model_checks()
-
-    def _check_model_checks(self) -> None:
-        cosine, share, margin = self.min_feature_cosine, self.kv_recompute_share, self.min_answer_margin
-        if cosine is not None and not -1.0 <= cosine <= 1.0:
-            raise ValueError(f"min_feature_cosine is a cosine, in [-1, 1] (or None: off), got {cosine}")
-        if not 0.0 <= share <= 1.0:
-            raise ValueError(f"kv_recompute_share is a share of the planned reuses, in [0, 1], got {share}")
-        if margin is not None and margin < 0:
-            raise ValueError(f"min_answer_margin is a logit margin, 0 or more (or None: off), got {margin}")
-        if self.margin_action not in ("now", "next"):
-            raise ValueError(f"margin_action must be now or next, got {self.margin_action!r}")
-        if self.margin_tokens < 1:
-            raise ValueError(f"margin_tokens is a count of answer tokens, at least 1, got {self.margin_tokens}")
 
     @classmethod
     def paper(cls, **overrides: object) -> FrequencyConfig:
@@ -195,8 +155,6 @@ class FrequencyConfig:
             entropy_norm="raw",
             alpha_min=0.08,
             alpha_max=0.5,
-            min_feature_cosine=None,  # the paper has no model-aware check
-            min_answer_margin=None,
             preset_name="paper",
         )
         values.update(overrides)
@@ -241,8 +199,6 @@ class FrequencyConfig:
             (not self.token_gate, "token_gate is off", ("token_change_max", "cut_change_max", "min_match_share")),
             (self.window != "tukey", f"window is {self.window!r}", ("window_taper",)),
             (not self.migration, "migration is off", ("subpixel",)),
-            (self.min_answer_margin is None, "min_answer_margin is not set (the margin check is off)",
-             ("margin_action", "margin_tokens")),
         ]  # fmt: skip
         return {name: reason for on, reason, names in switches if on for name in names}
 

@@ -1,24 +1,24 @@
-"""The KV reuse engine: gather reused K/V from the last step, prefill only the rest."""
+"""The KV reuse engine: gather reused K/V from the last step, prefill only the rest.
 
-from freqcache_hf.kv.engine import attend, causal_mask, empty_buffers, gather_history, partial_prefill
-from freqcache_hf.kv.layout import ImageSpan, PromptLayout, find_images
-from freqcache_hf.kv.matching import Match, build_sources, check_sources, match_prompt
-from freqcache_hf.kv.rope import check_rotary_is_a_rotation, rotate, rotate_half
+Its names load on first use (``freqcache_hf.kv.config``, the engine's settings, needs no torch).
+"""
 
-__all__ = [
-    "ImageSpan",
-    "Match",
-    "PromptLayout",
-    "attend",
-    "build_sources",
-    "causal_mask",
-    "check_rotary_is_a_rotation",
-    "check_sources",
-    "empty_buffers",
-    "find_images",
-    "gather_history",
-    "match_prompt",
-    "partial_prefill",
-    "rotate",
-    "rotate_half",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_WHERE = {
+    "attend": "engine", "causal_mask": "engine", "empty_buffers": "engine", "gather_history": "engine",
+    "partial_prefill": "engine", "ImageSpan": "layout", "PromptLayout": "layout", "find_images": "layout",
+    "Match": "matching", "build_sources": "matching", "check_sources": "matching", "match_prompt": "matching",
+    "check_rotary_is_a_rotation": "rope", "rotate": "rope", "rotate_half": "rope",
+}  # fmt: skip
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'freqcache_hf.kv' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"freqcache_hf.kv.{_WHERE[name]}"), name)

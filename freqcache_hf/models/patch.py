@@ -46,14 +46,13 @@ def _from_pretrained(cls, *args: Any, cache_strategy: Any = _ABSENT, freqcache_c
         loaded = _load(stock, cls, args, kwargs)
         _model_of(loaded).freqcache = StockController(_model_of(loaded))
         return loaded
+    from freqcache_hf.config import Settings
     from freqcache_hf.models.backends import check_transformers_version
-    from freqcache_hf.selection.registry import make_strategy
+    from freqcache_hf.selection.registry import strategy_class
 
-    make_strategy(cache_strategy, {})  # an unknown strategy is named first
+    strategy_class(cache_strategy)  # an unknown strategy is named first
     check_transformers_version()
-    from freqcache_hf.models.qwen2_5_vl import check_settings
-
-    check_settings(cache_strategy, freqcache_config)  # a bad setting fails here, before the weights load
+    settings = Settings.parse(cache_strategy, freqcache_config)  # parsed once, before the weights load
 
     from transformers import Qwen2_5_VLForConditionalGeneration
 
@@ -66,7 +65,7 @@ def _from_pretrained(cls, *args: Any, cache_strategy: Any = _ABSENT, freqcache_c
 
     loaded = _load(stock, cls, args, kwargs)
     source = args[0] if args else kwargs.get("pretrained_model_name_or_path")
-    attach(_model_of(loaded), cache_strategy, freqcache_config, checkpoint=source)
+    attach(_model_of(loaded), settings, checkpoint=source)
     return loaded
 
 

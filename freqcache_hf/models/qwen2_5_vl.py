@@ -34,7 +34,7 @@ import functools
 import inspect
 import sys
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,11 +42,10 @@ from typing import Any
 import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.config import CheckSettings, Settings
 from freqcache_hf.errors import FreqCacheError, FreqCacheWarning, check_session_known
-from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.kv import engine
-from freqcache_hf.kv.config import CacheConfig, split_settings
-from freqcache_hf.kv.config import setting_names as cache_setting_names
+from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.depth import fill_computed, reuse_allowed
 from freqcache_hf.kv.layout import PromptLayout, find_images
 from freqcache_hf.kv.matching import (
@@ -64,8 +63,8 @@ from freqcache_hf.models.backends import backend
 from freqcache_hf.models.pixels import frames_from_pixel_values, image_key, image_slices, normalisation
 from freqcache_hf.models.settings import CacheSettings
 from freqcache_hf.names import DEFAULT_SESSION
-from freqcache_hf.random_weights import RANDOM_WEIGHTS_NOTE, has_random_weights, random_weight_settings
-from freqcache_hf.selection import ReuseStrategy, TokenPlan, make_strategy, strategy_setting_names
+from freqcache_hf.random_weights import RANDOM_WEIGHTS_NOTE, has_random_weights
+from freqcache_hf.selection import ReuseStrategy, TokenPlan
 from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.selection.checks import (
     AFTER_LOW_MARGIN,
@@ -93,17 +92,14 @@ _ABSENT = object()  # an instance attribute attach found missing (the class's me
 
 
 def attach(
-    model: Qwen2_5_VLForConditionalGeneration,
-    strategy_name: str,
-    config: FrequencyConfig | dict | None = None,
-    checkpoint: str | Path | None = None,
+    model: Qwen2_5_VLForConditionalGeneration, settings: Settings, checkpoint: str | Path | None = None
 ) -> FreqCacheController:
     """Give ``model`` a FreqCache controller (``model.freqcache``) and a reusing ``generate``
     (and ``generate_latents``, for InternVLA-N1's latent pass); ``model.freqcache.detach()``
     puts back what was there."""
     if isinstance(getattr(model, "freqcache", None), FreqCacheController):
         raise FreqCacheError("this model already has a FreqCache controller: call model.freqcache.detach() first")
-    controller = make_controller(model, strategy_name, config, checkpoint)
+    controller = make_controller(model, settings, checkpoint)
     replaced = {"freqcache": controller, "generate": controller.generate}
     if has_latent_pass(model):
         replaced["generate_latents"] = controller.generate_latents
@@ -117,11 +113,13 @@ def attach(
 def attached(
     model: Qwen2_5_VLForConditionalGeneration,
     strategy_name: str = "freqcache",
-    config: FrequencyConfig | dict | None = None,
+    config: Mapping[str, object] | None = None,
 ) -> Iterator[FreqCacheController]:
     """FreqCache on an already loaded ``model`` for the ``with`` block only: attached on entry,
-    detached in ``finally`` (the model is stock again, whatever the block raised)."""
-    controller = attach(model, strategy_name, config, checkpoint=getattr(model, "name_or_path", None) or None)
+    detached in ``finally`` (the model is stock again, whatever the block raised). ``config``: the
+    strategy's, the checks' and the KV engine's settings in one mapping (:class:`Settings`)."""
+    settings = Settings.parse(strategy_name, config)
+    controller = attach(model, settings, checkpoint=getattr(model, "name_or_path", None) or None)
     try:
         yield controller
     finally:
@@ -151,59 +149,34 @@ def has_latent_pass(model: torch.nn.Module) -> bool:
 
 
 def make_controller(
-    model: Qwen2_5_VLForConditionalGeneration,
-    strategy_name: str,
-    config: FrequencyConfig | dict | None = None,
-    checkpoint: str | Path | None = None,
+    model: Qwen2_5_VLForConditionalGeneration, settings: Settings, checkpoint: str | Path | None = None
 ) -> FreqCacheController:
     """A controller for ``model`` without patching it: several can share one model (each with
     its own sessions), as ``freqcache bench`` does to compare strategies on the same weights.
-    ``config``: the strategy's settings and the KV engine's in one mapping (or a
-    ``FrequencyConfig`` of the strategy's preset), checked by :func:`check_settings`."""
+    ``settings``: ``Settings.parse(cache_strategy, freqcache_config)``; on a checkpoint whose
+    config says its weights are random, the margin check is off unless a margin setting was
+    given (:func:`for_random_weights`). ``checkpoint``: the folder whose image processor gives
+    the pixel normalisation."""
     if not isinstance(model, Qwen2_5_VLForConditionalGeneration):
         raise FreqCacheError(f"FreqCache needs a Qwen2.5-VL model; got {type(model).__name__}")
-    config = for_random_weights(model, strategy_name, config)
-    strategy_settings, cache = check_settings(strategy_name, config)
-    strategy = make_strategy(strategy_name, strategy_settings)
-    check_token_size(model, strategy)
+    settings = for_random_weights(model, settings)
+    check_token_size(model, settings.strategy)
     try:
         check_rotary_is_a_rotation(backend().text_model(model).rotary_emb)
     except ValueError as error:
         raise FreqCacheError(str(error)) from error
-    mean, std = normalisation(checkpoint)
-    controller = FreqCacheController(model, strategy_name, strategy, (mean, std), strategy_settings)
-    controller.configure(**cache)
-    return controller
+    return FreqCacheController(model, settings, normalisation(checkpoint))
 
 
-def for_random_weights(
-    model: Qwen2_5_VLForConditionalGeneration, strategy_name: str, config: FrequencyConfig | dict | None
-) -> FrequencyConfig | dict | None:
-    """``config`` with the margin check off where ``model``'s config says its weights are random
-    and no margin setting was given (:mod:`freqcache_hf.random_weights`), said once."""
+def for_random_weights(model: Qwen2_5_VLForConditionalGeneration, settings: Settings) -> Settings:
+    """``settings`` with the margin check off where ``model``'s config says its weights are
+    random and no margin setting was given (:mod:`freqcache_hf.random_weights`), said once."""
     if not has_random_weights(model.config):
-        return config
-    settings = random_weight_settings(strategy_name, config)
-    if settings is not config:
-        warnings.warn(RANDOM_WEIGHTS_NOTE, FreqCacheWarning, stacklevel=2)
-    return settings
-
-
-def check_settings(
-    strategy_name: str, config: FrequencyConfig | dict | None
-) -> tuple[FrequencyConfig | dict[str, object], dict[str, object]]:
-    """``config`` split into the strategy's settings and the KV engine's, each checked (an unknown
-    name, a wrong type, a value that can never act: one FreqCacheError)."""
-    if isinstance(config, FrequencyConfig):
-        strategy_settings, cache = config, {}
-    else:
-        strategy_settings, cache = split_settings(config)
-    make_strategy(strategy_name, strategy_settings)
-    try:
-        CacheConfig().replace(cache)
-    except ValueError as error:
-        raise FreqCacheError(str(error)) from error
-    return strategy_settings, cache
+        return settings
+    changed = settings.for_random_weights()
+    if changed is not settings:
+        warnings.warn(RANDOM_WEIGHTS_NOTE, FreqCacheWarning, stacklevel=3)
+    return changed
 
 
 def check_token_size(model: Qwen2_5_VLForConditionalGeneration, strategy: ReuseStrategy) -> None:
@@ -226,29 +199,24 @@ class FreqCacheController(CacheSettings):
     def __init__(
         self,
         model: Qwen2_5_VLForConditionalGeneration,
-        strategy_name: str,
-        strategy: ReuseStrategy,
+        settings: Settings,
         normalisation: tuple[tuple[float, ...], tuple[float, ...]],
-        strategy_settings: FrequencyConfig | dict[str, object] | None = None,
     ) -> None:
         self.model = model
-        self.strategy_name = strategy_name
-        self.strategy = strategy
+        self._settings = settings
         self._image_mean, self._image_std = normalisation  # the image processor's mean and std
         self.sessions: dict[str, Session] = {}
         self._current = DEFAULT_SESSION
         self._stock_generate = type(model).generate.__get__(model)
         self._replaced: dict[str, Any] = {}  # what attach replaced on the model, for detach
         self._count_flops, self._prefill_flops = False, None  # see counting_flops
-        self._strategy_settings = strategy_settings or {}  # as given, for configure and settings()
         self._stock_generate_latents = getattr(type(model), "generate_latents", None)
         # Token ids the latent pass puts between the answer and the latent queries (InternNav's
         # trajectory-start token in its 2025-08/09 releases); read from the model's code.
         self.latent_start_ids = latent_start_ids(model) if has_latent_pass(model) else []
         config = model.config
         self._markers = {config.vision_start_token_id, config.vision_end_token_id}
-        self.config = CacheConfig()
-        self._margin_tally = MarginTally(strategy_name)
+        self._margin_tally = MarginTally(settings.name)
         self._names: set[str] = set()  # every session that has run, for reset
 
     def detach(self) -> None:
@@ -274,40 +242,43 @@ class FreqCacheController(CacheSettings):
         finally:
             self._count_flops, self._prefill_flops = False, None
 
+    @property
+    def strategy_name(self) -> str:
+        """The cache strategy's name."""
+        return self._settings.name
+
+    @property
+    def strategy(self) -> ReuseStrategy:
+        """The strategy that plans the current view."""
+        return self._settings.strategy
+
+    @property
+    def checks(self) -> CheckSettings | None:
+        """The model-aware checks' settings (None: the strategy reads none)."""
+        return self._settings.checks
+
+    @property
+    def config(self) -> CacheConfig:
+        """The KV engine's settings."""
+        return self._settings.cache
+
     def configure(self, **settings: Any) -> CacheConfig:
-        """Change any setting that decides reuse: the KV engine's (see
-        :class:`~freqcache_hf.kv.config.CacheConfig`) and the strategy's (``alpha_max``,
-        ``threshold``, ...: the strategy is rebuilt from its settings so far and these). Every
-        name and value is checked first; a refused one changes nothing."""
-        strategy_part, cache = split_settings(settings)
-        known = strategy_setting_names(self.strategy_name)
-        unknown = [name for name in strategy_part if name not in known]
-        if unknown:
-            raise FreqCacheError(
-                f"unknown setting {unknown[0]!r} for strategy {self.strategy_name!r}; its own: {', '.join(known)}; "
-                f"the cache's: {', '.join(cache_setting_names())}"
-            )
-        try:
-            self.config.replace(cache)  # checked before the strategy changes
-        except ValueError as error:
-            raise FreqCacheError(str(error)) from error
-        if strategy_part:
-            merged = _merged(self._strategy_settings, strategy_part)
-            strategy = make_strategy(self.strategy_name, merged)
-            check_token_size(self.model, strategy)
-            self.strategy, self._strategy_settings = strategy, merged
-        return super().configure(**cache)
+        """Change any setting that decides reuse: the strategy's (``alpha_max``, ``threshold``,
+        ...: the strategy is rebuilt from its settings so far and these), the checks' and the KV
+        engine's (see :class:`~freqcache_hf.kv.config.CacheConfig`). Every name and value is
+        checked first; a refused one changes nothing."""
+        changed = self._settings.replace(settings)
+        check_token_size(self.model, changed.strategy)
+        self._settings = changed
+        self._config_changed()
+        return self.config
 
     def settings(self) -> dict[str, Any]:
-        """Every setting that decides reuse, as JSON-ready values: the strategy's name, its
-        settings given so far (the rest are its preset's) and the KV engine's whole config.
-        ``from_pretrained(..., cache_strategy=s["cache_strategy"], freqcache_config={**s["strategy"],
-        **s["cache"]})`` rebuilds the same controller."""
-        strategy = self._strategy_settings
-        if isinstance(strategy, FrequencyConfig):
-            strategy = _merged(strategy, {})
-        return {"cache_strategy": self.strategy_name, "strategy": dict(strategy),
-                "cache": dataclasses.asdict(self.config)}  # fmt: skip
+        """Every setting that decides reuse, as JSON-ready values (:meth:`Settings.to_json`): the
+        strategy's name, its settings given so far (the rest are its preset's) and the KV
+        engine's whole config. ``from_pretrained(..., cache_strategy=s["cache_strategy"],
+        freqcache_config={**s["strategy"], **s["cache"]})`` rebuilds the same controller."""
+        return self._settings.to_json()
 
     def _config_changed(self) -> None:
         """A new config reaches every session's store; a smaller budget evicts at once. Entries
@@ -392,7 +363,7 @@ class FreqCacheController(CacheSettings):
         fired = self._low_margin(session, step)
         self._margin_tally.count(fired)
         if fired:
-            if self.strategy.checks.margin_action == "now":  # the step again from stock's K/V: full compute's answer
+            if self.checks.margin_action == "now":  # the step again from stock's K/V: full compute's answer
                 margin, flops = step.margin, self._prefill_flops
                 step = self._from_stock_kv(session, step)
                 output, cache = self._compute(session, step, kwargs, clock)
@@ -408,7 +379,7 @@ class FreqCacheController(CacheSettings):
     def _check_streamer(self, kwargs: dict[str, Any]) -> None:
         """Refuse a streamer where the margin check may decode a step twice (``now``): the
         streamer would print the reused step's answer and then full compute's."""
-        checks = self.strategy.checks
+        checks = self.checks
         if kwargs.get("streamer") is None or checks is None or checks.min_answer_margin is None:
             return
         if checks.margin_action == "now":
@@ -617,7 +588,7 @@ class FreqCacheController(CacheSettings):
         needed[step.recompute] = True
         if step.approximate is not None:  # the blend runs them through the first layer
             needed[step.approximate] = True
-        checks = self.strategy.checks
+        checks = self.checks
         if checks is not None and checks.needs_features:  # the checks read the current view's
             needed[layout.images[-1].start : layout.images[-1].end] = True
         wanted = [k for k, span in enumerate(layout.images) if bool(needed[span.start : span.end].any())]
@@ -639,7 +610,7 @@ class FreqCacheController(CacheSettings):
         """Stage 5b, checks: the strategy's model-aware checks take planned reuses of the current
         view away (:mod:`freqcache_hf.selection.checks`); then the current view's inputs behind
         its K/V (the cached ones' where reused, its features elsewhere) are kept for the next step."""
-        checks = self.strategy.checks
+        checks = self.checks
         if checks is None or not checks.needs_features:
             return
         current, plan, base = step.features[len(step.layout.images) - 1], step.plan, session.base_inputs
@@ -673,7 +644,7 @@ class FreqCacheController(CacheSettings):
         ``margin_tokens``) below ``min_answer_margin``; None where it cannot: the check is off,
         or every visual K/V of the prompt is stock's own (none reused from another context, none
         in the exact prefix at a depth above 0, i.e. approximated at an earlier step)."""
-        checks = self.strategy.checks
+        checks = self.checks
         if checks is None or checks.min_answer_margin is None or step.margin is None:
             return None
         approximate = step.layout.input_ids == self.model.config.image_token_id
@@ -739,7 +710,7 @@ class FreqCacheController(CacheSettings):
         cache = backend().make_cache(self.model, buffers)
         backend().set_rope_deltas(self.model, step.rope_deltas)
         input_ids = step.request.input_ids
-        checks = self.strategy.checks
+        checks = self.checks
         first: list[torch.Tensor] = []
         if checks is not None and checks.min_answer_margin is not None:  # the margin check reads the first scores
             keep = _FirstScores(first, checks.margin_tokens)
@@ -972,16 +943,6 @@ def _with_last(given: Any, processor: Any) -> Any:
     from transformers import LogitsProcessorList
 
     return LogitsProcessorList([*(given or []), processor])
-
-
-def _merged(given: FrequencyConfig | dict[str, object], more: dict[str, object]) -> dict[str, object]:
-    """Strategy settings so far (a dict, or a ``FrequencyConfig`` as the fields that differ from
-    its preset) with ``more`` on top."""
-    if isinstance(given, FrequencyConfig):
-        preset = FrequencyConfig.preset(given.preset_name)
-        names = [f.name for f in dataclasses.fields(given) if f.name != "preset_name"]
-        given = {name: getattr(given, name) for name in names if getattr(given, name) != getattr(preset, name)}
-    return {**given, **more}
 
 
 def _moved_from_the_cache(match: Match, stored: dict[int, StoredImage]) -> Match:

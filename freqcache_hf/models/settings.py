@@ -6,12 +6,11 @@ arms of an A/B comparison and a bad value is refused on both (on the stock arm t
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from freqcache_hf.errors import FreqCacheError
-
-if TYPE_CHECKING:  # freqcache_hf.kv imports torch; importing the package must not
-    from freqcache_hf.kv.config import CacheConfig
+from freqcache_hf.kv.config import CacheConfig
+from freqcache_hf.kv.config import setting_names as cache_setting_names
 
 
 def _setting(name: str) -> property:
@@ -40,20 +39,10 @@ class CacheSettings:
         self._config_changed()
         return self.config
 
-    def configure_store(self, **settings: Any) -> CacheConfig:
-        """The earlier name of :meth:`configure` (the same settings, the same checks)."""
-        return self.configure(**settings)
-
     def _config_changed(self) -> None:
         """Apply a new ``config`` to what is already kept (nothing, unless a controller keeps some)."""
 
-    # Every setting reads as an attribute too; assigning one goes through ``configure`` and its
-    # checks (tests/inputs check that these are CacheConfig's fields).
-    max_bytes = _setting("max_bytes")
-    location = _setting("location")
-    max_depth = _setting("max_depth")
-    depth_action = _setting("depth_action")
-    blend_share = _setting("blend_share")
-    reuse_history = _setting("reuse_history")
-    max_text_edit = _setting("max_text_edit")
-    max_vision_frames = _setting("max_vision_frames")
+
+# Every setting reads as an attribute too; assigning one goes through ``configure`` and its checks.
+for _name in cache_setting_names():
+    setattr(CacheSettings, _name, _setting(_name))

@@ -19,7 +19,7 @@ class StockController(CacheSettings):
     """Sessions and records of a stock model: nothing is kept, nothing is recorded.
 
     Attributes:
-        strategy_name: ``"none"``; strategy: None.
+        strategy_name: ``"none"``; strategy, checks: None.
         sessions: always empty (a stock model keeps no history).
         last_step, last_frame, last_plan: always None (FreqCache planned nothing).
         latent_start_ids: always empty (no cached latent pass).
@@ -27,6 +27,7 @@ class StockController(CacheSettings):
 
     strategy_name = NO_STRATEGY
     strategy = None
+    checks = None
     last_step = None
     last_frame = None
     last_plan = None
@@ -98,7 +99,8 @@ class StockController(CacheSettings):
 
 def _check_strategy_setting(name: str, value: Any) -> None:
     """``name=value`` taken by at least one strategy that reads ``name`` (else the first one's error)."""
-    from freqcache_hf.selection import STRATEGIES, make_strategy, strategy_setting_names
+    from freqcache_hf.config import Settings
+    from freqcache_hf.selection import STRATEGIES, strategy_setting_names
 
     readers = [strategy for strategy in STRATEGIES if name in strategy_setting_names(strategy)]
     if not readers:
@@ -106,7 +108,7 @@ def _check_strategy_setting(name: str, value: Any) -> None:
     errors = []
     for strategy in readers:
         try:
-            make_strategy(strategy, {name: value})
+            Settings.parse(strategy, {name: value})
             return
         except FreqCacheError as error:
             errors.append(error)

@@ -8,14 +8,11 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar
 
 import torch
 
 from freqcache_hf.frequency import FrequencyPlan
-
-if TYPE_CHECKING:
-    from freqcache_hf.selection.checks import ModelChecks
 
 
 @dataclass
@@ -51,17 +48,14 @@ class ReuseStrategy(ABC):
     """Decides per image which visual tokens reuse the previous step's K/V."""
 
     name: ClassVar[str]
+    # The model-aware checks' preset (``freqcache_hf.config.CheckSettings.preset``) this strategy's
+    # plans go through, or None: it reads none of their settings.
+    checks_preset: ClassVar[str | None] = None
 
     @property
     def max_reuse_age(self) -> int | None:
         """Consecutive steps a token may be reused before it is recomputed (None: no bound);
         see :func:`freqcache_hf.selection.age.bound_reuse_age`."""
-        return None
-
-    @property
-    def checks(self) -> ModelChecks | None:
-        """The model-aware checks the controller applies to this strategy's plans
-        (:mod:`freqcache_hf.selection.checks`); None: none."""
         return None
 
     @abstractmethod

@@ -13,44 +13,23 @@ controller computes and hands over, so selection stays apart from the compute th
   the controller compares with ``min_answer_margin`` after the decode (Gated VLA-Cache
   recomputes a low-margin step).
 
-The reasons they give the tokens they take away are the step records' ``recomputed`` keys.
+Their settings are :class:`~freqcache_hf.config.CheckSettings`. The reasons they give the
+tokens they take away are the step records' ``recomputed`` keys.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
 
 import torch
 
-from freqcache_hf.frequency import FrequencyConfig
 from freqcache_hf.selection.base import TokenPlan
 
 FEATURE_CHANGED = "feature changed"  # the embedding check took the reuse away
 KV_DEVIATION = "kv deviation"  # the first-layer deviation check took it away
 LOW_MARGIN = "low margin"  # the margin check recomputed the step after its exact depth-0 prefix
 AFTER_LOW_MARGIN = "after low margin"  # the margin check (``next``) recomputes the step after one
-
-
-class ModelChecks(NamedTuple):
-    """The checks' settings (see :class:`~freqcache_hf.frequency.FrequencyConfig`)."""
-
-    min_feature_cosine: float | None = None
-    kv_recompute_share: float = 0.0
-    min_answer_margin: float | None = None
-    margin_action: str = "now"
-    margin_tokens: int = 2
-
-    @classmethod
-    def from_config(cls, config: FrequencyConfig) -> ModelChecks:
-        return cls(config.min_feature_cosine, config.kv_recompute_share, config.min_answer_margin,
-                   config.margin_action, config.margin_tokens)  # fmt: skip
-
-    @property
-    def needs_features(self) -> bool:
-        """Whether a check reads the current view's features (the vision tower then runs every step)."""
-        return self.min_feature_cosine is not None or self.kv_recompute_share > 0
 
 
 def _take_away(plan: TokenPlan, drop: torch.Tensor, reason: str) -> TokenPlan:

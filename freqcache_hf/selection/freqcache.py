@@ -9,7 +9,6 @@ import torch
 
 from freqcache_hf.frequency import FrequencyConfig, analyze
 from freqcache_hf.selection.base import ReuseStrategy, TokenPlan
-from freqcache_hf.selection.checks import ModelChecks
 
 
 class FreqCacheStrategy(ReuseStrategy):
@@ -17,6 +16,7 @@ class FreqCacheStrategy(ReuseStrategy):
 
     name = "freqcache"
     preset = "default"
+    checks_preset = "default"
     overrides: ClassVar[dict[str, object]] = {}  # what an ablation switches off
 
     def __init__(self, config: FrequencyConfig | Mapping[str, object] | None = None) -> None:
@@ -39,7 +39,6 @@ class FreqCacheStrategy(ReuseStrategy):
             if name in changed and getattr(config, name) != value:
                 raise ValueError(f"strategy {self.name!r} sets {name}={value!r}; it cannot be changed")
         self.config = config.replace(**self.overrides) if self.overrides else config
-        self._checks = ModelChecks.from_config(self.config)
         unread = self.config.unread()
         for name in sorted(changed - set(self.overrides)):
             if name in unread:
@@ -48,10 +47,6 @@ class FreqCacheStrategy(ReuseStrategy):
     @property
     def max_reuse_age(self) -> int | None:
         return self.config.max_reuse_age
-
-    @property
-    def checks(self) -> ModelChecks:
-        return self._checks
 
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
         analysis = analyze(prev_frame, cur_frame, self.config)
@@ -68,3 +63,4 @@ class FreqCachePaperStrategy(FreqCacheStrategy):
 
     name = "freqcache-paper"
     preset = "paper"
+    checks_preset = "off"

@@ -32,25 +32,35 @@ def strategy_names() -> list[str]:
     return [NO_STRATEGY, *STRATEGIES]
 
 
+def strategy_class(name: object) -> type[ReuseStrategy]:
+    """The registered strategy class of ``name``; an unknown name is a FreqCacheError listing the valid ones."""
+    if not isinstance(name, str) or name not in STRATEGIES:
+        raise FreqCacheError(f"unknown cache_strategy {name!r}; valid: {', '.join(strategy_names())}")
+    return STRATEGIES[name]
+
+
 def strategy_setting_names(name: str) -> list[str]:
-    """The settings strategy ``name`` reads: for the FreqCache family every ``FrequencyConfig``
-    field but those the strategy fixes (an ablation's switched-off module), for the others their
-    constructor's arguments."""
+    """The settings strategy ``name`` reads: its own (for the FreqCache family every
+    ``FrequencyConfig`` field but those the strategy fixes, an ablation's switched-off module;
+    for the others their constructor's arguments), then the model-aware checks' where it has
+    them (``freqcache_hf.config.CheckSettings``)."""
+    from freqcache_hf.config import check_setting_names
+
     cls = STRATEGIES[name]
     if issubclass(cls, FreqCacheStrategy):
-        return [field for field in frequency_setting_names() if field not in cls.overrides]
-    return [arg for arg in inspect.signature(cls.__init__).parameters if arg != "self"]
+        own = [field for field in frequency_setting_names() if field not in cls.overrides]
+    else:
+        own = [arg for arg in inspect.signature(cls.__init__).parameters if arg != "self"]
+    return own + (check_setting_names() if cls.checks_preset is not None else [])
 
 
 def make_strategy(name: str, settings: FrequencyConfig | Mapping[str, object] | None = None) -> ReuseStrategy:
-    """Build a registered strategy: the one way ``from_pretrained``, ``freqcache run`` and
-    ``freqcache bench`` configure one. ``settings``: for the FreqCache family, ``FrequencyConfig``
-    fields applied to the strategy's own preset (or a ``FrequencyConfig`` of that preset); for
-    other strategies, their constructor arguments. Raises FreqCacheError (one line) for an
-    unknown strategy or setting and for a value of the wrong type."""
-    if not isinstance(name, str) or name not in STRATEGIES:
-        raise FreqCacheError(f"unknown cache_strategy {name!r}; valid: {', '.join(strategy_names())}")
-    cls = STRATEGIES[name]
+    """Build a registered strategy from its own settings (``freqcache_hf.config.Settings.parse``
+    gives it its part of a mapping): for the FreqCache family, ``FrequencyConfig`` fields applied
+    to the strategy's own preset (or a ``FrequencyConfig`` of that preset); for other strategies,
+    their constructor arguments. Raises FreqCacheError (one line) for an unknown strategy or
+    setting and for a value of the wrong type."""
+    cls = strategy_class(name)
     try:
         if issubclass(cls, FreqCacheStrategy):
             return cls(settings)

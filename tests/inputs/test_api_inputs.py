@@ -80,9 +80,16 @@ def test_the_stock_arm_has_the_controllers_whole_public_api(tiny_model_dir, mode
     stock = load(tiny_model_dir, strategy="none")
     missing = public_names(FreqCacheController, model.freqcache) - public_names(StockController, stock.freqcache)
     assert not missing, f"StockController lacks {sorted(missing)}"
-    for name in ("configure", "configure_store", "generate", "generate_latents", "reset", "session"):
-        ours = inspect.signature(getattr(FreqCacheController, name))
-        assert callable(getattr(stock.freqcache, name)), (name, ours)
+    for name in ("configure", "generate", "generate_latents", "reset", "session", "settings", "detach"):
+        # A call that FreqCache's method takes binds to the stock arm's too.
+        ours = inspect.signature(getattr(model.freqcache, name))
+        args = [p.name for p in ours.parameters.values() if p.kind == p.POSITIONAL_OR_KEYWORD]
+        keywords = {p.name: None for p in ours.parameters.values() if p.kind == p.KEYWORD_ONLY}
+        inspect.signature(getattr(stock.freqcache, name)).bind(
+            *args,
+            **keywords,
+            **({"alpha_max": 0.5} if any(p.kind == p.VAR_KEYWORD for p in ours.parameters.values()) else {}),
+        )
 
 
 def test_an_ab_loop_that_sets_the_store_runs_on_both_arms(tiny_model_dir, processor, frames):
@@ -90,7 +97,7 @@ def test_an_ab_loop_that_sets_the_store_runs_on_both_arms(tiny_model_dir, proces
     inputs = inputs_of(processor, frames.image(0))
     outputs = {}
     for name, arm in arms.items():
-        assert arm.freqcache.configure_store(max_depth=2).max_depth == 2
+        assert arm.freqcache.configure(max_depth=2).max_depth == 2
         arm.freqcache.reuse_history = False
         with arm.freqcache.session("robot"):
             outputs[name] = arm.generate(**inputs, max_new_tokens=2, do_sample=False)
@@ -285,12 +292,12 @@ def test_a_random_weight_checkpoint_loads_with_the_margin_check_off_and_says_so(
 
     with pytest.warns(FreqCacheWarning, match="the margin check is off: this checkpoint has random weights"):
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache")
-    assert model.freqcache.strategy.checks.min_answer_margin is None
+    assert model.freqcache.checks.min_answer_margin is None
     assert model.freqcache.settings()["strategy"] == {"min_answer_margin": None}
     given = Qwen2_5_VLForConditionalGeneration.from_pretrained(
         tiny_model_dir, cache_strategy="freqcache", freqcache_config={"min_answer_margin": 0.2}
     )
-    assert given.freqcache.strategy.checks.min_answer_margin == 0.2  # a margin setting given is kept
+    assert given.freqcache.checks.min_answer_margin == 0.2  # a margin setting given is kept
 
 
 def test_a_margin_check_that_fires_on_nearly_every_step_is_said_once(tiny_model_dir, processor, frames):

@@ -213,10 +213,11 @@ def test_a_labelled_arm_gets_its_own_cache_settings():
     arms = parse_arms(["none", "freqcache", "store-off=freqcache", "d2=freqcache"],
                       {"store-off.max_bytes": 0, "d2.max_depth": 2, "alpha_max": 0.6})  # fmt: skip
     assert list(arms) == ["none", "freqcache", "store-off", "d2"]
-    assert arms["store-off"].strategy == "freqcache" and arms["store-off"].cache == {"max_bytes": 0}
-    assert arms["d2"].cache == {"max_depth": 2} and arms["freqcache"].cache == {}
-    assert all(arms[name].settings == {"alpha_max": 0.6} for name in ("freqcache", "store-off", "d2"))
-    assert arms["none"].settings == {} and arms["none"].cache == {}
+    assert arms["store-off"].strategy == "freqcache" and arms["store-off"].settings.cache.max_bytes == 0
+    assert arms["d2"].settings.given == {"alpha_max": 0.6, "max_depth": 2}
+    assert arms["freqcache"].settings.given == {"alpha_max": 0.6} and arms["freqcache"].settings.cache.max_depth is None
+    assert all(arms[name].settings.strategy.config.alpha_max == 0.6 for name in ("freqcache", "store-off", "d2"))
+    assert arms["none"].settings is None and arms["none"].strategy == "none"
 
 
 # --- random weights: every checkpoint this project writes says so, and is run as the embedded one --
