@@ -20,7 +20,7 @@ import transformers
 from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
 from transformers import GenerationConfig, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
-from freqcache_hf.models.pixels import CLIP_MEAN, CLIP_STD
+from freqcache_hf.pixels import CLIP_MEAN, CLIP_STD
 from freqcache_hf.random_weights import RANDOM_WEIGHTS_KEY, random_weight_settings
 
 __all__ = [

@@ -78,3 +78,47 @@ def test_every_library_function_reads_alone():
                 if node.end_lineno - node.lineno + 1 > 60 or len(params) > 6:
                     long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
     assert not long, long
+
+
+# The library's layers, lowest first: a module may import its own layer's and those below, never
+# one above (pure frequency math at the bottom; the strategies and the KV engine above it; the
+# settings value, the session and the step pipeline; the model patch on top).
+LAYERS = [
+    {"names", "validate", "errors", "timing", "pixels", "bundled"},
+    {"frequency"},
+    {"selection"},
+    {"kv"},
+    {"config", "random_weights"},
+    {"session", "prompts"},
+    {"step"},
+    {"models"},
+    {"checkpoints", "testing", "__init__"},
+]
+
+
+def library_imports() -> dict[str, set[str]]:
+    """Each top-level module or package of freqcache_hf and the others it imports (at the top of a
+    file or inside a function alike)."""
+    import ast
+
+    edges: dict[str, set[str]] = {}
+    for path in (ROOT / "freqcache_hf").rglob("*.py"):
+        parts = path.relative_to(ROOT / "freqcache_hf").with_suffix("").parts
+        unit = parts[0] if parts != ("__init__",) else "__init__"
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            names += [alias.name for alias in node.names] if isinstance(node, ast.Import) else []
+            for name in names:
+                if name.startswith("freqcache_hf."):
+                    edges.setdefault(unit, set()).add(name.split(".")[1])
+    return {unit: imported - {unit} for unit, imported in edges.items()}
+
+
+def test_the_librarys_imports_point_down_its_layers():
+    layer = {unit: depth for depth, units in enumerate(LAYERS) for unit in units}
+    upward = [f"{unit} imports {other}" for unit, others in library_imports().items() for other in others
+              if layer[other] > layer[unit]]  # fmt: skip
+    assert not upward, upward
+    edges = library_imports()
+    mutual = [f"{a} <-> {b}" for a, others in edges.items() for b in others if a in edges.get(b, set())]
+    assert not mutual, mutual

@@ -4,7 +4,7 @@ Every number of the analysis that changes a reuse decision lives here. ``Frequen
 applies the paper's formulas and values literally; ``FrequencyConfig.default()`` holds the choices
 measured on the HoloLens office walk, with the budget and the pixel gate chosen by outcome on the
 navigation task's val episodes (see ``docs/default-preset.md``). The model-aware checks, which
-read the model rather than the pixels, are :class:`freqcache_hf.config.CheckSettings`.
+read the model rather than the pixels, are :class:`freqcache_hf.selection.checks.CheckSettings`.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ class ReuseStrategy(ABC):
     """Decides per image which visual tokens reuse the previous step's K/V."""
 
     name: ClassVar[str]
-    # The model-aware checks' preset (``freqcache_hf.config.CheckSettings.preset``) this strategy's
+    # The model-aware checks' preset (``freqcache_hf.selection.checks.CheckSettings.preset``) this strategy's
     # plans go through, or None: it reads none of their settings.
     checks_preset: ClassVar[str | None] = None
 

@@ -13,7 +13,7 @@ controller computes and hands over, so selection stays apart from the compute th
   the controller compares with ``min_answer_margin`` after the decode (Gated VLA-Cache
   recomputes a low-margin step).
 
-Their settings are :class:`~freqcache_hf.config.CheckSettings`. The reasons they give the
+Their settings are :class:`CheckSettings`. The reasons they give the
 tokens they take away are the step records' ``recomputed`` keys.
 """
 
@@ -21,10 +21,91 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
+from dataclasses import dataclass
+from typing import Literal
 
 import torch
 
 from freqcache_hf.selection.base import TokenPlan
+from freqcache_hf.validate import check_type
+
+MarginAction = Literal["now", "next"]
+
+
+@dataclass(frozen=True)
+class CheckSettings:
+    """The model-aware checks (:mod:`freqcache_hf.selection.checks`); each can only take reuses away.
+
+    Attributes:
+        min_feature_cosine: the embedding check (not in the paper; ``None``: off): a planned
+            reuse of the current view is kept only where the token's vision-encoder output (the
+            language model's input) has at least this cosine similarity, in [-1, 1], with the
+            input its cached K/V were computed from. The vision tower then runs on the current
+            view every step.
+        kv_recompute_share: the first-layer deviation check (CacheBlend's selection; 0: off): of
+            the planned reuses, this share with the largest first-layer K/V deviation (new K/V
+            against the cached ones' inputs through layer 0's projections) is recomputed.
+        min_answer_margin: the margin check (Gated VLA-Cache; ``None``: off): a step whose
+            prompt holds visual K/V that are not stock's own and whose answer margin (the
+            smallest logit margin, top 1 less top 2 after the call's own logits processors and
+            before sampling's temperature or top-k/top-p, of its first ``margin_tokens`` tokens)
+            is below this is computed again from stock's own K/V. A margin is a log-probability
+            ratio, so 0.1 means the two likeliest tokens lie within 10 % of each other.
+        margin_tokens: how many of the answer's first tokens the margin check reads (2, the
+            default: a navigation answer's row and column, a near tie in either).
+        margin_action: ``now`` (the step again, only its exact prefix's depth-0 K/V reused, which
+            are stock's own: its answer is full compute's) or ``next`` (the answer stands, the
+            next step runs in full).
+
+    The default values are the measured default preset's (docs/default-preset.md: the embedding
+    check at 0.99, sections 8; the margin check at 0.15 over two tokens, section 12); the paper
+    preset has neither (:meth:`off`).
+    """
+
+    min_feature_cosine: float | None = 0.99
+    kv_recompute_share: float = 0.0
+    min_answer_margin: float | None = 0.15
+    margin_action: MarginAction = "now"
+    margin_tokens: int = 2
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for field in dataclasses.fields(self):
+            value = check_type(f"check setting {field.name}", getattr(self, field.name), hints[field.name])
+            object.__setattr__(self, field.name, value)
+        cosine, share, margin = self.min_feature_cosine, self.kv_recompute_share, self.min_answer_margin
+        if cosine is not None and not -1.0 <= cosine <= 1.0:
+            raise ValueError(f"min_feature_cosine is a cosine, in [-1, 1] (or None: off), got {cosine}")
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"kv_recompute_share is a share of the planned reuses, in [0, 1], got {share}")
+        if margin is not None and margin < 0:
+            raise ValueError(f"min_answer_margin is a logit margin, 0 or more (or None: off), got {margin}")
+        if self.margin_tokens < 1:
+            raise ValueError(f"margin_tokens is a count of answer tokens, at least 1, got {self.margin_tokens}")
+
+    @classmethod
+    def preset(cls, name: str) -> CheckSettings:
+        """``default`` (the measured default's checks) or ``off`` (the paper's: none)."""
+        return cls() if name == "default" else cls(min_feature_cosine=None, min_answer_margin=None)
+
+    @property
+    def needs_features(self) -> bool:
+        """Whether a check reads the current view's features (the vision tower then runs every step)."""
+        return self.min_feature_cosine is not None or self.kv_recompute_share > 0
+
+    def unread(self) -> dict[str, str]:
+        """The settings the others leave unused, each with the reason (a value given for one is refused)."""
+        if self.min_answer_margin is None:
+            reason = "min_answer_margin is not set (the margin check is off)"
+            return {"margin_action": reason, "margin_tokens": reason}
+        return {}
+
+
+def check_setting_names() -> list[str]:
+    """Every field of :class:`CheckSettings`."""
+    return [field.name for field in dataclasses.fields(CheckSettings)]
+
 
 FEATURE_CHANGED = "feature changed"  # the embedding check took the reuse away
 KV_DEVIATION = "kv deviation"  # the first-layer deviation check took it away

@@ -13,6 +13,7 @@ from freqcache_hf.names import NO_STRATEGY
 from freqcache_hf.selection.ablations import FreqCacheFixedBudget, FreqCacheNoEdge, FreqCacheNoMigration
 from freqcache_hf.selection.base import ReuseStrategy
 from freqcache_hf.selection.baselines import NaiveFreqStrategy, VisualStrategy
+from freqcache_hf.selection.checks import check_setting_names
 from freqcache_hf.selection.freqcache import FreqCachePaperStrategy, FreqCacheStrategy
 from freqcache_hf.validate import check_type
 
@@ -43,9 +44,7 @@ def strategy_setting_names(name: str) -> list[str]:
     """The settings strategy ``name`` reads: its own (for the FreqCache family every
     ``FrequencyConfig`` field but those the strategy fixes, an ablation's switched-off module;
     for the others their constructor's arguments), then the model-aware checks' where it has
-    them (``freqcache_hf.config.CheckSettings``)."""
-    from freqcache_hf.config import check_setting_names
-
+    them (:class:`~freqcache_hf.selection.checks.CheckSettings`)."""
     cls = STRATEGIES[name]
     if issubclass(cls, FreqCacheStrategy):
         own = [field for field in frequency_setting_names() if field not in cls.overrides]
