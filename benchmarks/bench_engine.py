@@ -24,8 +24,8 @@ import torch
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401  (installs cache_strategy)
+from freqcache_cli.checks import RunError, parse_settings
 from freqcache_hf.checkpoints import random_weight_settings, save_tiny_model
-from freqcache_hf.cli.checks import RunError, parse_settings
 from freqcache_hf.testing import OfficeWalk
 from freqcache_hf.timing import timed_call
 

@@ -27,8 +27,8 @@ from typing import Any
 
 from PIL import Image, ImageDraw
 
-from freqcache_hf.cli.plot import COLOURS, HEIGHT, MARGIN, WIDTH, _axes
-from freqcache_hf.cli.plot import font as plot_font
+from freqcache_hf.plotting import COLOURS, HEIGHT, MARGIN, WIDTH, Axes
+from freqcache_hf.plotting import font as plot_font
 
 OPEN = {"alpha_min": 0.5, "alpha_max": 0.9, "min_answer_margin": None}  # one gate at a time decides
 LOOSE = {**OPEN, "token_change_max": 0.3}
@@ -75,7 +75,7 @@ def figure(summaries: dict[str, dict[str, Any]], title: str) -> Image.Image:
     draw = ImageDraw.Draw(image)
     box = (MARGIN + 20, 48, WIDTH - 20, HEIGHT - MARGIN)
     low = min(0.85, *(s["agreement"] for s in summaries.values()))
-    to_pixel = _axes(draw, box, title, "current-view reuse", "answer agreement", (0.0, 1.0), (low, 1.0))
+    to_pixel = Axes(box, title, "current-view reuse", "answer agreement", (0.0, 1.0), (low, 1.0)).draw(draw)
     _, y98 = to_pixel(0.0, 0.98)
     draw.line([(box[0], y98), (box[2], y98)], fill=(170, 170, 170))
     for index, (curve, points) in enumerate(CURVES.items()):

@@ -20,9 +20,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from freqcache_hf.cli.evaluate import EvalOptions, print_table
-from freqcache_hf.cli.plot import eval_figure
+from freqcache_cli.evaluate import EvalOptions, print_table
 from freqcache_nav.evaluate import NO_STRATEGY, summarise
+from freqcache_nav.figures import eval_figure
 
 
 def episodes_of(path: Path) -> list[dict[str, Any]]:

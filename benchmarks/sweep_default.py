@@ -24,11 +24,11 @@ from typing import Any
 import torch
 from PIL import Image, ImageDraw
 
+from freqcache_cli.evaluate import EvalOptions
 from freqcache_hf import Settings, make_controller
-from freqcache_hf.cli.evaluate import EvalOptions
-from freqcache_hf.cli.plot import COLOURS, HEIGHT, MARGIN, WIDTH, _axes
-from freqcache_hf.cli.plot import font as plot_font
 from freqcache_hf.frequency import FrequencyConfig, analyze
+from freqcache_hf.plotting import COLOURS, HEIGHT, MARGIN, WIDTH, Axes
+from freqcache_hf.plotting import font as plot_font
 from freqcache_hf.testing import OfficeWalk, find_office_dir
 from freqcache_nav.evaluate import Loaded, load, run_strategy_episode, summarise
 
@@ -86,7 +86,7 @@ def figure(summaries: list[dict[str, Any]]) -> Image.Image:
     for panel, (key, title) in enumerate((("sr", "SR against reuse (val)"), ("agreement", "answer agreement"))):
         box = (panel * WIDTH + MARGIN + 20, 48, (panel + 1) * WIDTH - 20, HEIGHT - MARGIN)
         low = min(0.9, min(s[key] for s in summaries)) if key == "agreement" else 0.0
-        to_pixel = _axes(draw, box, title, "mean reuse of visual tokens", key, (0.0, 1.0), (low, 1.0))
+        to_pixel = Axes(box, title, "mean reuse of visual tokens", key, (0.0, 1.0), (low, 1.0)).draw(draw)
         for index, s in enumerate(points):
             x, y = to_pixel(s["mean_reuse"], s[key])
             colour = COLOURS[index % len(COLOURS)]

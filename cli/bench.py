@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from freqcache_hf.cli.checks import Arm, RunError, check_output_dir, parse_arms
-from freqcache_hf.cli.runner import (
+from freqcache_cli.checks import Arm, RunError, check_output_dir, parse_arms
+from freqcache_cli.runner import (
     DEFAULT_RESIZE,
     RunOptions,
     check_options,
@@ -102,7 +102,7 @@ class Prepared:
 
 def prepare(options: BenchOptions, log: Callable[[str], None]) -> Prepared:
     """Check the options, read the frames, load the model and build the arms, raising RunError."""
-    from freqcache_hf.cli.frames import open_source
+    from freqcache_cli.frames import open_source
     from freqcache_hf.prompts import step_prompts
 
     run_options, arms = options.check()
@@ -268,7 +268,7 @@ def summarise_bench(
 
 
 def write_outputs(out_dir: Path, results: dict[str, Any], rows: list[dict[str, Any]]) -> None:
-    from freqcache_hf.cli.plot import bench_figure
+    from freqcache_cli.figures import bench_figure
 
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "bench.json").write_text(json.dumps({"summary": results, "steps": rows}, indent=1))
@@ -283,3 +283,36 @@ def write_outputs(out_dir: Path, results: dict[str, Any], rows: list[dict[str, A
         writer.writeheader()
         writer.writerows(rows)
     bench_figure(results, rows).save(out_dir / "bench.png")
+
+
+def print_bench(results: dict[str, Any], out_dir: Path | None) -> None:
+    """``freqcache bench``'s table, a row per strategy (FLOPs ``–`` where they were not counted),
+    and on stderr which files it wrote and whether Ctrl-C cut it short."""
+    from freqcache_cli.errors import log
+    from freqcache_cli.table import SPEEDUP_NOTE, means_caption, plural
+
+    if not results["steps"]:
+        print("freqcache bench: 0 steps (interrupted)")
+        log("interrupted before every strategy finished a step: nothing to compare, no files written")
+        return
+    columns = ("strategy", "reuse", "speedup", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
+    cut = " (interrupted)" if results["interrupted"] else ""
+    print(f"freqcache bench: {plural(results['steps'], 'step')}{cut}, {means_caption(results)}")
+    print(f"({SPEEDUP_NOTE}, median over the steps; FLOPs: prefill FLOPs ÷ full compute's; analysis: ms)")
+    print(" ".join(f"{name:>10}" if k else f"{name:<22}" for k, name in enumerate(columns)))
+    for name, values in results["strategies"].items():
+        flops = values["prefill_flops_ratio"]
+        cells = [
+            f"{values['mean_reuse']:.3f}", f"{values['speedup']:.2f}x", "–" if flops is None else f"{flops:.3f}",
+            f"{values['kl_mean']:.2e}", f"{values['kl_max']:.2e}", f"{values['token_agreement']:.3f}",
+            f"{values['hidden_cosine']:.4f}", f"{values['analysis_ms']:.2f}", str(values["flushes"]),
+        ]  # fmt: skip
+        print(" ".join([f"{name:<22}", *(f"{cell:>10}" for cell in cells)]))
+    if out_dir is None:
+        log("no files written (--out DIR keeps bench.json, bench.csv, steps.csv and bench.png)")
+    else:
+        log(
+            f"wrote {out_dir / 'bench.json'}, {out_dir / 'bench.csv'}, {out_dir / 'steps.csv'}, {out_dir / 'bench.png'}"
+        )
+    if results["interrupted"]:
+        log(f"interrupted after {plural(results['steps'], 'step')}: the table covers those")

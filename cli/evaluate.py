@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from freqcache_hf.cli.checks import (
+from freqcache_cli.checks import (
     Arm,
     RunError,
     check_checkpoint,
@@ -20,7 +20,7 @@ from freqcache_hf.cli.checks import (
     parse_arms,
     parse_device,
 )
-from freqcache_hf.cli.jsonl import STDOUT
+from freqcache_cli.jsonl import STDOUT
 from freqcache_hf.names import NO_STRATEGY
 from freqcache_nav.bundled import DEFAULT_POLICY
 from freqcache_nav.evaluate import EvalRun, summarise
@@ -196,7 +196,7 @@ def evaluate(options: EvalOptions, processes: int = 1) -> bool:
     from rich.console import Console
     from rich.progress import Progress
 
-    from freqcache_hf.cli.jsonl import JsonSink
+    from freqcache_cli.jsonl import JsonSink
     from freqcache_nav.evaluate import in_episode_order
     from freqcache_nav.world import world
 
@@ -241,7 +241,7 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions, out: IO[s
     from rich.console import Console
     from rich.table import Table
 
-    from freqcache_hf.cli.table import SPEEDUP_NOTE, plural
+    from freqcache_cli.table import SPEEDUP_NOTE, plural
 
     out = out or sys.stdout
     done = summaries[0]["episodes"] if summaries else options.episodes
@@ -309,7 +309,7 @@ def change_cell(summary: dict[str, Any]) -> str:
 def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]], options: EvalOptions) -> None:
     """``eval.png`` (SR and reuse per strategy) and ``trajectory.png``: the first episode where a
     strategy's outcome differs from none's (else the first), every strategy's path."""
-    from freqcache_hf.cli.plot import eval_figure, trajectory_figure
+    from freqcache_nav.figures import eval_figure, trajectory_figure
     from freqcache_nav.task import make_episode
 
     eval_figure(summaries, figure_title(summaries, options)).save(options.out_dir / "eval.png")
@@ -325,7 +325,7 @@ def write_figures(records: list[dict[str, Any]], summaries: list[dict[str, Any]]
 
 def figure_title(summaries: list[dict[str, Any]], options: EvalOptions) -> str:
     """What ``eval.png`` shows: the episodes, their split and level, and a blind control by name."""
-    from freqcache_hf.cli.table import plural
+    from freqcache_cli.table import plural
 
     done = summaries[0]["episodes"]
     cut = f" (interrupted: {done} of {options.episodes})" if summaries[0].get("interrupted") else ""

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from freqcache_cli.checks import RunError
+from freqcache_cli.table import plural
 from freqcache_hf.bundled import DEMO_FRAMES
-from freqcache_hf.cli.checks import RunError
-from freqcache_hf.cli.table import plural
 
 if TYPE_CHECKING:  # PIL and numpy load when frames are read, not when the CLI starts
     from PIL import Image

@@ -18,7 +18,7 @@ import stat
 from pathlib import Path
 from typing import Any
 
-from freqcache_hf.cli.checks import RunError, busy_message, try_lock
+from freqcache_cli.checks import RunError, busy_message, try_lock
 
 STDOUT = Path("-")
 

@@ -6,6 +6,8 @@ Kept apart from the Typer app so that it can be driven (and tested) without a te
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
 import os
 import statistics
@@ -13,9 +15,11 @@ import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any
 
-from freqcache_hf.cli.checks import (
+import typer
+
+from freqcache_cli.checks import (
     RunError,
     check_answer_length,
     check_checkpoint,
@@ -25,7 +29,7 @@ from freqcache_hf.cli.checks import (
     parse_device,
     pixel_range,
 )
-from freqcache_hf.cli.frames import open_source
+from freqcache_cli.frames import open_source
 
 if TYPE_CHECKING:  # PIL, torch and Transformers load when a run starts, not when the CLI does
     from PIL import Image
@@ -91,7 +95,7 @@ class RunOptions:
 
 
 def check_options(options: RunOptions) -> None:
-    """Every check that needs no model, cheapest first (see ``freqcache_hf.cli.checks``)."""
+    """Every check that needs no model, cheapest first (see ``freqcache_cli.checks``)."""
     if not options.source.exists():
         raise RunError(f"{options.source} does not exist")
     if not options.instruction.strip():
@@ -202,7 +206,7 @@ def run(prepared: Prepared, log: Callable[[str], None]) -> Iterator[dict[str, An
     summary with :func:`summarise`."""
     import torch
 
-    from freqcache_hf.cli.plot import mask_figure
+    from freqcache_hf.plotting import mask_figure
     from freqcache_hf.prompts import step_prompts
     from freqcache_hf.session import StepRecord
     from freqcache_hf.timing import timed_call
@@ -299,3 +303,48 @@ def summarise(records: list[dict[str, Any]], strategy: str, interrupted: bool = 
             "stock_p50_ms": statistics.median(c["stock_ms"] for c in compared),
         }
     return summary
+
+
+def run_steps(prepared: Any, table_out: IO[str] | None, json_lines: bool) -> None:
+    """``freqcache run``'s loop: each step's record to the ``--json`` file, as a table row to
+    ``table_out`` and, with ``json_lines``, as a JSON line on stdout; then the summary. Ctrl-C
+    ends the loop and still writes the summary of the steps done (exit code 130)."""
+    from freqcache_cli.errors import INTERRUPTED, log, one_line_errors
+    from freqcache_cli.jsonl import JsonSink
+    from freqcache_cli.table import StepTable, line_width, plural, print_summary
+    from freqcache_hf.random_weights import has_random_weights
+
+    options = prepared.options
+    random_weights = has_random_weights(prepared.model.config)
+    sink = JsonSink(options.json_file)
+    with one_line_errors():
+        sink.acquire()  # held for the whole run: a second run on the same file is refused
+    table = None
+    if table_out is not None:
+        write = functools.partial(print, file=table_out, flush=True)
+        table = StepTable(write, line_width(), options.compare, show_output=not random_weights)
+        note = ", answers not shown (random weights)" if random_weights else ""
+        write(f"freqcache run: strategy {options.strategy}, latency in ms{note}")
+        table.header()
+    records: list[dict[str, Any]] = []
+    interrupted = False
+    with one_line_errors("cannot write: "), contextlib.closing(sink):  # a --save-masks folder that filled up, ...
+        try:
+            for record in run(prepared, log):
+                records.append(record)
+                sink.write(record)
+                if table is not None:
+                    table.row(record)
+                if json_lines:
+                    print(json.dumps(record), flush=True)
+        except KeyboardInterrupt:  # Ctrl-C: the steps so far still get their summary
+            interrupted = True
+        summary = summarise(records, options.strategy, interrupted)
+        sink.write(summary)
+    if json_lines:
+        print(json.dumps(summary), flush=True)
+    if table_out is not None:
+        print_summary(summary, random_weights, table_out)
+    if interrupted:
+        log(f"interrupted after {plural(len(records), 'step')}: the summary covers those")
+        raise typer.Exit(INTERRUPTED)

@@ -9,7 +9,12 @@ cannot split a row.
 
 from __future__ import annotations
 
-from typing import Any
+import functools
+import os
+import shutil
+import sys
+import textwrap
+from typing import IO, Any
 
 # (header, width, align) of the fixed columns (latencies in ms); the answer text comes last.
 COLUMNS = [
@@ -94,3 +99,40 @@ def step_span(results: dict[str, Any]) -> str:
     """``steps 1..N`` or ``step K``: the steps the means are over."""
     first, last = results["measured_steps"]
     return f"steps {first}..{last}" if last > first else f"step {first}"
+
+
+AGREEMENT_NOTE = (
+    "agree: the answer equals the stock model's on the same prompt; with random weights this says whether reuse "
+    "flips an untrained network's greedy tokens, not whether a trained robot would still steer right"
+)
+
+
+def line_width() -> int:
+    """The terminal's width, or ``$COLUMNS``, or 100 for a pipe or a file."""
+    if sys.stdout.isatty():
+        return shutil.get_terminal_size((100, 24)).columns
+    columns = os.environ.get("COLUMNS", "")
+    return int(columns) if columns.isdigit() else 100
+
+
+def print_summary(summary: dict[str, Any], random_weights: bool, out: IO[str]) -> None:
+    write = functools.partial(print, file=out)
+    if not summary["steps"]:
+        write(f"0 steps, strategy {summary['strategy']}" + (" (interrupted)" if summary.get("interrupted") else ""))
+        return
+    latency = summary["latency_ms"]
+    write(
+        f"{plural(summary['steps'], 'step')}, strategy {summary['strategy']}: mean reuse "
+        f"{100 * summary['mean_reuse_ratio']:.1f}% of visual tokens, {summary['flushes']} flushes, "
+        f"{summary['restarts']} restarts"
+    )
+    line = f"latency p50 {latency['p50']:.1f} ms, p95 {latency['p95']:.1f} ms"
+    if "compare" in summary:
+        compare = summary["compare"]
+        line += (
+            f"; vs stock: median speedup {compare['median_speedup']:.2f}x, "
+            f"answers agree on {100 * compare['agreement']:.0f}% of steps"
+        )
+    write(line)
+    if "compare" in summary and random_weights:
+        write(textwrap.fill(f"({AGREEMENT_NOTE})", width=min(line_width(), 100)))

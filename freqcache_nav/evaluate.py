@@ -9,7 +9,7 @@ both calls in the same step, the speedup. ``system2="map"`` reads the goal map's
 the generated answer (full compute only: reused tokens have no hidden state). Episodes are split
 across worker processes by ``freqcache_nav.parallel``; each process has its own MiniWorld, as
 MiniWorld allows one per process. The command line
-(``freqcache_hf.cli.evaluate``) checks the options, prints the table and draws the figures.
+(``freqcache_cli.evaluate``) checks the options, prints the table and draws the figures.
 """
 
 from __future__ import annotations

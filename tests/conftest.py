@@ -27,7 +27,7 @@ def office() -> OfficeWalk:
 @pytest.fixture()
 def no_model_loading(monkeypatch):
     """Fail the test if the CLI loads a model: the error must come first."""
-    import freqcache_hf.cli.runner as runner_module
+    import freqcache_cli.runner as runner_module
 
     def refuse(*args, **kwargs):
         raise AssertionError("the model was loaded before the error")

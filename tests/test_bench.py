@@ -11,9 +11,9 @@ import torch
 from PIL import Image
 from typer.testing import CliRunner
 
+from freqcache_cli.app import app
+from freqcache_cli.bench import BenchOptions, run_bench
 from freqcache_hf.bundled import DEMO_FRAMES
-from freqcache_hf.cli.app import app
-from freqcache_hf.cli.bench import BenchOptions, run_bench
 
 EXAMPLES = DEMO_FRAMES
 
@@ -56,7 +56,7 @@ def test_bench_writes_its_outputs_for_every_strategy(tiny_model_dir, tmp_path):
 def test_fidelity_tells_an_equal_output_from_a_changed_one():
     from types import SimpleNamespace
 
-    from freqcache_hf.cli.bench import fidelity
+    from freqcache_cli.bench import fidelity
 
     logits = torch.tensor([[2.0, 0.5, -1.0, 0.0]])
     hidden = torch.tensor([[[0.3, -0.2, 0.9]]])

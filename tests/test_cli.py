@@ -12,8 +12,8 @@ from cli_helpers import one_line_error
 from PIL import Image
 from typer.testing import CliRunner
 
+from freqcache_cli.app import app
 from freqcache_hf.bundled import DEMO_FRAMES
-from freqcache_hf.cli.app import app
 
 EXAMPLES = DEMO_FRAMES
 STEP_FIELDS = {"type", "step", "frame", "session", "strategy", "flushed", "shift", "sim_freq", "entropy", "alpha",
@@ -356,7 +356,7 @@ def test_an_output_that_cannot_be_written_is_refused(runner, tmp_path, no_model_
      (["tokenizer.json", "tokenizer_config.json"], "has no tokenizer files")],
 )  # fmt: skip
 def test_an_incomplete_checkpoint_is_refused(runner, tiny_model_dir, tmp_path, monkeypatch, removed, fragment):
-    import freqcache_hf.cli.runner as runner_module
+    import freqcache_cli.runner as runner_module
 
     monkeypatch.setattr(runner_module, "load_model", lambda *a, **k: pytest.fail("the model was loaded"))
     model = checkpoint_without(tiny_model_dir, tmp_path, *removed)
@@ -372,8 +372,8 @@ def test_a_failed_run_leaves_an_existing_json_file_alone(runner, tmp_path):
 
 
 def test_json_records_are_written_as_the_steps_go(runner, tiny_model_dir, tmp_path, monkeypatch):
-    import freqcache_hf.cli.runner as runner_module
-    from freqcache_hf.cli.checks import RunError
+    import freqcache_cli.runner as runner_module
+    from freqcache_cli.checks import RunError
 
     real_run = runner_module.run
 
@@ -404,7 +404,7 @@ def test_an_empty_dataset_is_a_clear_error(runner, tiny_model_dir, tmp_path):
 def test_high_bit_depth_frames_keep_their_brightness(mode):
     import numpy as np
 
-    from freqcache_hf.cli.frames import to_rgb
+    from freqcache_cli.frames import to_rgb
 
     ramp = np.linspace(0.0, 1.0, 64 * 64).reshape(64, 64)
     scale = {"I;16": 65535, "I": 65535, "F": 1.0}[mode]
@@ -439,7 +439,7 @@ def test_errors_are_one_line_and_exit_2_from_the_console_script():
 
     for args in (["run", "--bogus"], ["run", str(EXAMPLES), "--stride", "0"], ["nosuch"],
                  ["run", str(EXAMPLES / "nowhere"), "-i", "Go."]):  # fmt: skip
-        result = subprocess.run([sys.executable, "-m", "freqcache_hf.cli.app", *args], capture_output=True, text=True)
+        result = subprocess.run([sys.executable, "-m", "freqcache_cli.app", *args], capture_output=True, text=True)
         assert result.returncode == 2, (args, result.stderr)
         assert result.stderr.startswith("error: ") and len(result.stderr.strip().splitlines()) == 1, result.stderr
 
@@ -452,7 +452,7 @@ def test_help_names_its_choices_without_type_placeholders(runner):
 
 
 def test_table_numbers_are_never_cut():
-    from freqcache_hf.cli.table import StepTable
+    from freqcache_cli.table import StepTable
 
     lines: list[str] = []
     record = {"step": 3, "frame": "a-very-long-frame-name-0001.png", "full_recompute": None, "flushed": False,

@@ -17,8 +17,8 @@ from cli_helpers import one_line_error
 from PIL import Image
 from typer.testing import CliRunner
 
+from freqcache_cli.app import app
 from freqcache_hf.bundled import DEMO_FRAMES
-from freqcache_hf.cli.app import app
 
 
 @pytest.fixture()
@@ -66,7 +66,7 @@ LIGHT_CHECK = """
 import sys
 HEAVY = ("torch", "transformers", "numpy", "PIL", "av", "datasets", "accelerate")
 from typer.testing import CliRunner
-from freqcache_hf.cli.app import app
+from freqcache_cli.app import app
 
 runner = CliRunner()
 version = runner.invoke(app, ["version"])
@@ -115,7 +115,7 @@ def fake_episodes(step_ms: float = 50.0, stock_ms: float = 100.0) -> list[dict]:
 @pytest.fixture()
 def fake_eval(monkeypatch):
     """`freqcache eval` with the episodes faked: no MiniWorld, no model."""
-    import freqcache_hf.cli.evaluate as evaluate_module
+    import freqcache_cli.evaluate as evaluate_module
     import freqcache_nav.world as world_module
 
     monkeypatch.setattr(world_module, "world", lambda: None)
@@ -142,7 +142,7 @@ def test_eval_writes_its_json_lines(runner, fake_eval, tmp_path):
 
 
 def test_eval_episodes_past_the_end_of_the_split_are_refused_up_front(runner, monkeypatch):
-    import freqcache_hf.cli.evaluate as evaluate_module
+    import freqcache_cli.evaluate as evaluate_module
 
     started: list = []
     monkeypatch.setattr(evaluate_module, "evaluate", lambda options, processes: started.append(options))
@@ -158,8 +158,8 @@ def test_eval_episodes_past_the_end_of_the_split_are_refused_up_front(runner, mo
 
 
 def test_bench_and_eval_print_the_same_speedup(fake_eval, runner):
-    from freqcache_hf.cli.bench import summarise_bench
-    from freqcache_hf.cli.evaluate import summarise
+    from freqcache_cli.bench import summarise_bench
+    from freqcache_cli.evaluate import summarise
 
     # Stock 100 ms, strategy 50 ms: both say 2.00x under "speedup", and so does their JSON.
     rows = [{"strategy": name, "step": step, "latency_ms": ms, "reuse_ratio": 0.0, "kl": 0.0, "agreement": 1.0,
@@ -207,7 +207,7 @@ def test_bench_prints_speedup_and_flops_progress(runner, tiny_model_dir, tmp_pat
 def test_labels_of_coinciding_points_do_not_overlap():
     from PIL import ImageDraw, ImageFont
 
-    from freqcache_hf.cli.plot import _overlaps, place_labels
+    from freqcache_hf.plotting import overlaps, place_labels
 
     draw = ImageDraw.Draw(Image.new("RGB", (640, 420)))
     names = ["freqcache", "freqcache-paper", "freqcache-no-migration", "freqcache-no-edge",
@@ -216,12 +216,12 @@ def test_labels_of_coinciding_points_do_not_overlap():
     boxes = place_labels(draw, [(150.0, 200.0)] * 6, names, ImageFont.load_default(), bounds)
     for k, box in enumerate(boxes):
         assert bounds[0] <= box[0] and box[2] <= bounds[2] and bounds[1] <= box[1] and box[3] <= bounds[3]
-        assert not any(_overlaps(box, other) for other in boxes[k + 1 :]), (k, boxes)
+        assert not any(overlaps(box, other) for other in boxes[k + 1 :]), (k, boxes)
 
 
 @pytest.mark.parametrize("values", [[0.0, 6.9e-4, 1.3e-3, 3.3e-4, 1.2e-2, 1.5e-3], [0.0, 0.0], [2e-5, 3e-1]])
 def test_kl_ticks_are_whole_decades(values):
-    from freqcache_hf.cli.plot import log_kl_axis
+    from freqcache_cli.figures import log_kl_axis
 
     logs, (low, high), ticks = log_kl_axis(values)
     assert all(re.fullmatch(r"1e-?\d+", label) for _, label in ticks), ticks
@@ -231,7 +231,7 @@ def test_kl_ticks_are_whole_decades(values):
 
 
 def test_bench_figure_draws_coinciding_strategies(tmp_path):
-    from freqcache_hf.cli.plot import bench_figure
+    from freqcache_cli.figures import bench_figure
 
     names = ["none", "freqcache", "freqcache-paper", "freqcache-no-edge", "visual", "naive-freq"]
     values = {"median_latency_ms": 12.0, "speedup": 1.0}
@@ -246,8 +246,8 @@ def test_bench_figure_draws_coinciding_strategies(tmp_path):
 
 
 def test_a_json_file_takes_one_writer(tmp_path):
-    from freqcache_hf.cli.checks import RunError
-    from freqcache_hf.cli.jsonl import JsonSink
+    from freqcache_cli.checks import RunError
+    from freqcache_cli.jsonl import JsonSink
 
     path = tmp_path / "run.jsonl"
     first, second = JsonSink(path), JsonSink(path)
@@ -263,7 +263,7 @@ def test_a_json_file_takes_one_writer(tmp_path):
 
 
 def test_a_sink_that_never_wrote_leaves_no_file(tmp_path):
-    from freqcache_hf.cli.jsonl import JsonSink
+    from freqcache_cli.jsonl import JsonSink
 
     sink = JsonSink(tmp_path / "new.jsonl")
     sink.acquire()
@@ -324,7 +324,7 @@ def test_save_masks_writes_step_0_all_recomputed(runner, tiny_model_dir, tmp_pat
     assert sorted(p.name for p in masks.iterdir()) == ["step0000.png", "step0001.png"]
     import numpy as np
 
-    from freqcache_hf.cli.plot import mask_overlay
+    from freqcache_hf.plotting import mask_overlay
 
     plain = Image.new("RGB", (56, 28), (100, 100, 100))
     red = np.asarray(mask_overlay(plain, None), dtype=int)

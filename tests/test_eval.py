@@ -13,7 +13,7 @@ import pytest
 from cli_helpers import one_line_error
 from typer.testing import CliRunner
 
-from freqcache_hf.cli.app import app
+from freqcache_cli.app import app
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, reason="needs the sim extra")
 
@@ -105,7 +105,7 @@ def test_bad_input_is_one_line(policy_model_dir, args, fragment):
 @pytest.mark.parametrize(("args", "fragment"), [(["--split", "dev"], "'dev' is not one of"),
                                                (["--episodes", "0"], "--episodes")])  # fmt: skip
 def test_usage_errors_are_one_line(args, fragment):
-    done = subprocess.run([sys.executable, "-m", "freqcache_hf.cli.app", "eval", *args], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "freqcache_cli.app", "eval", *args], capture_output=True, text=True)
     assert done.returncode == 2 and done.stderr.count("error:") == 1 and fragment in done.stderr, done.stderr
 
 
@@ -141,7 +141,7 @@ def launch_failure(stderr: str) -> str:
 
 def test_two_processes_give_the_one_process_records(policy_model_dir, tmp_path, rendering):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same arithmetic in both runs
-    base = [sys.executable, "-m", "freqcache_hf.cli.app", "eval", "--model", policy_model_dir, "--episodes", "3",
+    base = [sys.executable, "-m", "freqcache_cli.app", "eval", "--model", policy_model_dir, "--episodes", "3",
             "--max-steps", "3", "--strategies", "none,freqcache"]  # fmt: skip
     for name, extra in (("one", []), ("two", ["--processes", "2"])):
         done = subprocess.run([*base, *extra, "--json", str(tmp_path / f"{name}.jsonl")], env=env,

@@ -13,7 +13,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from freqcache_hf.cli.app import app
+from freqcache_cli.app import app
 from freqcache_hf.prompts import INTERNNAV_CONJUNCTIONS, sample_history
 
 ON_CPU = SimpleNamespace(device=torch.device("cpu"))
@@ -146,7 +146,7 @@ def policy_with(tmp_path, policy_model_dir, prompt: str, max_history: int):
 )  # fmt: skip
 def test_bad_eval_history_options_are_one_line_before_loading(tmp_path, policy_model_dir, monkeypatch, prompt,
                                                               max_history, args, fragment):  # fmt: skip
-    import freqcache_hf.cli.evaluate as evaluate_module
+    import freqcache_cli.evaluate as evaluate_module
 
     monkeypatch.setattr(evaluate_module, "evaluate", lambda options: pytest.fail("ran past the checks"))
     model = policy_with(tmp_path, policy_model_dir, prompt, max_history)
@@ -157,7 +157,7 @@ def test_bad_eval_history_options_are_one_line_before_loading(tmp_path, policy_m
 
 
 def test_eval_history_defaults_to_what_the_policy_was_trained_with(tmp_path, policy_model_dir):
-    from freqcache_hf.cli.evaluate import EvalOptions
+    from freqcache_cli.evaluate import EvalOptions
 
     assert EvalOptions(model=policy_with(tmp_path, policy_model_dir, "internnav", 8)).prompt == ("internnav", 8)
     assert EvalOptions(model=policy_with(tmp_path, policy_model_dir, "goal", 0)).prompt == ("goal", 0)

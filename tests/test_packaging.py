@@ -1,5 +1,6 @@
-"""The package list in pyproject.toml names every package, the CLI installs as freqcache_hf.cli, and the
-library stays apart from the navigation harness beside it (freqcache_nav)."""
+"""The package list in pyproject.toml names every package; the command line is its own package
+(freqcache_cli) on top of the navigation harness (freqcache_nav) and the library (freqcache_hf), whose
+imports point down their layers."""
 
 from __future__ import annotations
 
@@ -19,14 +20,18 @@ def test_pyproject_lists_every_package():
     on_disk = {".".join(path.parent.relative_to(ROOT).parts) for path in inits}
     # The data folders hold no code; listed so that setuptools does not warn they would be ignored.
     data = {"freqcache_hf.data", "freqcache_hf.data.frames", "freqcache_nav.data", "freqcache_nav.data.policy"}
-    assert set(setuptools["packages"]) == on_disk | {"freqcache_hf.cli"} | data
-    assert setuptools["package-dir"] == {"freqcache_hf.cli": "cli"}
+    assert set(setuptools["packages"]) == on_disk | {"freqcache_cli"} | data
+    assert setuptools["package-dir"] == {"freqcache_cli": "cli"}
 
 
-def test_the_cli_is_imported_from_the_package_namespace():
-    import freqcache_hf.cli.app
+def test_the_cli_is_its_own_package_from_the_repositorys_cli_folder():
+    import freqcache_cli.app
 
-    assert Path(freqcache_hf.cli.app.__file__).resolve() == ROOT / "cli" / "app.py"
+    assert Path(freqcache_cli.app.__file__).resolve() == ROOT / "cli" / "app.py"
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "check_installed.py")], capture_output=True, text=True, timeout=120
+    )  # fmt: skip  (CI runs it on the wheel, installed elsewhere)
+    assert done.returncode == 0, done.stdout
 
 
 def test_pip_can_only_install_the_transformers_lines_the_backends_support():

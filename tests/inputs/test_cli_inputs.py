@@ -12,9 +12,9 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-import freqcache_hf.cli.bench  # noqa: F401  (bound to the real load_model before a test patches it)
+import freqcache_cli.bench  # noqa: F401  (bound to the real load_model before a test patches it)
+from freqcache_cli.app import app
 from freqcache_hf.bundled import DEMO_FRAMES
-from freqcache_hf.cli.app import app
 
 
 @pytest.fixture()
@@ -89,7 +89,7 @@ def test_bench_answers_a_missing_path_before_importing_torch(tmp_path):
     code = (
         "import atexit, sys\n"
         "atexit.register(lambda: print('torch' in sys.modules, file=sys.stderr))\n"
-        "from freqcache_hf.cli.app import main\n"
+        "from freqcache_cli.app import main\n"
         f"sys.argv = ['freqcache', 'bench', {str(tmp_path / 'missing')!r}]\n"
         "main()\n"
     )
@@ -100,7 +100,7 @@ def test_bench_answers_a_missing_path_before_importing_torch(tmp_path):
 
 def test_a_folder_of_damaged_frames_fails_before_the_model_and_the_table(runner, tmp_path, monkeypatch,
                                                                           one_line_error):  # fmt: skip
-    import freqcache_hf.cli.runner as runner_module
+    import freqcache_cli.runner as runner_module
 
     def refuse(*args, **kwargs):
         raise AssertionError("the model was loaded before the error")
@@ -132,7 +132,7 @@ def test_bench_without_out_writes_no_files(runner, tiny_model_dir, tmp_path, mon
 
 
 def test_ctrl_c_ends_the_json_with_a_summary_marked_interrupted(runner, tiny_model_dir, tmp_path, monkeypatch):
-    import freqcache_hf.cli.runner as runner_module
+    import freqcache_cli.runner as runner_module
 
     real_run = runner_module.run
 
@@ -171,7 +171,7 @@ def test_one_step_and_one_episode_are_singular(runner, tiny_model_dir, tmp_path,
                                  "--max-new-tokens", "1"])  # fmt: skip
     assert result.exit_code == 0, result.stderr
     assert "\n1 step, strategy freqcache" in result.stdout
-    from freqcache_hf.cli.evaluate import EvalOptions, print_table
+    from freqcache_cli.evaluate import EvalOptions, print_table
 
     print_table([], EvalOptions(episodes=1, max_steps=1))
     printed = capsys.readouterr().out
@@ -201,14 +201,14 @@ def test_miniworld_says_nothing_about_multisampling(rendering):
      (["none", "stock=none"], {}, "the stock arm takes no label")],
 )  # fmt: skip
 def test_bad_arms_are_one_line(entries, settings, fragment):
-    from freqcache_hf.cli.checks import RunError, parse_arms
+    from freqcache_cli.checks import RunError, parse_arms
 
     with pytest.raises(RunError, match=fragment):
         parse_arms(entries, settings)
 
 
 def test_a_labelled_arm_gets_its_own_cache_settings():
-    from freqcache_hf.cli.checks import parse_arms
+    from freqcache_cli.checks import parse_arms
 
     arms = parse_arms(["none", "freqcache", "store-off=freqcache", "d2=freqcache"],
                       {"store-off.max_bytes": 0, "d2.max_depth": 2, "alpha_max": 0.6})  # fmt: skip
@@ -259,7 +259,7 @@ def test_a_tiny_model_checkpoint_is_run_as_the_embedded_one(runner, tiny_model_d
 def test_an_embedded_checkpoint_built_before_the_mark_is_built_again(tiny_model_dir, tmp_path, monkeypatch):
     import shutil
 
-    from freqcache_hf.cli.runner import default_model_dir
+    from freqcache_cli.runner import default_model_dir
 
     old = tmp_path / "home" / "tiny-seed0"
     shutil.copytree(tiny_model_dir, old)
@@ -282,7 +282,7 @@ def test_a_trained_checkpoint_keeps_the_margin_check():
 
 
 def test_ctrl_c_in_bench_keeps_the_steps_every_arm_finished(runner, tiny_model_dir, tmp_path, monkeypatch):
-    import freqcache_hf.cli.bench as bench_module
+    import freqcache_cli.bench as bench_module
 
     real_step = bench_module.one_step
 
@@ -334,7 +334,7 @@ def test_ctrl_c_ends_a_two_process_eval_with_what_it_finished(policy_model_dir, 
     import time
 
     json_path = tmp_path / "eval.jsonl"
-    command = [sys.executable, "-m", "freqcache_hf.cli.app", "eval", "--model", policy_model_dir, "--episodes", "8",
+    command = [sys.executable, "-m", "freqcache_cli.app", "eval", "--model", policy_model_dir, "--episodes", "8",
                "--max-steps", "30", "--processes", "2", "--json", str(json_path)]  # fmt: skip
 
     def interruptible() -> None:  # a shell's background job starts with Ctrl-C ignored; a terminal's does not
@@ -450,7 +450,7 @@ def test_qwen_ids_are_not_for_a_policy(runner, tmp_path, one_line_error):
 
 
 def test_one_image_file_is_singular_and_the_demo_mentions_no_files_of_its_own(tmp_path):
-    from freqcache_hf.cli.frames import open_source
+    from freqcache_cli.frames import open_source
 
     notes: list[str] = []
     assert open_source(frames_folder(tmp_path, 1), notes.append).description.startswith("1 image file in ")

@@ -7,15 +7,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from freqcache_hf.cli.plot import (
-    COLOURS,
-    PATH_COLOURS,
-    WIDTH,
-    bench_figure,
-    eval_figure,
-    mask_figure,
-    trajectory_figure,
-)
+from freqcache_cli.figures import bench_figure
+from freqcache_hf.plotting import COLOURS, WIDTH, mask_figure
+from freqcache_nav.figures import PATH_COLOURS, eval_figure, trajectory_figure
 
 NAMES = ["none", "freqcache", "freqcache-paper", "freqcache-no-edge", "visual", "naive-freq"]
 
@@ -89,7 +83,7 @@ def test_masks_carry_their_legend_step_and_size(resized):
 def test_a_mask_says_what_its_frame_and_its_prompt_reused():
     from types import SimpleNamespace
 
-    from freqcache_hf.cli.runner import mask_counts
+    from freqcache_cli.runner import mask_counts
 
     history, current = SimpleNamespace(n_reused=196, n_tokens=196), SimpleNamespace(n_reused=39, n_tokens=196)
     record = SimpleNamespace(images=[history] * 4 + [current], n_reused=823, n_tokens=980)
@@ -101,7 +95,7 @@ def test_a_mask_says_what_its_frame_and_its_prompt_reused():
 
 
 def test_the_eval_figure_names_its_split_and_a_blind_control():
-    from freqcache_hf.cli.evaluate import EvalOptions, figure_title
+    from freqcache_cli.evaluate import EvalOptions, figure_title
 
     summaries = [{"episodes": 16, "interrupted": False}]
     options = EvalOptions(episodes=16, split="val", blank_current=True, history=8)
