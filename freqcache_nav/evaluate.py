@@ -97,8 +97,7 @@ def load(run: EvalRun) -> Loaded:
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) -> dict[str, Any]:
     """One episode driven by strategy ``name``: its record (see docs/navigation.md)."""
-    from freqcache_hf.selection.checks import LOW_MARGIN
-    from freqcache_hf.timing import SECTIONS, timed_call
+    from freqcache_hf.timing import timed_call
     from freqcache_nav.pilot import Pilot, PilotSettings
     from freqcache_nav.rollout import goal_fields, run_episode, score
     from freqcache_nav.task import make_episode
@@ -129,13 +128,8 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
             return pilot.act(reading, state.frames[-1])
         stock_reading, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
         record = controller.last_step
-        current = record.images[-1]  # the current frame: the tokens the strategy plans
-        steps.append({"ms": ms, "stock_ms": stock_ms, "reuse": record.reuse_ratio,
-                      "current_reuse": current.n_reused / current.n_tokens,
-                      "blended": sum(image.n_blended for image in record.images) / record.n_tokens,
-                      "agree": float(reading.sighting == stock_reading.sighting),
-                      "fired": float(LOW_MARGIN in record.recomputed),  # the margin check ran it again
-                      **{f"{name}_ms": record.latency_ms[name] for name in SECTIONS}})  # fmt: skip
+        steps.append({"ms": ms, "stock_ms": stock_ms, "agree": float(reading.sighting == stock_reading.sighting),
+                      **decision_figures(record)})  # fmt: skip
         if reading.sighting != stock_reading.sighting and not first_change:
             first_change.update(where_changed(record, len(steps) - 1))
         return pilot.act(reading, state.frames[-1])
@@ -147,16 +141,36 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         "type": "episode", "strategy": name, "split": run.split, "level": run.level, "index": index,
         "seed": episode.seed, "instruction": episode.instruction, "two_step": len(episode.goals) > 1,
         "success": metrics["success"], "spl": metrics["spl"], "ne": metrics["ne"], "os": metrics["os"],
-        "steps": metrics["steps"], "stopped": trajectory.stopped,
-        "mean_reuse": statistics.mean(s["reuse"] for s in steps),
-        "current_reuse": statistics.mean(s["current_reuse"] for s in steps),
-        "blended": statistics.mean(s["blended"] for s in steps),
-        "agreement": statistics.mean(s["agree"] for s in steps),
-        "margin_fired": statistics.mean(s["fired"] for s in steps),
-        "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
-        "decisions": len(steps), "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
+        "steps": metrics["steps"], "stopped": trajectory.stopped, **decision_means(steps, controller is not None),
+        "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
         "history": system2.history, "first_change": first_change or None,
-        "stage_ms": None if controller is None else {name: sum(s[f"{name}_ms"] for s in steps) for name in SECTIONS},
+    }  # fmt: skip
+
+
+def decision_figures(record: Any) -> dict[str, float]:
+    """What a strategy's step record says of one decision: reuse (all images, the current view),
+    the blend's share, whether the margin check ran it again, each section's time."""
+    from freqcache_hf.selection.checks import LOW_MARGIN
+    from freqcache_hf.timing import SECTIONS
+
+    current = record.images[-1]  # the current frame: the tokens the strategy plans
+    return {"reuse": record.reuse_ratio, "current_reuse": current.n_reused / current.n_tokens,
+            "blended": sum(image.n_blended for image in record.images) / record.n_tokens,
+            "fired": float(LOW_MARGIN in record.recomputed),  # the margin check ran it again
+            **{f"{name}_ms": record.latency_ms[name] for name in SECTIONS}}  # fmt: skip
+
+
+def decision_means(steps: list[dict[str, float]], timed: bool) -> dict[str, Any]:
+    """An episode's figures over its decisions (``timed``: by section too; not for ``none``)."""
+    from freqcache_hf.timing import SECTIONS
+
+    means = {"mean_reuse": "reuse", "current_reuse": "current_reuse", "blended": "blended", "agreement": "agree",
+             "margin_fired": "fired"}  # fmt: skip
+    return {
+        **{key: statistics.mean(s[name] for s in steps) for key, name in means.items()},
+        "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
+        "decisions": len(steps),
+        "stage_ms": {name: sum(s[f"{name}_ms"] for s in steps) for name in SECTIONS} if timed else None,
     }  # fmt: skip
 
 

@@ -33,6 +33,7 @@ from freqcache_hf.errors import FreqCacheError
 from freqcache_nav.checkpoint import save_untrained_policy
 from freqcache_nav.policy import MAP_HEAD_FILE, load_map_head
 from freqcache_nav.training import (
+    TrainOptions,
     TrainSettings,
     check_collected,
     collect,
@@ -103,7 +104,7 @@ def main() -> None:
         if args.demos is not None:
             save_demonstrations(demos, args.demos)
     log(f"{len(demos.samples)} samples from {settings.episodes} episodes")
-    head, history = train(model, processor, demos, settings, state_dir, args.resume, log, head=head)
+    head, history = train(model, processor, demos, settings, TrainOptions(state_dir, args.resume, head=head), log)
     save_policy(model, head, args.out, settings, history, init_record)
     log(f"saved {args.out}: {json.dumps(history[-1])}")
 

@@ -207,7 +207,7 @@ def test_a_resumed_run_trains_the_weights_an_unbroken_one_does(policy_model_dir,
     weights, map head and history as 4 batches in one go."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_nav.training import TrainSettings, train
+    from freqcache_nav.training import TrainOptions, TrainSettings, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     settings = TrainSettings(batches=4, batch_size=4, warmup=2, save_every=2)
@@ -215,8 +215,8 @@ def test_a_resumed_run_trains_the_weights_an_unbroken_one_does(policy_model_dir,
     for name, stops in (("unbroken", [4]), ("resumed", [2, 4])):
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
         for k, stop in enumerate(stops):
-            head, history = train(model, processor, synthetic_demos(), settings, tmp_path / name, resume=k > 0,
-                                  log=lambda _: None, until=stop)  # fmt: skip
+            options = TrainOptions(tmp_path / name, resume=k > 0, until=stop)
+            head, history = train(model, processor, synthetic_demos(), settings, options, log=lambda _: None)
         runs[name] = (model.state_dict(), head.state_dict(), history)
     (weights, head, history), (weights2, head2, history2) = runs["unbroken"], runs["resumed"]
     for name in weights:
@@ -230,19 +230,19 @@ def test_a_resumed_run_may_change_its_schedule_length_and_says_so(policy_model_d
     history records it; any other setting changed is refused."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_nav.training import TrainSettings, train
+    from freqcache_nav.training import TrainOptions, TrainSettings, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
     settings = TrainSettings(batches=6, batch_size=4, warmup=2, save_every=2)
-    train(model, processor, synthetic_demos(), settings, tmp_path, log=lambda _: None, until=2)
+    train(model, processor, synthetic_demos(), settings, TrainOptions(tmp_path, until=2), log=lambda _: None)
     for changed, message in (({"batches": 2}, "2 batches done: batches must be more"),
                              ({"lr": 0.5}, "saved with lr=0.001")):  # fmt: skip
         with pytest.raises(FreqCacheError, match=message):
-            train(model, processor, synthetic_demos(), dataclasses.replace(settings, **changed), tmp_path,
-                  resume=True, log=lambda _: None)  # fmt: skip
-    _, history = train(model, processor, synthetic_demos(), dataclasses.replace(settings, batches=4), tmp_path,
-                       resume=True, log=lambda _: None)  # fmt: skip
+            train(model, processor, synthetic_demos(), dataclasses.replace(settings, **changed),
+                  TrainOptions(tmp_path, resume=True), log=lambda _: None)  # fmt: skip
+    _, history = train(model, processor, synthetic_demos(), dataclasses.replace(settings, batches=4),
+                       TrainOptions(tmp_path, resume=True), log=lambda _: None)  # fmt: skip
     assert [h["batch"] for h in history] == [2, 2, 4]
     assert history[1] == {"batch": 2, "schedule_from": 6, "schedule_to": 4}
 
@@ -268,12 +268,12 @@ def test_freeze_vision_trains_the_language_model_and_keeps_the_vision_tower(poli
 def test_resuming_without_a_state_is_refused(policy_model_dir, tmp_path):
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_nav.training import TrainSettings, train
+    from freqcache_nav.training import TrainOptions, TrainSettings, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
     with pytest.raises(FreqCacheError, match="nothing to resume"):
-        train(model, processor, synthetic_demos(), TrainSettings(), tmp_path / "none", resume=True)
+        train(model, processor, synthetic_demos(), TrainSettings(), TrainOptions(tmp_path / "none", resume=True))
 
 
 def test_training_lowers_both_losses_and_saves_an_ordinary_checkpoint(policy_model_dir, tmp_path):
@@ -303,7 +303,7 @@ def test_none_weight_scales_the_answers_where_the_goal_is_not_in_view(policy_mod
     """With ``none_weight`` 0 the answer's loss is the loss of the samples that see their goal."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_nav.training import Batches, losses
+    from freqcache_nav.training import Batches, Heads, losses
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir).eval()
@@ -311,9 +311,9 @@ def test_none_weight_scales_the_answers_where_the_goal_is_not_in_view(policy_mod
     batches = Batches(demos, processor)
     head = torch.nn.Linear(256, 1)
     with torch.no_grad():
-        seen_only = losses(model, head, batches, batches.make([0, 2], [False, False]))["answer"]
-        mixed = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4), none_weight=0.0)["answer"]
-        unweighted = losses(model, head, batches, batches.make([0, 1, 2, 3], [False] * 4))["answer"]
+        seen_only = losses(model, Heads(head), batches, batches.make([0, 2], [False, False]))["answer"]
+        mixed = losses(model, Heads(head), batches, batches.make([0, 1, 2, 3], [False] * 4), none_weight=0.0)["answer"]
+        unweighted = losses(model, Heads(head), batches, batches.make([0, 1, 2, 3], [False] * 4))["answer"]
     torch.testing.assert_close(mixed, seen_only)
     assert not torch.isclose(unweighted, seen_only)
 
@@ -324,7 +324,7 @@ def test_the_kind_loss_labels_each_vision_token_with_the_kinds_it_shows_mirrored
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
     from freqcache_nav.task import KINDS
-    from freqcache_nav.training import Batches, losses
+    from freqcache_nav.training import Batches, Heads, losses
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir).eval()
@@ -337,8 +337,8 @@ def test_the_kind_loss_labels_each_vision_token_with_the_kinds_it_shows_mirrored
     assert batch["kind_maps"][..., KINDS.index("key")].sum() == 0
     head, kind_head = torch.nn.Linear(256, 1), torch.nn.Linear(256, len(KINDS))
     with torch.no_grad():
-        without = losses(model, head, batches, batch)["kind"]
-        kind = losses(model, head, batches, batch, kind_head=kind_head)["kind"]
+        without = losses(model, Heads(head), batches, batch)["kind"]
+        kind = losses(model, Heads(head, kind=kind_head), batches, batch)["kind"]
     assert float(without) == 0.0 and float(kind) > 0.0
 
 
@@ -379,18 +379,18 @@ def test_the_goal_head_is_trained_only_with_its_weight_and_learns_the_goal(polic
 
 
 def test_a_further_stage_starts_from_the_given_map_head_and_records_its_start(policy_model_dir, tmp_path):
-    """``train(head=...)`` trains the given head, not a fresh one (with lr 0 it comes back
+    """``TrainOptions(head=...)`` trains the given head, not a fresh one (with lr 0 it comes back
     unchanged), and ``save_policy(init=...)`` keeps the earlier stage's record."""
     from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
-    from freqcache_nav.training import TrainSettings, save_policy, train
+    from freqcache_nav.training import TrainOptions, TrainSettings, save_policy, train
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
     given = torch.nn.Linear(model.config.get_text_config().hidden_size, 1)
     torch.nn.init.constant_(given.weight, 0.25)
     settings = TrainSettings(batches=1, batch_size=2, warmup=1, save_every=1, lr=0.0)
-    head, history = train(model, processor, synthetic_demos(), settings, log=lambda _: None, head=given)
+    head, history = train(model, processor, synthetic_demos(), settings, TrainOptions(head=given), log=lambda _: None)
     torch.testing.assert_close(head.weight, torch.full_like(head.weight, 0.25))
     earlier = {"settings": {"batches": 3000}, "history": []}
     save_policy(model, head, tmp_path / "policy", settings, history, init=earlier)

@@ -70,17 +70,32 @@ def test_the_library_never_imports_the_navigation_harness(tiny_model_dir):
     assert done.stdout.strip().splitlines()[-1] == "[]"
 
 
-def test_every_library_function_reads_alone():
-    """No function of the library over 60 lines or with more than 6 parameters (self aside)."""
+def is_typer_command(node: object) -> bool:
+    """A function under ``@app.command(...)``: Typer reads its options from its parameters."""
+    import ast
+
+    def name(decorator: ast.expr) -> str:
+        target = decorator.func if isinstance(decorator, ast.Call) else decorator
+        return target.attr if isinstance(target, ast.Attribute) else ""
+
+    return any(name(decorator) == "command" for decorator in node.decorator_list)
+
+
+def test_every_function_reads_alone():
+    """No function of the library, the harness or the command line over 60 lines or with more than
+    6 parameters (self aside; a Typer command's parameters are its options, so they are not counted)."""
     import ast
 
     long = []
-    for path in (ROOT / "freqcache_hf").rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+    for package in ("freqcache_hf", "freqcache_nav", "cli"):
+        for path in (ROOT / package).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    continue
                 params = [a for a in node.args.posonlyargs + node.args.args + node.args.kwonlyargs
                           if a.arg not in ("self", "cls")]  # fmt: skip
-                if node.end_lineno - node.lineno + 1 > 60 or len(params) > 6:
+                too_many = len(params) > 6 and not is_typer_command(node)
+                if node.end_lineno - node.lineno + 1 > 60 or too_many:
                     long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
     assert not long, long
 
