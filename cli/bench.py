@@ -2,7 +2,7 @@
 
 Each step computes the stock (full) reference once — it is also the ``none`` strategy's timed run
 — then every other strategy from its own session on the same model (one controller each, see
-``freqcache_hf.models.qwen2_5_vl.make_controller``), interleaved. Fidelity is measured against
+``freqcache_hf.make_controller``), interleaved. Fidelity is measured against
 the reference: KL divergence of the first generated token's distribution, agreement of the
 generated tokens, cosine of the last prompt token's final hidden state. The prefill FLOPs of
 each strategy are counted (torch's FLOP counter) on a replay of the first ``flops_steps`` steps
@@ -216,8 +216,8 @@ def count_prefill_flops(
     counter makes a step several times slower, so each replayed step is logged."""
     from contextlib import ExitStack
 
+    from freqcache_hf import make_controller
     from freqcache_hf.config import Settings
-    from freqcache_hf.models.qwen2_5_vl import make_controller
 
     full = make_controller(model, Settings.parse("freqcache"), checkpoint)
     ratios: dict[str, list[float]] = {name: [] for name in replay}

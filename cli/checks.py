@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from freqcache_hf.names import NO_STRATEGY
+from freqcache_hf.names import NO_STRATEGY, QWEN_PIXELS
 
 if TYPE_CHECKING:
     from freqcache_hf.config import Settings
@@ -26,7 +26,7 @@ except ImportError:  # not POSIX: no advisory locks, the check is skipped
 
 MAX_SIDE = 4096  # --resize bound per side: 4096x4096 is already 21,000 visual tokens a frame
 MIN_PIXELS, MAX_PIXELS = 28 * 28, 28 * 28 * 16384  # the processor's pixel bounds: 1 .. 16,384 tokens
-DEFAULT_PIXELS = (56 * 56, 28 * 28 * 1280)  # Qwen2-VL's own, for the bound not given
+DEFAULT_PIXELS = QWEN_PIXELS  # Qwen2-VL's own, for the bound not given
 WEIGHT_FILES = (
     "model.safetensors", "model.safetensors.index.json", "pytorch_model.bin", "pytorch_model.bin.index.json",
 )  # fmt: skip
@@ -187,7 +187,7 @@ class Arm:
 
     def controller(self, model: Any, checkpoint: Path) -> Any:
         """A FreqCache controller of ``model`` for this arm (not for ``none``)."""
-        from freqcache_hf.models.qwen2_5_vl import make_controller
+        from freqcache_hf import make_controller
 
         return make_controller(model, self.settings, checkpoint)
 

@@ -13,6 +13,7 @@ import typer
 
 from freqcache_cli.checks import RunError
 from freqcache_hf.errors import FreqCacheError, FreqCacheWarning
+from freqcache_nav.errors import NavError
 
 USAGE_ERROR = 2
 INTERRUPTED = 130  # the shell's code for a run ended by Ctrl-C (SIGINT)
@@ -31,12 +32,12 @@ def log(message: str) -> None:
 
 @contextlib.contextmanager
 def one_line_errors(os_error: str = "") -> Iterator[None]:
-    """Bad input and failed I/O in the block as one ``error:`` line, exit code 2: a ``RunError`` or
-    a ``FreqCacheError`` in its own words, an ``OSError`` as its reason and file after
+    """Bad input and failed I/O in the block as one ``error:`` line, exit code 2: a ``RunError``, a
+    ``FreqCacheError`` or a ``NavError`` in its own words, an ``OSError`` as its reason and file after
     ``os_error`` (what was being done, e.g. ``"cannot write: "``)."""
     try:
         yield
-    except (RunError, FreqCacheError) as error:
+    except (RunError, FreqCacheError, NavError) as error:
         fail(str(error))
     except OSError as error:
         fail(f"{os_error}{error.strerror or error} ({error.filename or ''})")

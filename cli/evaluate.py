@@ -91,7 +91,7 @@ class EvalOptions:
 
 def check_eval_options(options: EvalOptions) -> None:
     """Every check that needs neither the model nor MiniWorld."""
-    from freqcache_hf.errors import FreqCacheError
+    from freqcache_nav.errors import NavError
     from freqcache_nav.pilot import PilotSettings
     from freqcache_nav.task import LEVELS, SPLIT_SIZES
 
@@ -113,7 +113,7 @@ def check_eval_options(options: EvalOptions) -> None:
         raise RunError(
             f"unknown --pilot setting in {options.pilot}; known: {', '.join(PilotSettings.__annotations__)}"
         ) from None
-    except FreqCacheError as error:
+    except NavError as error:
         raise RunError(str(error)) from None
     if options.episodes < 1 or options.max_steps < 1 or options.seed < 0:
         raise RunError("--episodes and --max-steps must be at least 1, --seed at least 0")
@@ -177,6 +177,7 @@ def run_episodes(options: EvalOptions, processes: int, on_episode: Callable[[lis
     (``freqcache_nav.parallel``), each finished episode handed to ``on_episode``; its errors as
     the command line's."""
     from freqcache_hf.errors import FreqCacheError
+    from freqcache_nav.errors import NavError
     from freqcache_nav.evaluate import run_episodes as run_here
     from freqcache_nav.parallel import run_in_processes
 
@@ -185,7 +186,7 @@ def run_episodes(options: EvalOptions, processes: int, on_episode: Callable[[lis
             run_in_processes(options.run(), processes, on_episode)
         else:
             run_here(options.run(), on_episode)
-    except FreqCacheError as error:
+    except (FreqCacheError, NavError) as error:
         raise RunError(str(error)) from error
 
 

@@ -30,13 +30,15 @@ from freqcache_cli.checks import (
     pixel_range,
 )
 from freqcache_cli.frames import open_source
+from freqcache_cli.options import DType
+from freqcache_hf.names import NO_STRATEGY
 
 if TYPE_CHECKING:  # PIL, torch and Transformers load when a run starts, not when the CLI does
     from PIL import Image
 
     from freqcache_hf.config import Settings
 
-DTYPES = ("float32", "bfloat16", "float16")
+DTYPES = tuple(dtype.value for dtype in DType)
 DEFAULT_RESIZE = (384, 384)  # InternVLA-N1 resizes its frames to this before the processor
 DEFAULT_SIZE = "mini"  # the embedded default: a language model that dominates the step, as in real checkpoints
 
@@ -108,7 +110,7 @@ def check_options(options: RunOptions) -> None:
     if options.dtype not in DTYPES:
         raise RunError(f"unknown dtype {options.dtype!r}; choose one of: {', '.join(DTYPES)}")
     options.parsed = parse_arms([options.strategy], options.settings)[options.strategy].settings
-    if options.save_masks is not None and options.strategy == "none":
+    if options.save_masks is not None and options.strategy == NO_STRATEGY:
         raise RunError("--save-masks needs a cache strategy other than none")
     if options.model is not None:
         check_checkpoint(options.model)
@@ -130,7 +132,7 @@ def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, An
         path = options.model
     check_answer_length(path, options.max_new_tokens)
     strategy = {}
-    if options.strategy != "none":
+    if options.strategy != NO_STRATEGY:
         strategy = {"cache_strategy": options.strategy, "freqcache_config": options.parsed}
     try:
         dtype = {backend().dtype_keyword: getattr(torch, options.dtype)}  # torch_dtype= in 4.51, dtype= in 5.27

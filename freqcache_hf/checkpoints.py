@@ -20,6 +20,7 @@ import transformers
 from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
 from transformers import GenerationConfig, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.names import QWEN_PIXELS
 from freqcache_hf.pixels import CLIP_MEAN, CLIP_STD
 from freqcache_hf.random_weights import RANDOM_WEIGHTS_KEY, random_weight_settings
 
@@ -225,8 +226,7 @@ SIZES: dict[str, dict[str, dict[str, Any]]] = {
 
 # 56*56 .. 28*28*1280 are the Qwen2-VL defaults; 392x392 and 448x448 are multiples of 28 inside that range,
 # so smart_resize leaves them untouched (392x392 -> 28x28 patches -> 196 merged tokens).
-_MIN_PIXELS = 56 * 56
-_MAX_PIXELS = 28 * 28 * 1280
+_MIN_PIXELS, _MAX_PIXELS = QWEN_PIXELS
 
 
 def _build_tokenizer(extra_corpus: Sequence[str] = (), qwen_ids: bool = False) -> Tokenizer:

@@ -10,6 +10,8 @@ from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.layout import PromptLayout
 from freqcache_hf.kv.lru import Lru
 from freqcache_hf.kv.store import FrameStore
+from freqcache_hf.names import NO_STRATEGY
+from freqcache_hf.selection.base import TokenPlan
 from freqcache_hf.timing import SECTIONS
 
 
@@ -119,7 +121,7 @@ class StepRecord:
         """The record of a step computed without FreqCache (strategy ``none``): nothing reused,
         only the total latency measured."""
         return cls(
-            step=step, session="", strategy="none", n_tokens=n_tokens, n_reused=0, n_recomputed=n_prompt,
+            step=step, session="", strategy=NO_STRATEGY, n_tokens=n_tokens, n_reused=0, n_recomputed=n_prompt,
             n_prefix_reused=0, n_prompt=n_prompt, full_recompute=None, follow_up=False, flushed=False, shift=None,
             sim_freq=None, entropy=None, alpha=None, n_candidates=None, images=[],
             latency_ms={**dict.fromkeys(SECTIONS), "total": total_ms},
@@ -132,7 +134,7 @@ class StepRecord:
     @property
     def recomputed(self) -> dict[str, int]:
         """Visual tokens recomputed at this step, by reason (see ``ImageRecord.recomputed``)."""
-        if self.strategy == "none":
+        if self.strategy == NO_STRATEGY:
             return {"no cache strategy": self.n_tokens} if self.n_tokens else {}
         counts: dict[str, int] = {}
         for image in self.images:
@@ -179,7 +181,7 @@ class KeptStep:
     origin: torch.Tensor
     frame: torch.Tensor
     ages: torch.Tensor | None
-    plan: object | None
+    plan: TokenPlan | None
     follow_up: bool
     inputs: torch.Tensor | None = None
     full_next: bool = False
@@ -228,7 +230,7 @@ class Session:
     sequence: torch.Tensor | None = None
     store: FrameStore = field(default_factory=lambda: FrameStore(CacheConfig()))
     last_step: StepRecord | None = None
-    last_plan: object | None = None  # the strategy's TokenPlan for the current frame, if one was made
+    last_plan: TokenPlan | None = None  # the strategy's plan of the current frame, if one was made
 
     def keep(self, step: KeptStep) -> None:
         """Hold ``step``'s cache for the next; a follow-up turn keeps the base it continues (the

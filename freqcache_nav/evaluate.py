@@ -68,8 +68,9 @@ class Loaded:
 def load(run: EvalRun) -> Loaded:
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
+    from freqcache_hf import make_controller
     from freqcache_hf.errors import FreqCacheError, checkpoint_error
-    from freqcache_hf.models.qwen2_5_vl import make_controller
+    from freqcache_nav.errors import NavError
     from freqcache_nav.policy import MapHeadReader, System2, answer_token_ids, load_map_head
     from freqcache_nav.world import TOKEN_GRID
 
@@ -87,7 +88,7 @@ def load(run: EvalRun) -> Loaded:
             head = load_map_head(path, model.config.get_text_config().hidden_size)
             image_token = processor.tokenizer.convert_tokens_to_ids(processor.image_token)
             map_reader = MapHeadReader(model, head, image_token)
-    except FreqCacheError:
+    except (FreqCacheError, NavError):
         raise
     except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
         raise checkpoint_error(path, error) from error

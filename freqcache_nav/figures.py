@@ -7,6 +7,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+from freqcache_hf.names import NO_STRATEGY
 from freqcache_hf.plotting import BLACK, GREY, HEIGHT, MARGIN, WIDTH, Axes, font, nice_ticks, style
 from freqcache_nav.task import OBJECT_RADIUS, SUCCESS_DISTANCE
 
@@ -29,7 +30,7 @@ def eval_figure(summaries: list[dict[str, Any]], run: str = "") -> Image.Image:
     draw = ImageDraw.Draw(image)
     draw.text((150, 6), run, fill=BLACK, font=font(13))
     colours = {name: colour for name, (colour, _) in style([s["strategy"] for s in summaries]).items()}
-    reference = next(s["sr"] for s in summaries if s["strategy"] == "none")
+    reference = next(s["sr"] for s in summaries if s["strategy"] == NO_STRATEGY)
     title = "success rate (black: the 95% CI of dSR around none's SR; diamond: the strategy's)"
     for s, row in _strategy_rows(draw, summaries, 0, title, "success rate"):
         _sr_bar(draw, row, s, reference, colours[s["strategy"]])
@@ -73,7 +74,7 @@ def _sr_bar(draw: Any, row: _Row, s: dict[str, Any], reference: float, colour: t
     draw.rectangle([x0, y0, x1, y1], fill=colour)
     y_mid = (y0 + y1) / 2
     text = f"{s['sr']:.2f}"
-    if s["strategy"] != "none":
+    if s["strategy"] != NO_STRATEGY:
         low, high = (min(1.0, max(0.0, reference + d)) for d in s["delta_sr_ci"])
         xl, xh = row.to_pixel(low, 0)[0], row.to_pixel(high, 0)[0]
         for line_colour, width in (((255, 255, 255), 7), (BLACK, 3)):  # a white halo keeps it visible on the bar

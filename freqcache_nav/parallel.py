@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.evaluate import EvalRun, run_episodes
 
 
@@ -69,9 +70,9 @@ def _collect(receivers: list[Any], on_episode: Callable[[list[dict[str, Any]]], 
             try:
                 kind, payload = receiver.recv()
             except EOFError:  # gone without saying it was done: killed, or crashed
-                raise FreqCacheError("an episode worker ended before its episodes were done") from None
+                raise NavError("an episode worker ended before its episodes were done") from None
             if kind == "error":
-                raise FreqCacheError(payload)
+                raise NavError(payload)
             if kind == "episode":
                 on_episode(payload)
             else:
@@ -89,7 +90,7 @@ def _work(run: EvalRun, indices: list[int], sender: Any) -> None:
         run_episodes(run, lambda records: sender.send(("episode", records)), indices)
     except Exception as error:  # one line for the parent, whatever failed here
         lines = str(error).strip().splitlines() or [""]
-        reason = lines[0] if isinstance(error, FreqCacheError) else f"{type(error).__name__}: {lines[0]}"
+        reason = lines[0] if isinstance(error, FreqCacheError | NavError) else f"{type(error).__name__}: {lines[0]}"
         sender.send(("error", reason))
     else:
         sender.send(("done", None))

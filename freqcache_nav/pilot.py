@@ -35,7 +35,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.sighting import Answer, Sighting
 from freqcache_nav.task import FORWARD, LEFT, RIGHT, STOP, TURN_STEP
 
@@ -60,16 +60,14 @@ class PilotSettings:
     def __post_init__(self) -> None:
         for item in fields(self):
             if getattr(self, item.name) < 0:
-                raise FreqCacheError(f"pilot setting {item.name} must be 0 or more, not {getattr(self, item.name)}")
+                raise NavError(f"pilot setting {item.name} must be 0 or more, not {getattr(self, item.name)}")
         for name in ("approach", "explore_steps"):
             if getattr(self, name) < 1:
-                raise FreqCacheError(f"pilot setting {name} must be at least 1, not {getattr(self, name)}")
+                raise NavError(f"pilot setting {name} must be at least 1, not {getattr(self, name)}")
         if self.scan not in (0, 1):
-            raise FreqCacheError(f"pilot setting scan must be 0 or 1, not {self.scan}")
+            raise NavError(f"pilot setting scan must be 0 or 1, not {self.scan}")
         if self.scan_window % 2 == 0 or self.scan_window > FULL_TURN:
-            raise FreqCacheError(
-                f"pilot setting scan_window must be odd and at most {FULL_TURN}, not {self.scan_window}"
-            )
+            raise NavError(f"pilot setting scan_window must be odd and at most {FULL_TURN}, not {self.scan_window}")
 
 
 class Pilot:

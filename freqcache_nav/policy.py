@@ -33,8 +33,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.prompts import internnav_messages, sample_history
+from freqcache_nav.errors import NavError
 from freqcache_nav.sighting import NONE_WORD, Answer, answer_words, parse_answer, sighting_from_map
 
 MAP_HEAD_FILE = "map_head.safetensors"
@@ -58,11 +58,11 @@ def system2_messages(goal_name: str, prompt: str, n_history: int, rng: random.Ra
     then the current view's, which is always the last image."""
     if prompt == "goal":
         if n_history:
-            raise FreqCacheError("the goal prompt has no history frames: a policy trained on it sees the current view")
+            raise NavError("the goal prompt has no history frames: a policy trained on it sees the current view")
         return goal_messages(goal_name)
     if prompt == "internnav":
         return internnav_messages(goal_instruction(goal_name), n_history, rng)
-    raise FreqCacheError(f"unknown System 2 prompt {prompt!r}; choose one of: {', '.join(PROMPTS)}")
+    raise NavError(f"unknown System 2 prompt {prompt!r}; choose one of: {', '.join(PROMPTS)}")
 
 
 def policy_prompt(model_dir: Path) -> tuple[str, int]:
@@ -80,7 +80,7 @@ def answer_token_ids(tokenizer: Any, grid: tuple[int, int]) -> dict[str, int]:
     for word in answer_words(grid):
         tokens = tokenizer.encode(word, add_special_tokens=False)
         if len(tokens) != 1:
-            raise FreqCacheError(f"the tokenizer splits the answer word {word!r} into {len(tokens)} tokens: no policy")
+            raise NavError(f"the tokenizer splits the answer word {word!r} into {len(tokens)} tokens: no policy")
         ids[word] = tokens[0]
     return ids
 
@@ -111,10 +111,12 @@ class AnswerGrammar:
         return float(torch.logsumexp(logits[row_ids], 0) - logits[self.none])
 
 
-def view_grid(inputs: Any) -> tuple[int, int]:
-    """(rows, cols) of the current view's merged tokens."""
+def view_grid(model: Any, inputs: Any) -> tuple[int, int]:
+    """(rows, cols) of the current view's merged tokens (the model's ``spatial_merge_size``
+    patches a token, a side)."""
+    merge = model.config.vision_config.spatial_merge_size
     _, height, width = (int(v) for v in inputs["image_grid_thw"][-1])
-    return height // 2, width // 2
+    return height // merge, width // merge
 
 
 class System2:
@@ -163,7 +165,7 @@ class System2:
         """``generate``'s arguments for an answer on ``inputs``' grid (the grammar is built once a grid)."""
         from transformers import LogitsProcessorList
 
-        grid = view_grid(inputs)
+        grid = view_grid(self.model, inputs)
         if grid not in self._generate_kwargs:
             grammar = AnswerGrammar(self.tokenizer, grid)
             self._generate_kwargs[grid] = {"max_new_tokens": MAX_ANSWER_TOKENS, "do_sample": False,
@@ -177,7 +179,7 @@ class System2:
         output = generate(**inputs, **kwargs)
         text = self.tokenizer.decode(output.sequences[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True)
         grammar = kwargs["logits_processor"][0]
-        return Answer(parse_answer(text, view_grid(inputs)), grammar.log_odds(output.logits[0][0]))
+        return Answer(parse_answer(text, view_grid(self.model, inputs)), grammar.log_odds(output.logits[0][0]))
 
 
 def load_map_head(model_dir: Path, hidden_size: int) -> torch.nn.Linear:
@@ -186,7 +188,7 @@ def load_map_head(model_dir: Path, hidden_size: int) -> torch.nn.Linear:
 
     path = Path(model_dir) / MAP_HEAD_FILE
     if not path.is_file():
-        raise FreqCacheError(f"{model_dir} has no {MAP_HEAD_FILE}: it is no policy trained with a goal map")
+        raise NavError(f"{model_dir} has no {MAP_HEAD_FILE}: it is no policy trained with a goal map")
     head = torch.nn.Linear(hidden_size, 1)
     head.load_state_dict(load_file(str(path)))
     return head.eval()
@@ -207,10 +209,10 @@ class MapHeadReader:
     def token_log_odds(self, inputs: Any) -> torch.Tensor:
         """(rows, cols): the head's log-odds, less the threshold's, for each current-view token."""
         outputs = self.model(**inputs, output_hidden_states=True)
-        rows, cols = view_grid(inputs)
+        rows, cols = view_grid(self.model, inputs)
         positions = torch.nonzero(inputs["input_ids"][0] == self.image_token_id)[-rows * cols :, 0]  # the current view
         logits = self.head(outputs.hidden_states[-1][0, positions]).squeeze(-1).float()
-        return (logits - math.log(self.threshold / (1 - self.threshold))).reshape(view_grid(inputs))
+        return (logits - math.log(self.threshold / (1 - self.threshold))).reshape(rows, cols)
 
     def answer(self, inputs: Any) -> Answer:
         """The goal map's sighting; how sure: its most certain token's log-odds."""

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 
 Sighting = tuple[int, int] | None  # (row, column) on the token grid, or not in view
 NONE_WORD = "none"
@@ -67,4 +67,4 @@ def parse_answer(text: str, grid: tuple[int, int]) -> Sighting:
         return None
     if len(text) == 2 and text.isdigit() and int(text[0]) < grid[0] and int(text[1]) < grid[1]:
         return int(text[0]), int(text[1])
-    raise FreqCacheError(f"the policy answered {text!r}, which names no cell of a {grid[0]}x{grid[1]} grid")
+    raise NavError(f"the policy answered {text!r}, which names no cell of a {grid[0]}x{grid[1]} grid")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 
 # VLN-CE's discrete actions (Habitat's ids).
 STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
@@ -96,9 +96,9 @@ class Episode:
 def episode_seed(split: str, index: int) -> int:
     """The seed of episode ``index`` of ``split``; the splits' ranges never overlap."""
     if split not in SPLIT_SEEDS:
-        raise FreqCacheError(f"unknown split {split!r}; choose one of: {', '.join(SPLIT_SEEDS)}")
+        raise NavError(f"unknown split {split!r}; choose one of: {', '.join(SPLIT_SEEDS)}")
     if not 0 <= index < SPLIT_SIZES[split]:
-        raise FreqCacheError(f"episode index {index} is outside split {split!r} (0 .. {SPLIT_SIZES[split] - 1})")
+        raise NavError(f"episode index {index} is outside split {split!r} (0 .. {SPLIT_SIZES[split] - 1})")
     return SPLIT_SEEDS[split] + index
 
 
@@ -106,7 +106,7 @@ def make_episode(split: str, index: int, level: int = 2) -> Episode:
     """Episode ``index`` of ``split`` at ``level`` (see the module docstring): the same arguments
     always give the same episode."""
     if level not in LEVELS:
-        raise FreqCacheError(f"unknown level {level!r}; choose one of: {', '.join(map(str, LEVELS))}")
+        raise NavError(f"unknown level {level!r}; choose one of: {', '.join(map(str, LEVELS))}")
     seed = episode_seed(split, index)
     rng = np.random.default_rng(seed)
     width, depth = (float(v) for v in rng.uniform(5.0, 8.0, size=2))

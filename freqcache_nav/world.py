@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.task import FORWARD, FORWARD_STEP, LEFT, RIGHT, TURN_STEP, Episode
 
 OBS_SIZE = 168  # pixels, square: 6 x 6 merged Qwen2.5-VL tokens per frame
@@ -41,7 +41,7 @@ NO_RENDER_VAR = "FREQCACHE_NO_RENDER"
 
 def _miniworld() -> Any:
     if os.environ.get(NO_RENDER_VAR) == "1":
-        raise FreqCacheError(f"rendering is switched off ({NO_RENDER_VAR}=1)")
+        raise NavError(f"rendering is switched off ({NO_RENDER_VAR}=1)")
     os.environ.setdefault("PYGLET_HEADLESS", "True")  # read by pyglet when it is first imported
     _load_triton_first()
     try:
@@ -49,9 +49,9 @@ def _miniworld() -> Any:
         import miniworld.miniworld
         import miniworld.params
     except ImportError as error:
-        raise FreqCacheError(f"the navigation task needs MiniWorld: pip install -e '.[sim]' ({error})") from error
+        raise NavError(f"the navigation task needs MiniWorld: pip install -e '.[sim]' ({error})") from error
     except Exception as error:  # pyglet raises its own errors when no EGL display can be opened
-        raise FreqCacheError(
+        raise NavError(
             "MiniWorld cannot open a headless OpenGL context; install libegl1 libegl-mesa0 libgl1-mesa-dri "
             f"libgles2 ({type(error).__name__}: {error})"
         ) from error
@@ -121,7 +121,7 @@ class NavWorld:
                     max_episode_steps=10**9, params=_params(mw), obs_width=size, obs_height=size, domain_rand=False
                 )
         except Exception as error:  # no EGL device, or pyglet imported before PYGLET_HEADLESS was set
-            raise FreqCacheError(
+            raise NavError(
                 f"MiniWorld could not open a headless OpenGL context ({type(error).__name__}: {error}); it needs "
                 "libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 and PYGLET_HEADLESS=True before pyglet is imported"
             ) from error
@@ -179,10 +179,6 @@ class NavWorld:
         agent = self.env.agent
         return float(agent.pos[0]), float(agent.pos[2]), float(agent.dir)
 
-    def top_view(self) -> tuple[np.ndarray, dict]:
-        """The room from above and MiniWorld's pixel scale, for trajectory plots."""
-        return self.env.render_top_view(self.env.vis_fb, render_agent=False, return_scale=True)
-
 
 def world(size: int = OBS_SIZE) -> NavWorld:
     """This process's one ``NavWorld`` (created on first use)."""
@@ -190,5 +186,5 @@ def world(size: int = OBS_SIZE) -> NavWorld:
     if _WORLD is None:
         _WORLD = NavWorld(size)
     elif _WORLD.size != size:
-        raise FreqCacheError(f"this process's MiniWorld renders {_WORLD.size} px views, not {size}")
+        raise NavError(f"this process's MiniWorld renders {_WORLD.size} px views, not {size}")
     return _WORLD

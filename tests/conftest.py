@@ -25,6 +25,14 @@ def office() -> OfficeWalk:
 
 
 @pytest.fixture()
+def runner():
+    """Typer's runner: a command invoked in this process, its stdout and stderr apart."""
+    from typer.testing import CliRunner
+
+    return CliRunner()
+
+
+@pytest.fixture()
 def no_model_loading(monkeypatch):
     """Fail the test if the CLI loads a model: the error must come first."""
     import freqcache_cli.runner as runner_module
@@ -40,12 +48,12 @@ def no_model_loading(monkeypatch):
 def rendering() -> None:
     """MiniWorld's headless rendering: skip (the reason names what is missing) where it cannot
     start, or where FREQCACHE_NO_RENDER=1; fail instead where FREQCACHE_REQUIRE_RENDER=1 (CI)."""
-    from freqcache_hf.errors import FreqCacheError
+    from freqcache_nav.errors import NavError
     from freqcache_nav.world import world
 
     try:
         world()  # the process's one environment, which the tests then share
-    except FreqCacheError as error:
+    except NavError as error:
         if os.environ.get("FREQCACHE_REQUIRE_RENDER") == "1":
             raise
         pytest.skip(f"needs MiniWorld rendering: {error}")

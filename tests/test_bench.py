@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import csv
 import json
+import statistics
 from pathlib import Path
 
 import pytest
 import torch
+from cli_helpers import frames_folder
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -114,3 +116,38 @@ def test_bench_with_history_frames(tiny_model_dir, tmp_path):
             if row["strategy"] == "freqcache"]  # fmt: skip
     assert [row["n_tokens"] // 247 for row in rows] == [1, 2, 3, 4]  # 540x360 frames: 247 tokens each
     assert rows[-1]["n_reused"] >= 2 * 247  # the history frames moved from the last prompt
+
+
+# --- bench's output on few steps ------------------------------------------------------------------
+
+
+def test_bench_prints_speedup_and_flops_progress(runner, tiny_model_dir, tmp_path):
+    result = runner.invoke(app, ["bench", str(frames_folder(tmp_path, 3)), "--model", tiny_model_dir,
+                                 "--strategies", "none,freqcache", "--max-new-tokens", "1", "--out",
+                                 str(tmp_path / "out")])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert "means over steps 1..2" in lines[0]
+    assert "speedup: stock latency ÷ the strategy's, higher is faster" in lines[1]
+    header = lines[2].split()
+    assert "speedup" in header and "latency" not in header
+    data = json.loads((tmp_path / "out" / "bench.json").read_text())
+    rows = [r for r in data["steps"] if r["step"] > 0]
+    none = {r["step"]: r["latency_ms"] for r in rows if r["strategy"] == "none"}
+    mine = {r["step"]: r["latency_ms"] for r in rows if r["strategy"] == "freqcache"}
+    speedup = data["summary"]["strategies"]["freqcache"]["speedup"]
+    assert speedup == pytest.approx(statistics.median(none[s] / mine[s] for s in none))
+    assert f"{speedup:.2f}x" in next(line for line in lines[3:] if line.split()[0] == "freqcache")
+    # The FLOP counter's replay reports each step on stderr.
+    assert "counting prefill FLOPs" in result.stderr
+    assert "FLOPs replay: step 3/3 done" in result.stderr
+
+
+def test_bench_on_one_frame_says_it_is_step_0(runner, tiny_model_dir, tmp_path):
+    result = runner.invoke(app, ["bench", str(frames_folder(tmp_path, 1)), "--model", tiny_model_dir,
+                                 "--strategies", "none,freqcache", "--max-new-tokens", "1", "--out",
+                                 str(tmp_path / "out")])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    first = result.stdout.splitlines()[0]
+    assert first.startswith("freqcache bench: 1 step, step 0 only") and "1..N" not in result.stdout, first
+    assert json.loads((tmp_path / "out" / "bench.json").read_text())["summary"]["measured_steps"] == [0, 0]

@@ -4,13 +4,15 @@ the console entry point's one-line usage errors."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
-from cli_helpers import one_line_error
+from cli_helpers import frames_folder, json_records, one_line_error
 from PIL import Image
-from typer.testing import CliRunner
 
 from freqcache_cli.app import app
 from freqcache_hf.bundled import DEMO_FRAMES
@@ -25,26 +27,8 @@ STEP_FIELDS = {"type", "step", "frame", "session", "strategy", "flushed", "shift
 NO_MARGIN_CHECK = ("--set", "min_answer_margin=null")
 
 
-@pytest.fixture()
-def runner() -> CliRunner:
-    return CliRunner()
-
-
 def invoke(runner, tiny_model_dir, *args):
     return runner.invoke(app, ["run", *map(str, args), "--model", tiny_model_dir, "--max-new-tokens", "2"])
-
-
-def frames_folder(tmp_path: Path, count: int = 3, size=(196, 140), mode="RGB") -> Path:
-    folder = tmp_path / "frames"
-    folder.mkdir(exist_ok=True)
-    for index in range(count):
-        with Image.open(EXAMPLES / f"{3 * index:04d}.jpg") as image:
-            image.convert(mode).resize(size).save(folder / f"frame{index}.png")
-    return folder
-
-
-def json_records(text: str) -> list[dict]:
-    return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
 def test_happy_path_on_the_example_folder(runner, tiny_model_dir, tmp_path):
@@ -462,3 +446,100 @@ def test_table_numbers_are_never_cut():
     table.row(record)
     assert "-11,-8" in lines[0] and "98765.4" in lines[0] and "123456.7" in lines[0]
     assert "…me-0001.png" in lines[0] and lines[0].endswith("↑ ← STOP")  # 12 characters, the end kept
+
+
+# --- run: --demo, the input, write errors, masks, checkpoints; the CLI's start-up -----------------
+
+
+def test_run_demo_uses_the_bundled_frames(runner, tiny_model_dir):
+    # No PATH and no --instruction: the demo brings both.
+    result = runner.invoke(app, ["run", "--demo", "--model", tiny_model_dir, "--max-steps", "2",
+                                 "--max-new-tokens", "1", "--format", "json"])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    steps = [r for r in json_records(result.stdout) if r["type"] == "step"]
+    assert [r["frame"] for r in steps] == ["0000.jpg", "0003.jpg"]
+    assert str(DEMO_FRAMES) in result.stderr  # the input note names the bundled folder
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [([], "missing PATH"), (["--demo", str(DEMO_FRAMES)], "give PATH or --demo, not both")],
+)
+def test_run_needs_exactly_one_of_path_and_demo(runner, no_model_loading, args, fragment):
+    one_line_error(runner.invoke(app, ["run", *args, "-i", "Go."]), fragment)
+
+
+LIGHT_CHECK = """
+import sys
+HEAVY = ("torch", "transformers", "numpy", "PIL", "av", "datasets", "accelerate")
+from typer.testing import CliRunner
+from freqcache_cli.app import app
+
+runner = CliRunner()
+version = runner.invoke(app, ["version"])
+missing = runner.invoke(app, ["run", "/no/such/dir", "-i", "x"])
+print(json.dumps({"version": [version.exit_code, version.stdout], "missing": [missing.exit_code, missing.stderr],
+                  "heavy": sorted(m for m in HEAVY if m in sys.modules)}))
+"""
+
+
+def test_version_and_a_missing_path_import_nothing_heavy():
+    # Holds once `import freqcache_hf` itself is light (no torch or Transformers in the package's
+    # __init__); the CLI's own modules import them only inside the commands that need them.
+    done = subprocess.run([sys.executable, "-c", "import json\n" + LIGHT_CHECK], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["version"][0] == 0 and report["version"][1].strip()
+    assert report["missing"][0] == 2 and "error: /no/such/dir does not exist" in report["missing"][1]
+    assert report["heavy"] == [], report
+
+
+needs_dev_full = pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+
+
+@needs_dev_full
+def test_run_json_to_a_full_disk_is_one_line(runner, tiny_model_dir, tmp_path):
+    result = runner.invoke(app, ["run", str(frames_folder(tmp_path, 2)), "-i", "Go.", "--model", tiny_model_dir,
+                                 "--max-new-tokens", "1", "--json", "/dev/full"])  # fmt: skip
+    one_line_error(result, "cannot write --json /dev/full: No space left on device")
+
+
+def test_symlinks_that_dangle_or_loop_are_warned_about(runner, tiny_model_dir, tmp_path):
+    folder = frames_folder(tmp_path, 2)
+    (folder / "frame1a.jpg").symlink_to(tmp_path / "nowhere.jpg")
+    (folder / "frame1b.jpg").symlink_to(folder / "frame1b.jpg")  # a loop
+    result = runner.invoke(app, ["run", str(folder), "-i", "Go.", "--model", tiny_model_dir, "--max-new-tokens",
+                                 "1", "--format", "json"])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    for name in ("frame1a.jpg", "frame1b.jpg"):
+        assert f"warning: skipping {name}: not a readable image" in result.stderr, result.stderr
+    assert "4 image files" in result.stderr
+    assert [r["frame"] for r in json_records(result.stdout) if r["type"] == "step"] == ["frame0.png", "frame1.png"]
+
+
+def test_save_masks_writes_step_0_all_recomputed(runner, tiny_model_dir, tmp_path):
+    masks = tmp_path / "masks"
+    result = runner.invoke(app, ["run", str(frames_folder(tmp_path, 2)), "-i", "Go.", "--model", tiny_model_dir,
+                                 "--max-new-tokens", "1", "--prompt-template", "qwen", "--save-masks",
+                                 str(masks)])  # fmt: skip
+    assert result.exit_code == 0, result.stderr
+    assert sorted(p.name for p in masks.iterdir()) == ["step0000.png", "step0001.png"]
+    import numpy as np
+
+    from freqcache_hf.plotting import mask_overlay
+
+    plain = Image.new("RGB", (56, 28), (100, 100, 100))
+    red = np.asarray(mask_overlay(plain, None), dtype=int)
+    assert (red[..., 0] > red[..., 1]).all() and (red[..., 0] > red[..., 2]).all()  # every token red
+
+
+def test_a_damaged_checkpoint_is_one_line(runner, tiny_model_dir, tmp_path):
+    import shutil
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(tiny_model_dir, damaged)
+    weights = damaged / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])  # truncated
+    result = runner.invoke(app, ["run", "--demo", "--model", str(damaged), "--max-steps", "1"])
+    one_line_error(result, f"cannot load the checkpoint {damaged}")

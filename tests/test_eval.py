@@ -10,7 +10,7 @@ import subprocess
 import sys
 
 import pytest
-from cli_helpers import one_line_error
+from cli_helpers import json_records, one_line_error
 from typer.testing import CliRunner
 
 from freqcache_cli.app import app
@@ -182,3 +182,81 @@ def test_the_shipped_policy_is_what_the_docs_five_train_policy_stages_make():
         assert TrainSettings(**record["settings"]) == settings  # settings added since take their defaults
         record = record.get("init")
     assert record is None  # the first stage started from random weights
+
+
+# --- eval's JSON lines, its episode range, its speedup (the episodes faked) ---------------------------
+
+needs_dev_full = pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+
+
+def fake_episodes(step_ms: float = 50.0, stock_ms: float = 100.0) -> list[dict]:
+    """Two strategies on one episode, in the shape run_strategy_episode returns."""
+    base = {"type": "episode", "split": "val", "index": 0, "seed": 2_000_000, "instruction": "go to the red box",
+            "two_step": False, "success": False, "spl": 0.0, "ne": 2.0, "os": False, "steps": 3, "stopped": False,
+            "decisions": 3, "path": [[1.0, 1.0]] * 4}  # fmt: skip
+    none = {**base, "strategy": "none", "mean_reuse": 0.0, "current_reuse": 0.0, "agreement": 1.0,
+            "step_ms": stock_ms, "stock_ms": stock_ms}  # fmt: skip
+    cached = {**base, "strategy": "freqcache", "mean_reuse": 0.5, "current_reuse": 0.4, "agreement": 1.0,
+              "step_ms": step_ms, "stock_ms": stock_ms}  # fmt: skip
+    return [none, cached]
+
+
+@pytest.fixture()
+def fake_eval(monkeypatch):
+    """`freqcache eval` with the episodes faked: no MiniWorld, no model."""
+    import freqcache_cli.evaluate as evaluate_module
+    import freqcache_nav.world as world_module
+
+    monkeypatch.setattr(world_module, "world", lambda: None)
+    monkeypatch.setattr(
+        evaluate_module, "run_episodes", lambda options, processes, on_episode: on_episode(fake_episodes())
+    )
+
+
+@needs_dev_full
+def test_eval_json_to_a_full_disk_is_one_line(runner, fake_eval):
+    result = runner.invoke(app, ["eval", "--episodes", "1", "--split", "val", "--json", "/dev/full"])
+    one_line_error(result, "cannot write --json /dev/full: No space left on device")
+
+
+def test_eval_writes_its_json_lines(runner, fake_eval, tmp_path):
+    out = tmp_path / "eval.jsonl"
+    out.write_text("an earlier run\n")
+    result = runner.invoke(app, ["eval", "--episodes", "1", "--split", "val", "--json", str(out)])
+    assert result.exit_code == 0, result.stderr
+    assert [r["type"] for r in json_records(out.read_text())] == ["episode", "episode", "summary", "summary"]
+
+
+def test_eval_episodes_past_the_end_of_the_split_are_refused_up_front(runner, monkeypatch):
+    import freqcache_cli.evaluate as evaluate_module
+
+    started: list = []
+    monkeypatch.setattr(evaluate_module, "evaluate", lambda options, processes: started.append(options))
+    result = runner.invoke(app, ["eval", "--split", "val", "--seed", "999999", "--episodes", "2"])
+    one_line_error(result, "asks for episodes 999999..1000000, but split 'val' has episodes 0..999999")
+    assert not started
+    # The split's last episode is fine.
+    assert runner.invoke(app, ["eval", "--split", "val", "--seed", "999999", "--episodes", "1"]).exit_code == 0
+    assert len(started) == 1
+
+
+def test_bench_and_eval_print_the_same_speedup(fake_eval, runner):
+    from freqcache_cli.bench import summarise_bench
+    from freqcache_cli.evaluate import summarise
+
+    # Stock 100 ms, strategy 50 ms: both say 2.00x under "speedup", and so does their JSON.
+    rows = [{"strategy": name, "step": step, "latency_ms": ms, "reuse_ratio": 0.0, "kl": 0.0, "agreement": 1.0,
+             "hidden_cosine": 1.0, "analysis_ms": 0.0, "flushed": False}
+            for step in range(3) for name, ms in (("none", 100.0), ("freqcache", 50.0))]  # fmt: skip
+    bench = summarise_bench(["none", "freqcache"], rows, {"none": 1.0, "freqcache": 0.5})["strategies"]
+    eval_summary = {s["strategy"]: s for s in summarise(fake_episodes(50.0, 100.0), ["none", "freqcache"])}
+    assert bench["freqcache"]["speedup"] == eval_summary["freqcache"]["speedup"] == 2.0
+    assert bench["none"]["speedup"] == eval_summary["none"]["speedup"] == 1.0
+    assert "latency_ratio" not in eval_summary["freqcache"] and "latency_ratio" not in bench["freqcache"]
+
+    result = runner.invoke(app, ["eval", "--episodes", "1", "--split", "val"])
+    assert result.exit_code == 0, result.stderr
+    header = next(line for line in result.stdout.splitlines() if "SR" in line and "strategy" in line)
+    assert "speedup" in header and "latency" not in header
+    row = next(line for line in result.stdout.splitlines() if line.strip("│ ").startswith("freqcache"))
+    assert "2.00x" in row and "higher is faster" in result.stdout

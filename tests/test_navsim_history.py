@@ -73,10 +73,10 @@ def test_blank_current_greys_the_current_view_only_and_blank_every_frame(process
 
 
 def test_the_goal_prompt_takes_no_history(processor):
-    from freqcache_hf.errors import FreqCacheError
+    from freqcache_nav.errors import NavError
     from freqcache_nav.policy import System2
 
-    with pytest.raises(FreqCacheError, match="no history frames"):
+    with pytest.raises(NavError, match="no history frames"):
         System2(ON_CPU, processor, prompt="goal", history=2)
 
 
@@ -121,10 +121,10 @@ def test_history_counts_are_drawn_per_batch_phrases_per_sample_and_none_without_
      ({"prompt": "internnav", "max_history": 9}, "max_history must be 0 to 8")],
 )  # fmt: skip
 def test_bad_history_settings_are_refused(settings, fragment):
-    from freqcache_hf.errors import FreqCacheError
+    from freqcache_nav.errors import NavError
     from freqcache_nav.training import TrainSettings
 
-    with pytest.raises(FreqCacheError, match=fragment):
+    with pytest.raises(NavError, match=fragment):
         TrainSettings(**settings)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.pilot import FULL_TURN, Pilot, PilotSettings
 from freqcache_nav.sighting import Answer, answer_text, parse_answer, sighting_from_map
 from freqcache_nav.task import FORWARD, LEFT, RIGHT, STOP, make_episode
@@ -34,7 +34,7 @@ def test_an_answer_names_its_sighting(sighting):
 
 @pytest.mark.parametrize("text", ["", "6 1", "61", "16", "5", "nothing", "ab"])
 def test_an_answer_outside_the_grammar_is_an_error(text):
-    with pytest.raises(FreqCacheError, match="names no cell"):
+    with pytest.raises(NavError, match="names no cell"):
         parse_answer(text, GRID)
 
 
@@ -107,7 +107,7 @@ def test_blocked_again_on_the_way_aside_it_steps_aside_left_then_searches_right(
     ],
 )
 def test_pilot_settings_out_of_range_are_refused(setting, value):
-    with pytest.raises(FreqCacheError, match=setting):
+    with pytest.raises(NavError, match=setting):
         PilotSettings(**{setting: value})
 
 
@@ -126,7 +126,7 @@ def test_the_levels_choose_the_distractors(index):
 
 
 def test_an_unknown_level_is_refused():
-    with pytest.raises(FreqCacheError, match="unknown level 3"):
+    with pytest.raises(NavError, match="unknown level 3"):
         make_episode("val", 0, 3)
 
 

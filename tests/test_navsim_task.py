@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.geodesic import DistanceField, shortest_path_length
 from freqcache_nav.rollout import score, track_progress
 from freqcache_nav.stats import paired_bootstrap_ci
@@ -179,7 +179,7 @@ def test_demonstrations_of_an_older_layout_are_refused(tmp_path):
     path = tmp_path / "old.npz"  # the action-answer layout of the policies before System 2
     np.savez(path, samples=np.zeros((3, 6), dtype=int), instructions=np.array(["go to the red box"]),
              goal_cells=np.zeros((3, 6, 6), bool), frames_0=np.zeros((2, 4, 4, 3), dtype=np.uint8))  # fmt: skip
-    with pytest.raises(FreqCacheError, match="older layout; collect them again"):
+    with pytest.raises(NavError, match="older layout; collect them again"):
         load_demonstrations(path)
 
 
@@ -203,7 +203,7 @@ def test_demonstrations_come_back_as_saved(tmp_path):
     assert back.samples == demos.samples and back.collected == demos.collected
     assert np.array_equal(back.goal_maps, maps) and np.array_equal(back.frames[0], demos.frames[0])
     check_collected(back, TrainSettings(lr=1e-3, batches=5))  # training settings may differ
-    with pytest.raises(FreqCacheError, match=r"collected with episodes=600, seed=0, not episodes=200, seed=3"):
+    with pytest.raises(NavError, match=r"collected with episodes=600, seed=0, not episodes=200, seed=3"):
         check_collected(back, TrainSettings(episodes=200, seed=3))
 
 
@@ -211,7 +211,7 @@ def test_demonstrations_come_back_as_saved(tmp_path):
 def test_training_settings_out_of_range_are_refused(setting, value):
     from freqcache_nav.training import TrainSettings
 
-    with pytest.raises(FreqCacheError, match=setting):
+    with pytest.raises(NavError, match=setting):
         TrainSettings(**{setting: value})
 
 
@@ -248,5 +248,5 @@ def test_a_lookalike_shares_the_colour_the_kind_or_either_as_the_setting_says():
     assert lookalikes(demos, "colour").tolist() == [True, True, False, False]
     assert lookalikes(demos, "kind").tolist() == [True, False, True, False]
     assert lookalikes(demos, "either").tolist() == [True, True, True, False]
-    with pytest.raises(FreqCacheError, match="lookalike must be one of colour, kind, either"):
+    with pytest.raises(NavError, match="lookalike must be one of colour, kind, either"):
         TrainSettings(lookalike="shape")

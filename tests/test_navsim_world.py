@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.expert import Expert
 from freqcache_nav.rollout import goal_fields, run_episode, score
 from freqcache_nav.task import FORWARD, LEFT, RIGHT, STOP, make_episode
@@ -141,7 +141,7 @@ def test_blank_views_are_grey(policy_model_dir):
 def test_a_tokenizer_without_the_answer_words_is_refused(processor):
     from freqcache_nav.policy import answer_token_ids
 
-    with pytest.raises(FreqCacheError, match=r"into \d+ tokens: no policy"):
+    with pytest.raises(NavError, match=r"into \d+ tokens: no policy"):
         answer_token_ids(processor.tokenizer, (6, 6))  # the tiny model's tokenizer never learnt "none" alone
 
 
@@ -238,7 +238,7 @@ def test_a_resumed_run_may_change_its_schedule_length_and_says_so(policy_model_d
     train(model, processor, synthetic_demos(), settings, TrainOptions(tmp_path, until=2), log=lambda _: None)
     for changed, message in (({"batches": 2}, "2 batches done: batches must be more"),
                              ({"lr": 0.5}, "saved with lr=0.001")):  # fmt: skip
-        with pytest.raises(FreqCacheError, match=message):
+        with pytest.raises(NavError, match=message):
             train(model, processor, synthetic_demos(), dataclasses.replace(settings, **changed),
                   TrainOptions(tmp_path, resume=True), log=lambda _: None)  # fmt: skip
     _, history = train(model, processor, synthetic_demos(), dataclasses.replace(settings, batches=4),
@@ -272,7 +272,7 @@ def test_resuming_without_a_state_is_refused(policy_model_dir, tmp_path):
 
     processor = AutoProcessor.from_pretrained(policy_model_dir)
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(policy_model_dir)
-    with pytest.raises(FreqCacheError, match="nothing to resume"):
+    with pytest.raises(NavError, match="nothing to resume"):
         train(model, processor, synthetic_demos(), TrainSettings(), TrainOptions(tmp_path / "none", resume=True))
 
 

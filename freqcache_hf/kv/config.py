@@ -32,20 +32,19 @@ class CacheConfig:
         location: ``"device"`` (the store beside the model) or ``"host"`` (host memory, pinned on CUDA).
         max_depth: the deepest approximation a reused image or token may reach (see
             :mod:`freqcache_hf.kv.depth`); past it, it is recomputed. None, the default: no bound
-            (the strategy's margin check keeps the answers instead: docs/default-preset.md, section 12).
+            (the strategy's margin check keeps the answers instead; docs/default-preset.md).
         depth_action: what a reuse past ``max_depth`` recomputes: ``"image"`` (that image, or
             those current-view tokens, alone: they come out as deep as what precedes them, so
             once the chain reaches the bound they are recomputed at every later step) or
             ``"prompt"`` (everything from the first approximate position, so depths start again
-            at 0: more reuse, and more changed answers on the closed loop; docs/default-preset.md).
+            at 0).
         blend_share: correct the reused K/V computed in another context, as CacheBlend does
             (:func:`freqcache_hf.kv.engine.blend_first_layer`): every reused position after the exact
             prefix runs through the first layer, and this share of them, those whose second
             layer's K/V moved most, through every layer. None: off (reused K/V are used as they
             are); 0: the second layer's K/V corrected, nothing recomputed in full; 1: full compute.
             Depths (``max_depth``) count every blended position as reused, so the bound stays
-            conservative. Off by default: at 8 history frames it changed as many answers
-            (docs/default-preset.md, section 11).
+            conservative. Off by default (docs/default-preset.md says why).
         reuse_history: move images seen earlier in the session to their new position (off: only
             the exact prefix and the current frame are reused).
         max_text_edit: text may change by this many tokens beside an image without a restart

@@ -113,6 +113,13 @@ def empty_buffers(text_model: torch.nn.Module, length: int, like: torch.Tensor) 
     return [(like.new_empty(shape), like.new_empty(shape)) for _ in text_model.layers]
 
 
+def extended_buffers(kv: KV, n_new: int) -> KV:
+    """Copies of ``kv`` (per layer ``(1, kv_heads, L, head_dim)``) with room for ``n_new`` more
+    positions after them, uninitialised, for a few positions run on top of a cached sequence."""
+    return [(torch.cat([k, k.new_empty(*k.shape[:2], n_new, k.shape[3])], 2),
+             torch.cat([v, v.new_empty(*v.shape[:2], n_new, v.shape[3])], 2)) for k, v in kv]  # fmt: skip
+
+
 def causal_mask(recompute: torch.Tensor, length: int) -> torch.Tensor:
     """``(1, 1, R, L)`` boolean mask letting the query at prompt index q see every index <= q."""
     return (torch.arange(length, device=recompute.device)[None, :] <= recompute[:, None])[None, None]

@@ -106,9 +106,6 @@ class FrameStore:
             grid=grid,
         ))  # fmt: skip
 
-    def drop(self, key: tuple) -> None:
-        self._lru.drop(key)
-
     def shrink(self) -> None:
         """Evict least recently used entries until the store fits its budget."""
         self._lru.shrink()

@@ -58,9 +58,8 @@ class CheckSettings:
             are stock's own: its answer is full compute's) or ``next`` (the answer stands, the
             next step runs in full).
 
-    The default values are the measured default preset's (docs/default-preset.md: the embedding
-    check at 0.99, sections 8; the margin check at 0.15 over two tokens, section 12); the paper
-    preset has neither (:meth:`off`).
+    The default values are the default preset's, chosen by outcome on the navigation task
+    (docs/default-preset.md); the paper preset has neither check (``preset("off")``).
     """
 
     min_feature_cosine: float | None = 0.99

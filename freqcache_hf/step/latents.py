@@ -39,11 +39,7 @@ def latent_pass(adapter: object, session: Session, latent_queries: torch.Tensor,
     n_new = embeds.shape[1]
     # Latent queries are text positions: M-RoPE continues one by one after the answer.
     positions = session.cached.extend(torch.zeros(n_new, dtype=ids.dtype, device=ids.device)).position_ids
-    buffers = [
-        (torch.cat([k, k.new_empty(*k.shape[:2], n_new, k.shape[3])], 2),
-         torch.cat([v, v.new_empty(*v.shape[:2], n_new, v.shape[3])], 2))
-        for k, v in session.kv
-    ]  # fmt: skip
+    buffers = engine.extended_buffers(session.kv, n_new)
     rows = torch.arange(n_cached, n_cached + n_new, device=embeds.device)
     hidden = engine.run_layers(adapter.decoder, embeds, positions[:, n_cached:], rows, buffers, return_hidden=True)
     return hidden[:, -latent_queries.shape[1] :]

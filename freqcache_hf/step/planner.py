@@ -92,8 +92,8 @@ class Planner:
         """``match`` without the moved images whose depth would pass ``max_depth`` (they are
         recomputed, their miss ``depth bound``), and the store's entries of the moved images it
         holds: those of ``match.stored``, and those of the last prompt too (their keys are then
-        rotated once from where they were computed, not once per step: in bf16, 98 step-by-step
-        moves drift 20 % of a key, one move 0.8 %)."""
+        rotated once from where they were computed, not once per step, whose rounding would add
+        up in bf16)."""
         max_depth = self.settings.cache.max_depth
         keys = {**{k: span.key for k, span in match.carried.items()}, **match.stored}
         stored = {k: entry for k, key in keys.items() if (entry := session.store.get(key)) is not None}

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.expert import Expert
 from freqcache_nav.rollout import goal_fields, run_episode
 from freqcache_nav.task import FORWARD, KINDS, LEFT, RIGHT, STOP, colour_and_kind, make_episode
@@ -44,7 +44,7 @@ def check_collected(demos: Demonstrations, settings: TrainSettings) -> None:
     if differ:
         theirs = ", ".join(f"{name}={demos.collected.get(name)}" for name in differ)
         ours = ", ".join(f"{name}={wanted[name]}" for name in differ)
-        raise FreqCacheError(f"they were collected with {theirs}, not {ours}")
+        raise NavError(f"they were collected with {theirs}, not {ours}")
 
 
 GROUNDING_PIXELS = 16  # pixels of the object that make a token's 28 x 28 cell one showing it
@@ -102,7 +102,7 @@ def save_demonstrations(demos: Demonstrations, path: Path) -> None:
 def load_demonstrations(path: Path) -> Demonstrations:
     data = np.load(path)
     if not {"episodes", "views", "names", "goal_maps", "collected"} <= set(data.files):
-        raise FreqCacheError(f"{path} holds demonstrations of an older layout; collect them again")
+        raise NavError(f"{path} holds demonstrations of an older layout; collect them again")
     count = sum(name.startswith("frames_") for name in data.files)
     samples = [(int(e), int(v), str(n)) for e, v, n in zip(data["episodes"], data["views"], data["names"], strict=True)]
     frames = [data[f"frames_{i}"] for i in range(count)]

@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.policy import MAP_HEAD_FILE
 from freqcache_nav.training.batches import Batches
 from freqcache_nav.training.demonstrations import Demonstrations
@@ -41,11 +41,11 @@ class Progress:
         differ = [k for k in self.settings if k != "batches" and saved.get(k) != self.settings[k]]
         if differ:
             theirs = ", ".join(f"{k}={saved.get(k)}" for k in differ)
-            raise FreqCacheError(f"the training state was saved with {theirs}; resume with the same settings")
+            raise NavError(f"the training state was saved with {theirs}; resume with the same settings")
         self.done, self.history = int(state["done"]), list(state["history"])
         if saved["batches"] != self.settings["batches"]:
             if self.settings["batches"] <= self.done:
-                raise FreqCacheError(f"the training state has {self.done} batches done: batches must be more")
+                raise NavError(f"the training state has {self.done} batches done: batches must be more")
             self.history.append({"batch": self.done, "schedule_from": saved["batches"],
                                  "schedule_to": self.settings["batches"]})  # fmt: skip
 
@@ -87,7 +87,7 @@ def train(
     accelerator.register_for_checkpointing(progress)
     if options.resume:
         if options.state_dir is None or not (options.state_dir / "optimizer.bin").is_file():
-            raise FreqCacheError(f"nothing to resume: {options.state_dir} holds no training state")
+            raise NavError(f"nothing to resume: {options.state_dir} holds no training state")
         accelerator.load_state(str(options.state_dir))
         log(f"resumed at batch {progress.done} from {options.state_dir}")
     batches, samples = Batches(demos, processor, settings.prompt), epoch_samples(demos, settings)

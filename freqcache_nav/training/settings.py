@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from freqcache_hf.errors import FreqCacheError
+from freqcache_nav.errors import NavError
 from freqcache_nav.policy import MAX_HISTORY, PROMPTS
 
 # What a look-alike may share with the named object, as indices into (colour, kind).
@@ -40,17 +40,17 @@ class TrainSettings:
     def __post_init__(self) -> None:
         for name in ("noise", "mirror"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise FreqCacheError(f"{name} is a share of steps or samples, 0 to 1, not {getattr(self, name)}")
+                raise NavError(f"{name} is a share of steps or samples, 0 to 1, not {getattr(self, name)}")
         for name in ("episodes", "batches", "batch_size", "save_every", "lookalike_repeat"):
             if getattr(self, name) < 1:
-                raise FreqCacheError(f"{name} must be at least 1, not {getattr(self, name)}")
+                raise NavError(f"{name} must be at least 1, not {getattr(self, name)}")
         for name in ("map_weight", "none_weight", "kind_weight", "goal_weight"):
             if getattr(self, name) < 0:
-                raise FreqCacheError(f"{name} must be 0 or more, not {getattr(self, name)}")
+                raise NavError(f"{name} must be 0 or more, not {getattr(self, name)}")
         if self.lookalike not in LOOKALIKES:
-            raise FreqCacheError(f"lookalike must be one of {', '.join(LOOKALIKES)}, not {self.lookalike!r}")
+            raise NavError(f"lookalike must be one of {', '.join(LOOKALIKES)}, not {self.lookalike!r}")
         if self.prompt not in PROMPTS:
-            raise FreqCacheError(f"prompt must be one of {', '.join(PROMPTS)}, not {self.prompt!r}")
+            raise NavError(f"prompt must be one of {', '.join(PROMPTS)}, not {self.prompt!r}")
         if not 0 <= self.max_history <= (MAX_HISTORY if self.prompt == "internnav" else 0):
             most = f"0 to {MAX_HISTORY}" if self.prompt == "internnav" else "0 with the goal prompt"
-            raise FreqCacheError(f"max_history must be {most}, not {self.max_history}")
+            raise NavError(f"max_history must be {most}, not {self.max_history}")

@@ -9,26 +9,16 @@ import sys
 from pathlib import Path
 
 import pytest
-from PIL import Image
-from typer.testing import CliRunner
+from cli_helpers import frames_folder as shared_frames_folder
 
 import freqcache_cli.bench  # noqa: F401  (bound to the real load_model before a test patches it)
 from freqcache_cli.app import app
 from freqcache_hf.bundled import DEMO_FRAMES
 
 
-@pytest.fixture()
-def runner() -> CliRunner:
-    return CliRunner()
-
-
 def frames_folder(tmp_path: Path, count: int) -> Path:
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for index in range(count):
-        with Image.open(DEMO_FRAMES / f"{3 * index:04d}.jpg") as image:
-            image.convert("RGB").resize((112, 112)).save(folder / f"frame{index}.png")
-    return folder
+    """``count`` bundled frames at 112x112: four tokens a side, the fewest a step costs."""
+    return shared_frames_folder(tmp_path, count, size=(112, 112))
 
 
 # --- settings no strategy reads, values that can never pass ------------------------------------

@@ -3,6 +3,8 @@ data, step 0 alone drawn as nothing to compare, masks with their legend and size
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -112,3 +114,44 @@ def test_the_interval_shows_as_a_diamond_even_where_it_is_a_point():
     figure = eval_figure(summaries, "40 test episodes")
     bar_row = np.asarray(figure.crop((140, 230, 170, 340)))[..., :3]  # freqcache's row, at SR 0
     assert int((bar_row.sum(-1) == 0).sum()) >= 60  # a black diamond, not a hairline
+
+
+# --- bench.png's labels, ticks and markers ------------------------------------------------------
+
+
+def test_labels_of_coinciding_points_do_not_overlap():
+    from PIL import ImageDraw, ImageFont
+
+    from freqcache_hf.plotting import overlaps, place_labels
+
+    draw = ImageDraw.Draw(Image.new("RGB", (640, 420)))
+    names = ["freqcache", "freqcache-paper", "freqcache-no-migration", "freqcache-no-edge",
+             "freqcache-fixed-budget", "visual"]  # fmt: skip
+    bounds = (80.0, 48.0, 620.0, 360.0)
+    boxes = place_labels(draw, [(150.0, 200.0)] * 6, names, ImageFont.load_default(), bounds)
+    for k, box in enumerate(boxes):
+        assert bounds[0] <= box[0] and box[2] <= bounds[2] and bounds[1] <= box[1] and box[3] <= bounds[3]
+        assert not any(overlaps(box, other) for other in boxes[k + 1 :]), (k, boxes)
+
+
+@pytest.mark.parametrize("values", [[0.0, 6.9e-4, 1.3e-3, 3.3e-4, 1.2e-2, 1.5e-3], [0.0, 0.0], [2e-5, 3e-1]])
+def test_kl_ticks_are_whole_decades(values):
+    from freqcache_cli.figures import log_kl_axis
+
+    logs, (low, high), ticks = log_kl_axis(values)
+    assert all(re.fullmatch(r"1e-?\d+", label) for _, label in ticks), ticks
+    assert all(low <= value <= high for value, _ in ticks) and all(low <= y <= high for y in logs if y is not None)
+    assert [y is None for y in logs] == [v < 1e-9 for v in values]  # exact values are drawn apart, not as a decade
+    assert 2 <= len(ticks) <= 7
+
+
+def test_bench_figure_draws_coinciding_strategies(tmp_path):
+    from freqcache_cli.figures import bench_figure
+
+    names = ["none", "freqcache", "freqcache-paper", "freqcache-no-edge", "visual", "naive-freq"]
+    values = {"median_latency_ms": 12.0, "speedup": 1.0}
+    results = {"steps": 3, "measured_steps": [1, 2],
+               "strategies": {name: {"mean_reuse": 0.0 if name == "none" else 0.1, "kl_mean": 0.0 if name == "none"
+                                     else 1e-3, **values} for name in names}}  # fmt: skip
+    rows = [{"strategy": name, "step": step, "latency_ms": 10.0 + step} for name in names for step in range(3)]
+    assert bench_figure(results, rows).size == (1280, 420)
