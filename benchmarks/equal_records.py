@@ -3,6 +3,9 @@ check that a change to the step's code (not to what it decides) leaves every ste
 
     python benchmarks/equal_records.py --out before.json        # on the code before the change
     python benchmarks/equal_records.py --compare before.json    # after it: exit 1 on a difference
+    python benchmarks/equal_records.py --compare before.json --new-fields n_drafted,n_accepted
+                                        # record fields the change adds: left out of the comparison
+    python benchmarks/equal_records.py --compare before.json --set draft_tokens=0   # on every loop
 
 The loops, on the tiny random model built in code and the bundled office frames, each 8 steps of
 InternNav's prompt with up to 8 history frames (a look-down follow-up turn after step 3):
@@ -75,8 +78,9 @@ def one_call(model: Any, inputs: Any, options: dict[str, Any], step: int) -> dic
     return result
 
 
-def run_loop(model_dir: Path, name: str) -> list[dict[str, Any]]:
+def run_loop(model_dir: Path, name: str, extra: dict[str, Any]) -> list[dict[str, Any]]:
     strategy, settings, options = LOOPS[name]
+    settings = {**settings, **extra}
     cls = InternVLAN1Shaped if options.get("latents") else Qwen2_5_VLForConditionalGeneration
     model = cls.from_pretrained(model_dir, cache_strategy=strategy, freqcache_config=settings or None).eval()
     processor = AutoProcessor.from_pretrained(model_dir)
@@ -93,12 +97,12 @@ def run_loop(model_dir: Path, name: str) -> list[dict[str, Any]]:
     return calls
 
 
-def capture() -> dict[str, list[dict[str, Any]]]:
+def capture(extra: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
     torch.set_num_threads(1)  # the same arithmetic in every run
     work = Path(tempfile.mkdtemp())
     plain, internvla = save_tiny_model(work / "tiny"), save_tiny_internvla(work / "internvla")
     with torch.no_grad():
-        return {name: run_loop(internvla if LOOPS[name][2].get("latents") else plain, name) for name in LOOPS}
+        return {name: run_loop(internvla if LOOPS[name][2].get("latents") else plain, name, extra) for name in LOOPS}
 
 
 def differences(before: Any, after: Any, where: str = "") -> list[str]:
@@ -124,8 +128,18 @@ def main() -> int:
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--out", type=Path, help="write the records here")
     group.add_argument("--compare", type=Path, help="compare with records written before")
+    parser.add_argument("--new-fields", default="", help="comma-separated record fields the change adds")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=INT", help="a setting for every loop")
     args = parser.parse_args()
-    records = capture()
+    records = capture({key: int(value) for key, value in (item.split("=", 1) for item in args.set)})
+    new_fields = [name for name in args.new_fields.split(",") if name]
+    if new_fields:
+        print(" ".join(f"{name}={sum(c['record'][name] for calls in records.values() for c in calls)}"
+                       for name in new_fields), "(summed over the calls; left out of the comparison)")  # fmt: skip
+        for calls in records.values():
+            for call in calls:
+                for name in new_fields:
+                    call["record"].pop(name)
     if args.out is not None:
         args.out.write_text(json.dumps(records, indent=1))
         print(f"{sum(map(len, records.values()))} calls in {len(records)} loops written to {args.out}")

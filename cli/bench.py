@@ -67,7 +67,8 @@ class BenchOptions:
 
 
 def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float]:
-    """KL(reference || output) of the first generated token, token agreement, hidden cosine."""
+    """KL(reference || output) of the first generated token, and token agreement. (No hidden
+    states are asked for: a call that asks for them decodes undrafted.)"""
     import torch
 
     log_p = torch.log_softmax(reference.logits[0][0].double(), dim=-1)
@@ -77,12 +78,7 @@ def fidelity(reference: Any, output: Any, prompt_length: int) -> dict[str, float
     out_tokens = output.sequences[0, prompt_length:]
     n = min(len(ref_tokens), len(out_tokens))
     agreement = float((ref_tokens[:n] == out_tokens[:n]).float().mean()) if n else 1.0
-    cosine = float(
-        torch.nn.functional.cosine_similarity(
-            reference.hidden_states[0][-1][0, -1].double(), output.hidden_states[0][-1][0, -1].double(), dim=0
-        )
-    )
-    return {"kl": max(kl, 0.0), "agreement": agreement, "hidden_cosine": cosine}
+    return {"kl": max(kl, 0.0), "agreement": agreement}
 
 
 @dataclass
@@ -117,7 +113,7 @@ def prepare(options: BenchOptions, log: Callable[[str], None]) -> Prepared:
     except FreqCacheError as error:
         raise RunError(str(error)) from error
     gen = {"max_new_tokens": options.max_new_tokens, "min_new_tokens": options.max_new_tokens, "do_sample": False,
-           "output_logits": True, "output_hidden_states": True, "return_dict_in_generate": True}  # fmt: skip
+           "output_logits": True, "return_dict_in_generate": True}  # fmt: skip
     prompts = step_prompts(options.prompt_template, options.instruction, run_options.num_history)
     inputs = [processor_inputs(processor, *prompts.step(image), {}).to(model.device) for _, image in frames]
     return Prepared(arms, [name for name, _ in frames], inputs, model, checkpoint, controllers, gen)
@@ -188,8 +184,10 @@ def one_step(bench: Prepared, step: int) -> tuple[list[dict[str, Any]], dict[tup
     reference, ms = timed_call(lambda: model.generate(**inputs, **bench.gen), device)
     latency = {(NO_STRATEGY, step): ms}
     n_tokens = int((inputs["input_ids"] == model.config.image_token_id).sum())  # every image
+    n_answer = int(reference.sequences.shape[1] - prompt_length)
     rows = [{"strategy": NO_STRATEGY, "step": step, "frame": bench.frames[step], "n_tokens": n_tokens, "n_reused": 0,
              "reuse_ratio": 0.0, "n_recomputed": None, "flushed": False, "analysis_ms": 0.0,
+             "n_answer": n_answer, "decode_passes": n_answer, "n_drafted": 0, "n_accepted": 0,
              **fidelity(reference, reference, prompt_length)}]  # fmt: skip
     for name, controller in bench.controllers.items():
         output, latency[name, step] = timed_call(lambda c=controller: c.generate(**inputs, **bench.gen), device)
@@ -197,7 +195,8 @@ def one_step(bench: Prepared, step: int) -> tuple[list[dict[str, Any]], dict[tup
         rows.append({
             "strategy": name, "step": step, "frame": bench.frames[step], "n_tokens": record.n_tokens,
             "n_reused": record.n_reused, "reuse_ratio": record.reuse_ratio, "n_recomputed": record.n_recomputed,
-            "flushed": record.flushed, "analysis_ms": record.latency_ms["analysis"],
+            "flushed": record.flushed, "analysis_ms": record.latency_ms["analysis"], "n_answer": record.n_answer,
+            "decode_passes": record.decode_passes, "n_drafted": record.n_drafted, "n_accepted": record.n_accepted,
             **fidelity(reference, output, prompt_length),
         })  # fmt: skip
     return rows, latency
@@ -260,8 +259,8 @@ def summarise_bench(
             "kl_mean": statistics.mean(r["kl"] for r in mine),
             "kl_max": max(r["kl"] for r in mine),
             "token_agreement": statistics.mean(r["agreement"] for r in mine),
-            "hidden_cosine": statistics.mean(r["hidden_cosine"] for r in mine),
             "analysis_ms": statistics.median(r["analysis_ms"] for r in mine),
+            "tokens_per_pass": sum(r["n_answer"] for r in mine) / max(1, sum(r["decode_passes"] for r in mine)),
             "flushes": sum(1 for r in mine if r["flushed"]),
         }
     return summary
@@ -295,17 +294,20 @@ def print_bench(results: dict[str, Any], out_dir: Path | None) -> None:
         print("freqcache bench: 0 steps (interrupted)")
         log("interrupted before every strategy finished a step: nothing to compare, no files written")
         return
-    columns = ("strategy", "reuse", "speedup", "FLOPs", "KL mean", "KL max", "agree", "hidden cos", "analysis", "flush")
+    columns = ("strategy", "reuse", "speedup", "FLOPs", "KL mean", "KL max", "agree", "analysis",
+               "tok/pass", "flush")  # fmt: skip
     cut = " (interrupted)" if results["interrupted"] else ""
     print(f"freqcache bench: {plural(results['steps'], 'step')}{cut}, {means_caption(results)}")
-    print(f"({SPEEDUP_NOTE}, median over the steps; FLOPs: prefill FLOPs ÷ full compute's; analysis: ms)")
+    print(f"({SPEEDUP_NOTE}, median over the steps; FLOPs: prefill FLOPs ÷ full compute's; analysis: ms; "
+          "tok/pass: answer tokens per decode pass, above 1 where drafts were kept)")  # fmt: skip
     print(" ".join(f"{name:>10}" if k else f"{name:<22}" for k, name in enumerate(columns)))
     for name, values in results["strategies"].items():
         flops = values["prefill_flops_ratio"]
         cells = [
             f"{values['mean_reuse']:.3f}", f"{values['speedup']:.2f}x", "–" if flops is None else f"{flops:.3f}",
             f"{values['kl_mean']:.2e}", f"{values['kl_max']:.2e}", f"{values['token_agreement']:.3f}",
-            f"{values['hidden_cosine']:.4f}", f"{values['analysis_ms']:.2f}", str(values["flushes"]),
+            f"{values['analysis_ms']:.2f}", f"{values['tokens_per_pass']:.2f}",
+            str(values["flushes"]),
         ]  # fmt: skip
         print(" ".join([f"{name:<22}", *(f"{cell:>10}" for cell in cells)]))
     if out_dir is None:

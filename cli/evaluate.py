@@ -279,7 +279,9 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions, out: IO[s
 
 def print_stages(summaries: list[dict[str, Any]], out: IO[str]) -> None:
     """Each strategy's System-2 time per decision by section, beside stock's on the same prompts:
-    where a strategy's own work goes (``other``: its bookkeeping after the decode)."""
+    where a strategy's own work goes (``other``: its bookkeeping after the decode), and its
+    decode's answer tokens per forward pass (drafting: more than 1) with the draft tokens' share
+    it accepted."""
     from rich.console import Console
     from rich.table import Table
 
@@ -289,14 +291,19 @@ def print_stages(summaries: list[dict[str, Any]], out: IO[str]) -> None:
     if not timed:
         return
     table = Table(title="System 2, ms per decision (mean)")
-    for column in ("strategy", "stock", "strategy total", *SECTIONS, "other"):
+    for column in ("strategy", "stock", "strategy total", *SECTIONS, "other", "tokens/pass", "accepted"):
         table.add_column(column, justify="left" if column == "strategy" else "right")
     for s in timed:
         stages = s["stage_ms"]
         other = s["step_ms"] - sum(stages.values())
         table.add_row(s["strategy"], f"{s['stock_ms']:.1f}", f"{s['step_ms']:.1f}",
-                      *(f"{stages[name]:.1f}" for name in SECTIONS), f"{other:.1f}")  # fmt: skip
+                      *(f"{stages[name]:.1f}" for name in SECTIONS), f"{other:.1f}",
+                      number(s.get("tokens_per_pass"), ".2f"), number(s.get("accepted_share"), ".2f"))  # fmt: skip
     Console(file=out, width=170).print(table)
+
+
+def number(value: float | None, spec: str) -> str:
+    return "–" if value is None else format(value, spec)
 
 
 def change_cell(summary: dict[str, Any]) -> str:

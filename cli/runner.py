@@ -276,6 +276,9 @@ def _as_image(frame: Any) -> Image.Image:
     return Image.fromarray(array)
 
 
+DECODE_FIELDS = ("n_answer", "decode_passes", "n_drafted", "n_accepted")  # step record fields, summed
+
+
 def summarise(records: list[dict[str, Any]], strategy: str, interrupted: bool = False) -> dict[str, Any]:
     """The closing record: mean reuse, flushes and restarts, p50/p95 step latency and, when
     compared, the speedup; ``interrupted`` marks a run stopped before its last frame (Ctrl-C),
@@ -295,6 +298,7 @@ def summarise(records: list[dict[str, Any]], strategy: str, interrupted: bool = 
         "flushes": sum(1 for r in records if r["flushed"]),
         "restarts": sum(1 for r in records if r["full_recompute"] == "text changed"),
         "latency_ms": {"p50": percentile(0.5), "p95": percentile(0.95)},
+        "decode": {name: sum(r[name] or 0 for r in records) for name in DECODE_FIELDS},
         "interrupted": interrupted,
     }
     compared = [r["compare"] for r in records if "compare" in r]

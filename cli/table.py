@@ -19,17 +19,19 @@ from typing import IO, Any
 # (header, width, align) of the fixed columns (latencies in ms); the answer text comes last.
 COLUMNS = [
     ("step", 4, ">"), ("frame", 12, "<"), ("flush", 7, "<"), ("shift", 5, ">"), ("Sim_freq", 8, ">"),
-    ("α_t", 5, ">"), ("reused/N", 11, ">"), ("prefill", 7, ">"), ("total", 7, ">"),
+    ("α_t", 5, ">"), ("reused/N", 9, ">"), ("prefill", 7, ">"), ("decode", 6, ">"), ("draft", 5, ">"),
+    ("total", 7, ">"),
 ]  # fmt: skip
+# draft: the answer's draft tokens kept / drafted (the cache setting draft_tokens; 0/0 undrafted).
 COMPARE_COLUMNS = [("speedup", 7, ">"), ("agree", 5, ">")]
 MIN_OUTPUT = 8
 # run --compare, bench and eval print the same quantity under this name.
 SPEEDUP_NOTE = "speedup: stock latency ÷ the strategy's, higher is faster"
 
 
-def plural(count: int, noun: str) -> str:
-    """``1 step``, ``2 steps``, ``0 steps``."""
-    return f"{count} {noun}{'' if count == 1 else 's'}"
+def plural(count: int, noun: str, many: str | None = None) -> str:
+    """``1 step``, ``2 steps``, ``0 steps`` (``many``: the plural where it is not ``noun + s``)."""
+    return f"{count} {noun if count == 1 else many or noun + 's'}"
 
 
 def _number(value: Any, spec: str) -> str:
@@ -71,7 +73,9 @@ class StepTable:
         cells = [
             str(record["step"]), record["frame"], flush, "–" if shift is None else f"{shift[0]},{shift[1]}",
             _number(record["sim_freq"], ".3f"), _number(record["alpha"], ".3f"),
-            f"{record['n_reused']}/{record['n_tokens']}", _number(latency["prefill"], ".1f"), f"{latency['total']:.1f}",
+            f"{record['n_reused']}/{record['n_tokens']}", _number(latency["prefill"], ".1f"),
+            _number(latency.get("decode"), ".1f"), f"{record.get('n_accepted', 0)}/{record.get('n_drafted', 0)}",
+            f"{latency['total']:.1f}",
         ]  # fmt: skip
         if "compare" in record:
             compare = record["compare"]
@@ -134,5 +138,12 @@ def print_summary(summary: dict[str, Any], random_weights: bool, out: IO[str]) -
             f"answers agree on {100 * compare['agreement']:.0f}% of steps"
         )
     write(line)
+    decode = summary.get("decode")
+    if decode:
+        passes = plural(decode["decode_passes"], "pass", "passes")
+        write(
+            f"decode: {plural(decode['n_answer'], 'answer token')} in {passes}; "
+            f"{decode['n_accepted']} of {decode['n_drafted']} draft tokens kept"
+        )
     if "compare" in summary and random_weights:
         write(textwrap.fill(f"({AGREEMENT_NOTE})", width=min(line_width(), 100)))

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import torch
 
+from freqcache_hf.drafting import RecentAnswers
 from freqcache_hf.kv.config import CacheConfig
 from freqcache_hf.kv.layout import PromptLayout
 from freqcache_hf.kv.lru import Lru
@@ -91,6 +93,11 @@ class StepRecord:
         prefill_flops: the prefill's FLOPs, inside ``controller.counting_flops()`` (else None).
         answer_margin: the answer's logit margin (top 1 less top 2; the smallest over its first
             ``margin_tokens`` tokens), measured when the strategy's margin check is on (else None).
+        n_answer: the answer's tokens.
+        decode_passes: the decode's forward passes (the first computes the prompt's last token
+            too); undrafted, one per answer token; after a margin check's fallback, both decodes'.
+        n_drafted, n_accepted: draft tokens the decode verified (the cache setting
+            ``draft_tokens``), and of them the ones it kept.
     """
 
     step: int
@@ -115,6 +122,10 @@ class StepRecord:
     latency_ms: dict[str, float | None] = field(default_factory=dict)
     prefill_flops: int | None = None
     answer_margin: float | None = None
+    n_answer: int | None = None
+    decode_passes: int | None = None
+    n_drafted: int = 0
+    n_accepted: int = 0
 
     @classmethod
     def stock(cls, step: int, n_tokens: int, n_prompt: int, total_ms: float) -> StepRecord:
@@ -167,6 +178,15 @@ class StepRecord:
         return record
 
 
+class Analysed(NamedTuple):
+    """The strategy's own plan of the current view against the base's (before any bound), with
+    what it was made from: the two pictures' identities and the strategy. A step whose pair is
+    the same (a robot standing still) takes it instead of analysing the pictures again."""
+
+    key: tuple
+    tokens: TokenPlan
+
+
 @dataclass(frozen=True)
 class KeptStep:
     """What a step leaves for the next (``Session.keep``): the cached positions and their K/V,
@@ -185,6 +205,7 @@ class KeptStep:
     follow_up: bool
     inputs: torch.Tensor | None = None
     full_next: bool = False
+    analysed: Analysed | None = None
 
 
 @dataclass
@@ -199,6 +220,8 @@ class Session:
         base_length: length of the base within ``cached``: the last prompt that was not a
             follow-up turn, which the next step is planned against.
         base_frame: the base's current frame as the model saw it (the strategy's reference).
+        base_key: that frame's identity (``freqcache_hf.pixels.image_key``).
+        analysed: the strategy's latest analysis of a pair of pictures, and of which.
         base_ages: ``(h, w)`` steps each token of the base's current frame has been reused in a
             row (None: all computed), for the strategy's ``max_reuse_age``.
         current_frame: the last prompt's current frame as the model saw it.
@@ -208,6 +231,7 @@ class Session:
             the depth its numbers had when computed (see :mod:`freqcache_hf.kv.depth`).
         sequence: the last ``generate``'s output ids ``(L,)`` (the prompt and its answer).
         store: every image's K/V computed in this session, by picture.
+        answers: the latest answers, which the decode drafts from (:mod:`freqcache_hf.drafting`).
         base_inputs: ``(h * w, hidden)`` the inputs behind the K/V of the base's current-view
             tokens (kept while a model-aware check reads them; else None).
         full_next: the margin check (``next``) asked the next step to reuse nothing.
@@ -220,6 +244,8 @@ class Session:
     prompt_length: int = 0
     base_length: int = 0
     base_frame: torch.Tensor | None = None
+    base_key: tuple | None = None
+    analysed: Analysed | None = None
     base_ages: torch.Tensor | None = None
     base_inputs: torch.Tensor | None = None
     full_next: bool = False
@@ -231,6 +257,7 @@ class Session:
     store: FrameStore = field(default_factory=lambda: FrameStore(CacheConfig()))
     last_step: StepRecord | None = None
     last_plan: TokenPlan | None = None  # the strategy's plan of the current frame, if one was made
+    answers: RecentAnswers = field(default_factory=RecentAnswers)
 
     def keep(self, step: KeptStep) -> None:
         """Hold ``step``'s cache for the next; a follow-up turn keeps the base it continues (the
@@ -241,7 +268,9 @@ class Session:
         self.prompt_length, self.depth, self.origin = step.prompt_length, step.depth, step.origin
         if not step.follow_up:
             self.base_length, self.base_frame, self.base_ages = step.prompt_length, step.frame, step.ages
-            self.base_inputs = step.inputs
+            self.base_inputs, self.base_key = step.inputs, step.cached.images[-1].key
+        if step.analysed is not None:
+            self.analysed = step.analysed
         self.full_next = step.full_next
         self.current_frame, self.last_plan = step.frame, step.plan
 
@@ -253,10 +282,12 @@ class Session:
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""
         self.cached = self.kv = self.base_frame = self.base_ages = self.current_frame = self.base_inputs = None
+        self.base_key = self.analysed = None
         self.full_next = False
         self.depth = self.origin = self.sequence = None
         self.prompt_length = self.base_length = 0
         self.vision = Lru(self.vision.budget)
         self.store = FrameStore(self.store.config)
+        self.answers.clear()
         self.last_step = self.last_plan = None
         self.steps = 0

@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING, Any
 
 from freqcache_hf.names import NO_STRATEGY
 
+DECODE_COUNTS = ("n_answer", "decode_passes", "n_drafted", "n_accepted")  # step record fields, summed per episode
+
 if TYPE_CHECKING:
     from freqcache_hf.config import Settings
 
@@ -158,7 +160,8 @@ def decision_figures(record: Any) -> dict[str, float]:
     return {"reuse": record.reuse_ratio, "current_reuse": current.n_reused / current.n_tokens,
             "blended": sum(image.n_blended for image in record.images) / record.n_tokens,
             "fired": float(LOW_MARGIN in record.recomputed),  # the margin check ran it again
-            **{f"{name}_ms": record.latency_ms[name] for name in SECTIONS}}  # fmt: skip
+            **{f"{name}_ms": record.latency_ms[name] for name in SECTIONS},
+            **{name: getattr(record, name) for name in DECODE_COUNTS}}  # fmt: skip
 
 
 def decision_means(steps: list[dict[str, float]], timed: bool) -> dict[str, Any]:
@@ -172,6 +175,7 @@ def decision_means(steps: list[dict[str, float]], timed: bool) -> dict[str, Any]
         "step_ms": sum(s["ms"] for s in steps), "stock_ms": sum(s["stock_ms"] for s in steps),
         "decisions": len(steps),
         "stage_ms": {name: sum(s[f"{name}_ms"] for s in steps) for name in SECTIONS} if timed else None,
+        "decode": {name: sum(s[name] for s in steps) for name in DECODE_COUNTS} if timed else None,
     }  # fmt: skip
 
 
@@ -241,6 +245,7 @@ def summarise(records: Iterable[dict[str, Any]], names: list[str]) -> list[dict[
             "stock_ms": sum(r["stock_ms"] for r in rows) / decisions,  # per decision, as the stages
             "step_ms": sum(r["step_ms"] for r in rows) / decisions,
             "stage_ms": stage_means(rows, decisions),
+            **decode_summary(rows),
             "delta_sr": statistics.mean(success) - statistics.mean(reference),
             "delta_sr_ci": list(paired_bootstrap_ci(success, reference)),
             "mcnemar_p": mcnemar_exact_p(success, reference),
@@ -257,6 +262,17 @@ def stage_means(rows: list[dict[str, Any]], decisions: int) -> dict[str, float] 
     if any(r.get("stage_ms") is None for r in rows):
         return None
     return {name: sum(r["stage_ms"][name] for r in rows) / decisions for name in SECTIONS}
+
+
+def decode_summary(rows: list[dict[str, Any]]) -> dict[str, float | None]:
+    """A strategy's decode over its decisions: answer tokens per forward pass (1 undrafted) and
+    the share of draft tokens it accepted; None for ``none`` and for records older than the counts."""
+    if not rows or any(r.get("decode") is None for r in rows):
+        return {"tokens_per_pass": None, "accepted_share": None}
+    total = {name: sum(r["decode"][name] for r in rows) for name in DECODE_COUNTS}
+    drafted = total["n_drafted"]
+    return {"tokens_per_pass": total["n_answer"] / total["decode_passes"],
+            "accepted_share": total["n_accepted"] / drafted if drafted else None}  # fmt: skip
 
 
 def margin_fired(rows: list[dict[str, Any]], decisions: int) -> float | None:

@@ -61,17 +61,15 @@ def test_fidelity_tells_an_equal_output_from_a_changed_one():
     from freqcache_cli.bench import fidelity
 
     logits = torch.tensor([[2.0, 0.5, -1.0, 0.0]])
-    hidden = torch.tensor([[[0.3, -0.2, 0.9]]])
 
-    def output(first_logits, tokens, last_hidden):
-        return SimpleNamespace(logits=[first_logits], sequences=torch.tensor([[7, 8, *tokens]]),
-                               hidden_states=[[last_hidden]])  # fmt: skip
+    def output(first_logits, tokens):
+        return SimpleNamespace(logits=[first_logits], sequences=torch.tensor([[7, 8, *tokens]]))
 
-    reference = output(logits, [1, 2], hidden)
-    same = fidelity(reference, output(logits.clone(), [1, 2], hidden.clone()), prompt_length=2)
-    assert same == {"kl": 0.0, "agreement": 1.0, "hidden_cosine": pytest.approx(1.0)}
-    changed = fidelity(reference, output(logits.flip(-1), [1, 3], -hidden), prompt_length=2)
-    assert changed["kl"] > 0.5 and changed["agreement"] == 0.5 and changed["hidden_cosine"] == pytest.approx(-1.0)
+    reference = output(logits, [1, 2])
+    same = fidelity(reference, output(logits.clone(), [1, 2]), prompt_length=2)
+    assert same == {"kl": 0.0, "agreement": 1.0}
+    changed = fidelity(reference, output(logits.flip(-1), [1, 3]), prompt_length=2)
+    assert changed["kl"] > 0.5 and changed["agreement"] == 0.5
 
 
 EDGE_READERS = ("freqcache", "freqcache-paper", "freqcache-no-migration")  # freqcache-no-edge has no edge_lambda

@@ -246,7 +246,7 @@ def test_bench_and_eval_print_the_same_speedup(fake_eval, runner):
 
     # Stock 100 ms, strategy 50 ms: both say 2.00x under "speedup", and so does their JSON.
     rows = [{"strategy": name, "step": step, "latency_ms": ms, "reuse_ratio": 0.0, "kl": 0.0, "agreement": 1.0,
-             "hidden_cosine": 1.0, "analysis_ms": 0.0, "flushed": False}
+             "analysis_ms": 0.0, "flushed": False, "n_answer": 2, "decode_passes": 2}
             for step in range(3) for name, ms in (("none", 100.0), ("freqcache", 50.0))]  # fmt: skip
     bench = summarise_bench(["none", "freqcache"], rows, {"none": 1.0, "freqcache": 0.5})["strategies"]
     eval_summary = {s["strategy"]: s for s in summarise(fake_episodes(50.0, 100.0), ["none", "freqcache"])}

@@ -107,7 +107,7 @@ LAYERS = [
     {"names", "validate", "errors", "timing", "pixels", "bundled"},
     {"frequency"},
     {"selection"},
-    {"kv"},
+    {"kv", "drafting"},
     {"config", "random_weights"},
     {"session", "prompts"},
     {"step"},

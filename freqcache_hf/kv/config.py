@@ -51,6 +51,11 @@ class CacheConfig:
             (matching rule 3 of :mod:`freqcache_hf.kv.matching`).
         max_vision_frames: vision features kept per session, least recently used out first (a
             7B model's 196-token frame is about 1.4 MB in bf16).
+        draft_tokens: the longest answer draft one decode pass verifies: the decode drafts the
+            answer from the session's earlier answers (:mod:`freqcache_hf.drafting`) and keeps
+            exactly the tokens undrafted greedy decoding chooses, in fewer passes; 0 turns it off.
+            Sampled calls, and calls asking for per-token hidden states or attentions, decode
+            undrafted (said once).
     """
 
     max_bytes: int = DEFAULT_MAX_BYTES
@@ -61,13 +66,20 @@ class CacheConfig:
     reuse_history: bool = True
     max_text_edit: int = 16
     max_vision_frames: int = 256
+    draft_tokens: int = 8
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
         for field in dataclasses.fields(self):
             value = check_type(f"cache setting {field.name}", getattr(self, field.name), hints[field.name])
             object.__setattr__(self, field.name, value)
-        for name, low in (("max_bytes", 0), ("max_depth", 0), ("max_text_edit", 0), ("max_vision_frames", 1)):
+        for name, low in (
+            ("max_bytes", 0),
+            ("max_depth", 0),
+            ("max_text_edit", 0),
+            ("max_vision_frames", 1),
+            ("draft_tokens", 0),
+        ):
             value = getattr(self, name)
             if value is not None and value < low:
                 raise ValueError(f"cache setting {name} must be at least {low}, got {value}")

@@ -10,16 +10,31 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
+from freqcache_hf.drafting import DraftCounts, Drafts
 from freqcache_hf.kv import engine
 from freqcache_hf.kv.layout import PromptLayout, find_images
+from freqcache_hf.kv.lru import Lru
 from freqcache_hf.models.backends import backend
+from freqcache_hf.models.drafting import drafting
 from freqcache_hf.pixels import frames_from_pixel_values
+
+KEPT_LAYOUTS = 32  # InternNav's prompt draws one of 7 phrases before the current view: 7 layouts a frame count
+
+
+def layout_key(request: Any) -> tuple:
+    """What a prompt's M-RoPE positions depend on: its token ids, image grids and whether a
+    mask and token types were given (a mask is all ones: padded prompts are refused)."""
+    types = request.mm_token_type_ids
+    return (
+        request.input_ids.cpu().numpy().tobytes(), tuple(request.image_grid_thw.flatten().tolist()),
+        request.attention_mask is None, None if types is None else types.cpu().numpy().tobytes(),
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -32,6 +47,7 @@ class ModelAdapter:
         decoder: the language model with its M-RoPE, as the KV engine runs positions through it.
         stock_generate: the model class's own ``generate``, bound to the model.
         normalisation: the image processor's (mean, std), to undo into frames.
+        positions: the M-RoPE positions of the latest prompt layouts (:meth:`rope_index`).
     """
 
     model: Qwen2_5_VLForConditionalGeneration
@@ -39,6 +55,7 @@ class ModelAdapter:
     decoder: engine.Decoder
     stock_generate: Callable[..., Any]
     normalisation: tuple[tuple[float, ...], tuple[float, ...]]
+    positions: Lru[tuple[torch.Tensor, torch.Tensor]] = field(default_factory=lambda: Lru(KEPT_LAYOUTS))
 
     @classmethod
     def of(
@@ -66,13 +83,25 @@ class ModelAdapter:
         """A request's token ids, M-RoPE positions (the model's own ``get_rope_index``) and image
         spans (``keys``: each image's identity), and the rope deltas the stock decode needs.
         A ValueError where the image tokens do not fit the grids."""
-        positions, rope_deltas = backend().rope_index(
-            self.model, request.input_ids, request.image_grid_thw, request.attention_mask, request.mm_token_type_ids
-        )
+        positions, rope_deltas = self.rope_index(request)
         grids = [(h // self.merge_size, w // self.merge_size) for _, h, w in request.image_grid_thw.tolist()]
         ids = request.input_ids[0]
         images = find_images(ids, self.image_token_id, grids, keys)
         return PromptLayout(ids, positions[:, 0], images), rope_deltas
+
+    def rope_index(self, request: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """The model's ``get_rope_index`` of a request: M-RoPE positions ``(3, 1, L)`` and rope
+        deltas. They depend on the token ids and grids alone, and a robot's prompts repeat a few
+        layouts (the same text around the same number of frames), so the last few are kept."""
+        key = layout_key(request)
+        found = self.positions.get(key)
+        if found is None:
+            found = backend().rope_index(
+                self.model, request.input_ids, request.image_grid_thw, request.attention_mask,
+                request.mm_token_type_ids,
+            )  # fmt: skip
+            self.positions.put(key, found)
+        return found
 
     def frame(self, pixels: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
         """An image as the model saw it, ``(3, H, W)`` in [0, 1] (what the strategy analyses)."""
@@ -87,17 +116,26 @@ class ModelAdapter:
         return engine.empty_buffers(self.text_model, length, like)
 
     def generate_from(
-        self, buffers: engine.KV, rope_deltas: torch.Tensor, input_ids: torch.Tensor, kwargs: dict
-    ) -> Any:
+        self, buffers: engine.KV, rope_deltas: torch.Tensor, input_ids: torch.Tensor, kwargs: dict,
+        drafts: Drafts | None = None,
+    ) -> tuple[Any, Any, DraftCounts | None]:  # fmt: skip
         """The stock ``generate`` of ``input_ids`` from a cache holding ``buffers`` (every prompt
-        position but the last): it computes the last prompt token and decodes as usual. Returns
-        the output and the cache it filled."""
+        position but the last): it computes the last prompt token and decodes as usual, or, with
+        ``drafts``, verifies their drafts in Transformers' assisted mode (:mod:`.drafting`).
+        Returns the output, the cache it filled and the drafting's counts (None: undrafted)."""
         cache = backend().make_cache(self.model, buffers)
         backend().set_rope_deltas(self.model, rope_deltas)
-        output = self.stock_generate(
-            input_ids=input_ids, attention_mask=torch.ones_like(input_ids), **backend().generate_kwargs(cache), **kwargs
-        )
-        return output, cache
+        stock = {
+            "input_ids": input_ids,
+            "attention_mask": torch.ones_like(input_ids),
+            **backend().generate_kwargs(cache),
+        }
+        if drafts is None:
+            return self.stock_generate(**stock, **kwargs), cache, None
+        drafted = drafting(self.model, drafts.propose, drafts.longest, kwargs)
+        with drafted as (drafted_kwargs, counts), backend().assisted_from_cache(self.model):
+            output = self.stock_generate(**stock, **drafted_kwargs)
+        return output, cache, counts
 
     @staticmethod
     def with_processor(kwargs: dict[str, Any], processor: Any) -> dict[str, Any]:

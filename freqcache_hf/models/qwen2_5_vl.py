@@ -15,6 +15,7 @@ step's output ids and images; anything else runs the stock method.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import inspect
 import sys
 import warnings
@@ -45,7 +46,7 @@ from freqcache_hf.step.compute import Call, compute
 from freqcache_hf.step.latents import continues_last_step, latent_pass
 from freqcache_hf.step.planner import Planner
 from freqcache_hf.step.record import step_record
-from freqcache_hf.step.request import Request, check_generation, check_streamer
+from freqcache_hf.step.request import Request, check_generation, check_streamer, why_undrafted
 from freqcache_hf.step.verify import MarginTally, margin_verdict
 from freqcache_hf.timing import Clock
 
@@ -167,6 +168,7 @@ class FreqCacheController(CacheSettings):
         self._replaced: dict[str, Any] = {}  # what attach replaced on the model, for detach
         self._count_flops = False  # see counting_flops
         self._margin_tally = MarginTally(settings.name)
+        self._undrafted_said: set[str] = set()  # why calls decoded without drafts, each said once
         self._stock_generate_latents = getattr(type(model), "generate_latents", None)
         # Token ids the latent pass puts between the answer and the latent queries (InternNav's
         # trajectory-start token in its 2025-08/09 releases); read from the model's code.
@@ -308,7 +310,7 @@ class FreqCacheController(CacheSettings):
             return adapter.stock_generate(**request.model_inputs(), **kwargs)
         check_generation(self.model, kwargs, request.input_ids.shape[1])
         check_streamer(kwargs, settings.checks)
-        call = Call(kwargs, Clock(request.input_ids.device), self._count_flops)
+        call = Call(kwargs, Clock(request.input_ids.device), self._count_flops, self._undrafted(kwargs))
         planner = Planner(adapter, settings)
         with call.clock.section("analysis"):  # everything FreqCache adds before the model runs
             plan = planner.plan(session, planner.read(request))
@@ -318,10 +320,24 @@ class FreqCacheController(CacheSettings):
         action = settings.checks.margin_action if fired else None
         if action == "now":  # the step again from stock's own K/V only: full compute's answer
             fallback = planner.fallback(session, computed.plan)
+            call = dataclasses.replace(call, tried=computed.answer)
             computed = compute(adapter, session, fallback, settings, call).after(computed)
         commit(adapter, session, computed, full_next=action == "next")
         session.record(step_record(session, settings.name, computed, call.clock.total()))
         return computed.decoded.output
+
+    def _undrafted(self, kwargs: dict[str, Any]) -> str | None:
+        """Why this call decodes without drafts (None: it may draft); said once per reason."""
+        why = why_undrafted(self.model, kwargs)
+        if why is not None and self.config.draft_tokens and why not in self._undrafted_said:
+            self._undrafted_said.add(why)
+            warnings.warn(
+                f"calls with {why} decode without drafts (draft_tokens={self.config.draft_tokens} applies to "
+                "greedy calls without per-token hidden states or attentions)",
+                FreqCacheWarning,
+                stacklevel=3,
+            )
+        return why
 
     @torch.no_grad()
     def generate_latents(

@@ -28,7 +28,9 @@ def commit(adapter: object, session: Session, computed: Computed, full_next: boo
         cached=layout.extend(sequence[layout.length : n_cached]), kv=kv, sequence=sequence,
         prompt_length=layout.length, depth=depth, origin=origin, frame=plan.prompt.frame, ages=plan.ages,
         plan=plan.tokens, follow_up=match.follow_up, inputs=computed.inputs, full_next=full_next,
+        analysed=plan.analysed,
     ))  # fmt: skip
+    session.answers.add(computed.answer, match.follow_up)
     for index, span in enumerate(layout.images):
         moved = index in match.carried or index in match.stored or span.end <= match.n_exact
         if moved and session.store.get(span.key) is not None:

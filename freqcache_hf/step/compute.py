@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from freqcache_hf.config import Settings
+from freqcache_hf.drafting import Drafts
 from freqcache_hf.session import Session
 from freqcache_hf.step import gates
 from freqcache_hf.step.decode import Decoded, decode
@@ -48,19 +49,36 @@ class Computed:
 
     def after(self, first: Computed) -> Computed:
         """This pass (a fallback) as the record of its step: ``first``'s margin, the one that
-        fired, and both passes' FLOPs."""
+        fired, and both passes' FLOPs and decode passes."""
         flops = None if self.flops is None else self.flops + (first.flops or 0)
-        return dataclasses.replace(self, margin=first.margin, flops=flops)
+        decoded = dataclasses.replace(self.decoded, counts=first.decoded.counts + self.decoded.counts)
+        return dataclasses.replace(self, margin=first.margin, flops=flops, decoded=decoded)
+
+    @property
+    def answer(self) -> tuple[int, ...]:
+        """The answer's token ids."""
+        return tuple(self.decoded.sequences[0, self.plan.layout.length :].tolist())
 
 
 @dataclass(frozen=True)
 class Call:
-    """What a ``generate`` call brings to every pass of its step: its keyword arguments (the
-    prompt's tensors taken out), its clock, and whether its prefills run under torch's FLOP counter."""
+    """What a ``generate`` call brings to every pass of its step.
+
+    Attributes:
+        kwargs: its keyword arguments (the prompt's tensors taken out).
+        clock: the step's clock.
+        count_flops: its prefills run under torch's FLOP counter.
+        undrafted: why it decodes without drafts (:func:`~freqcache_hf.step.request.why_undrafted`;
+            None: it may draft).
+        tried: the answer an earlier pass of this step decoded (the one the margin check did not
+            trust), drafted from first.
+    """
 
     kwargs: dict[str, Any]
     clock: Clock
     count_flops: bool = False
+    undrafted: str | None = None
+    tried: tuple[int, ...] = ()
 
 
 def compute(adapter: Any, session: Session, plan: ReusePlan, settings: Settings, call: Call) -> Computed:
@@ -77,5 +95,17 @@ def compute(adapter: Any, session: Session, plan: ReusePlan, settings: Settings,
     with clock.section("prefill"):
         prefilled = prefill(adapter, session, plan, features, blend_share, call.count_flops)
     with clock.section("decode"):
-        decoded = decode(adapter, plan, prefilled, call.kwargs, checks)
+        decoded = decode(adapter, plan, prefilled, call.kwargs, checks, drafts(session, plan, settings, call))
     return Computed(plan, features, inputs, prefilled, decoded, decoded.margin, prefilled.flops)
+
+
+def drafts(session: Session, plan: ReusePlan, settings: Settings, call: Call) -> Drafts | None:
+    """What this pass drafts its answer from (the earlier answers of the session, this step's
+    tried one first), or None: drafting is off (``draft_tokens`` 0), the call cannot draft, or
+    there is no earlier answer."""
+    answers = session.answers.for_turn(plan.match.follow_up)
+    if call.tried:
+        answers = [call.tried, *answers]
+    if not settings.cache.draft_tokens or call.undrafted is not None or not answers:
+        return None
+    return Drafts(tuple(answers), settings.cache.draft_tokens)

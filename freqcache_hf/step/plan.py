@@ -18,7 +18,7 @@ from freqcache_hf.kv.layout import PromptLayout
 from freqcache_hf.kv.matching import Match, build_sources, check_sources
 from freqcache_hf.kv.store import StoredImage
 from freqcache_hf.selection.base import TokenPlan
-from freqcache_hf.session import Session
+from freqcache_hf.session import Analysed, Session
 from freqcache_hf.step.request import Request
 
 
@@ -42,11 +42,13 @@ class Prompt:
 
 
 class CurrentPlan(NamedTuple):
-    """The strategy's plan of the current view (within the bounds, and the gates once they ran) and
-    ``(h, w)`` how many steps in a row each of its tokens has been reused."""
+    """The strategy's plan of the current view (within the bounds, and the gates once they ran),
+    ``(h, w)`` how many steps in a row each of its tokens has been reused, and the strategy's own
+    analysis it came from (kept for a step with the same pair of pictures)."""
 
     tokens: TokenPlan
     ages: torch.Tensor
+    analysed: Analysed | None = None
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,11 @@ class ReusePlan:
         return None if self.current is None else self.current.tokens
 
     @property
+    def analysed(self) -> Analysed | None:
+        """The strategy's own analysis of the current view's pair of pictures, or None."""
+        return None if self.current is None else self.current.analysed
+
+    @property
     def ages(self) -> torch.Tensor | None:
         """Each current-view token's reuse age ``(h, w)``, or None."""
         return None if self.current is None else self.current.ages
@@ -93,7 +100,8 @@ class ReusePlan:
         """This plan with another plan of the current view (a gate's narrower one): ages kept
         where tokens stay reused, sources and recomputed positions derived again."""
         ages = torch.where(tokens.reuse_mask.to(self.ages.device), self.ages, 0)
-        return sourced(self.prompt, self.match, self.stored, CurrentPlan(tokens, ages), session, blend)
+        current = CurrentPlan(tokens, ages, self.current.analysed)
+        return sourced(self.prompt, self.match, self.stored, current, session, blend)
 
 
 def sourced(

@@ -28,7 +28,7 @@ from freqcache_hf.kv.store import StoredImage
 from freqcache_hf.pixels import image_key, image_slices
 from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.selection.checks import AFTER_LOW_MARGIN, LOW_MARGIN
-from freqcache_hf.session import Session
+from freqcache_hf.session import Analysed, Session
 from freqcache_hf.step.plan import CurrentPlan, Prompt, ReusePlan, sourced
 from freqcache_hf.step.request import Request
 
@@ -118,15 +118,24 @@ class Planner:
         """Stage 3: the strategy's plan of the current view against the base's, without the
         reuses past the strategy's age bound or the depth bound, and each token's reuse age."""
         strategy = self.settings.strategy
-        tokens = strategy.plan(session.base_frame, prompt.frame)
-        tokens, ages = bound_reuse_age(tokens, session.base_ages, strategy.max_reuse_age)
+        analysed = self._analysed(session, prompt)
+        tokens, ages = bound_reuse_age(analysed.tokens, session.base_ages, strategy.max_reuse_age)
         max_depth = self.settings.cache.max_depth
         if max_depth is None:
-            return CurrentPlan(tokens, ages)
+            return CurrentPlan(tokens, ages, analysed)
         span = match.current
         allowed = reuse_allowed(session.origin[span.start : span.end], max_depth).to(tokens.source_index.device)
         keep = allowed[tokens.source_index.clamp(min=0).flatten()].view(tokens.reuse_mask.shape)
         if bool((tokens.reuse_mask & ~keep).any()):
             stats = {**tokens.stats, "too_deep": int((tokens.reuse_mask & ~keep).sum())}
             tokens = dataclasses.replace(tokens, reuse_mask=tokens.reuse_mask & keep, stats=stats)
-        return CurrentPlan(tokens, torch.where(tokens.reuse_mask.to(ages.device), ages, 0))
+        return CurrentPlan(tokens, torch.where(tokens.reuse_mask.to(ages.device), ages, 0), analysed)
+
+    def _analysed(self, session: Session, prompt: Prompt) -> Analysed:
+        """The strategy's plan of the current view against the base's; the pair the session's
+        last analysis was of (the same two pictures, the same strategy) is not analysed again."""
+        strategy = self.settings.strategy
+        key = (session.base_key, prompt.layout.images[-1].key, strategy)
+        if session.analysed is not None and session.analysed.key == key:
+            return session.analysed
+        return Analysed(key, strategy.plan(session.base_frame, prompt.frame))

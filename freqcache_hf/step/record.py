@@ -28,7 +28,7 @@ def step_record(session: Session, strategy: str, computed: Computed, latency_ms:
     images = image_records(layout, match, plan.tokens, computed.features.computed, session.depth)
     if plan.approximate is not None:
         count_blended(images, layout, plan.approximate, computed.prefilled.blended)
-    current = images[-1]
+    current, counts = images[-1], computed.decoded.counts
     return StepRecord(
         step=session.steps, session=session.name, strategy=strategy, n_tokens=layout.n_visual,
         n_reused=sum(record.n_reused for record in images),
@@ -37,7 +37,8 @@ def step_record(session: Session, strategy: str, computed: Computed, latency_ms:
         shift=current.shift, sim_freq=current.sim_freq, entropy=current.entropy, alpha=current.alpha,
         n_candidates=current.n_candidates, images=images, store_images=len(session.store),
         store_bytes=session.store.nbytes, latency_ms=latency_ms, prefill_flops=computed.flops,
-        answer_margin=computed.margin,
+        answer_margin=computed.margin, n_answer=len(computed.answer), decode_passes=counts.passes,
+        n_drafted=counts.drafted, n_accepted=counts.accepted,
     )  # fmt: skip
 
 

@@ -72,8 +72,7 @@ def check_generation(model: Any, kwargs: dict[str, Any], prompt_length: int) -> 
     cache implementation of Transformers' own, and answers longer than the model's positions.
     The effective settings are the stock method's: ``generation_config`` (or the model's) updated
     by the keyword arguments."""
-    config = copy.deepcopy(kwargs.get("generation_config") or model.generation_config)
-    config.update(**{name: value for name, value in kwargs.items() if hasattr(config, name)})
+    config = generation_settings(model, kwargs)
     stock = "load the model with cache_strategy='none' or call model.freqcache.stock_generate(...)"
     if kwargs.get("assistant_model") is not None or getattr(config, "prompt_lookup_num_tokens", None):
         raise FreqCacheError(f"FreqCache does not support assisted decoding; {stock}")
@@ -100,6 +99,25 @@ def check_generation(model: Any, kwargs: dict[str, Any], prompt_length: int) -> 
             f"a {prompt_length}-token prompt and {new_tokens} new tokens pass the model's {positions} positions "
             "(max_position_embeddings)"
         )
+
+
+def generation_settings(model: Any, kwargs: dict[str, Any]) -> Any:
+    """The call's effective ``GenerationConfig``, as the stock method makes it: ``generation_config``
+    (or the model's) updated by the keyword arguments."""
+    config = copy.deepcopy(kwargs.get("generation_config") or model.generation_config)
+    config.update(**{name: value for name, value in kwargs.items() if hasattr(config, name)})
+    return config
+
+
+def why_undrafted(model: Any, kwargs: dict[str, Any]) -> str | None:
+    """Why this call decodes without drafts, or None where it may draft: a draft is verified by
+    greedy agreement, and Transformers' assisted mode returns per-pass hidden states and
+    attentions, not stock's per-token ones."""
+    config = generation_settings(model, kwargs)
+    for name in ("do_sample", "output_hidden_states", "output_attentions"):
+        if getattr(config, name, False):
+            return f"{name}=True"
+    return None
 
 
 def check_streamer(kwargs: dict[str, Any], checks: CheckSettings | None) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -75,6 +76,12 @@ class Backend(ABC):
     @abstractmethod
     def generate_kwargs(self, cache: Any) -> dict[str, Any]:
         """The keyword arguments that hand ``cache`` to the stock ``generate``."""
+
+    def assisted_from_cache(self, model: torch.nn.Module) -> contextlib.AbstractContextManager[None]:
+        """A context in which the stock assisted decoding (a draft verified per pass) starts
+        from a cache that already holds the prompt but its last token: nothing to do unless the
+        line needs it."""
+        return contextlib.nullcontext()
 
     @abstractmethod
     def output_cache(self, output: Any) -> Any:

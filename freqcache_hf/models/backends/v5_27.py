@@ -4,6 +4,8 @@ takes ``mm_token_type_ids``; the rotary embedding applies the M-RoPE sections it
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -67,6 +69,25 @@ class Transformers527(Backend):
 
     def generate_kwargs(self, cache: Any) -> dict[str, Any]:
         return {"cache": cache}
+
+    @contextlib.contextmanager
+    def assisted_from_cache(self, model: torch.nn.Module) -> Iterator[None]:
+        # This line's assisted decoding feeds its first pass the whole prompt (only the plain
+        # decode's prefill slices off what the cache holds): the instance's input preparation
+        # slices the first pass as the later ones, for the enclosed call, and goes in ``finally``.
+        stock = type(model).prepare_inputs_for_generation
+
+        def prepare(input_ids: torch.Tensor, next_sequence_length: int | None = None, **kwargs: Any) -> Any:
+            cache = kwargs.get("cache")
+            if next_sequence_length is None and cache is not None and cache.get_seq_length() > 0:
+                next_sequence_length = input_ids.shape[1] - cache.get_seq_length()
+            return stock(model, input_ids, next_sequence_length=next_sequence_length, **kwargs)
+
+        model.prepare_inputs_for_generation = prepare
+        try:
+            yield
+        finally:
+            vars(model).pop("prepare_inputs_for_generation", None)
 
     def output_cache(self, output: Any) -> Any:
         return output.cache
