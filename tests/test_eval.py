@@ -20,11 +20,12 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, r
 EPISODE_FIELDS = {"type", "strategy", "split", "level", "index", "seed", "instruction", "two_step", "success", "spl",
                   "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "blended", "agreement",
                   "margin_fired", "step_ms", "stock_ms", "decisions", "path", "history", "first_change",
-                  "stage_ms"}  # fmt: skip
+                  "stage_ms", "decode"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
                   "current_reuse", "blended", "agreement", "margin_fired", "speedup", "delta_sr", "delta_sr_ci",
                   "mcnemar_p", "changed_episodes", "first_change_decision", "first_change_depth",
-                  "first_change_sources", "stock_ms", "step_ms", "stage_ms", "interrupted"}  # fmt: skip
+                  "first_change_sources", "stock_ms", "step_ms", "stage_ms", "tokens_per_pass",
+                  "accepted_share", "interrupted"}  # fmt: skip
 TIMINGS = {"step_ms", "stock_ms", "speedup", "stage_ms"}
 
 
@@ -61,6 +62,11 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, ren
     assert set(freqcache["stage_ms"]) == {"analysis", "vision", "checks", "prefill", "decode"}
     assert 0 < sum(freqcache["stage_ms"].values()) <= freqcache["step_ms"]
     assert all(e["stage_ms"] is None for e in episodes if e["strategy"] == "none")
+    # A decode never takes more passes than answer tokens, nor keeps more draft tokens than it drafted.
+    assert none["tokens_per_pass"] is None and freqcache["tokens_per_pass"] >= 1.0
+    for e in mine:
+        counts = e["decode"]
+        assert counts["decode_passes"] <= counts["n_answer"] and counts["n_accepted"] <= counts["n_drafted"]
     assert freqcache["mean_reuse"] > 0.0  # the second step onwards reuses the last frame
     assert none["margin_fired"] == freqcache["margin_fired"] == 0.0  # the check is off
     low, high = freqcache["delta_sr_ci"]
