@@ -3,8 +3,9 @@
 Each step computes the stock (full) reference once — it is also the ``none`` strategy's timed run
 — then every other strategy from its own session on the same model (one controller each, see
 ``freqcache_hf.make_controller``), interleaved. Fidelity is measured against
-the reference: KL divergence of the first generated token's distribution, agreement of the
-generated tokens, cosine of the last prompt token's final hidden state. The prefill FLOPs of
+the reference: KL divergence of the first generated token's distribution and agreement of the
+generated tokens (no hidden states are asked for: a call that asks for them decodes undrafted),
+and each strategy's tokens decoded per decode pass. The prefill FLOPs of
 each strategy are counted (torch's FLOP counter) on a replay of the first ``flops_steps`` steps
 (all by default), outside the timed runs.
 """
@@ -187,7 +188,7 @@ def one_step(bench: Prepared, step: int) -> tuple[list[dict[str, Any]], dict[tup
     n_answer = int(reference.sequences.shape[1] - prompt_length)
     rows = [{"strategy": NO_STRATEGY, "step": step, "frame": bench.frames[step], "n_tokens": n_tokens, "n_reused": 0,
              "reuse_ratio": 0.0, "n_recomputed": None, "flushed": False, "analysis_ms": 0.0,
-             "n_answer": n_answer, "decode_passes": n_answer, "n_drafted": 0, "n_accepted": 0,
+             "n_answer": n_answer, "n_decoded": n_answer, "decode_passes": n_answer, "n_drafted": 0, "n_accepted": 0,
              **fidelity(reference, reference, prompt_length)}]  # fmt: skip
     for name, controller in bench.controllers.items():
         output, latency[name, step] = timed_call(lambda c=controller: c.generate(**inputs, **bench.gen), device)
@@ -196,7 +197,8 @@ def one_step(bench: Prepared, step: int) -> tuple[list[dict[str, Any]], dict[tup
             "strategy": name, "step": step, "frame": bench.frames[step], "n_tokens": record.n_tokens,
             "n_reused": record.n_reused, "reuse_ratio": record.reuse_ratio, "n_recomputed": record.n_recomputed,
             "flushed": record.flushed, "analysis_ms": record.latency_ms["analysis"], "n_answer": record.n_answer,
-            "decode_passes": record.decode_passes, "n_drafted": record.n_drafted, "n_accepted": record.n_accepted,
+            "n_decoded": record.n_decoded, "decode_passes": record.decode_passes, "n_drafted": record.n_drafted,
+            "n_accepted": record.n_accepted,
             **fidelity(reference, output, prompt_length),
         })  # fmt: skip
     return rows, latency
@@ -260,7 +262,7 @@ def summarise_bench(
             "kl_max": max(r["kl"] for r in mine),
             "token_agreement": statistics.mean(r["agreement"] for r in mine),
             "analysis_ms": statistics.median(r["analysis_ms"] for r in mine),
-            "tokens_per_pass": sum(r["n_answer"] for r in mine) / max(1, sum(r["decode_passes"] for r in mine)),
+            "tokens_per_pass": sum(r["n_decoded"] for r in mine) / max(1, sum(r["decode_passes"] for r in mine)),
             "flushes": sum(1 for r in mine if r["flushed"]),
         }
     return summary
@@ -299,7 +301,7 @@ def print_bench(results: dict[str, Any], out_dir: Path | None) -> None:
     cut = " (interrupted)" if results["interrupted"] else ""
     print(f"freqcache bench: {plural(results['steps'], 'step')}{cut}, {means_caption(results)}")
     print(f"({SPEEDUP_NOTE}, median over the steps; FLOPs: prefill FLOPs ÷ full compute's; analysis: ms; "
-          "tok/pass: answer tokens per decode pass, above 1 where drafts were kept)")  # fmt: skip
+          "tok/pass: tokens decoded per decode pass, above 1 where drafts were kept)")  # fmt: skip
     print(" ".join(f"{name:>10}" if k else f"{name:<22}" for k, name in enumerate(columns)))
     for name, values in results["strategies"].items():
         flops = values["prefill_flops_ratio"]

@@ -280,7 +280,7 @@ def print_table(summaries: list[dict[str, Any]], options: EvalOptions, out: IO[s
 def print_stages(summaries: list[dict[str, Any]], out: IO[str]) -> None:
     """Each strategy's System-2 time per decision by section, beside stock's on the same prompts:
     where a strategy's own work goes (``other``: its bookkeeping after the decode), and its
-    decode's answer tokens per forward pass (drafting: more than 1) with the draft tokens' share
+    decode's tokens per forward pass (drafting: more than 1) with the draft tokens' share
     it accepted."""
     from rich.console import Console
     from rich.table import Table

@@ -276,7 +276,7 @@ def _as_image(frame: Any) -> Image.Image:
     return Image.fromarray(array)
 
 
-DECODE_FIELDS = ("n_answer", "decode_passes", "n_drafted", "n_accepted")  # step record fields, summed
+DECODE_FIELDS = ("n_answer", "n_decoded", "decode_passes", "n_drafted", "n_accepted")  # step record fields, summed
 
 
 def summarise(records: list[dict[str, Any]], strategy: str, interrupted: bool = False) -> dict[str, Any]:

@@ -142,7 +142,7 @@ def print_summary(summary: dict[str, Any], random_weights: bool, out: IO[str]) -
     if decode:
         passes = plural(decode["decode_passes"], "pass", "passes")
         write(
-            f"decode: {plural(decode['n_answer'], 'answer token')} in {passes}; "
+            f"decode: {plural(decode['n_decoded'], 'token')} in {passes}; "
             f"{decode['n_accepted']} of {decode['n_drafted']} draft tokens kept"
         )
     if "compare" in summary and random_weights:

@@ -47,16 +47,18 @@ class Drafts:
 
 @dataclass
 class DraftCounts:
-    """One decode's drafting: draft tokens offered, of them accepted, and the forward passes
-    (each verifies one draft, or none; the first also computes the prompt's last token).
-    Undrafted, an answer of ``n`` tokens takes ``n`` passes."""
+    """One decode's drafting: draft tokens offered, of them accepted, the forward passes (each
+    verifies one draft, or none; the first also computes the prompt's last token) and the
+    tokens decoded. Undrafted, an answer of ``n`` tokens takes ``n`` passes."""
 
     drafted: int = 0
     accepted: int = 0
     passes: int = 0
+    tokens: int = 0
 
     def __add__(self, other: DraftCounts) -> DraftCounts:
-        return DraftCounts(self.drafted + other.drafted, self.accepted + other.accepted, self.passes + other.passes)
+        return DraftCounts(self.drafted + other.drafted, self.accepted + other.accepted, self.passes + other.passes,
+                           self.tokens + other.tokens)  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -96,6 +96,8 @@ class StepRecord:
         n_answer: the answer's tokens.
         decode_passes: the decode's forward passes (the first computes the prompt's last token
             too); undrafted, one per answer token; after a margin check's fallback, both decodes'.
+        n_decoded: the tokens those passes decoded (``n_answer``; after a fallback, both
+            decodes' answers): ``n_decoded / decode_passes`` is 1 undrafted.
         n_drafted, n_accepted: draft tokens the decode verified (the cache setting
             ``draft_tokens``), and of them the ones it kept.
     """
@@ -124,6 +126,7 @@ class StepRecord:
     answer_margin: float | None = None
     n_answer: int | None = None
     decode_passes: int | None = None
+    n_decoded: int | None = None
     n_drafted: int = 0
     n_accepted: int = 0
 

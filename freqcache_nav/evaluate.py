@@ -22,7 +22,8 @@ from typing import TYPE_CHECKING, Any
 
 from freqcache_hf.names import NO_STRATEGY
 
-DECODE_COUNTS = ("n_answer", "decode_passes", "n_drafted", "n_accepted")  # step record fields, summed per episode
+# Step record fields, summed per episode.
+DECODE_COUNTS = ("n_answer", "n_decoded", "decode_passes", "n_drafted", "n_accepted")
 
 if TYPE_CHECKING:
     from freqcache_hf.config import Settings
@@ -127,12 +128,12 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         reading, ms = timed_call(lambda: answer(generate, inputs), device)
         if controller is None:
             steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "blended": 0.0, "agree": 1.0,
-                          "fired": 0.0})  # fmt: skip
+                          "fired": 0.0, "sighting": reading.sighting})  # fmt: skip
             return pilot.act(reading, state.frames[-1])
         stock_reading, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
         record = controller.last_step
         steps.append({"ms": ms, "stock_ms": stock_ms, "agree": float(reading.sighting == stock_reading.sighting),
-                      **decision_figures(record)})  # fmt: skip
+                      "sighting": reading.sighting, **decision_figures(record)})  # fmt: skip
         if reading.sighting != stock_reading.sighting and not first_change:
             first_change.update(where_changed(record, len(steps) - 1))
         return pilot.act(reading, state.frames[-1])
@@ -147,6 +148,7 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         "steps": metrics["steps"], "stopped": trajectory.stopped, **decision_means(steps, controller is not None),
         "path": [[round(x, 4), round(z, 4)] for x, z, _ in trajectory.poses],
         "history": system2.history, "first_change": first_change or None,
+        "answers": [step["sighting"] for step in steps],  # each decision's sighting: [row, column] or null
     }  # fmt: skip
 
 
@@ -265,13 +267,14 @@ def stage_means(rows: list[dict[str, Any]], decisions: int) -> dict[str, float] 
 
 
 def decode_summary(rows: list[dict[str, Any]]) -> dict[str, float | None]:
-    """A strategy's decode over its decisions: answer tokens per forward pass (1 undrafted) and
+    """A strategy's decode over its decisions: tokens decoded per forward pass (1 undrafted,
+    the margin check's second decodes included) and
     the share of draft tokens it accepted; None for ``none`` and for records older than the counts."""
     if not rows or any(r.get("decode") is None for r in rows):
         return {"tokens_per_pass": None, "accepted_share": None}
     total = {name: sum(r["decode"][name] for r in rows) for name in DECODE_COUNTS}
     drafted = total["n_drafted"]
-    return {"tokens_per_pass": total["n_answer"] / total["decode_passes"],
+    return {"tokens_per_pass": total["n_decoded"] / total["decode_passes"],
             "accepted_share": total["n_accepted"] / drafted if drafted else None}  # fmt: skip
 
 

@@ -225,6 +225,9 @@ def test_drafting_under_a_firing_margin_check_returns_full_computes_answer(tiny_
         assert torch.equal(out, stock.generate(**image_inputs(processor, frames.image(index)), **kwargs(0, None)))
     fired = [record for _, record in drafted if "low margin" in record.recomputed]
     assert fired and all(record.decode_passes >= 2 for record in fired)  # both decodes counted
+    assert all(record.n_decoded == 2 * record.n_answer for record in fired)
+    undrafted_fired = [record for _, record in undrafted if "low margin" in record.recomputed]
+    assert all(record.decode_passes == record.n_decoded for record in undrafted_fired)  # one token a pass
     assert any(record.n_accepted for record in fired)  # the second decode drafts from the first's answer
 
 

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("miniworld") is None, r
 EPISODE_FIELDS = {"type", "strategy", "split", "level", "index", "seed", "instruction", "two_step", "success", "spl",
                   "ne", "os", "steps", "stopped", "mean_reuse", "current_reuse", "blended", "agreement",
                   "margin_fired", "step_ms", "stock_ms", "decisions", "path", "history", "first_change",
-                  "stage_ms", "decode"}  # fmt: skip
+                  "stage_ms", "decode", "answers"}  # fmt: skip
 SUMMARY_FIELDS = {"type", "strategy", "episodes", "sr", "spl", "ne", "os", "sr_single", "sr_two_step", "mean_reuse",
                   "current_reuse", "blended", "agreement", "margin_fired", "speedup", "delta_sr", "delta_sr_ci",
                   "mcnemar_p", "changed_episodes", "first_change_decision", "first_change_depth",
@@ -48,6 +48,7 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, ren
     assert all(set(r) == EPISODE_FIELDS for r in episodes) and all(set(r) == SUMMARY_FIELDS for r in summaries)
     for r in episodes:
         assert r["split"] == "val" and 1 <= r["decisions"] <= 3 and len(r["path"]) == r["steps"] + 1
+        assert len(r["answers"]) == r["decisions"]
         assert 0.0 <= r["mean_reuse"] <= 1.0 and 0.0 <= r["current_reuse"] <= 1.0 and 0.0 <= r["agreement"] <= 1.0
     none, freqcache = summaries
     assert none["strategy"] == "none" and none["mean_reuse"] == 0.0 and none["delta_sr"] == 0.0
@@ -66,7 +67,7 @@ def test_eval_writes_episode_and_summary_records(policy_model_dir, tmp_path, ren
     assert none["tokens_per_pass"] is None and freqcache["tokens_per_pass"] >= 1.0
     for e in mine:
         counts = e["decode"]
-        assert counts["decode_passes"] <= counts["n_answer"] and counts["n_accepted"] <= counts["n_drafted"]
+        assert counts["decode_passes"] <= counts["n_decoded"] and counts["n_accepted"] <= counts["n_drafted"]
     assert freqcache["mean_reuse"] > 0.0  # the second step onwards reuses the last frame
     assert none["margin_fired"] == freqcache["margin_fired"] == 0.0  # the check is off
     low, high = freqcache["delta_sr_ci"]
@@ -252,7 +253,7 @@ def test_bench_and_eval_print_the_same_speedup(fake_eval, runner):
 
     # Stock 100 ms, strategy 50 ms: both say 2.00x under "speedup", and so does their JSON.
     rows = [{"strategy": name, "step": step, "latency_ms": ms, "reuse_ratio": 0.0, "kl": 0.0, "agreement": 1.0,
-             "analysis_ms": 0.0, "flushed": False, "n_answer": 2, "decode_passes": 2}
+             "analysis_ms": 0.0, "flushed": False, "n_decoded": 2, "decode_passes": 2}
             for step in range(3) for name, ms in (("none", 100.0), ("freqcache", 50.0))]  # fmt: skip
     bench = summarise_bench(["none", "freqcache"], rows, {"none": 1.0, "freqcache": 0.5})["strategies"]
     eval_summary = {s["strategy"]: s for s in summarise(fake_episodes(50.0, 100.0), ["none", "freqcache"])}

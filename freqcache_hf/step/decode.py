@@ -10,6 +10,7 @@ own processors, for the verifier (:mod:`freqcache_hf.step.verify`).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -81,4 +82,5 @@ def decode(
     n_answer = sequences.shape[1] - input_ids.shape[1]
     scores = first.along(sequences[0]) if first else []
     margin = min(answer_margin(s) for s in scores) if scores else None
-    return Decoded(output, cache, margin, counts or DraftCounts(passes=n_answer))
+    counts = dataclasses.replace(counts, tokens=n_answer) if counts else DraftCounts(passes=n_answer, tokens=n_answer)
+    return Decoded(output, cache, margin, counts)

@@ -38,7 +38,7 @@ def step_record(session: Session, strategy: str, computed: Computed, latency_ms:
         n_candidates=current.n_candidates, images=images, store_images=len(session.store),
         store_bytes=session.store.nbytes, latency_ms=latency_ms, prefill_flops=computed.flops,
         answer_margin=computed.margin, n_answer=len(computed.answer), decode_passes=counts.passes,
-        n_drafted=counts.drafted, n_accepted=counts.accepted,
+        n_decoded=counts.tokens, n_drafted=counts.drafted, n_accepted=counts.accepted,
     )  # fmt: skip
 
 
