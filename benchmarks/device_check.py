@@ -75,7 +75,7 @@ class Row:
     drafted: int
     accepted: int
     passes: int
-    answer_tokens: int
+    decoded: int
     drafted_equals_undrafted: bool
     freqcache_equals_stock: bool
 
@@ -125,7 +125,7 @@ def row_of(step: int, ran: dict, prompt_length: int) -> Row:
     return Row(step, total, prefill, decode,
                {"freqcache": plain_record.reuse_ratio, "drafting": drafted_record.reuse_ratio},
                drafted_record.n_drafted, drafted_record.n_accepted, drafted_record.decode_passes,
-               drafted_record.n_answer, torch.equal(plain, drafted),
+               drafted_record.n_decoded, torch.equal(plain, drafted),
                plain.shape == stock.shape and torch.equal(plain, stock))  # fmt: skip
 
 
@@ -142,7 +142,7 @@ def summarise(rows: list[Row]) -> dict[str, Any]:
             summary[arm]["speedup"] = median(r.total_ms["stock"] / r.total_ms[arm] for r in rows)
     drafted = sum(r.drafted for r in rows)
     summary["drafting"].update(
-        tokens_per_pass=sum(r.answer_tokens for r in rows) / max(1, sum(r.passes for r in rows)),
+        tokens_per_pass=sum(r.decoded for r in rows) / max(1, sum(r.passes for r in rows)),
         accepted_share=sum(r.accepted for r in rows) / drafted if drafted else None,
     )
     summary["drafted_equals_undrafted"] = sum(r.drafted_equals_undrafted for r in rows) / len(rows)
@@ -161,7 +161,7 @@ def print_summary(summary: dict[str, Any]) -> None:
               f"{reuse:>6} {speedup:>8}")  # fmt: skip
     drafting = summary["drafting"]
     share = drafting["accepted_share"]
-    print(f"  drafting: {drafting['tokens_per_pass']:.2f} answer tokens per decode pass, "
+    print(f"  drafting: {drafting['tokens_per_pass']:.2f} tokens decoded per pass, "
           f"{'no drafts' if share is None else f'{share:.2f} of draft tokens kept'}; drafted answer = undrafted "
           f"on {summary['drafted_equals_undrafted']:.2f} of prompts; FreqCache = stock on "
           f"{summary['freqcache_equals_stock']:.2f}")  # fmt: skip
@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "freqcache": make_controller(model, Settings.parse("freqcache", {**off, "draft_tokens": 0}), folder),
             "drafting": make_controller(model, Settings.parse("freqcache", {**off, "draft_tokens": args.draft_tokens}),
                                         folder)}  # fmt: skip
-    machine = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor(),
+    machine = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or platform.machine(),
                "shape": args.shape, "dtype": str(dtype), "attention": attention, "torch": torch.__version__,
                "transformers": transformers.__version__,
                "parameters": sum(p.numel() for p in model.parameters())}  # fmt: skip
