@@ -191,7 +191,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "freqcache": make_controller(model, Settings.parse("freqcache", {**off, "draft_tokens": 0}), folder),
             "drafting": make_controller(model, Settings.parse("freqcache", {**off, "draft_tokens": args.draft_tokens}),
                                         folder)}  # fmt: skip
-    machine = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or platform.machine(),
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or platform.machine()
+    machine = {"device": name,
                "shape": args.shape, "dtype": str(dtype), "attention": attention, "torch": torch.__version__,
                "transformers": transformers.__version__,
                "parameters": sum(p.numel() for p in model.parameters())}  # fmt: skip
