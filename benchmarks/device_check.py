@@ -48,15 +48,17 @@ from freqcache_hf.timing import timed_call
 INSTRUCTION = "Walk along the corridor, pass the sofa on your left and stop at the coffee machine in the kitchen."
 _VISION = {"depth": 32, "hidden_size": 1280, "intermediate_size": 3420, "num_heads": 16,
            "fullatt_block_indexes": [7, 15, 23, 31], "window_size": 112}  # fmt: skip
+_TEXT = {"rope_theta": 1000000.0, "max_position_embeddings": 128000}
 # The published configs' sizes (Qwen/Qwen2.5-VL-7B-Instruct, -3B-Instruct); "tiny" for the CPU test.
 SHAPES: dict[str, dict[str, Any]] = {
     "7b": {"text": {"hidden_size": 3584, "intermediate_size": 18944, "num_hidden_layers": 28,
                     "num_attention_heads": 28, "num_key_value_heads": 4, "vocab_size": 152064,
-                    "rope_scaling": {"type": "mrope", "mrope_section": [16, 24, 24]}},
+                    "rope_scaling": {"type": "mrope", "mrope_section": [16, 24, 24]}, **_TEXT},
            "vision": _VISION},
     "3b": {"text": {"hidden_size": 2048, "intermediate_size": 11008, "num_hidden_layers": 36,
                     "num_attention_heads": 16, "num_key_value_heads": 2, "vocab_size": 151936,
-                    "rope_scaling": {"type": "mrope", "mrope_section": [16, 24, 24]}},
+                    "rope_scaling": {"type": "mrope", "mrope_section": [16, 24, 24]}, **_TEXT,
+                    "tie_word_embeddings": True},
            "vision": _VISION},
     "tiny": {"text": {}, "vision": {}},
 }  # fmt: skip
