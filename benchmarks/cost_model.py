@@ -5,9 +5,10 @@
     System-2 time = prefill of the recomputed positions + decode passes x a pass's time
                     + FreqCache's own work  (+ the margin check's second step where it fires)
 
-Stock prefills every prompt position and decodes one pass per answer token. FreqCache
-prefills only the positions it recomputes (``N - reuse x V``: prompt positions less the
-reused visual tokens) and, drafting, decodes in fewer passes; a verify pass over a few tokens
+Stock prefills every prompt position, which gives the first answer token, and decodes one
+pass for each further token. FreqCache prefills only the positions it recomputes (``N - reuse
+x V``: prompt positions less the reused visual tokens) but the last, whose pass gives the first
+token: ``n`` passes for ``n`` tokens undrafted (one more than stock), fewer drafting; a verify pass over a few tokens
 is costed as one decode token (batch 1 on a GPU is memory-bound: each pass reads the weights
 once; ``benchmarks/device_check.py`` measures it). Where the margin check fires (a share of the
 decisions) the step is computed again: a second prefill, costed as the whole prompt's (an
@@ -18,8 +19,8 @@ Device figures are per-token prefill and decode times published for a device (th
 figures: TensorRT-Edge-LLM's InternVLA-N1 recipe, its PR #193: FP8 1,024 tokens in 90.6 ms,
 32.8 ms a token; NVFP4 75.4 ms, 20.3 ms). The loop's inputs default to InternNav's loop at 8
 history frames (1,870 prompt positions, 1,764 of them visual at 384x384) and to the judged run's
-measurements; ``--eval`` reads reuse, the margin check's share, the harness's passes per answer
-and how often an answer repeats the previous one from an ``freqcache eval --json`` file. Passes
+measurements; ``--eval`` reads reuse, the margin check's share and how often an answer repeats
+the previous one from an ``freqcache eval --json`` file. Passes
 for an ``--answer-tokens`` answer are estimated from that repeat rate: a repeated answer in one
 pass, another in ``1 + n/2`` (its first half drafted right, the rest one at a time). Every
 figure it prints is an estimate.
@@ -70,10 +71,10 @@ class Loop:
 
 def system2_ms(loop: Loop, prefill_ms: float, decode_ms: float, drafting: bool) -> dict[str, float]:
     """Stock's and FreqCache's expected ms per call on one device."""
-    stock = loop.positions * prefill_ms + loop.answer_tokens * decode_ms
+    stock = loop.positions * prefill_ms + (loop.answer_tokens - 1) * decode_ms  # the prefill gives the first token
     recomputed = loop.positions - loop.reuse * loop.visual
     passes = loop.drafted_passes() if drafting else loop.answer_tokens
-    again = loop.positions * prefill_ms + (1 if drafting else loop.answer_tokens) * decode_ms
+    again = loop.positions * prefill_ms + (1 if drafting else loop.answer_tokens - 1) * decode_ms
     ours = recomputed * prefill_ms + passes * decode_ms + loop.own_ms + loop.fired * again
     return {"stock": stock, "freqcache": ours, "speedup": stock / ours, "passes": passes}
 
@@ -98,6 +99,7 @@ def from_eval(path: Path, strategy: str, loop: Loop) -> Loop:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Print the inputs and each device's expected ms and speed-up, undrafted and drafted."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--eval", type=Path, default=None, help="an `freqcache eval --json` file to read inputs from")
     parser.add_argument("--strategy", default="freqcache")

@@ -4,18 +4,23 @@
                                       [--max-new-tokens 128] [--out DIR]
 
 A random model of the published Qwen2.5-VL-7B-Instruct (or 3B) sizes, in bf16 on CUDA
-(FlashAttention-2 where ``flash_attn`` imports, else SDPA; float32 on a CPU), on InternNav's
+(FlashAttention-2 where Transformers finds it usable, else SDPA; float32 on a CPU), on InternNav's
 loop: its System-2 prompt (``freqcache_hf.prompts.InternNavPrompts``) with up to ``--history``
 history frames, the office walk at 384x384, greedy answers of ``--max-new-tokens`` tokens
 (random weights seldom stop early). The first ``--history`` frames fill the history untimed
 (no model call), so every timed prompt holds the full history. Three arms run one after the
 other on each prompt, on the same weights: stock ``generate``, FreqCache undrafted
 (``draft_tokens=0``) and FreqCache with drafting (``draft_tokens`` as given); the margin check is
-off (random weights tie on nearly every token). Stock's prefill is timed as ``generate`` of one
-token; its decode is the rest.
+off (random weights tie on nearly every token). Each arm's time splits in two: before its decode
+and its decode. Stock's first part is ``generate`` of one token (vision tower, prefill and the
+first token: the prefill gives it), its decode the rest (one pass a further token). FreqCache's
+first part is all but its recorded decode (analysis, the vision tower on new images, checks, the
+prefill of what it recomputes), its decode a pass per token from the last prompt token's on
+(undrafted), fewer drafting; so ms per decode pass compare between the arms.
 
 Prints one line per step and, over steps 1.. (step 0 computes everything in every arm), the
-median prefill and decode ms per arm, mean reuse, tokens per decode pass and the share of
+median ms before the decode and of the decode per arm, the decode's ms per pass, mean reuse,
+tokens per decode pass and the share of
 draft tokens kept, the median speed-up against stock, and how often the drafted answer equals
 the undrafted one (exact in float32; in bf16 a verify pass of several tokens may round
 differently from one token at a time). With ``--out DIR`` it writes ``device_check.json``.
@@ -25,7 +30,6 @@ differently from one token at a time). With ``--out DIR`` it writes ``device_che
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import platform
 import statistics
@@ -37,6 +41,7 @@ from typing import Any
 import torch
 import transformers
 from transformers import AutoProcessor, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+from transformers.utils import is_flash_attn_2_available
 
 from freqcache_hf import Settings, make_controller
 from freqcache_hf.checkpoints import save_tiny_model
@@ -67,16 +72,17 @@ ARMS = ("stock", "freqcache", "drafting")
 
 @dataclass
 class Row:
-    """One timed prompt: each arm's wall-clock, prefill and decode ms, and FreqCache's counts."""
+    """One timed prompt: each arm's wall-clock, ms before its decode and of it, its decode
+    passes, and FreqCache's counts (``drafted``, ``accepted``, ``decoded``: the drafting arm's)."""
 
     step: int
     total_ms: dict[str, float]
-    prefill_ms: dict[str, float]
+    before_decode_ms: dict[str, float]
     decode_ms: dict[str, float]
     reuse: dict[str, float]
     drafted: int
     accepted: int
-    passes: int
+    passes: dict[str, int]
     decoded: int
     drafted_equals_undrafted: bool
     freqcache_equals_stock: bool
@@ -93,7 +99,7 @@ def build_model(shape: str, device: torch.device, dtype: torch.dtype) -> tuple[A
     config.update(SHAPES[shape]["text"])
     config["vision_config"].update(SHAPES[shape]["vision"], out_hidden_size=config["hidden_size"])
     config_path.write_text(json.dumps(config, indent=2))
-    flash = device.type == "cuda" and importlib.util.find_spec("flash_attn") is not None
+    flash = device.type == "cuda" and is_flash_attn_2_available()
     attention = "flash_attention_2" if flash else "sdpa"
     torch.manual_seed(0)
     with torch.device(device):
@@ -117,17 +123,17 @@ def run_prompt(arms: dict[str, Any], inputs: Any, generation: dict[str, Any], de
 
 
 def row_of(step: int, ran: dict, prompt_length: int) -> Row:
+    """The figures of one prompt's three calls (``run_prompt``'s result)."""
     stock, plain, drafted = (out[0, prompt_length:] for out in ran["outputs"])
-    plain_record, drafted_record = ran["records"]
+    records = dict(zip(ARMS[1:], ran["records"], strict=True))
     total = dict(zip(ARMS, ran["total"], strict=True))
-    prefill = {"stock": ran["stock_prefill"], "freqcache": plain_record.latency_ms["prefill"],
-               "drafting": drafted_record.latency_ms["prefill"]}  # fmt: skip
-    decode = {"stock": total["stock"] - ran["stock_prefill"], "freqcache": plain_record.latency_ms["decode"],
-              "drafting": drafted_record.latency_ms["decode"]}  # fmt: skip
-    return Row(step, total, prefill, decode,
-               {"freqcache": plain_record.reuse_ratio, "drafting": drafted_record.reuse_ratio},
-               drafted_record.n_drafted, drafted_record.n_accepted, drafted_record.decode_passes,
-               drafted_record.n_decoded, torch.equal(plain, drafted),
+    decode = {"stock": total["stock"] - ran["stock_prefill"],
+              **{arm: record.latency_ms["decode"] for arm, record in records.items()}}  # fmt: skip
+    before = {arm: total[arm] - decode[arm] for arm in ARMS}
+    passes = {"stock": max(0, len(stock) - 1), **{arm: record.decode_passes for arm, record in records.items()}}
+    drafting = records["drafting"]
+    return Row(step, total, before, decode, {arm: record.reuse_ratio for arm, record in records.items()},
+               drafting.n_drafted, drafting.n_accepted, passes, drafting.n_decoded, torch.equal(plain, drafted),
                plain.shape == stock.shape and torch.equal(plain, stock))  # fmt: skip
 
 
@@ -136,15 +142,17 @@ def summarise(rows: list[Row]) -> dict[str, Any]:
     median = statistics.median
     summary: dict[str, Any] = {"steps": len(rows)}
     for arm in ARMS:
+        passes = sum(r.passes[arm] for r in rows)
         summary[arm] = {"total_ms": median(r.total_ms[arm] for r in rows),
-                        "prefill_ms": median(r.prefill_ms[arm] for r in rows),
-                        "decode_ms": median(r.decode_ms[arm] for r in rows)}  # fmt: skip
+                        "before_decode_ms": median(r.before_decode_ms[arm] for r in rows),
+                        "decode_ms": median(r.decode_ms[arm] for r in rows),
+                        "ms_per_pass": sum(r.decode_ms[arm] for r in rows) / passes if passes else None}  # fmt: skip
         if arm != "stock":
             summary[arm]["reuse"] = statistics.mean(r.reuse[arm] for r in rows)
             summary[arm]["speedup"] = median(r.total_ms["stock"] / r.total_ms[arm] for r in rows)
     drafted = sum(r.drafted for r in rows)
     summary["drafting"].update(
-        tokens_per_pass=sum(r.decoded for r in rows) / max(1, sum(r.passes for r in rows)),
+        tokens_per_pass=sum(r.decoded for r in rows) / max(1, sum(r.passes["drafting"] for r in rows)),
         accepted_share=sum(r.accepted for r in rows) / drafted if drafted else None,
     )
     summary["drafted_equals_undrafted"] = sum(r.drafted_equals_undrafted for r in rows) / len(rows)
@@ -153,14 +161,17 @@ def summarise(rows: list[Row]) -> dict[str, Any]:
 
 
 def print_summary(summary: dict[str, Any]) -> None:
-    print(f"\nover steps 1.. ({summary['steps']} prompts), medians:")
-    print(f"  {'arm':<10} {'total ms':>9} {'prefill':>8} {'decode':>8} {'reuse':>6} {'speed-up':>8}")
+    """The summary's table (medians over the prompts) and the drafting line."""
+    print(f"\nover steps 1.. ({summary['steps']} prompts), medians; ms/pass: decode ms over the decode's passes:")
+    columns = (("total ms", 9), ("before decode", 13), ("decode", 8), ("ms/pass", 8), ("reuse", 6), ("speed-up", 8))
+    print(f"  {'arm':<10} " + " ".join(f"{name:>{width}}" for name, width in columns))
     for arm in ARMS:
         figures = summary[arm]
         reuse = "-" if arm == "stock" else f"{figures['reuse']:.3f}"
         speedup = "-" if arm == "stock" else f"{figures['speedup']:.2f}x"
-        print(f"  {arm:<10} {figures['total_ms']:9.1f} {figures['prefill_ms']:8.1f} {figures['decode_ms']:8.1f} "
-              f"{reuse:>6} {speedup:>8}")  # fmt: skip
+        per_pass = "-" if figures["ms_per_pass"] is None else f"{figures['ms_per_pass']:.1f}"
+        print(f"  {arm:<10} {figures['total_ms']:9.1f} {figures['before_decode_ms']:13.1f} {figures['decode_ms']:8.1f} "
+              f"{per_pass:>8} {reuse:>6} {speedup:>8}")  # fmt: skip
     drafting = summary["drafting"]
     share = drafting["accepted_share"]
     print(f"  drafting: {drafting['tokens_per_pass']:.2f} tokens decoded per pass, "
@@ -170,6 +181,7 @@ def print_summary(summary: dict[str, Any]) -> None:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line's options (``--help``)."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shape", choices=sorted(SHAPES), default="7b")
     parser.add_argument("--steps", type=int, default=20, help="timed prompts, each with the full history")
@@ -183,6 +195,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Build the model, run the three arms on every prompt, print and return the figures."""
     args = parse_args(argv)
     device = torch.device(args.device)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
@@ -230,7 +243,7 @@ def timed_steps(arms: dict[str, Any], processor: Any, prompts: InternNavPrompts,
         rows.append(row)
         kept = f"{row.accepted}/{row.drafted}"
         print(f"{step:>4} {row.reuse['freqcache']:6.3f} {row.total_ms['stock']:9.1f} {row.total_ms['freqcache']:8.1f} "
-              f"{row.total_ms['drafting']:8.1f} {kept:>12} {row.passes:>6}", flush=True)  # fmt: skip
+              f"{row.total_ms['drafting']:8.1f} {kept:>12} {row.passes['drafting']:>6}", flush=True)  # fmt: skip
     return rows
 
 

@@ -270,7 +270,7 @@ def decode_summary(rows: list[dict[str, Any]]) -> dict[str, float | None]:
     """A strategy's decode over its decisions: tokens decoded per forward pass (1 undrafted,
     the margin check's second decodes included) and
     the share of draft tokens it accepted; None for ``none`` and for records older than the counts."""
-    if not rows or any(r.get("decode") is None for r in rows):
+    if not rows or any(r.get("decode") is None or "n_decoded" not in r["decode"] for r in rows):
         return {"tokens_per_pass": None, "accepted_share": None}
     total = {name: sum(r["decode"][name] for r in rows) for name in DECODE_COUNTS}
     drafted = total["n_drafted"]

@@ -1,5 +1,6 @@
 """docs/cost-model.md's estimates are what ``benchmarks/cost_model.py`` prints, and its formula
-holds its edge cases: nothing reused, nothing drafted and no own work is stock's time."""
+holds its edge cases: nothing reused, nothing drafted and no own work is stock's time and one
+pass; every answer repeated is one pass."""
 
 import importlib.util
 import sys
@@ -28,9 +29,10 @@ def test_the_docs_show_what_the_model_prints(cost_model, argv, capsys):
         assert line in page, line
 
 
-def test_nothing_saved_is_stocks_time(cost_model):
+def test_nothing_saved_is_stocks_time_and_one_pass(cost_model):
+    # Nothing reused, nothing drafted: stock's prefill, and a pass more (the last prompt token's).
     loop = replace(cost_model.Loop(), reuse=0.0, fired=0.0, own_ms=0.0)
     plain = cost_model.system2_ms(loop, 0.1, 30.0, drafting=False)
-    assert plain["freqcache"] == pytest.approx(plain["stock"]) and plain["speedup"] == pytest.approx(1.0)
+    assert plain["freqcache"] == pytest.approx(plain["stock"] + 30.0)
     always = replace(loop, repeat=1.0)  # every answer repeats: one pass
     assert cost_model.system2_ms(always, 0.1, 30.0, drafting=True)["passes"] == pytest.approx(1.0)

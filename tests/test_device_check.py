@@ -30,7 +30,12 @@ def test_the_device_check_runs_on_a_tiny_config(device_check, tmp_path, capsys):
     assert rows[0]["freqcache_equals_stock"]  # nothing to reuse yet: stock's own computation
     assert all(row["drafted_equals_undrafted"] for row in rows)  # float32: token for token
     assert all(0 < row["reuse"]["freqcache"] == row["reuse"]["drafting"] for row in rows[1:])
-    assert all(row["passes"] <= row["decoded"] and row["accepted"] <= row["drafted"] for row in rows)
+    assert all(row["passes"]["drafting"] <= row["decoded"] == row["passes"]["freqcache"] for row in rows)
+    assert all(row["accepted"] <= row["drafted"] for row in rows)
+    assert all(row["passes"]["stock"] == row["decoded"] - 1 for row in rows)  # its prefill gives the first token
+    for arm in ("stock", "freqcache", "drafting"):
+        figures = summary[arm]
+        assert figures["ms_per_pass"] > 0 and figures["before_decode_ms"] > 0
     assert summary["drafting"]["tokens_per_pass"] >= 1.0
     assert result["machine"]["dtype"] == "torch.float32" and result["machine"]["attention"] == "sdpa"
     assert "over steps 1.." in capsys.readouterr().out
