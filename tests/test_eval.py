@@ -267,3 +267,12 @@ def test_bench_and_eval_print_the_same_speedup(fake_eval, runner):
     assert "speedup" in header and "latency" not in header
     row = next(line for line in result.stdout.splitlines() if line.strip("│ ").startswith("freqcache"))
     assert "2.00x" in row and "higher is faster" in result.stdout
+
+
+def test_decode_summary_of_records_before_n_decoded_is_none():
+    from freqcache_nav.evaluate import decode_summary
+
+    old = {"decode": {"n_answer": 2, "decode_passes": 3, "n_drafted": 1, "n_accepted": 1}}  # written by 249bf45
+    assert decode_summary([old]) == {"tokens_per_pass": None, "accepted_share": None}
+    new = {"decode": {**old["decode"], "n_decoded": 3}}
+    assert decode_summary([new]) == {"tokens_per_pass": 1.0, "accepted_share": 1.0}
