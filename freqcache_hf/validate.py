@@ -6,6 +6,7 @@ their values here, so that one kind of wrong value gets one kind of message wher
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import types
 import typing
@@ -29,6 +30,16 @@ def check_type(name: str, value: object, expected: object) -> object:
         if option is float and isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
             return float(value)
     raise ValueError(f"{name} must be {_describe(options)}, got {value!r}")
+
+
+def check_fields(config: object, label: str) -> None:
+    """Check every field of the dataclass ``config`` against its annotation (:func:`check_type`,
+    errors beginning ``"{label} {field}"``), storing the checked value (an int given for a float
+    becomes a float); for a frozen dataclass's ``__post_init__``."""
+    hints = typing.get_type_hints(type(config))
+    for field in dataclasses.fields(config):
+        value = check_type(f"{label} {field.name}", getattr(config, field.name), hints[field.name])
+        object.__setattr__(config, field.name, value)
 
 
 def _describe(options: tuple[object, ...]) -> str:

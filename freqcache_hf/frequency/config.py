@@ -10,13 +10,12 @@ read the model rather than the pixels, are :class:`freqcache_hf.selection.checks
 from __future__ import annotations
 
 import dataclasses
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
 from freqcache_hf.frequency.spectra import WindowKind
-from freqcache_hf.validate import check_type
+from freqcache_hf.validate import check_fields
 
 EntropyNorm = Literal["raw", "log_n", "calibrated"]
 PresetName = Literal["default", "paper"]
@@ -105,10 +104,7 @@ class FrequencyConfig:
     preset_name: PresetName = "default"
 
     def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
-        for field in dataclasses.fields(self):
-            value = check_type(f"FreqCache setting {field.name}", getattr(self, field.name), hints[field.name])
-            object.__setattr__(self, field.name, value)
+        check_fields(self, "FreqCache setting")
         if self.block_size < 2:
             raise ValueError(f"block_size must be at least 2, got {self.block_size}")
         if not 0.0 <= self.alpha_min <= self.alpha_max <= 1.0:

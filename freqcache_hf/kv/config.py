@@ -8,12 +8,11 @@ Every field is type-checked as the frequency settings are, and an unknown name i
 from __future__ import annotations
 
 import dataclasses
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
-from freqcache_hf.validate import check_type
+from freqcache_hf.validate import check_fields
 
 # A 7B bf16 model's K/V are about 57 KB a token (28 layers x 4 KV heads x 128 x 2 x 2 bytes), 11 MB
 # for a 196-token frame: 4 GiB hold about 370 frames, and fit beside the 15 GB of weights on a 24 GB card.
@@ -69,10 +68,7 @@ class CacheConfig:
     draft_tokens: int = 8
 
     def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
-        for field in dataclasses.fields(self):
-            value = check_type(f"cache setting {field.name}", getattr(self, field.name), hints[field.name])
-            object.__setattr__(self, field.name, value)
+        check_fields(self, "cache setting")
         for name, low in (
             ("max_bytes", 0),
             ("max_depth", 0),

@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import typing
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 
 from freqcache_hf.selection.base import TokenPlan
-from freqcache_hf.validate import check_type
+from freqcache_hf.validate import check_fields
 
 MarginAction = Literal["now", "next"]
 
@@ -69,10 +68,7 @@ class CheckSettings:
     margin_tokens: int = 2
 
     def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
-        for field in dataclasses.fields(self):
-            value = check_type(f"check setting {field.name}", getattr(self, field.name), hints[field.name])
-            object.__setattr__(self, field.name, value)
+        check_fields(self, "check setting")
         cosine, share, margin = self.min_feature_cosine, self.kv_recompute_share, self.min_answer_margin
         if cosine is not None and not -1.0 <= cosine <= 1.0:
             raise ValueError(f"min_feature_cosine is a cosine, in [-1, 1] (or None: off), got {cosine}")
