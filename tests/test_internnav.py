@@ -8,6 +8,7 @@ import warnings
 
 import pytest
 import torch
+from prompt_helpers import inputs_for
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
@@ -32,11 +33,6 @@ def load(tiny_model_dir, config=None, **kwargs):
         freqcache_config=random_weight_settings("freqcache", config),
         **kwargs,
     ).eval()
-
-
-def inputs_for(processor, messages, images):
-    text = processor.apply_chat_template(messages, add_generation_prompt=True)
-    return processor(text=[text], images=images, return_tensors="pt")
 
 
 def internnav_episode(processor, frames, steps: int, max_history: int = 3, seed: int = 0):

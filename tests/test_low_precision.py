@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from prompt_helpers import inputs_for
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
@@ -29,11 +30,6 @@ def load(tiny_model_dir, dtype, **kwargs):
     return Qwen2_5_VLForConditionalGeneration.from_pretrained(
         tiny_model_dir, **{backend().dtype_keyword: dtype}, **kwargs
     ).eval()
-
-
-def inputs_for(processor, messages, images):
-    text = processor.apply_chat_template(messages, add_generation_prompt=True)
-    return processor(text=[text], images=images, return_tensors="pt")
 
 
 def relative_error(got: torch.Tensor, expected: torch.Tensor) -> float:

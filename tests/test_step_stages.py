@@ -8,10 +8,10 @@ import math
 
 import pytest
 import torch
+from prompt_helpers import internnav_inputs
 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
-from freqcache_hf.prompts import InternNavPrompts
 from freqcache_hf.selection.checks import FEATURE_CHANGED, KV_DEVIATION, LOW_MARGIN
 from freqcache_hf.step import gates
 from freqcache_hf.step.compute import Call, compute
@@ -20,8 +20,6 @@ from freqcache_hf.step.request import Request
 from freqcache_hf.step.verify import margin_verdict
 from freqcache_hf.timing import Clock
 
-INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
-
 
 @pytest.fixture(scope="module")
 def loop(tiny_model_dir, frames):
@@ -29,12 +27,7 @@ def loop(tiny_model_dir, frames):
     frames), and the processor inputs of a fourth."""
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache").eval()
     processor = AutoProcessor.from_pretrained(tiny_model_dir)
-    prompts = InternNavPrompts(INSTRUCTION, num_history=2, seed=0)
-    steps = []
-    for index in range(4):
-        messages, images = prompts.step(frames.image(3 * index))
-        text = processor.apply_chat_template(messages, add_generation_prompt=True)
-        steps.append(processor(text=[text], images=images, return_tensors="pt"))
+    steps = internnav_inputs(processor, frames, steps=4, num_history=2)
     for inputs in steps[:3]:
         model.generate(**inputs, max_new_tokens=1)
     return model, steps[3]

@@ -7,6 +7,7 @@ import inspect
 
 import pytest
 import torch
+from prompt_helpers import INSTRUCTION, internnav_inputs
 from transformers import AutoProcessor, GenerationConfig, Qwen2_5_VLForConditionalGeneration
 
 import freqcache_hf  # noqa: F401
@@ -14,10 +15,7 @@ from freqcache_hf import FreqCacheError
 from freqcache_hf.checkpoints import random_weight_settings
 from freqcache_hf.models.qwen2_5_vl import FreqCacheController
 from freqcache_hf.models.stock import StockController
-from freqcache_hf.prompts import InternNavPrompts
 from freqcache_hf.selection import make_strategy
-
-INSTRUCTION = "Walk along the corridor and stop at the second door on the left."
 
 
 def load(path, strategy="freqcache", config=None):
@@ -197,12 +195,7 @@ def Image_grey(frames):
 
 def test_history_images_say_store_miss_history_off_and_depth_bound(tiny_model_dir, frames):
     processor = AutoProcessor.from_pretrained(tiny_model_dir)
-    prompts = InternNavPrompts(INSTRUCTION, num_history=3, seed=0)
-    steps = []
-    for t in range(4):
-        messages, images = prompts.step(frames.image(3 * t))
-        text = processor.apply_chat_template(messages, add_generation_prompt=True)
-        steps.append(processor(text=[text], images=images, return_tensors="pt"))
+    steps = internnav_inputs(processor, frames, steps=4, num_history=3)
     reasons = {}
     for name, settings in (("store off", {"max_bytes": 0}), ("history off", {"reuse_history": False}),
                            ("depth 0", {"max_depth": 0})):  # fmt: skip
@@ -306,13 +299,11 @@ def test_a_margin_check_that_fires_on_nearly_every_step_is_said_once(tiny_model_
     from freqcache_hf import FreqCacheWarning
 
     model = load(tiny_model_dir, config={"min_answer_margin": 1e9})  # no answer is that sure
-    prompts = InternNavPrompts(INSTRUCTION, num_history=2, seed=0)
+    steps = internnav_inputs(processor, frames, steps=10, num_history=2)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        for index in range(10):  # from step 1 on, history frames reuse K/V from another context
-            messages, images = prompts.step(frames.image(3 * index))
-            text = processor.apply_chat_template(messages, add_generation_prompt=True)
-            model.generate(**processor(text=[text], images=images, return_tensors="pt"), max_new_tokens=1)
+        for inputs in steps:  # from step 1 on, history frames reuse K/V from another context
+            model.generate(**inputs, max_new_tokens=1)
     said = [str(w.message) for w in caught if issubclass(w.category, FreqCacheWarning)]
     assert len(said) == 1 and "computed 8 of 8 reusing steps again" in said[0]
     assert "min_answer_margin=None turns the check off" in said[0]
