@@ -2,23 +2,18 @@
 holds its edge cases: nothing reused, nothing drafted and no own work is stock's time and one
 pass; every answer repeated is one pass."""
 
-import importlib.util
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from script_helpers import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def cost_model():
-    spec = importlib.util.spec_from_file_location("cost_model", ROOT / "benchmarks" / "cost_model.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclass looks its module up
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("cost_model")
 
 
 @pytest.mark.parametrize("argv", [[], ["--fired", "0"]])

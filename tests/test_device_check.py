@@ -1,24 +1,17 @@
 """The device check (``benchmarks/device_check.py``) on a tiny config: it runs on a CPU, its
 figures are consistent, and in float32 drafting returns the undrafted answer at every step."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
+from script_helpers import load_benchmark
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "device_check.py"
 ARMS = ("stock", "freqcache", "drafting")
 
 
 @pytest.fixture(scope="module")
 def device_check():
-    spec = importlib.util.spec_from_file_location("device_check", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclass looks its module up
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("device_check")
 
 
 def test_the_device_check_runs_on_a_tiny_config(device_check, tmp_path, capsys):
