@@ -149,6 +149,34 @@ def eval_command(
         raise typer.Exit(INTERRUPTED)
 
 
+@app.command()
+def serve(
+    model: o.ServeCheckpoint = None, strategy: o.Strategy = "freqcache", settings: o.Sets = None,
+    host: o.Host = "127.0.0.1", port: o.Port = 8000, token_file: o.TokenFile = None, insecure: o.Insecure = False,
+    memory_budget: o.MemoryBudget = "8GiB", max_sessions: o.MaxSessions = 256, queue_size: o.QueueSize = 32,
+    timeout: o.Timeout = 60.0, max_body: o.MaxBody = "32MiB", max_images: o.MaxImages = 16,
+    max_tokens: o.MaxTokens = 128, model_name: o.ModelName = "freqcache",
+    instruction: o.ServeInstruction = DEMO_INSTRUCTION, history: o.ServeHistory = 8, device: o.Device = "auto",
+    dtype: o.Dtype = o.DType.float32,
+) -> None:  # fmt: skip
+    """Serve the model to a fleet: OpenAI's POST /v1/chat/completions and InternNav's POST /eval_dual,
+    one FreqCache session per robot, all within one memory budget (docs/serve.md)."""
+    with one_line_errors():
+        from freqcache_cli.serve import ServedModel, parse_bytes
+        from freqcache_cli.serve import serve as start
+        from freqcache_serve.settings import ServeSettings, read_token
+
+        served = ServedModel(model, strategy, parse_settings(settings or []), dtype.value, device)
+        serve_settings = ServeSettings(
+            host=host, port=port, token=read_token(str(token_file)) if token_file else None, insecure=insecure,
+            memory_budget=parse_bytes(memory_budget, "--memory-budget"), max_sessions=max_sessions,
+            queue_size=queue_size, timeout_s=timeout, max_body_bytes=parse_bytes(max_body, "--max-body"),
+            max_images=max_images, max_tokens=max_tokens, model_name=model_name, instruction=instruction,
+            num_history=history,
+        )  # fmt: skip
+        start(serve_settings, served, log)
+
+
 @app.command("tiny-model")
 def tiny_model(
     directory: o.Directory, size: o.ModelSize = o.Size.tiny, seed: o.Seed = 0, qwen_ids: o.QwenIds = False

@@ -151,3 +151,31 @@ QwenIds = Annotated[
         "vocabulary, for code that hard-codes them, as InternNav's does (tiny: 78 MB).",
     ),
 ]
+
+# --- serve -----------------------------------------------------------------------------------------
+
+ServeCheckpoint = Annotated[
+    Path | None, typer.Argument(metavar="MODEL", help="Checkpoint folder (default: the embedded mini model).")
+]
+Host = Annotated[str, typer.Option(metavar="HOST", help="Address to listen on (beyond loopback: --token-file).")]
+Port = Annotated[int, typer.Option(min=0, max=65535, metavar="PORT", help="Port (0: any free one, printed).")]
+TokenFile = Annotated[
+    Path | None, typer.Option(metavar="FILE", help="A file whose first line is the bearer token every route asks for.")
+]
+Insecure = Annotated[
+    bool, typer.Option("--insecure-no-auth", help="Listen beyond loopback without a token (anyone may use it).")
+]
+MemoryBudget = Annotated[
+    str, typer.Option(metavar="SIZE", help="Bytes all sessions may hold together (8GiB, 512MB, ...); LRU past it.")
+]
+MaxSessions = Annotated[int, typer.Option(min=1, metavar="N", help="Sessions that may exist at once.")]
+QueueSize = Annotated[int, typer.Option(min=1, metavar="N", help="Steps waiting or running at once (then 503).")]
+Timeout = Annotated[float, typer.Option(metavar="S", help="A step not started S seconds after it arrived is 504.")]
+MaxBody = Annotated[str, typer.Option(metavar="SIZE", help="Largest request body (then 413).")]
+MaxImages = Annotated[int, typer.Option(min=1, metavar="N", help="Images in one request.")]
+MaxTokens = Annotated[int, typer.Option(min=1, metavar="N", help="Most answer tokens a request may ask (its default).")]
+ModelName = Annotated[str, typer.Option(metavar="NAME", help="The model name the OpenAI route answers to.")]
+ServeInstruction = Annotated[
+    str, typer.Option("--instruction", "-i", metavar="TEXT", help="/eval_dual's instruction when a request gives none.")
+]
+ServeHistory = Annotated[int, typer.Option(min=0, metavar="N", help="/eval_dual's history frames per prompt.")]

@@ -119,31 +119,45 @@ def check_options(options: RunOptions) -> None:
 
 def load_model(options: RunOptions, log: Callable[[str], None]) -> tuple[Any, Any, Path]:
     """Model and processor, once ``check_options`` passed."""
+    path = checkpoint_path(options.model, log)
+    check_answer_length(path, options.max_new_tokens)
+    model, processor = load_checkpoint(path, options.parsed, options.dtype, options.device)
+    return model, processor, path
+
+
+def checkpoint_path(model: Path | None, log: Callable[[str], None]) -> Path:
+    """``model``, or the embedded default (built on first use) when None."""
+    if model is not None:
+        return model
+    path = default_model_dir()
+    log(f"model: the embedded {DEFAULT_SIZE} random Qwen2.5-VL checkpoint ({path})")
+    return path
+
+
+def load_checkpoint(
+    path: Path, settings: Settings | None, dtype: str, device: str, stock_controller: bool = False
+) -> tuple[Any, Any]:
+    """Model (in ``dtype`` on ``device``, with the cache strategy of ``settings``; None: stock, with
+    ``model.freqcache``'s stock controller if ``stock_controller``) and processor, any failure as a
+    RunError."""
     import torch
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
     from freqcache_hf.errors import FreqCacheError, checkpoint_error
     from freqcache_hf.models.backends import backend
 
-    if options.model is None:
-        path = default_model_dir()
-        log(f"model: the embedded {DEFAULT_SIZE} random Qwen2.5-VL checkpoint ({path})")
-    else:
-        path = options.model
-    check_answer_length(path, options.max_new_tokens)
-    strategy = {}
-    if options.strategy != NO_STRATEGY:
-        strategy = {"cache_strategy": options.strategy, "freqcache_config": options.parsed}
+    strategy = {"cache_strategy": NO_STRATEGY} if stock_controller else {}
+    if settings is not None:
+        strategy = {"cache_strategy": settings.name, "freqcache_config": settings}
     try:
-        dtype = {backend().dtype_keyword: getattr(torch, options.dtype)}  # torch_dtype= in 4.51, dtype= in 5.27
-        model = AutoModelForImageTextToText.from_pretrained(path, **dtype, **strategy)
+        dtypes = {backend().dtype_keyword: getattr(torch, dtype)}  # torch_dtype= in 4.51, dtype= in 5.27
+        model = AutoModelForImageTextToText.from_pretrained(path, **dtypes, **strategy)
         processor = AutoProcessor.from_pretrained(path)
     except FreqCacheError as error:
         raise RunError(str(error)) from error
     except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
         raise RunError(str(checkpoint_error(path, error))) from error
-    model = model.to(options.device).eval()
-    return model, processor, path
+    return model.to(device).eval(), processor
 
 
 @dataclass

@@ -282,6 +282,22 @@ class Session:
         self.last_step = step
         self.steps += 1
 
+    def nbytes(self) -> int:
+        """Bytes of tensor storage the session holds: the cached K/V, the frame store, the vision
+        features, the kept frames and per-position bookkeeping (storage shared by two of them is
+        counted once). What a server bounds its sessions by."""
+        tensors = [t for pair in self.kv or [] for t in pair]
+        tensors += [t for entry in self.store.entries.values() for pair in entry.kv for t in pair]
+        tensors += list(self.vision.entries.values())
+        tensors += [self.base_frame, self.current_frame, self.base_ages, self.base_inputs, self.depth, self.origin,
+                    self.sequence]  # fmt: skip
+        storages = {}
+        for tensor in tensors:
+            if isinstance(tensor, torch.Tensor):
+                storage = tensor.untyped_storage()
+                storages[(tensor.device, storage.data_ptr())] = storage.nbytes()
+        return sum(storages.values())
+
     def reset(self) -> None:
         """Forget the history: the next step recomputes everything."""
         self.cached = self.kv = self.base_frame = self.base_ages = self.current_frame = self.base_inputs = None

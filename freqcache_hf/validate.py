@@ -14,7 +14,7 @@ from typing import Literal
 
 
 def check_type(name: str, value: object, expected: object) -> object:
-    """``value`` if it has the annotated type ``expected`` (bool, int, float, a Literal of strings,
+    """``value`` if it has the annotated type ``expected`` (bool, int, float, str, a Literal of strings,
     or a union of them with None; an int given for a float becomes a float; numbers must be
     finite), else a ValueError that begins with ``name``."""
     options = typing.get_args(expected) if isinstance(expected, types.UnionType) else (expected,)
@@ -24,6 +24,8 @@ def check_type(name: str, value: object, expected: object) -> object:
         if typing.get_origin(option) is Literal and isinstance(value, str) and value in typing.get_args(option):
             return value
         if option is bool and isinstance(value, bool):
+            return value
+        if option is str and isinstance(value, str):
             return value
         if option is int and isinstance(value, int) and not isinstance(value, bool):
             return value
@@ -50,5 +52,9 @@ def _describe(options: tuple[object, ...]) -> str:
         elif option is type(None):
             words.append("null")
         else:
-            words.append({bool: "true or false", int: "an integer", float: "a finite number"}.get(option, str(option)))
+            words.append(
+                {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}.get(
+                    option, str(option)
+                )
+            )
     return " or ".join(words)

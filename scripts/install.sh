@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up freqcache-hf from nothing: torch (the wheel pair that lies on the project's machines for
-# Python 3.11; elsewhere pip fetches it), then the package with its dev and sim extras, in ./.venv.
+# Python 3.11; elsewhere pip fetches it), then the package with its dev, sim and serve extras, in ./.venv.
 #   TRANSFORMERS=4.51 bash scripts/install.sh   builds ./.venv-tf451 instead, with Transformers
 #   4.51 (InternNav's pin) and the versions it needs (datasets < 5, huggingface-hub < 1).
 set -euo pipefail
@@ -21,4 +21,4 @@ fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 # torchvision is needed by Transformers' Qwen2.5-VL video processor.
 "$VENV/bin/python" -m pip install -q "torch==2.14.1" "torchvision==0.29.1"
-"$VENV/bin/python" -m pip install -q -e ".[dev,sim]" "${PINS[@]}"
+"$VENV/bin/python" -m pip install -q -e ".[dev,sim,serve]" "${PINS[@]}"

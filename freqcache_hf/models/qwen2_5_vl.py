@@ -274,6 +274,11 @@ class FreqCacheController(CacheSettings):
         elif name in self.sessions:
             self.sessions[name].reset()
 
+    def close(self, name: str) -> None:
+        """Drop session ``name`` and everything it holds (a robot that left). A later step under
+        the name starts a new session; closing a name that holds nothing is a no-op."""
+        self.sessions.pop(name, None)
+
     @property
     def last_step(self) -> StepRecord | None:
         """The record of the current session's latest ``generate`` (None before the first, and

@@ -51,6 +51,9 @@ class StockController(CacheSettings):
         """Nothing to forget; a name no ``session`` block has used is refused, as on FreqCache's arm."""
         check_session_known(name, self._names)
 
+    def close(self, name: str) -> None:
+        """Nothing to drop (a stock model keeps no history)."""
+
     @contextlib.contextmanager
     def counting_flops(self) -> Iterator[None]:
         """A no-op: a stock model writes no step records to count into."""

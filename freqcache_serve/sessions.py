@@ -1,0 +1,129 @@
+"""The server's sessions: one per robot, issued with an unguessable id, each held by at most one
+request at a time, all of them together kept within one memory budget.
+
+The table itself is touched on the event loop (create, delete, hold); what a session holds
+(FreqCache's history, ``/eval_dual``'s frames) only on the model's thread, where ``account``
+measures it and evicts the least recently used idle sessions past the budget. An evicted
+session stays known: its cache and frames are gone, and its next step says so (the chat route
+recomputes it in full; ``/eval_dual`` refuses it until the robot resets, since its history is
+what the prompt is built from).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import secrets
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from freqcache_serve.errors import ApiError
+
+ID_BYTES = 18  # 144 random bits: unguessable
+DEFAULT_ROBOT = "default"  # /eval_dual without a session id: InternNav's client, one robot per server
+
+
+@dataclass
+class ServedSession:
+    """One robot's session. ``evicted``: its cache was dropped since its last step; ``robot``:
+    ``/eval_dual``'s episode (frames and prompts), None before its first frame."""
+
+    id: str
+    created: float
+    last_used: float
+    steps: int = 0
+    busy: bool = False
+    evicted: bool = False
+    robot: Any = None
+    nbytes: int = 0
+
+
+class SessionTable:
+    """Sessions by id, and the bytes they hold."""
+
+    def __init__(self, max_sessions: int, memory_budget: int) -> None:
+        self.max_sessions, self.memory_budget = max_sessions, memory_budget
+        self.sessions: dict[str, ServedSession] = {}
+        self.bytes_held = 0
+        self.evictions = 0
+        self._add(DEFAULT_ROBOT)
+
+    def create(self) -> ServedSession:
+        if len(self.sessions) >= self.max_sessions:
+            raise ApiError(
+                503,
+                "too_many_sessions",
+                f"the server holds its limit of {self.max_sessions} sessions: delete one first",
+                headers={"Retry-After": "1"},
+            )
+        return self._add(secrets.token_urlsafe(ID_BYTES))
+
+    def _add(self, session_id: str) -> ServedSession:
+        now = time.monotonic()
+        self.sessions[session_id] = ServedSession(session_id, now, now)
+        return self.sessions[session_id]
+
+    def get(self, session_id: str) -> ServedSession:
+        session = self.sessions.get(session_id)
+        if session is None:
+            raise ApiError(
+                404,
+                "unknown_session",
+                f"unknown session {session_id[:64]!r}: never created here, deleted, or from before the "
+                "server restarted; create one with POST /v1/sessions",
+                "session",
+            )
+        return session
+
+    @contextlib.contextmanager
+    def hold(self, session: ServedSession) -> Iterator[ServedSession]:
+        """The session for one request; a second request while it is held is refused (409)."""
+        if session.busy:
+            raise ApiError(
+                409, "session_busy", f"session {session.id!r} has a step in flight: send one step at a time", "session"
+            )
+        session.busy = True
+        try:
+            yield session
+        finally:
+            session.busy = False
+            session.last_used = time.monotonic()
+
+    def remove(self, session: ServedSession) -> None:
+        if session.busy:
+            raise ApiError(409, "session_busy", f"session {session.id!r} has a step in flight", "session")
+        self.sessions.pop(session.id, None)
+        self.bytes_held -= session.nbytes
+        if session.id == DEFAULT_ROBOT:  # always there: deleting it starts it again
+            self._add(DEFAULT_ROBOT)
+
+    def account(self, controller: Any, current: str | None) -> list[str]:
+        """Measure every session (on the model's thread) and evict the least recently used idle
+        ones while all of them hold more than the budget; ``current`` (the session that just
+        stepped) goes last. The ids evicted."""
+        for session in self.sessions.values():
+            session.nbytes = held_bytes(controller, session)
+        self.bytes_held = sum(session.nbytes for session in self.sessions.values())
+        evicted = []
+        order = sorted(self.sessions.values(), key=lambda s: (s.id == current, s.busy, s.last_used))
+        for session in order:
+            if self.bytes_held <= self.memory_budget:
+                break
+            if session.nbytes:
+                self.evict(controller, session)
+                evicted.append(session.id)
+        return evicted
+
+    def evict(self, controller: Any, session: ServedSession) -> None:
+        controller.close(session.id)
+        session.robot, session.evicted = None, True
+        self.bytes_held -= session.nbytes
+        session.nbytes = 0
+        self.evictions += 1
+
+
+def held_bytes(controller: Any, session: ServedSession) -> int:
+    """What ``session`` holds: FreqCache's history of it and ``/eval_dual``'s kept frames."""
+    cached = controller.sessions.get(session.id)
+    return (cached.nbytes() if cached is not None else 0) + (session.robot.nbytes() if session.robot else 0)

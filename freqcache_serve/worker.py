@@ -1,0 +1,132 @@
+"""The model's one thread: every step of every session runs here, one at a time, in arrival
+order (FreqCache's controller is not thread-safe; its sessions interleave on one model).
+
+``Worker.submit`` is the queue: bounded (one more than ``queue_size`` steps waiting or running
+is answered 503 with ``Retry-After``), and a step still waiting ``timeout_s`` after it arrived is
+not run (504; its session is as it was). A step that has started runs to its end, whether or
+not its client still waits: a session's K/V is never left half-written, and the session's next
+record (its ``step`` index) says whether the step happened.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import torch
+
+from freqcache_hf.errors import FreqCacheError
+from freqcache_serve.chat import Sampling
+from freqcache_serve.errors import ApiError, bad_request
+from freqcache_serve.settings import ServeSettings
+
+T = TypeVar("T")
+
+
+@dataclass
+class StepResult:
+    """One ``generate`` of one session: the answer and what FreqCache did."""
+
+    text: str
+    finish_reason: str
+    n_prompt: int
+    n_answer: int
+    session: str | None
+    step: int
+    after_eviction: bool
+    record: dict | None
+    latency_ms: dict[str, float] = field(default_factory=dict)
+
+    def report(self) -> dict:
+        """The step as the response's ``freqcache`` field."""
+        return {
+            "session": self.session,
+            "step": self.step,
+            "after_eviction": self.after_eviction,
+            "latency_ms": self.latency_ms,
+            "record": self.record,
+        }
+
+
+class Worker:
+    """The model and its processor behind one thread."""
+
+    def __init__(self, model: Any, processor: Any, settings: ServeSettings) -> None:
+        self.model, self.processor, self.settings = model, processor, settings
+        self.controller = model.freqcache
+        self.pending = 0  # steps waiting or running; read and written on the event loop only
+        self._thread = ThreadPoolExecutor(1, thread_name_prefix="freqcache-model")
+
+    async def submit(self, job: Callable[[], T]) -> T:
+        """Run ``job`` on the model's thread after the steps before it."""
+        if self.pending >= self.settings.queue_size:
+            raise ApiError(
+                503,
+                "queue_full",
+                f"{self.pending} steps are waiting or running (the queue's limit): try again shortly",
+                headers={"Retry-After": "1"},
+            )
+        deadline = time.monotonic() + self.settings.timeout_s
+        self.pending += 1
+        future = asyncio.get_running_loop().run_in_executor(self._thread, self._run, job, deadline)
+        future.add_done_callback(lambda _: self._done())
+        return await asyncio.shield(future)  # a client gone mid-step leaves the step to finish
+
+    def _done(self) -> None:
+        self.pending -= 1
+
+    def _run(self, job: Callable[[], T], deadline: float) -> T:
+        if time.monotonic() > deadline:
+            raise ApiError(
+                504,
+                "timeout",
+                f"the step waited {self.settings.timeout_s:g} s in the queue and did not run; its session is as it was",
+            )
+        return job()
+
+    def shutdown(self) -> None:
+        self._thread.shutdown(wait=True)
+
+    # --- on the model's thread ----------------------------------------------------------------
+
+    def generate(self, name: str, messages: list[dict], images: list, sampling: Sampling) -> tuple[str, dict]:
+        """One step of FreqCache session ``name``: the answer's text and what it took."""
+        inputs = self.inputs(messages, images)
+        n_prompt = int(inputs["input_ids"].shape[1])
+        if sampling.seed is not None:
+            torch.manual_seed(sampling.seed)
+        start = time.perf_counter()
+        try:
+            with self.controller.session(name):
+                output = self.model.generate(**inputs, **sampling.generate_kwargs(), return_dict_in_generate=True)
+                record = self.controller.last_step
+        except FreqCacheError as error:  # a request the library refuses (too long, ...): nothing was kept
+            raise bad_request("refused", str(error)) from None
+        answer = output.sequences[0, n_prompt:]
+        eos = self.eos_ids()
+        finish = "stop" if len(answer) and int(answer[-1]) in eos else "length"
+        text = self.processor.tokenizer.decode(answer, skip_special_tokens=True)
+        facts = {
+            "n_prompt": n_prompt,
+            "n_answer": len(answer),
+            "finish_reason": finish,
+            "record": record.to_dict() if record is not None else None,
+            "total_ms": (time.perf_counter() - start) * 1000,
+        }
+        return text, facts
+
+    def inputs(self, messages: list[dict], images: list) -> Any:
+        try:
+            text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
+            inputs = self.processor(text=[text], images=images or None, return_tensors="pt")
+        except (ValueError, TypeError) as error:  # the processor's own word on a prompt it cannot take
+            raise bad_request("invalid_prompt", f"the processor cannot take this prompt: {error}") from None
+        return inputs.to(self.model.device)
+
+    def eos_ids(self) -> set[int]:
+        eos = self.model.generation_config.eos_token_id
+        return set(eos if isinstance(eos, list) else [] if eos is None else [eos])
