@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import re
+import signal
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -14,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from freqcache_cli.checks import RunError, check_checkpoint, parse_arms, parse_device
-from freqcache_cli.runner import DTYPES, checkpoint_path, load_checkpoint
+from freqcache_cli import runner
 
 EXTRA = ("fastapi", "uvicorn", "multipart")  # python-multipart's module: /eval_dual's forms
 UNITS = {"": 1, "B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30}
@@ -64,15 +65,15 @@ def serve(settings: Any, served: ServedModel, log: Callable[[str], None]) -> Non
     """Serve ``served`` with ``settings`` (a ``freqcache_serve.settings.ServeSettings``) until
     SIGINT or SIGTERM: in-flight requests finish first."""
     check_extra()
-    if served.dtype not in DTYPES:
-        raise RunError(f"unknown dtype {served.dtype!r}; choose one of: {', '.join(DTYPES)}")
+    if served.dtype not in runner.DTYPES:
+        raise RunError(f"unknown dtype {served.dtype!r}; choose one of: {', '.join(runner.DTYPES)}")
     arm = parse_arms([served.strategy], served.settings)[served.strategy]
     device = parse_device(served.device)
     if served.path is not None:
         check_checkpoint(served.path)
     sock = bind(settings.host, settings.port)
-    path = checkpoint_path(served.path, log)
-    model, processor = load_checkpoint(path, arm.settings, served.dtype, device, stock_controller=True)
+    path = runner.checkpoint_path(served.path, log)
+    model, processor = runner.load_checkpoint(path, arm.settings, served.dtype, device, stock_controller=True)
     import uvicorn
 
     from freqcache_serve.app import create_app
@@ -83,4 +84,7 @@ def serve(settings: Any, served: ServedModel, log: Callable[[str], None]) -> Non
     if settings.insecure:
         log(f"note: listening on {host} without a token (--insecure-no-auth): anyone who reaches it can use it")
     print(f"freqcache serve: listening on http://{host}:{port} (strategy {arm.strategy}, model {path})", flush=True)
+    # uvicorn finishes the requests in flight on SIGTERM, then raises the signal again under the handler
+    # it found: a no-op here, so a server stopped that way exits 0 (SIGINT stays Ctrl-C: exit 130).
+    signal.signal(signal.SIGTERM, lambda *_: None)
     uvicorn.Server(config).run(sockets=[sock])

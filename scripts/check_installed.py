@@ -1,6 +1,7 @@
 """Check the installed packages, not the repository's folders: the library (``freqcache_hf``) holds no
-command line and imports neither the harness nor the command line; the harness (``freqcache_nav``)
-does not import the command line; ``freqcache`` runs ``freqcache_cli.app:main``.
+command line and imports neither the harness, the server nor the command line; the harness
+(``freqcache_nav``) imports neither the server nor the command line; the server (``freqcache_serve``)
+imports neither the harness nor the command line, nor pickle; ``freqcache`` runs ``freqcache_cli.app:main``.
 
     python scripts/check_installed.py      (CI runs it with the wheel installed in a fresh venv)
 
@@ -15,7 +16,11 @@ import sys
 from pathlib import Path
 
 # Package -> the packages it must never import (imports point cli -> harness -> library).
-NEVER = {"freqcache_hf": ("freqcache_nav", "freqcache_cli"), "freqcache_nav": ("freqcache_cli",)}
+NEVER = {
+    "freqcache_hf": ("freqcache_nav", "freqcache_serve", "freqcache_cli"),
+    "freqcache_nav": ("freqcache_serve", "freqcache_cli"),
+    "freqcache_serve": ("freqcache_nav", "freqcache_cli", "pickle"),
+}
 
 
 def installed_folder(package: str) -> Path:

@@ -41,6 +41,7 @@ def no_model_loading(monkeypatch):
         raise AssertionError("the model was loaded before the error")
 
     monkeypatch.setattr(runner_module, "load_model", refuse)
+    monkeypatch.setattr(runner_module, "load_checkpoint", refuse)
     monkeypatch.setattr(runner_module, "default_model_dir", refuse)
 
 

@@ -75,7 +75,8 @@ class ServerProcess:
 
     def metrics(self, headers: dict | None = None) -> dict[str, float]:
         text = self.request("GET", "/metrics", headers=headers).body.decode()
-        return {line.split(" ")[0]: float(line.split(" ")[1]) for line in text.splitlines() if line[:1] != "#"}
+        pairs = [line.rsplit(" ", 1) for line in text.splitlines() if line[:1] != "#"]
+        return {name: float(value) for name, value in pairs}
 
     @property
     def url(self) -> str:

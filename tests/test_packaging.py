@@ -1,6 +1,6 @@
 """The package list in pyproject.toml names every package; the command line is its own package
-(freqcache_cli) on top of the navigation harness (freqcache_nav) and the library (freqcache_hf), whose
-imports point down their layers."""
+(freqcache_cli) on top of the navigation harness (freqcache_nav), the server (freqcache_serve) and the
+library (freqcache_hf), whose imports point down their layers."""
 
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_pyproject_lists_every_package():
     setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    inits = [path for package in ("freqcache_hf", "freqcache_nav") for path in (ROOT / package).rglob("__init__.py")]
+    packages = ("freqcache_hf", "freqcache_nav", "freqcache_serve")
+    inits = [path for package in packages for path in (ROOT / package).rglob("__init__.py")]
     on_disk = {".".join(path.parent.relative_to(ROOT).parts) for path in inits}
     # The data folders hold no code; listed so that setuptools does not warn they would be ignored.
     data = {"freqcache_hf.data", "freqcache_hf.data.frames", "freqcache_nav.data", "freqcache_nav.data.policy"}
@@ -82,12 +83,12 @@ def is_typer_command(node: object) -> bool:
 
 
 def test_every_function_reads_alone():
-    """No function of the library, the harness or the command line over 60 lines or with more than
+    """No function of the library, the harness, the server or the command line over 60 lines or with more than
     6 parameters (self aside; a Typer command's parameters are its options, so they are not counted)."""
     import ast
 
     long = []
-    for package in ("freqcache_hf", "freqcache_nav", "cli"):
+    for package in ("freqcache_hf", "freqcache_nav", "freqcache_serve", "cli"):
         for path in (ROOT / package).rglob("*.py"):
             for node in ast.walk(ast.parse(path.read_text())):
                 if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
@@ -142,3 +143,20 @@ def test_the_librarys_imports_point_down_its_layers():
     edges = library_imports()
     mutual = [f"{a} <-> {b}" for a, others in edges.items() for b in others if a in edges.get(b, set())]
     assert not mutual, mutual
+
+
+def test_the_server_stands_on_the_library_alone():
+    """freqcache_serve imports the library, never the harness or the command line; the library and
+    the harness never import the server (the serve extra stays optional)."""
+    import ast
+
+    def imports(package: str) -> set[str]:
+        names = set()
+        for path in (ROOT / package).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names |= {alias.name for alias in node.names} if isinstance(node, ast.Import) else set()
+                names |= {node.module or ""} if isinstance(node, ast.ImportFrom) else set()
+        return {name.split(".")[0] for name in names}
+
+    assert not imports("freqcache_serve") & {"freqcache_nav", "freqcache_cli", "pickle", "marshal", "shelve"}
+    assert "freqcache_serve" not in imports("freqcache_hf") | imports("freqcache_nav")
