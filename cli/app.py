@@ -125,7 +125,7 @@ def eval_command(
     settings: o.Sets = None, blank: o.Blank = False, blank_current: o.BlankCurrent = False,
     history: o.PolicyHistory = None, level: o.Level = 2, system2: o.Reader = "answer", pilot: o.Pilot = None,
     threads: o.Threads = 1, processes: o.Processes = 1, device: o.EvalDevice = "cpu", json_file: o.Json = None,
-    out: o.EvalOut = None,
+    out: o.EvalOut = None, server: o.Server = None,
 ) -> None:  # fmt: skip
     """Closed-loop navigation episodes in MiniWorld per strategy (none is always run first): SR,
     SPL, NE, OS, reuse, speedup (stock generate time ÷ the strategy's, higher is faster), System
@@ -136,7 +136,7 @@ def eval_command(
         model=model, strategies=[s.strip() for s in strategies.split(",") if s.strip()], episodes=episodes,
         split=str(getattr(split, "value", split)), seed=seed, max_steps=max_steps, blank=blank, level=level,
         blank_current=blank_current, history=history,
-        system2=system2, threads=threads, json_file=json_file, out_dir=out, device=device,
+        system2=system2, threads=threads, json_file=json_file, out_dir=out, device=device, server=server,
     )  # fmt: skip
     with one_line_errors():
         options.settings = parse_settings(settings or [])
@@ -155,8 +155,9 @@ def serve(
     host: o.Host = "127.0.0.1", port: o.Port = 8000, token_file: o.TokenFile = None, insecure: o.Insecure = False,
     memory_budget: o.MemoryBudget = "8GiB", max_sessions: o.MaxSessions = 256, queue_size: o.QueueSize = 32,
     timeout: o.Timeout = 60.0, max_body: o.MaxBody = "32MiB", max_images: o.MaxImages = 16,
-    max_tokens: o.MaxTokens = 128, model_name: o.ModelName = "freqcache",
-    instruction: o.ServeInstruction = DEMO_INSTRUCTION, history: o.ServeHistory = 8, device: o.Device = "auto",
+    max_tokens: o.MaxTokens = 128, max_logprobs: o.MaxLogprobs = 20, model_name: o.ModelName = "freqcache",
+    instruction: o.ServeInstruction = DEMO_INSTRUCTION, history: o.ServeHistory = 8, replica: o.Replica = None,
+    device: o.Device = "auto",
     dtype: o.Dtype = o.DType.float32,
 ) -> None:  # fmt: skip
     """Serve the model to a fleet: OpenAI's POST /v1/chat/completions and InternNav's POST /eval_dual,
@@ -171,8 +172,8 @@ def serve(
             host=host, port=port, token=read_token(str(token_file)) if token_file else None, insecure=insecure,
             memory_budget=parse_bytes(memory_budget, "--memory-budget"), max_sessions=max_sessions,
             queue_size=queue_size, timeout_s=timeout, max_body_bytes=parse_bytes(max_body, "--max-body"),
-            max_images=max_images, max_tokens=max_tokens, model_name=model_name, instruction=instruction,
-            num_history=history,
+            max_images=max_images, max_tokens=max_tokens, max_logprobs=max_logprobs, model_name=model_name,
+            instruction=instruction, num_history=history, replica=replica,
         )  # fmt: skip
         start(serve_settings, served, log)
 

@@ -55,6 +55,7 @@ class EvalOptions:
     json_file: Path | None = None
     out_dir: Path | None = None
     device: str = "cpu"
+    server: str | None = None  # a ``freqcache serve`` URL: the arm it serves runs through it
 
     @property
     def arms(self) -> dict[str, Arm]:
@@ -73,7 +74,7 @@ class EvalOptions:
         return EvalRun(model_dir=self.model_dir, arms=arms, split=self.split, seed=self.seed, episodes=self.episodes,
                        level=self.level, max_steps=self.max_steps, pilot=dict(self.pilot), system2=self.system2,
                        prompt=prompt, history=history, blank=self.blank, blank_current=self.blank_current,
-                       threads=self.threads, device=self.device)  # fmt: skip
+                       threads=self.threads, device=self.device, server=self.server)  # fmt: skip
 
     @property
     def model_dir(self) -> Path:
@@ -105,6 +106,15 @@ def check_eval_options(options: EvalOptions) -> None:
         raise RunError(
             "--system2 map reads hidden states that reused tokens do not have: run it with --strategies none"
         )
+    if options.server is not None:
+        from freqcache_nav.remote import check_url
+
+        try:
+            options.server = check_url(options.server)
+        except NavError as error:
+            raise RunError(str(error)) from error
+        if options.system2 == "map":
+            raise RunError("--server answers through the chat route: --system2 map reads the model's hidden states")
     if options.threads < 1:
         raise RunError(f"--threads must be at least 1, not {options.threads}")
     try:

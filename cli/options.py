@@ -136,6 +136,10 @@ Pilot = Annotated[
 Threads = Annotated[int, typer.Option(min=1, metavar="N", help="torch threads per process on a CPU.")]
 Processes = Annotated[int, typer.Option(min=1, metavar="K", help="Split episodes across K worker processes.")]
 EvalDevice = Annotated[str, typer.Option(metavar="DEVICE", help="cpu (default), auto (cuda if any), cuda or cuda:N.")]
+Server = Annotated[
+    str | None,
+    typer.Option(metavar="URL", help="A `freqcache serve` of the policy: the arm with its settings runs through it."),
+]
 EvalOut = Annotated[Path | None, typer.Option(metavar="DIR", help="Folder for eval.png and trajectory.png.")]
 
 # --- tiny-model ------------------------------------------------------------------------------------
@@ -174,6 +178,10 @@ Timeout = Annotated[float, typer.Option(metavar="S", help="A step not started S 
 MaxBody = Annotated[str, typer.Option(metavar="SIZE", help="Largest request body (then 413).")]
 MaxImages = Annotated[int, typer.Option(min=1, metavar="N", help="Images in one request.")]
 MaxTokens = Annotated[int, typer.Option(min=1, metavar="N", help="Most answer tokens a request may ask (its default).")]
+MaxLogprobs = Annotated[int, typer.Option(min=0, metavar="N", help="Most top_logprobs a request may ask for.")]
+Replica = Annotated[
+    str | None, typer.Option(metavar="NAME", help="This server's name behind a balancer: its session ids begin NAME.")
+]
 ModelName = Annotated[str, typer.Option(metavar="NAME", help="The model name the OpenAI route answers to.")]
 ServeInstruction = Annotated[
     str, typer.Option("--instruction", "-i", metavar="TEXT", help="/eval_dual's instruction when a request gives none.")

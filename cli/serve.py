@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from freqcache_cli.checks import RunError, check_checkpoint, parse_arms, parse_device
 from freqcache_cli import runner
+from freqcache_cli.checks import RunError, check_checkpoint, parse_arms, parse_device
 
 EXTRA = ("fastapi", "uvicorn", "multipart")  # python-multipart's module: /eval_dual's forms
 UNITS = {"": 1, "B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30}

@@ -170,6 +170,19 @@ class StepRecord:
                 counts["last prompt" if image.source in ("exact", "last prompt") else image.source] += 1
         return counts
 
+    @classmethod
+    def from_dict(cls, record: dict) -> StepRecord:
+        """The record back from :meth:`to_dict`'s JSON (a server's response, a JSON line): the
+        computed fields are dropped, tuples restored."""
+        fields = {name: record[name] for name in cls.__dataclass_fields__ if name in record}
+        images = []
+        for image in record["images"]:
+            values = {name: image[name] for name in ImageRecord.__dataclass_fields__ if name in image}
+            values["shift"] = tuple(values["shift"]) if values.get("shift") is not None else None
+            images.append(ImageRecord(**values))
+        fields["shift"] = tuple(fields["shift"]) if fields.get("shift") is not None else None
+        return cls(**{**fields, "images": images})
+
     def to_dict(self) -> dict:
         """The record as JSON-ready values (the CLI's step records are this, plus the frame name,
         the answer and, with ``--compare``, the comparison)."""

@@ -50,6 +50,7 @@ class EvalRun:
     blank_current: bool = False
     threads: int = 1
     device: str = "cpu"
+    server: str | None = None  # a ``freqcache serve`` URL: the arm whose settings it serves runs there
 
     @property
     def names(self) -> list[str]:
@@ -66,6 +67,8 @@ class Loaded:
     controllers: dict[str, Any]
     system2: Any
     map_reader: Any = None
+    remote: Any = None  # freqcache_nav.remote.RemoteSystem2, for the arm ``remote_arm``
+    remote_arm: str | None = None
 
 
 def load(run: EvalRun) -> Loaded:
@@ -96,7 +99,52 @@ def load(run: EvalRun) -> Loaded:
     except Exception as error:  # files present but damaged: Transformers' or safetensors' own error
         raise checkpoint_error(path, error) from error
     system2 = System2(model, processor, run.blank, run.prompt, run.history, run.blank_current)
-    return Loaded(model, processor, controllers, system2, map_reader)
+    loaded = Loaded(model, processor, controllers, system2, map_reader)
+    if run.server is not None:
+        loaded.remote, loaded.remote_arm = served_arm(run.server, system2, controllers)
+    return loaded
+
+
+def served_arm(url: str, system2: Any, controllers: dict[str, Any]) -> tuple[Any, str]:
+    """The server at ``url`` and the one arm whose settings it serves (checked, not assumed)."""
+    from freqcache_nav.errors import NavError
+    from freqcache_nav.remote import RemoteSystem2
+    from freqcache_nav.world import TOKEN_GRID
+
+    remote = RemoteSystem2(url, system2, TOKEN_GRID)
+    served = remote.health()["settings"]
+    matching = [name for name, controller in controllers.items() if controller.settings() == served]
+    if len(matching) != 1:
+        found = "no arm" if not matching else "more than one arm"
+        raise NavError(f"the server at {url} serves {served['cache_strategy']} with settings {served}; {found} of "
+                       f"--strategies ({', '.join(controllers) or 'none alone'}) has them")  # fmt: skip
+    return remote, matching[0]
+
+
+@dataclass
+class ArmReader:
+    """One arm's System 2 in one episode: in-process (the arm's controller; the model for
+    ``none``; the map head) or, in ``session``, the server's."""
+
+    loaded: Loaded
+    controller: Any
+    session: str | None = None
+
+    def read(self, generate: Any, inputs: Any) -> Any:
+        if self.loaded.map_reader is not None:
+            return self.loaded.map_reader.answer(inputs)
+        return self.loaded.system2.answer(generate, inputs)
+
+    def answer(self, state: Any, goal_name: str, inputs: Any) -> tuple[Any, Any]:
+        """The arm's answer for the step, and its step record (None for ``none``)."""
+        from freqcache_hf.session import StepRecord
+
+        if self.session is not None:
+            reading, served = self.loaded.remote.answer(state.frames, goal_name, self.session)
+            return reading, StepRecord.from_dict(served)
+        if self.controller is None:
+            return self.read(self.loaded.model.generate, inputs), None
+        return self.read(self.controller.generate, inputs), self.controller.last_step
 
 
 def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) -> dict[str, Any]:
@@ -116,22 +164,17 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
     system2.reset(episode.seed)  # every strategy draws the same phrases on the same steps
     steps: list[dict[str, float]] = []
     first_change: dict[str, Any] = {}  # where the strategy's answer first differed from stock's
-
-    def answer(generate: Any, inputs: Any) -> Any:
-        if loaded.map_reader is not None:
-            return loaded.map_reader.answer(inputs)
-        return system2.answer(generate, inputs)
+    served = name == loaded.remote_arm
+    reader = ArmReader(loaded, controller, loaded.remote.open_session() if served else None)
 
     def policy(state: Any) -> int:
         inputs = system2.inputs(state.frames, pilot.goal_name)
-        generate = controller.generate if controller is not None else loaded.model.generate
-        reading, ms = timed_call(lambda: answer(generate, inputs), device)
+        (reading, record), ms = timed_call(lambda: reader.answer(state, pilot.goal_name, inputs), device)
         if controller is None:
             steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "blended": 0.0, "agree": 1.0,
                           "fired": 0.0, "sighting": reading.sighting})  # fmt: skip
             return pilot.act(reading, state.frames[-1])
-        stock_reading, stock_ms = timed_call(lambda: answer(controller.stock_generate, inputs), device)
-        record = controller.last_step
+        stock_reading, stock_ms = timed_call(lambda: reader.read(controller.stock_generate, inputs), device)
         steps.append({"ms": ms, "stock_ms": stock_ms, "agree": float(reading.sighting == stock_reading.sighting),
                       "sighting": reading.sighting, **decision_figures(record)})  # fmt: skip
         if reading.sighting != stock_reading.sighting and not first_change:
@@ -139,7 +182,11 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
         return pilot.act(reading, state.frames[-1])
 
     fields = goal_fields(episode)
-    trajectory = run_episode(world(), episode, policy, run.max_steps, fields)
+    try:
+        trajectory = run_episode(world(), episode, policy, run.max_steps, fields)
+    finally:
+        if reader.session is not None:
+            loaded.remote.close_session(reader.session)
     metrics = score(episode, trajectory.poses, trajectory.stopped, fields)
     return {
         "type": "episode", "strategy": name, "split": run.split, "level": run.level, "index": index,

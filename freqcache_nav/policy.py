@@ -152,14 +152,18 @@ class System2:
             history = [np.full_like(view, 128) for view in history]
         return [*history, current]
 
-    def inputs(self, frames: Sequence[np.ndarray], goal_name: str) -> Any:
-        """Processor inputs (batch of one) asking where ``goal_name`` is in the current view (the
-        last of ``frames``, the episode's views so far), on the model's device."""
+    def messages(self, frames: Sequence[np.ndarray], goal_name: str) -> tuple[list[dict], list[Image.Image]]:
+        """The chat messages and images asking where ``goal_name`` is in the current view (the
+        last of ``frames``, the episode's views so far)."""
         images = self.step_images(frames)
         messages = system2_messages(goal_name, self.prompt, len(images) - 1, self.rng)
+        return messages, [Image.fromarray(view) for view in images]
+
+    def inputs(self, frames: Sequence[np.ndarray], goal_name: str) -> Any:
+        """Processor inputs (batch of one) of :meth:`messages`, on the model's device."""
+        messages, images = self.messages(frames, goal_name)
         text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
-        inputs = self.processor(text=[text], images=[Image.fromarray(view) for view in images], return_tensors="pt")
-        return inputs.to(self.model.device)
+        return self.processor(text=[text], images=images, return_tensors="pt").to(self.model.device)
 
     def generate_kwargs(self, inputs: Any) -> dict[str, Any]:
         """``generate``'s arguments for an answer on ``inputs``' grid (the grammar is built once a grid)."""

@@ -10,6 +10,8 @@ from __future__ import annotations
 import contextlib
 import hmac
 import json
+import sys
+import traceback
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -37,7 +39,7 @@ class Server:
     def __init__(self, model: Any, processor: Any, settings: ServeSettings) -> None:
         self.settings = settings
         self.worker = Worker(model, processor, settings)
-        self.table = SessionTable(settings.max_sessions, settings.memory_budget)
+        self.table = SessionTable(settings.max_sessions, settings.memory_budget, settings.replica)
         self.metrics = Metrics()
         tokenizer = processor.tokenizer
         added = [token.content for token in tokenizer.added_tokens_decoder.values() if token.special]
@@ -93,6 +95,9 @@ def add_info_routes(app: FastAPI, server: Server) -> None:
             "status": "ok",
             "model": server.settings.model_name,
             "cache_strategy": controller.strategy_name,
+            "settings": controller.settings(),
+            "max_logprobs": server.settings.max_logprobs,
+            "replica": server.settings.replica,
             "sessions": len(server.table.sessions),
             "queue_depth": server.worker.pending,
         }
@@ -206,6 +211,8 @@ async def api_error(_: Request, error: Exception) -> JSONResponse:
 
 
 async def internal_error(_: Request, error: Exception) -> JSONResponse:
+    """A bug, not bad input: the traceback to the server's log, one line to the client."""
+    traceback.print_exception(error, file=sys.stderr)
     body = {
         "error": {
             "message": f"internal error: {type(error).__name__}",

@@ -13,7 +13,9 @@ Rules, in order (the first that fails answers 400 and names its field):
 4. At most ``max_images`` images, each within ``max_image_pixels``.
 5. ``max_tokens`` (or ``max_completion_tokens``) is 1 ... the server's limit; ``temperature``
    0 ... 2 (0: greedy; absent: the checkpoint's generation config); ``top_p`` in (0, 1];
-   ``seed`` an integer.
+   ``seed`` an integer; ``logprobs`` a boolean, ``top_logprobs`` 0 ... the server's
+   ``max_logprobs`` (with ``logprobs``); ``guided_choice`` a list of strings
+   (:mod:`freqcache_serve.grammar`).
 6. The session is the ``user`` field, or the ``X-Session-Id`` header; both given, they agree.
 """
 
@@ -29,6 +31,7 @@ from typing import Any
 from PIL import Image
 
 from freqcache_serve.errors import ApiError, bad_request
+from freqcache_serve.grammar import read_choices
 from freqcache_serve.images import from_data_url
 from freqcache_serve.settings import ServeSettings
 
@@ -44,6 +47,9 @@ FIELDS = {
     "stream",
     "stop",
     "user",
+    "logprobs",
+    "top_logprobs",
+    "guided_choice",
 }
 ROLES = ("system", "user", "assistant")
 
@@ -57,6 +63,8 @@ class Sampling:
     temperature: float | None = None
     top_p: float | None = None
     seed: int | None = None
+    top_logprobs: int | None = None  # None: no logprobs; 0: the chosen token's alone
+    choices: tuple[str, ...] | None = None  # guided_choice (freqcache_serve.grammar)
 
     def generate_kwargs(self) -> dict[str, Any]:
         kwargs: dict[str, Any] = {"max_new_tokens": self.max_new_tokens}
@@ -191,7 +199,21 @@ def read_sampling(body: dict, settings: ServeSettings) -> Sampling:
         raise bad_request("invalid_value", "top_p must be above 0", "top_p")
     seed = number(body, "seed", int, -(2**63), 2**63 - 1)
     do_sample = None if temperature is None else temperature > 0
-    return Sampling(settings.max_tokens if limit is None else limit, do_sample, temperature, top_p, seed)
+    limit = settings.max_tokens if limit is None else limit
+    return Sampling(limit, do_sample, temperature, top_p, seed, read_logprobs(body, settings),
+                    read_choices(body.get("guided_choice")))  # fmt: skip
+
+
+def read_logprobs(body: dict, settings: ServeSettings) -> int | None:
+    """``logprobs`` and ``top_logprobs``: how many alternatives each answer token reports (None: no
+    logprobs), of the model's own distribution (before any grammar or sampling setting)."""
+    wanted = body.get("logprobs", False)
+    if not isinstance(wanted, bool):
+        raise bad_request("invalid_value", "logprobs must be true or false", "logprobs")
+    top = number(body, "top_logprobs", int, 0, settings.max_logprobs)
+    if top is not None and not wanted:
+        raise bad_request("invalid_value", "top_logprobs needs logprobs: true", "top_logprobs")
+    return (top or 0) if wanted else None
 
 
 def number(body: dict, name: str, kind: type, low: float, high: float) -> Any:
@@ -232,7 +254,7 @@ def completion(step_result: Any, settings: ServeSettings) -> dict:
                 "index": 0,
                 "message": {"role": "assistant", "content": step_result.text},
                 "finish_reason": step_result.finish_reason,
-                "logprobs": None,
+                "logprobs": step_result.logprobs,
             }
         ],
         "usage": {

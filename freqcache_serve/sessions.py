@@ -42,8 +42,9 @@ class ServedSession:
 class SessionTable:
     """Sessions by id, and the bytes they hold."""
 
-    def __init__(self, max_sessions: int, memory_budget: int) -> None:
+    def __init__(self, max_sessions: int, memory_budget: int, replica: str | None = None) -> None:
         self.max_sessions, self.memory_budget = max_sessions, memory_budget
+        self.prefix = f"{replica}." if replica else ""  # a balancer routes a session by it
         self.sessions: dict[str, ServedSession] = {}
         self.bytes_held = 0
         self.evictions = 0
@@ -57,7 +58,7 @@ class SessionTable:
                 f"the server holds its limit of {self.max_sessions} sessions: delete one first",
                 headers={"Retry-After": "1"},
             )
-        return self._add(secrets.token_urlsafe(ID_BYTES))
+        return self._add(self.prefix + secrets.token_urlsafe(ID_BYTES))
 
     def _add(self, session_id: str) -> ServedSession:
         now = time.monotonic()

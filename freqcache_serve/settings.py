@@ -4,6 +4,7 @@ test), before the model loads."""
 from __future__ import annotations
 
 import ipaddress
+import re
 from dataclasses import dataclass
 
 from freqcache_hf.errors import FreqCacheError
@@ -30,10 +31,14 @@ class ServeSettings:
         max_body_bytes: the largest request body (413 above it).
         max_images, max_image_pixels: images in one request, and pixels (width x height) in one.
         max_tokens: the most answer tokens a request may ask for, and what it gets if it asks none.
+        max_logprobs: the most ``top_logprobs`` a request may ask for.
         model_name: the name the OpenAI route answers with (``model`` field).
         instruction: ``/eval_dual``'s instruction when the request's JSON gives none.
         num_history: history frames ``/eval_dual`` samples into InternNav's System-2 prompt.
         resize: ``/eval_dual``'s frames are resized to this (width, height) first, as InternNav does.
+        replica: this server's name among several behind one balancer: the session ids it issues
+            begin ``NAME.``, so that the balancer routes each session to the replica that holds it
+            (docs/serve.md, "Several servers").
     """
 
     host: str = "127.0.0.1"
@@ -48,11 +53,13 @@ class ServeSettings:
     max_images: int = 16
     max_image_pixels: int = 4096 * 4096
     max_tokens: int = 128
+    max_logprobs: int = 20
     model_name: str = "freqcache"
     instruction: str = "Walk to the goal."
     num_history: int = 8
     resize_width: int = 384
     resize_height: int = 384
+    replica: str | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -68,12 +75,15 @@ class ServeSettings:
             ("max_images", 1),
             ("max_image_pixels", 1),
             ("max_tokens", 1),
+            ("max_logprobs", 0),
             ("num_history", 0),
             ("resize_width", 28),
             ("resize_height", 28),
         ):
             if getattr(self, name) < low:
                 raise FreqCacheError(f"serve setting {name} must be at least {low}, got {getattr(self, name)}")
+        if self.replica is not None and not re.fullmatch(r"[a-z0-9-]{1,16}", self.replica):
+            raise FreqCacheError(f"serve setting replica must be 1 to 16 of a-z, 0-9 and -, got {self.replica!r}")
         if self.port > 65535:
             raise FreqCacheError(f"serve setting port must be at most 65535, got {self.port}")
         if not self.timeout_s > 0:

@@ -101,4 +101,5 @@ def result(text: str, facts: dict, session: ServedSession | None, step: int, aft
         after_eviction=after_eviction,
         record=facts["record"],
         latency_ms={"generate": round(facts["total_ms"], 3)},
+        logprobs=facts["logprobs"],
     )

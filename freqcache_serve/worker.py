@@ -22,6 +22,7 @@ import torch
 from freqcache_hf.errors import FreqCacheError
 from freqcache_serve.chat import Sampling
 from freqcache_serve.errors import ApiError, bad_request
+from freqcache_serve.grammar import ChoiceGrammar
 from freqcache_serve.settings import ServeSettings
 
 T = TypeVar("T")
@@ -40,6 +41,7 @@ class StepResult:
     after_eviction: bool
     record: dict | None
     latency_ms: dict[str, float] = field(default_factory=dict)
+    logprobs: dict | None = None  # OpenAI's choice logprobs, when asked for
 
     def report(self) -> dict:
         """The step as the response's ``freqcache`` field."""
@@ -99,25 +101,48 @@ class Worker:
         n_prompt = int(inputs["input_ids"].shape[1])
         if sampling.seed is not None:
             torch.manual_seed(sampling.seed)
+        kwargs = {**sampling.generate_kwargs(), **self.extra_kwargs(sampling, n_prompt)}
         start = time.perf_counter()
         try:
             with self.controller.session(name):
-                output = self.model.generate(**inputs, **sampling.generate_kwargs(), return_dict_in_generate=True)
+                output = self.model.generate(**inputs, **kwargs, return_dict_in_generate=True)
                 record = self.controller.last_step
         except FreqCacheError as error:  # a request the library refuses (too long, ...): nothing was kept
             raise bad_request("refused", str(error)) from None
+        total_ms = (time.perf_counter() - start) * 1000
         answer = output.sequences[0, n_prompt:]
-        eos = self.eos_ids()
-        finish = "stop" if len(answer) and int(answer[-1]) in eos else "length"
+        finish = "stop" if len(answer) and int(answer[-1]) in self.eos_ids() else "length"
         text = self.processor.tokenizer.decode(answer, skip_special_tokens=True)
-        facts = {
-            "n_prompt": n_prompt,
-            "n_answer": len(answer),
-            "finish_reason": finish,
-            "record": record.to_dict() if record is not None else None,
-            "total_ms": (time.perf_counter() - start) * 1000,
-        }
+        top = sampling.top_logprobs
+        facts = {"n_prompt": n_prompt, "n_answer": len(answer), "finish_reason": finish, "total_ms": total_ms,
+                 "record": record.to_dict() if record is not None else None,
+                 "logprobs": self.logprobs(answer, output.logits, top) if top is not None else None}  # fmt: skip
         return text, facts
+
+    def extra_kwargs(self, sampling: Sampling, n_prompt: int) -> dict[str, Any]:
+        """``generate``'s arguments for guided_choice (a logits processor) and logprobs (the raw logits)."""
+        from transformers import LogitsProcessorList
+
+        kwargs: dict[str, Any] = {}
+        if sampling.choices is not None:
+            grammar = ChoiceGrammar(self.processor.tokenizer, sampling.choices, n_prompt)
+            kwargs["logits_processor"] = LogitsProcessorList([grammar])
+        if sampling.top_logprobs is not None:
+            kwargs["output_logits"] = True
+        return kwargs
+
+    def logprobs(self, answer: torch.Tensor, logits: tuple, top: int) -> dict:
+        """OpenAI's ``logprobs`` of each answer token, from the model's own logits (before any
+        grammar or sampling setting), with its ``top`` most likely alternatives."""
+        decode = self.processor.tokenizer.decode
+        content = []
+        for token, scores in zip(answer.tolist(), logits, strict=True):
+            logprobs = torch.log_softmax(scores[0].float(), dim=-1)
+            best = torch.topk(logprobs, min(top, logprobs.numel())) if top else None
+            alternatives = [] if best is None else list(zip(best.indices.tolist(), best.values.tolist(), strict=True))
+            content.append({**entry(decode, token, float(logprobs[token])),
+                            "top_logprobs": [entry(decode, t, v) for t, v in alternatives]})  # fmt: skip
+        return {"content": content}
 
     def inputs(self, messages: list[dict], images: list) -> Any:
         try:
@@ -130,3 +155,9 @@ class Worker:
     def eos_ids(self) -> set[int]:
         eos = self.model.generation_config.eos_token_id
         return set(eos if isinstance(eos, list) else [] if eos is None else [eos])
+
+
+def entry(decode: Any, token: int, logprob: float) -> dict:
+    """One token of OpenAI's ``logprobs``: its text, logprob and UTF-8 bytes."""
+    text = decode([token])
+    return {"token": text, "logprob": logprob, "bytes": list(text.encode())}

@@ -92,3 +92,13 @@ def stock_model(tiny_model_dir):
     from transformers import Qwen2_5_VLForConditionalGeneration
 
     return Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir).eval()
+
+
+@pytest.fixture(scope="session")
+def solo_model(tiny_model_dir):
+    """The tiny checkpoint under FreqCache in this process: the reference a served session must
+    equal (the server tests; each runs its sessions under names of its own)."""
+    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache").eval()
+    return model, AutoProcessor.from_pretrained(tiny_model_dir)

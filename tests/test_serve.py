@@ -32,12 +32,8 @@ def server(tiny_model_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def solo(tiny_model_dir):
-    """The same checkpoint in this process: the reference each served session must equal."""
-    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
-
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache").eval()
-    return model, AutoProcessor.from_pretrained(tiny_model_dir)
+def solo(solo_model):
+    return solo_model
 
 
 def comparable(record: dict) -> dict:
@@ -64,12 +60,11 @@ def robot_steps(frames, robot: int, count: int) -> list[tuple[list, list]]:
     return [prompts.step(frames.image((3 * (robot + t)) % 34 // 3 * 3).resize((224, 224))) for t in range(count)]
 
 
-def served_run(server, session: str, steps: list[tuple[list, list]]) -> list[tuple]:
+def served_run(server, session: str, steps: list[tuple[list, list]], headers: dict | None = None) -> list[tuple]:
     out = []
     for messages, images in steps:
-        reply = server.post_json(
-            "/v1/chat/completions", chat_body(messages, images, max_tokens=MAX_TOKENS, user=session)
-        )
+        body = chat_body(messages, images, max_tokens=MAX_TOKENS, user=session)
+        reply = server.post_json("/v1/chat/completions", body, headers=headers)
         assert reply.status == 200, reply.body
         body = reply.json()
         out.append((body["choices"][0]["message"]["content"], comparable(body["freqcache"]["record"])))
@@ -117,6 +112,31 @@ def test_openai_client(server, frames):
         record = reply.model_extra["freqcache"]
         assert record["session"] == session and record["step"] == step
     assert record["record"]["follow_up"]  # the same prompt again: all of it reused
+
+
+def test_guided_choice_and_logprobs(server, solo, frames):
+    """The answer is one of the choices, as the same constraint gives in-process; logprobs are the
+    model's own (before the constraint), the chosen token's among them."""
+    from transformers import LogitsProcessorList
+
+    from freqcache_serve.grammar import ChoiceGrammar
+
+    messages, images = robot_steps(frames, 2, 1)[0]
+    choices = ["left", "right", "stop here", "12 34"]
+    body = chat_body(messages, images, max_tokens=6, guided_choice=choices, logprobs=True, top_logprobs=5)
+    reply = server.post_json("/v1/chat/completions", body).json()
+    answer, logprobs = reply["choices"][0]["message"]["content"], reply["choices"][0]["logprobs"]["content"]
+    assert answer in choices
+    model, processor = solo
+    inputs = inputs_for(processor, messages, images)
+    grammar = ChoiceGrammar(processor.tokenizer, choices, inputs["input_ids"].shape[1])
+    out = model.freqcache.stock_generate(
+        **inputs, max_new_tokens=6, do_sample=False, logits_processor=LogitsProcessorList([grammar])
+    )
+    assert processor.tokenizer.decode(out[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True) == answer
+    for token in logprobs:
+        assert len(token["top_logprobs"]) == 5 and token["logprob"] <= 0
+        assert token["top_logprobs"][0]["logprob"] >= token["logprob"]
 
 
 def test_one_off_requests_keep_nothing(server, frames):
@@ -244,6 +264,11 @@ CHAT_CASES = {
     "temperature a word": ({"temperature": "hot"}, 400, "invalid_value"),
     "temperature 3": ({"temperature": 3}, 400, "invalid_value"),
     "top_p 0": ({"top_p": 0}, 400, "invalid_value"),
+    "top_logprobs without logprobs": ({"top_logprobs": 3}, 400, "invalid_value"),
+    "top_logprobs above the limit": ({"logprobs": True, "top_logprobs": 21}, 400, "invalid_value"),
+    "logprobs a word": ({"logprobs": "yes"}, 400, "invalid_value"),
+    "guided_choice not a list": ({"guided_choice": "left"}, 400, "invalid_value"),
+    "guided_choice empty": ({"guided_choice": []}, 400, "invalid_value"),
     "unknown session": ({"user": "no-such-session"}, 404, "unknown_session"),
     "session a number": ({"user": 5}, 400, "invalid_value"),
 }

@@ -29,11 +29,8 @@ def server(tiny_model_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def solo(tiny_model_dir):
-    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
-
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(tiny_model_dir, cache_strategy="freqcache").eval()
-    return model, AutoProcessor.from_pretrained(tiny_model_dir)
+def solo(solo_model):
+    return solo_model
 
 
 def step_body(frames, session: str | None, word: str = "", robot: int = 0, step: int = 0) -> dict:
@@ -91,7 +88,7 @@ def test_client_gone_mid_step_the_step_still_happens(server, frames):
     session = server.new_session()
     body = json.dumps(step_body(frames, session, SLOW)).encode()
     with socket.create_connection(("127.0.0.1", server.port), timeout=10) as raw:
-        head = f"POST /v1/chat/completions HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+        head = "POST /v1/chat/completions HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
         raw.sendall(f"{head}Content-Length: {len(body)}\r\n\r\n".encode() + body)
         time.sleep(0.5)
     wait_until(lambda: steps_of(server, session) == 1)
@@ -151,9 +148,10 @@ BUDGET = 4 * 2**20
 
 
 def test_memory_budget_evicts_least_recently_used(tiny_model_dir, tmp_path, frames):
-    """Four sessions in a 4 MiB budget (a robot holds about 2.7 MB here, a chat session 0.9): after every step the sessions hold at most the budget; the
-    least recently used is evicted first; an evicted chat session's next step recomputes in full
-    and says so; an evicted robot (/eval_dual) is refused until it resets."""
+    """Four sessions in a 4 MiB budget (a robot holds about 2.7 MB here, a chat session 0.9): after
+    every step the sessions hold at most the budget; the least recently used is evicted first; an
+    evicted chat session's next step recomputes in full and says so; an evicted robot
+    (/eval_dual) is refused until it resets."""
     with running(Path(tiny_model_dir), tmp_path / "log", "--memory-budget", "4MiB", "--history", "2") as server:
         robot = server.new_session()
         assert server.post_form("/eval_dual", dual_fields(), {"X-Session-Id": robot}).status == 200
