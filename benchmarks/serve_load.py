@@ -127,7 +127,7 @@ def main() -> None:
     walk = OfficeWalk() if find_office_dir() else OfficeWalk(ROOT / "freqcache_hf" / "data" / "frames")
     episodes = [robot_steps(walk, robot, args.steps) for robot in range(args.robots)]
     cached, stock = (load(model_dir, work / f"{s}.log", episodes, s) for s in ("freqcache", "none"))
-    result = {"machine": "see the note", "robots": args.robots, "steps_each": args.steps, "model": args.size}
+    result = {"robots": args.robots, "steps_each": args.steps, "model": args.size}
     for name, arm in (("freqcache", cached), ("none", stock)):
         result[name] = {k: round(v, 2) for k, v in arm.items() if k != "runs"}
     result["ratio"] = {

@@ -81,16 +81,17 @@ def guarded(worker: Worker, session: ServedSession | None, step: Any) -> tuple[s
         ) from error
 
 
-def advance(table: SessionTable, worker: Worker, session: ServedSession | None) -> int:
-    """The step happened: the session's count goes on, the budget is kept. The step's index."""
-    step = -1
+def advance(table: SessionTable, worker: Worker, session: ServedSession | None) -> int | None:
+    """The step happened: the session's count goes on, the budget is kept. The step's index
+    within its session (None for a one-off request)."""
+    step = None
     if session is not None:
         step, session.steps, session.evicted = session.steps, session.steps + 1, False
     table.account(worker.controller, session.id if session is not None else None)
     return step
 
 
-def result(text: str, facts: dict, session: ServedSession | None, step: int, after_eviction: bool) -> StepResult:
+def result(text: str, facts: dict, session: ServedSession | None, step: int | None, after_eviction: bool) -> StepResult:
     return StepResult(
         text=text,
         finish_reason=facts["finish_reason"],

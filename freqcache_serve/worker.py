@@ -37,7 +37,7 @@ class StepResult:
     n_prompt: int
     n_answer: int
     session: str | None
-    step: int
+    step: int | None  # within the session; None for a one-off request
     after_eviction: bool
     record: dict | None
     latency_ms: dict[str, float] = field(default_factory=dict)

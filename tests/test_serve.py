@@ -145,7 +145,8 @@ def test_one_off_requests_keep_nothing(server, frames):
     messages, images = robot_steps(frames, 0, 1)[0]
     for _ in range(2):
         body = server.post_json("/v1/chat/completions", chat_body(messages, images, max_tokens=4)).json()
-        assert body["freqcache"]["session"] is None and body["freqcache"]["record"]["n_reused"] == 0
+        assert body["freqcache"]["session"] is None and body["freqcache"]["step"] is None
+        assert body["freqcache"]["record"]["n_reused"] == 0
     assert server.request("GET", "/health").json()["sessions"] == before
 
 
