@@ -11,8 +11,6 @@ computed for the step before, and says what it reused beside the answer (`freqca
 
 from __future__ import annotations
 
-import base64
-import io
 import json
 import sys
 import urllib.request
@@ -21,13 +19,7 @@ import openai
 from PIL import Image
 
 from freqcache_hf.bundled import DEMO_FRAMES
-from freqcache_hf.prompts import InternNavPrompts
-
-
-def data_url(image: Image.Image) -> str:
-    buffer = io.BytesIO()
-    image.save(buffer, format="JPEG", quality=90)
-    return "data:image/jpeg;base64," + base64.b64encode(buffer.getvalue()).decode()
+from freqcache_hf.prompts import InternNavPrompts, openai_messages
 
 
 def main() -> None:
@@ -38,14 +30,9 @@ def main() -> None:
     prompts = InternNavPrompts("Walk to the second door on the left.", num_history=8)
     for path in sorted(DEMO_FRAMES.glob("*.jpg")):
         messages, images = prompts.step(Image.open(path).convert("RGB").resize((384, 384)))
-        pictures = iter(images)
-        content = [
-            {"type": "image_url", "image_url": {"url": data_url(next(pictures))}} if part["type"] == "image" else part
-            for part in messages[0]["content"]
-        ]
         reply = client.chat.completions.create(
             model="freqcache",
-            messages=[{"role": "user", "content": content}],
+            messages=openai_messages(messages, images, "JPEG"),
             max_tokens=8,
             temperature=0,
             user=session,

@@ -176,3 +176,32 @@ def step_prompts(template: str, instruction: str, num_history: int = 0) -> Templ
     if template not in TEMPLATES:
         raise ValueError(f"unknown prompt template {template!r}; choose one of: {', '.join(TEMPLATES)}")
     return TemplatePrompts(instruction, template, num_history)
+
+
+# --- the same messages for an OpenAI-compatible server (`freqcache serve`, vLLM, SGLang) ------------
+
+
+def data_url(image: object, image_format: str = "PNG") -> str:
+    """A PIL image as a base64 data URL (PNG: lossless, so a server sees the pixels sent)."""
+    import base64
+    import io
+
+    buffer = io.BytesIO()
+    image.save(buffer, format=image_format)  # type: ignore[attr-defined]
+    return f"data:image/{image_format.lower()};base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def openai_messages(messages: list[dict], images: list[object], image_format: str = "PNG") -> list[dict]:
+    """Chat-template messages (``{"type": "image"}`` slots) as OpenAI's chat messages, the images
+    filled into the slots in order as ``image_url`` data URLs."""
+    pictures = iter(images)
+    converted = []
+    for message in messages:
+        content = [
+            {"type": "image_url", "image_url": {"url": data_url(next(pictures), image_format)}}
+            if part["type"] == "image"
+            else part
+            for part in message["content"]
+        ]
+        converted.append({"role": message["role"], "content": content})
+    return converted

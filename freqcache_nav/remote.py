@@ -11,8 +11,6 @@ Each episode is a session of its own on the server. The client is the standard l
 
 from __future__ import annotations
 
-import base64
-import io
 import json
 import math
 import urllib.error
@@ -23,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from freqcache_hf.prompts import openai_messages
 from freqcache_nav.errors import NavError
 from freqcache_nav.sighting import NONE_WORD, Answer, parse_answer
 
@@ -72,14 +71,8 @@ class RemoteSystem2:
 
     def answer(self, frames: Sequence[np.ndarray], goal_name: str, session: str) -> tuple[Answer, dict]:
         """The answer for the step (as ``System2.answer`` gives it in-process) and the step's record."""
-        messages, images = self.system2.messages(frames, goal_name)
-        pictures = iter(images)
-        content = [
-            {"type": "image_url", "image_url": {"url": data_url(next(pictures))}} if part["type"] == "image" else part
-            for part in messages[0]["content"]
-        ]
         body = {
-            "messages": [{"role": "user", "content": content}],
+            "messages": openai_messages(*self.system2.messages(frames, goal_name)),
             "max_tokens": 2,
             "temperature": 0,
             "guided_choice": self.choices,
@@ -105,10 +98,3 @@ class RemoteSystem2:
         rows = [logprobs[str(r)] for r in range(self.grid[0])]
         peak = max(rows)
         return peak + math.log(sum(math.exp(v - peak) for v in rows)) - logprobs[NONE_WORD]
-
-
-def data_url(image: Any) -> str:
-    """A lossless PNG data URL: the server sees the pixels the in-process model sees."""
-    buffer = io.BytesIO()
-    image.save(buffer, format="PNG")
-    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()

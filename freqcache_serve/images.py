@@ -44,26 +44,25 @@ def from_data_url(url: object, param: str, max_pixels: int) -> Image.Image:
 
 def colour_image(data: bytes, param: str, max_pixels: int) -> Image.Image:
     """``data`` decoded to an RGB image."""
-    image = opened(data, param, max_pixels)
-    if image.mode not in COLOUR_MODES:
-        raise bad_request(
-            "unsupported_image_mode",
-            f"{param}: images in mode {image.mode} are not supported (RGB, RGBA, L or P)",
-            param,
-        )
+    image = in_mode(opened(data, param, max_pixels), COLOUR_MODES, param, "images")
     return image.convert("RGB")
 
 
 def depth_image(data: bytes, param: str, max_pixels: int) -> np.ndarray:
     """``data`` decoded to a depth map in metres, as InternNav's server reads it (value / 10000)."""
-    image = opened(data, param, max_pixels)
-    if image.mode not in DEPTH_MODES:
+    image = in_mode(opened(data, param, max_pixels), DEPTH_MODES, param, "depth images")
+    return np.asarray(image.convert("I"), dtype=np.float32) / 10000.0
+
+
+def in_mode(image: Image.Image, modes: tuple[str, ...], param: str, what: str) -> Image.Image:
+    """``image`` if its mode is one of ``modes``."""
+    if image.mode not in modes:
         raise bad_request(
             "unsupported_image_mode",
-            f"{param}: a depth image in mode {image.mode} is not supported (16-bit or 8-bit grey)",
+            f"{param}: {what} in mode {image.mode} are not supported ({', '.join(modes)})",
             param,
         )
-    return np.asarray(image.convert("I"), dtype=np.float32) / 10000.0
+    return image
 
 
 def opened(data: bytes, param: str, max_pixels: int) -> Image.Image:

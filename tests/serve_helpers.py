@@ -4,7 +4,6 @@ SIGKILL) when its block ends."""
 
 from __future__ import annotations
 
-import base64
 import contextlib
 import http.client
 import io
@@ -21,6 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from PIL import Image
+
+from freqcache_hf.prompts import openai_messages
 
 HOST = "127.0.0.1"
 START_TIMEOUT_S = 120
@@ -139,18 +140,6 @@ def png_bytes(image: Image.Image) -> bytes:
     return buffer.getvalue()
 
 
-def data_url(image: Image.Image) -> str:
-    return "data:image/png;base64," + base64.b64encode(png_bytes(image)).decode()
-
-
 def chat_body(messages: list[dict], images: list[Image.Image], **fields: object) -> dict:
     """A chat request for the template ``messages`` (``{"type": "image"}`` slots filled in order)."""
-    pictures = iter(images)
-    converted = []
-    for message in messages:
-        content = [
-            {"type": "image_url", "image_url": {"url": data_url(next(pictures))}} if part["type"] == "image" else part
-            for part in message["content"]
-        ]
-        converted.append({"role": message["role"], "content": content})
-    return {"messages": converted, "temperature": 0, **fields}
+    return {"messages": openai_messages(messages, images), "temperature": 0, **fields}

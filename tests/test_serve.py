@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from PIL import Image
 from prompt_helpers import INSTRUCTION, inputs_for
-from serve_helpers import chat_body, data_url, png_bytes, running
+from serve_helpers import chat_body, png_bytes, running
 
-from freqcache_hf.prompts import InternNavPrompts, internnav_messages, sample_history
+from freqcache_hf.prompts import InternNavPrompts, data_url, internnav_messages, sample_history
 from freqcache_serve.internnav import FirstPhrase, parse_answer
 
 pytest.importorskip("fastapi")
