@@ -275,9 +275,11 @@ class FreqCacheController(CacheSettings):
             self.sessions[name].reset()
 
     def close(self, name: str) -> None:
-        """Drop session ``name`` and everything it holds (a robot that left). A later step under
-        the name starts a new session; closing a name that holds nothing is a no-op."""
+        """Drop session ``name`` and everything it holds, its name too (a robot that left: a server
+        that closes every session it opens keeps nothing of them). A later step under the name
+        starts a new session; closing a name that holds nothing is a no-op."""
         self.sessions.pop(name, None)
+        self._names.discard(name)
 
     @property
     def last_step(self) -> StepRecord | None:

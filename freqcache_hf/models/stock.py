@@ -52,7 +52,8 @@ class StockController(CacheSettings):
         check_session_known(name, self._names)
 
     def close(self, name: str) -> None:
-        """Nothing to drop (a stock model keeps no history)."""
+        """Forget the name (a stock model keeps no history), as FreqCache's controller does."""
+        self._names.discard(name)
 
     @contextlib.contextmanager
     def counting_flops(self) -> Iterator[None]:
