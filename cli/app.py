@@ -125,7 +125,7 @@ def eval_command(
     settings: o.Sets = None, blank: o.Blank = False, blank_current: o.BlankCurrent = False,
     history: o.PolicyHistory = None, level: o.Level = 2, system2: o.Reader = "answer", pilot: o.Pilot = None,
     threads: o.Threads = 1, processes: o.Processes = 1, device: o.EvalDevice = "cpu", json_file: o.Json = None,
-    out: o.EvalOut = None, server: o.Server = None,
+    out: o.EvalOut = None, server: o.Server = None, server_token_file: o.ServerTokenFile = None,
 ) -> None:  # fmt: skip
     """Closed-loop navigation episodes in MiniWorld per strategy (none is always run first): SR,
     SPL, NE, OS, reuse, speedup (stock generate time ÷ the strategy's, higher is faster), System
@@ -141,6 +141,10 @@ def eval_command(
     with one_line_errors():
         options.settings = parse_settings(settings or [])
         options.pilot = parse_settings(pilot or [], "--pilot")
+        if server_token_file is not None:
+            from freqcache_cli.checks import read_token
+
+            options.server_token = read_token(server_token_file, "--server-token-file")
         check_eval_options(options)
     with one_line_errors("cannot write: "):  # an --out folder that went away or filled up, ...
         interrupted = evaluate(options, processes)
@@ -163,13 +167,15 @@ def serve(
     """Serve the model to a fleet: OpenAI's POST /v1/chat/completions and InternNav's POST /eval_dual,
     one FreqCache session per robot, all within one memory budget (docs/serve.md)."""
     with one_line_errors():
+        from freqcache_cli.checks import read_token
         from freqcache_cli.serve import ServedModel, parse_bytes
         from freqcache_cli.serve import serve as start
-        from freqcache_serve.settings import ServeSettings, read_token
+        from freqcache_serve.settings import ServeSettings
 
         served = ServedModel(model, strategy, parse_settings(settings or []), dtype.value, device)
+        token = read_token(token_file, "--token-file") if token_file else None
         serve_settings = ServeSettings(
-            host=host, port=port, token=read_token(str(token_file)) if token_file else None, insecure=insecure,
+            host=host, port=port, token=token, insecure=insecure,
             memory_budget=parse_bytes(memory_budget, "--memory-budget"), max_sessions=max_sessions,
             queue_size=queue_size, timeout_s=timeout, max_body_bytes=parse_bytes(max_body, "--max-body"),
             max_images=max_images, max_tokens=max_tokens, max_logprobs=max_logprobs, model_name=model_name,

@@ -267,3 +267,15 @@ def check_answer_length(path: Path, max_new_tokens: int) -> None:
             f"--max-new-tokens {max_new_tokens} passes the model's {positions} positions (max_position_embeddings), "
             "with none left for the prompt"
         )
+
+
+def read_token(path: Path, option: str) -> str:
+    """The bearer token in the file at ``path`` (its first line, stripped)."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            token = handle.readline().strip()
+    except (OSError, UnicodeDecodeError) as error:
+        raise RunError(f"{option} {path}: cannot read it ({error})") from None
+    if not token:
+        raise RunError(f"{option} {path}: the file's first line is empty")
+    return token

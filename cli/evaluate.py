@@ -56,6 +56,7 @@ class EvalOptions:
     out_dir: Path | None = None
     device: str = "cpu"
     server: str | None = None  # a ``freqcache serve`` URL: the arm it serves runs through it
+    server_token: str | None = None  # its bearer token, if it asks for one
 
     @property
     def arms(self) -> dict[str, Arm]:
@@ -74,7 +75,8 @@ class EvalOptions:
         return EvalRun(model_dir=self.model_dir, arms=arms, split=self.split, seed=self.seed, episodes=self.episodes,
                        level=self.level, max_steps=self.max_steps, pilot=dict(self.pilot), system2=self.system2,
                        prompt=prompt, history=history, blank=self.blank, blank_current=self.blank_current,
-                       threads=self.threads, device=self.device, server=self.server)  # fmt: skip
+                       threads=self.threads, device=self.device, server=self.server,
+                       server_token=self.server_token)  # fmt: skip
 
     @property
     def model_dir(self) -> Path:

@@ -140,6 +140,9 @@ Server = Annotated[
     str | None,
     typer.Option(metavar="URL", help="A `freqcache serve` of the policy: the arm with its settings runs through it."),
 ]
+ServerTokenFile = Annotated[
+    Path | None, typer.Option(metavar="FILE", help="The --server's bearer token: the file's first line.")
+]
 EvalOut = Annotated[Path | None, typer.Option(metavar="DIR", help="Folder for eval.png and trajectory.png.")]
 
 # --- tiny-model ------------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ class ServedModel:
 
 
 def check_extra() -> None:
+    """The serve extra's packages are installed, or one line says how to install them."""
     missing = [name for name in EXTRA if importlib.util.find_spec(name) is None]
     if missing:
         raise RunError(f"freqcache serve needs the serve extra ({', '.join(missing)} missing): "

@@ -51,6 +51,7 @@ class EvalRun:
     threads: int = 1
     device: str = "cpu"
     server: str | None = None  # a ``freqcache serve`` URL: the arm whose settings it serves runs there
+    server_token: str | None = None  # its bearer token, if it asks for one
 
     @property
     def names(self) -> list[str]:
@@ -78,6 +79,7 @@ def load(run: EvalRun) -> Loaded:
     from freqcache_hf.errors import FreqCacheError, checkpoint_error
     from freqcache_nav.errors import NavError
     from freqcache_nav.policy import MapHeadReader, System2, answer_token_ids, load_map_head
+    from freqcache_nav.remote import RemoteSystem2
     from freqcache_nav.world import TOKEN_GRID
 
     path = run.model_dir
@@ -101,23 +103,22 @@ def load(run: EvalRun) -> Loaded:
     system2 = System2(model, processor, run.blank, run.prompt, run.history, run.blank_current)
     loaded = Loaded(model, processor, controllers, system2, map_reader)
     if run.server is not None:
-        loaded.remote, loaded.remote_arm = served_arm(run.server, system2, controllers)
+        loaded.remote, loaded.remote_arm = served_arm(
+            RemoteSystem2(run.server, system2, TOKEN_GRID, run.server_token), controllers
+        )
     return loaded
 
 
-def served_arm(url: str, system2: Any, controllers: dict[str, Any]) -> tuple[Any, str]:
-    """The server at ``url`` and the one arm whose settings it serves (checked, not assumed)."""
+def served_arm(remote: Any, controllers: dict[str, Any]) -> tuple[Any, str]:
+    """The server (a ``RemoteSystem2``) and the one arm whose settings it serves (checked, not assumed)."""
     from freqcache_nav.errors import NavError
-    from freqcache_nav.remote import RemoteSystem2
-    from freqcache_nav.world import TOKEN_GRID
 
-    remote = RemoteSystem2(url, system2, TOKEN_GRID)
     served = remote.health()["settings"]
     matching = [name for name, controller in controllers.items() if controller.settings() == served]
     if len(matching) != 1:
         found = "no arm" if not matching else "more than one arm"
-        raise NavError(f"the server at {url} serves {served['cache_strategy']} with settings {served}; {found} of "
-                       f"--strategies ({', '.join(controllers) or 'none alone'}) has them")  # fmt: skip
+        raise NavError(f"the server at {remote.url} serves {served['cache_strategy']} with settings {served}; "
+                       f"{found} of --strategies ({', '.join(controllers) or 'none alone'}) has them")  # fmt: skip
     return remote, matching[0]
 
 

@@ -39,16 +39,15 @@ def check_url(url: str) -> str:
 class RemoteSystem2:
     """``system2``'s prompts, answered by the server at ``url``."""
 
-    def __init__(self, url: str, system2: Any, grid: tuple[int, int]) -> None:
-        self.url, self.system2, self.grid = check_url(url), system2, grid
+    def __init__(self, url: str, system2: Any, grid: tuple[int, int], token: str | None = None) -> None:
+        self.url, self.system2, self.grid, self.token = check_url(url), system2, grid, token
         self.choices = [f"{r}{c}" for r in range(grid[0]) for c in range(grid[1])] + [NONE_WORD]
         self.top_logprobs = 0
 
     def call(self, method: str, path: str, body: dict | None = None) -> dict:
+        """One request; the server's error as a NavError with its message."""
         data = json.dumps(body).encode() if body is not None else b"" if method == "POST" else None
-        request = urllib.request.Request(
-            f"{self.url}{path}", data=data, method=method, headers={"Content-Type": "application/json"}
-        )
+        request = urllib.request.Request(f"{self.url}{path}", data=data, method=method, headers=self.headers())
         try:
             with urllib.request.urlopen(request, timeout=TIMEOUT_S) as reply:
                 return json.load(reply)
@@ -58,15 +57,22 @@ class RemoteSystem2:
         except (urllib.error.URLError, OSError) as error:
             raise NavError(f"cannot reach the server at {self.url}: {getattr(error, 'reason', error)}") from None
 
+    def headers(self) -> dict[str, str]:
+        token = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        return {"Content-Type": "application/json", **token}
+
     def health(self) -> dict:
+        """The server's ``/health`` (its settings, its ``max_logprobs``)."""
         health = self.call("GET", "/health")
         self.top_logprobs = int(health["max_logprobs"])
         return health
 
     def open_session(self) -> str:
+        """A new session on the server (one per episode)."""
         return self.call("POST", "/v1/sessions")["id"]
 
     def close_session(self, session: str) -> None:
+        """Delete the episode's session."""
         self.call("DELETE", f"/v1/sessions/{session}")
 
     def answer(self, frames: Sequence[np.ndarray], goal_name: str, session: str) -> tuple[Answer, dict]:

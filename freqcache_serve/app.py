@@ -46,6 +46,7 @@ class Server:
         self.special_tokens = sorted(set(tokenizer.all_special_tokens) | set(added))
 
     def authorize(self, request: Request) -> None:
+        """401 unless the request carries the bearer token (when the server has one)."""
         if self.settings.token is None:
             return
         given = request.headers.get("authorization", "")
@@ -58,6 +59,7 @@ class Server:
             )
 
     def gauges(self) -> dict[str, Any]:
+        """What ``/metrics`` reports as gauges."""
         return {
             "sessions": len(self.table.sessions),
             "bytes_held": self.table.bytes_held,
@@ -170,7 +172,12 @@ def add_step_routes(app: FastAPI, server: Server) -> None:
     async def eval_dual(request: Request) -> JSONResponse:
         server.authorize(request)
         dual = await run_in_threadpool(read_dual, await read_form(request), settings)
-        session = table.get(dual.session or request.headers.get(SESSION_HEADER) or DEFAULT_ROBOT)
+        header = request.headers.get(SESSION_HEADER)
+        if dual.session is not None and header is not None and dual.session != header:
+            raise bad_request(
+                "invalid_field", "json.session and the X-Session-Id header name different sessions", "json.session"
+            )
+        session = table.get(dual.session or header or DEFAULT_ROBOT)
         with table.hold(session):
             keys, results = await worker.submit(lambda: dual_step(worker, table, session, dual))
         for result in results:
@@ -179,6 +186,7 @@ def add_step_routes(app: FastAPI, server: Server) -> None:
 
 
 async def read_json(request: Request) -> Any:
+    """The request's JSON body (415 unless declared JSON, 400 unless it parses)."""
     if request.headers.get("content-type", "").split(";")[0].strip() != "application/json":
         raise ApiError(415, "unsupported_media_type", "the body must be JSON (Content-Type: application/json)")
     try:
@@ -198,14 +206,18 @@ async def read_form(request: Request) -> dict[str, bytes | str]:
     except Exception as error:  # python-multipart's and Starlette's words for a broken form
         raise bad_request("invalid_form", f"the multipart body does not parse ({error})") from None
     fields: dict[str, bytes | str] = {}
-    for name, value in form.multi_items():
-        if name in fields:
-            raise bad_request("invalid_form", f"the field {name!r} is given twice", name)
-        fields[name] = await value.read() if isinstance(value, UploadFile) else value
+    try:
+        for name, value in form.multi_items():
+            if name in fields:
+                raise bad_request("invalid_form", f"the field {name[:64]!r} is given twice", name[:64])
+            fields[name] = await value.read() if isinstance(value, UploadFile) else value
+    finally:
+        await form.close()  # the spooled files behind large parts
     return fields
 
 
 async def api_error(_: Request, error: Exception) -> JSONResponse:
+    """An ApiError as its status, headers and OpenAI-shaped body."""
     assert isinstance(error, ApiError)
     return JSONResponse(error.body(), status_code=error.status, headers=error.headers)
 
@@ -225,6 +237,8 @@ async def internal_error(_: Request, error: Exception) -> JSONResponse:
 
 
 class BodyTooLarge(ApiError):
+    """413: raised while the body arrives, as soon as it passes the limit."""
+
     def __init__(self, limit: int) -> None:
         super().__init__(413, "body_too_large", f"the request body is above the server's {limit} bytes")
 

@@ -21,7 +21,6 @@ Rules, in order (the first that fails answers 400 and names its field):
 
 from __future__ import annotations
 
-import math
 import secrets
 import time
 from collections.abc import Sequence
@@ -112,11 +111,11 @@ def check_model_and_shape(body: dict, settings: ServeSettings) -> None:
         raise ApiError(
             404,
             "model_not_found",
-            f"the model {body['model']!r} is not served here (this server serves {settings.model_name!r})",
+            f"the model {str(body['model'])[:64]!r} is not served here (this server serves {settings.model_name!r})",
             "model",
         )
     if body.get("n", 1) != 1:
-        raise bad_request("unsupported_value", f"n must be 1 (one answer a step), got {body['n']!r}", "n")
+        raise bad_request("unsupported_value", f"n must be 1 (one answer a step), got {str(body['n'])[:32]}", "n")
     if body.get("stream", False) is not False:
         raise bad_request(
             "unsupported_value", "stream must be false: answers come whole, with their step record", "stream"
@@ -140,11 +139,7 @@ def read_messages(
             )
         parts = read_content(message["content"], f"{param}.content", special_tokens)
         for part_param, url in [(p, part.pop("url")) for p, part in parts if "url" in part]:
-            if len(images) == settings.max_images:
-                raise bad_request(
-                    "too_many_images", f"more than {settings.max_images} images in one request", part_param
-                )
-            images.append(from_data_url(url, part_param, settings.max_image_pixels))
+            images.append(next_image(url, part_param, images, settings))
         converted.append({"role": message["role"], "content": [part for _, part in parts]})
     if converted[-1]["role"] != "user":
         raise bad_request(
@@ -153,6 +148,22 @@ def read_messages(
             f"messages[{len(messages) - 1}].role",
         )
     return converted, images
+
+
+def next_image(url: object, param: str, images: list[Image.Image], settings: ServeSettings) -> Image.Image:
+    """The image at ``url``, within the request's limits given the ``images`` before it."""
+    if len(images) == settings.max_images:
+        raise bad_request("too_many_images", f"more than {settings.max_images} images in one request", param)
+    image = from_data_url(url, param, settings.max_image_pixels)
+    total = image.width * image.height + sum(i.width * i.height for i in images)
+    if total > settings.max_request_pixels:
+        raise ApiError(
+            413,
+            "images_too_large",
+            f"the request's images hold more than the server's {settings.max_request_pixels} pixels together",
+            param,
+        )
+    return image
 
 
 def read_content(content: object, param: str, special_tokens: Sequence[str]) -> list[tuple[str, dict]]:
@@ -167,7 +178,6 @@ def read_content(content: object, param: str, special_tokens: Sequence[str]) -> 
         part_param = f"{param}[{index}]"
         kind = part.get("type") if isinstance(part, dict) else None
         if kind == "text" and isinstance(part.get("text"), str):
-            check_text(part["text"], f"{part_param}.text", special_tokens)
             parts.append((part_param, {"type": "text", "text": part["text"]}))
         elif kind == "image_url":
             url = part.get("image_url")
@@ -180,6 +190,8 @@ def read_content(content: object, param: str, special_tokens: Sequence[str]) -> 
                 "{'type': 'image_url', 'image_url': {'url': data URL}}",
                 part_param,
             )
+    # The template joins a message's text parts: a token split across two is checked whole.
+    check_text("".join(part["text"] for _, part in parts if part["type"] == "text"), param, special_tokens)
     return parts
 
 
@@ -200,8 +212,15 @@ def read_sampling(body: dict, settings: ServeSettings) -> Sampling:
     seed = number(body, "seed", int, -(2**63), 2**63 - 1)
     do_sample = None if temperature is None else temperature > 0
     limit = settings.max_tokens if limit is None else limit
-    return Sampling(limit, do_sample, temperature, top_p, seed, read_logprobs(body, settings),
-                    read_choices(body.get("guided_choice")))  # fmt: skip
+    return Sampling(
+        limit,
+        do_sample,
+        temperature,
+        top_p,
+        seed,
+        read_logprobs(body, settings),
+        read_choices(body.get("guided_choice")),
+    )
 
 
 def read_logprobs(body: dict, settings: ServeSettings) -> int | None:
@@ -221,7 +240,7 @@ def number(body: dict, name: str, kind: type, low: float, high: float) -> Any:
     value = body.get(name)
     if value is None:
         return None
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and -1e300 < value < 1e300
     if kind is int:
         ok = ok and float(value).is_integer()
     if not ok or not low <= value <= high:

@@ -40,6 +40,7 @@ class ChoiceGrammar:
             raise bad_request("unsupported_value", "guided_choice needs a tokenizer with an end token", "guided_choice")
 
     def allowed(self, generated: tuple[int, ...]) -> list[int]:
+        """The tokens that may follow ``generated`` (the answer so far)."""
         n = len(generated)
         allowed = {seq[n] for seq in self.sequences if len(seq) > n and seq[:n] == generated}
         if generated in self.sequences:

@@ -8,7 +8,6 @@ import base64
 import binascii
 import io
 import re
-import warnings
 
 import numpy as np
 from PIL import Image
@@ -71,25 +70,23 @@ def opened(data: bytes, param: str, max_pixels: int) -> Image.Image:
     if not data:
         raise bad_request("empty_image", f"{param}: the image is empty (0 bytes)", param)
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
-            image = Image.open(io.BytesIO(data), formats=FORMATS)
-            width, height = image.size
-            if width * height > max_pixels:
-                raise ApiError(
-                    413,
-                    "image_too_large",
-                    f"{param}: {width}x{height} is {width * height} pixels, above the server's {max_pixels}",
-                    param,
-                )
-            if width == 0 or height == 0:
-                raise bad_request("empty_image", f"{param}: the image is {width}x{height}", param)
-            if getattr(image, "n_frames", 1) > 1:
-                raise bad_request("animated_image", f"{param}: animated images are not supported", param)
-            image.load()
+        image = Image.open(io.BytesIO(data), formats=FORMATS)
+        width, height = image.size  # from the header: a bomb is refused before it is decoded
+        if width * height > max_pixels:
+            raise ApiError(
+                413,
+                "image_too_large",
+                f"{param}: {width}x{height} is {width * height} pixels, above the server's {max_pixels}",
+                param,
+            )
+        if width == 0 or height == 0:
+            raise bad_request("empty_image", f"{param}: the image is {width}x{height}", param)
+        if getattr(image, "n_frames", 1) > 1:
+            raise bad_request("animated_image", f"{param}: animated images are not supported", param)
+        image.load()
     except ApiError:
         raise
-    except (Image.DecompressionBombWarning, Image.DecompressionBombError):
+    except Image.DecompressionBombError:  # PIL's own bound, should the server's be set above it
         raise ApiError(413, "image_too_large", f"{param}: the image is too large to decode", param) from None
     except (OSError, SyntaxError, ValueError, EOFError) as error:  # PIL's ways of saying "not this"
         reason = "truncated or damaged" if isinstance(error, OSError | EOFError) and "truncated" in str(error) else None

@@ -77,7 +77,7 @@ def read_json_field(text: object) -> dict:
         raise bad_request("missing_field", "the multipart field 'json' ({\"reset\": true|false}) is required", "json")
     try:
         fields = json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):
         raise bad_request("invalid_json", "the field 'json' is not JSON", "json") from None
     if not isinstance(fields, dict) or not isinstance(fields.get("reset"), bool):
         raise bad_request("invalid_field", "the field 'json' must be an object with a boolean 'reset'", "json")
@@ -102,6 +102,7 @@ class RobotEpisode:
         self.frames: list[np.ndarray] = []
 
     def nbytes(self) -> int:
+        """Bytes of the kept frames."""
         return sum(frame.nbytes for frame in self.frames)
 
     def prompt(self, frame: Image.Image) -> tuple[list[dict], list[Image.Image]]:
@@ -112,6 +113,7 @@ class RobotEpisode:
         return messages, [*history, frame]
 
     def keep(self, frame: Image.Image) -> None:
+        """``frame`` (resized) joins the episode, once its step ran."""
         self.frames.append(np.asarray(frame, dtype=np.uint8))
 
 

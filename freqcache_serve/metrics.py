@@ -10,6 +10,8 @@ BUCKETS_S = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
 
 class Metrics:
+    """The counters behind ``/metrics``."""
+
     def __init__(self) -> None:
         self.requests: Counter[tuple[str, int]] = Counter()  # (route, status)
         self.steps: Counter[str] = Counter()  # by route
@@ -19,9 +21,11 @@ class Metrics:
         self.latency_sum_s, self.latency_count = 0.0, 0
 
     def request(self, route: str, status: int) -> None:
+        """One request answered with ``status``."""
         self.requests[(route, status)] += 1
 
     def step(self, route: str, record: dict | None, seconds: float) -> None:
+        """One step: its record's visual tokens (None on the stock arm) and its seconds."""
         self.steps[route] += 1
         if record is not None:
             self.visual_tokens += record["n_tokens"]

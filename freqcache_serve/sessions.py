@@ -51,13 +51,23 @@ class SessionTable:
         self._add(DEFAULT_ROBOT)
 
     def create(self) -> ServedSession:
+        """A new session; at the limit, the least recently used idle session that holds nothing
+        (never stepped, or evicted) makes room, else 503."""
         if len(self.sessions) >= self.max_sessions:
-            raise ApiError(
-                503,
-                "too_many_sessions",
-                f"the server holds its limit of {self.max_sessions} sessions: delete one first",
-                headers={"Retry-After": "1"},
-            )
+            idle = [
+                s
+                for s in self.sessions.values()
+                if s.id != DEFAULT_ROBOT and not s.busy and (s.evicted or s.steps == 0)
+            ]
+            if not idle:
+                raise ApiError(
+                    503,
+                    "too_many_sessions",
+                    f"the server holds its limit of {self.max_sessions} sessions, each holding its "
+                    "history: delete one first",
+                    headers={"Retry-After": "1"},
+                )
+            self.sessions.pop(min(idle, key=lambda s: s.last_used).id)
         return self._add(self.prefix + secrets.token_urlsafe(ID_BYTES))
 
     def _add(self, session_id: str) -> ServedSession:
@@ -66,6 +76,7 @@ class SessionTable:
         return self.sessions[session_id]
 
     def get(self, session_id: str) -> ServedSession:
+        """The session of ``session_id``, or 404."""
         session = self.sessions.get(session_id)
         if session is None:
             raise ApiError(
@@ -92,35 +103,39 @@ class SessionTable:
             session.last_used = time.monotonic()
 
     def remove(self, session: ServedSession) -> None:
+        """Forget ``session`` (its FreqCache history was closed on the model's thread); the bytes
+        held are measured again after the next step."""
         if session.busy:
             raise ApiError(409, "session_busy", f"session {session.id!r} has a step in flight", "session")
         self.sessions.pop(session.id, None)
-        self.bytes_held -= session.nbytes
         if session.id == DEFAULT_ROBOT:  # always there: deleting it starts it again
             self._add(DEFAULT_ROBOT)
 
     def account(self, controller: Any, current: str | None) -> list[str]:
-        """Measure every session (on the model's thread) and evict the least recently used idle
-        ones while all of them hold more than the budget; ``current`` (the session that just
-        stepped) goes last. The ids evicted."""
-        for session in self.sessions.values():
+        """Measure every session (on the model's thread) and, while all of them hold more than
+        the budget, evict the least recently used idle ones; ``current`` (the session that just
+        stepped) goes last, and a session whose step waits in the queue is left alone. The ids
+        evicted."""
+        sessions = list(self.sessions.values())  # the event loop may add or remove one meanwhile
+        for session in sessions:
             session.nbytes = held_bytes(controller, session)
-        self.bytes_held = sum(session.nbytes for session in self.sessions.values())
+        held = sum(session.nbytes for session in sessions)
         evicted = []
-        order = sorted(self.sessions.values(), key=lambda s: (s.id == current, s.busy, s.last_used))
-        for session in order:
-            if self.bytes_held <= self.memory_budget:
+        candidates = [s for s in sessions if s.id == current or not s.busy]
+        for session in sorted(candidates, key=lambda s: (s.id == current, s.last_used)):
+            if held <= self.memory_budget:
                 break
             if session.nbytes:
+                held -= session.nbytes
                 self.evict(controller, session)
                 evicted.append(session.id)
+        self.bytes_held = held
         return evicted
 
     def evict(self, controller: Any, session: ServedSession) -> None:
+        """Drop what ``session`` holds (it stays known: see the module docstring)."""
         controller.close(session.id)
-        session.robot, session.evicted = None, True
-        self.bytes_held -= session.nbytes
-        session.nbytes = 0
+        session.robot, session.evicted, session.nbytes = None, True, 0
         self.evictions += 1
 
 

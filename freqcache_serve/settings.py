@@ -29,7 +29,8 @@ class ServeSettings:
         queue_size: steps waiting or running at once; one more is answered 503 with Retry-After.
         timeout_s: a step not started this long after it arrived does not run (504).
         max_body_bytes: the largest request body (413 above it).
-        max_images, max_image_pixels: images in one request, and pixels (width x height) in one.
+        max_images, max_image_pixels, max_request_pixels: images in one request, pixels (width x
+            height) in one, and in all of them.
         max_tokens: the most answer tokens a request may ask for, and what it gets if it asks none.
         max_logprobs: the most ``top_logprobs`` a request may ask for.
         model_name: the name the OpenAI route answers with (``model`` field).
@@ -51,7 +52,8 @@ class ServeSettings:
     timeout_s: float = 60.0
     max_body_bytes: int = 32 * MIB
     max_images: int = 16
-    max_image_pixels: int = 4096 * 4096
+    max_image_pixels: int = 2048 * 2048
+    max_request_pixels: int = 4096 * 4096
     max_tokens: int = 128
     max_logprobs: int = 20
     model_name: str = "freqcache"
@@ -74,6 +76,7 @@ class ServeSettings:
             ("max_body_bytes", 1024),
             ("max_images", 1),
             ("max_image_pixels", 1),
+            ("max_request_pixels", 1),
             ("max_tokens", 1),
             ("max_logprobs", 0),
             ("num_history", 0),
@@ -109,15 +112,3 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
-
-
-def read_token(path: str) -> str:
-    """The bearer token in the file at ``path`` (its first line, stripped)."""
-    try:
-        with open(path, encoding="utf-8") as handle:
-            token = handle.readline().strip()
-    except (OSError, UnicodeDecodeError) as error:
-        raise FreqCacheError(f"--token-file {path}: cannot read it ({error})") from error
-    if not token:
-        raise FreqCacheError(f"--token-file {path}: the file's first line is empty")
-    return token

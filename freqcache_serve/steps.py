@@ -2,7 +2,8 @@
 then the sessions' accounting. A step either happens whole (the session's step count goes on, its
 cache and frames are kept) or not at all; a model that raises mid-step leaves that session's
 FreqCache history dropped (its next step recomputes in full, and says so) and every other
-session as it was."""
+session as it was. (An ``/eval_dual`` step whose look-down turn fails has happened: its first
+call ran, its frame is kept and its step counts; the error says so.)"""
 
 from __future__ import annotations
 
@@ -51,16 +52,20 @@ def dual_step(worker: Worker, table: SessionTable, session: ServedSession, reque
     greedy = Sampling(settings.max_tokens, do_sample=False)
     after_eviction = session.evicted  # the cache dropped by a failed step; the frames kept
     text, facts = guarded(worker, session, lambda: worker.generate(session.id, messages, images, greedy))
-    results = [result(text, facts, session, session.steps, after_eviction)]
-    keys = parse_answer(text)
-    if keys.get("discrete_action") == LOOK_DOWN:
-        messages, images = look_down_prompt(messages, images, text, request.image)
-        text, facts = guarded(worker, session, lambda: worker.generate(session.id, messages, images, greedy))
-        results.append(result(text, facts, session, session.steps, False))
-        keys = parse_answer(text)
-    episode.keep(frame)
-    advance(table, worker, session)
-    return keys, results
+    calls, keys = [(text, facts)], parse_answer(text)
+    try:
+        if keys.get("discrete_action") == LOOK_DOWN:
+            messages, images = look_down_prompt(messages, images, text, request.image)
+            text, facts = guarded(worker, session, lambda: worker.generate(session.id, messages, images, greedy))
+            calls.append((text, facts))
+            keys = parse_answer(text)
+    except ApiError as error:
+        error.message += "; the step's first call ran and counts (its look-down turn did not)"
+        raise
+    finally:  # the first call happened: the frame joins the episode, the step counts
+        episode.keep(frame)
+        step = advance(table, worker, session)
+    return keys, [result(t, f, session, step, after_eviction and k == 0) for k, (t, f) in enumerate(calls)]
 
 
 def guarded(worker: Worker, session: ServedSession | None, step: Any) -> tuple[str, dict]:
@@ -103,4 +108,5 @@ def result(text: str, facts: dict, session: ServedSession | None, step: int | No
         record=facts["record"],
         latency_ms={"generate": round(facts["total_ms"], 3)},
         logprobs=facts["logprobs"],
+        evicted=session is not None and session.evicted,
     )

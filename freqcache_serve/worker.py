@@ -11,6 +11,7 @@ record (its ``step`` index) says whether the step happened.
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -42,6 +43,7 @@ class StepResult:
     record: dict | None
     latency_ms: dict[str, float] = field(default_factory=dict)
     logprobs: dict | None = None  # OpenAI's choice logprobs, when asked for
+    evicted: bool = False  # the session's cache was evicted right after this step (it alone is above the budget)
 
     def report(self) -> dict:
         """The step as the response's ``freqcache`` field."""
@@ -49,9 +51,31 @@ class StepResult:
             "session": self.session,
             "step": self.step,
             "after_eviction": self.after_eviction,
+            "evicted": self.evicted,
             "latency_ms": self.latency_ms,
             "record": self.record,
         }
+
+
+class Queued:
+    """A step in the queue: either the model's thread starts it, or the time limit cancels it
+    first, never both (one lock between the two threads)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._state = "waiting"
+
+    def start(self) -> bool:
+        with self._lock:
+            if self._state == "waiting":
+                self._state = "started"
+            return self._state == "started"
+
+    def cancel(self) -> bool:
+        with self._lock:
+            if self._state == "waiting":
+                self._state = "cancelled"
+            return self._state == "cancelled"
 
 
 class Worker:
@@ -64,7 +88,8 @@ class Worker:
         self._thread = ThreadPoolExecutor(1, thread_name_prefix="freqcache-model")
 
     async def submit(self, job: Callable[[], T]) -> T:
-        """Run ``job`` on the model's thread after the steps before it."""
+        """Run ``job`` on the model's thread after the steps before it; 504 at once when it has
+        not started ``timeout_s`` after it arrived (it will not run then)."""
         if self.pending >= self.settings.queue_size:
             raise ApiError(
                 503,
@@ -72,25 +97,32 @@ class Worker:
                 f"{self.pending} steps are waiting or running (the queue's limit): try again shortly",
                 headers={"Retry-After": "1"},
             )
-        deadline = time.monotonic() + self.settings.timeout_s
+        queued = Queued()
         self.pending += 1
-        future = asyncio.get_running_loop().run_in_executor(self._thread, self._run, job, deadline)
+        future = asyncio.get_running_loop().run_in_executor(self._thread, self._run, job, queued)
         future.add_done_callback(lambda _: self._done())
-        return await asyncio.shield(future)  # a client gone mid-step leaves the step to finish
+        done, _ = await asyncio.wait({future}, timeout=self.settings.timeout_s)
+        if not done and queued.cancel():
+            raise self.timed_out()
+        return await asyncio.shield(future)  # started: it runs to its end, whether or not the client waits
 
     def _done(self) -> None:
         self.pending -= 1
 
-    def _run(self, job: Callable[[], T], deadline: float) -> T:
-        if time.monotonic() > deadline:
-            raise ApiError(
-                504,
-                "timeout",
-                f"the step waited {self.settings.timeout_s:g} s in the queue and did not run; its session is as it was",
-            )
+    def _run(self, job: Callable[[], T], queued: Queued) -> T:
+        if not queued.start():
+            raise self.timed_out()
         return job()
 
+    def timed_out(self) -> ApiError:
+        return ApiError(
+            504,
+            "timeout",
+            f"the step waited {self.settings.timeout_s:g} s in the queue and did not run; its session is as it was",
+        )
+
     def shutdown(self) -> None:
+        """Wait for the steps in flight, then stop the model's thread."""
         self._thread.shutdown(wait=True)
 
     # --- on the model's thread ----------------------------------------------------------------
@@ -114,9 +146,14 @@ class Worker:
         finish = "stop" if len(answer) and int(answer[-1]) in self.eos_ids() else "length"
         text = self.processor.tokenizer.decode(answer, skip_special_tokens=True)
         top = sampling.top_logprobs
-        facts = {"n_prompt": n_prompt, "n_answer": len(answer), "finish_reason": finish, "total_ms": total_ms,
-                 "record": record.to_dict() if record is not None else None,
-                 "logprobs": self.logprobs(answer, output.logits, top) if top is not None else None}  # fmt: skip
+        facts = {
+            "n_prompt": n_prompt,
+            "n_answer": len(answer),
+            "finish_reason": finish,
+            "total_ms": total_ms,
+            "record": record.to_dict() if record is not None else None,
+            "logprobs": self.logprobs(answer, output.logits, top) if top is not None else None,
+        }
         return text, facts
 
     def extra_kwargs(self, sampling: Sampling, n_prompt: int) -> dict[str, Any]:
@@ -140,19 +177,26 @@ class Worker:
             logprobs = torch.log_softmax(scores[0].float(), dim=-1)
             best = torch.topk(logprobs, min(top, logprobs.numel())) if top else None
             alternatives = [] if best is None else list(zip(best.indices.tolist(), best.values.tolist(), strict=True))
-            content.append({**entry(decode, token, float(logprobs[token])),
-                            "top_logprobs": [entry(decode, t, v) for t, v in alternatives]})  # fmt: skip
+            content.append(
+                {
+                    **entry(decode, token, float(logprobs[token])),
+                    "top_logprobs": [entry(decode, t, v) for t, v in alternatives],
+                }
+            )
         return {"content": content}
 
     def inputs(self, messages: list[dict], images: list) -> Any:
+        """The processor's tensors for the prompt; anything it cannot take is the request's fault (400)."""
         try:
             text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
             inputs = self.processor(text=[text], images=images or None, return_tensors="pt")
-        except (ValueError, TypeError) as error:  # the processor's own word on a prompt it cannot take
-            raise bad_request("invalid_prompt", f"the processor cannot take this prompt: {error}") from None
+        except Exception as error:  # the processor's own word on a prompt it cannot take (an image too small, ...)
+            reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:200]
+            raise bad_request("invalid_prompt", f"the processor cannot take this prompt: {reason}") from None
         return inputs.to(self.model.device)
 
     def eos_ids(self) -> set[int]:
+        """The checkpoint's end tokens (an answer ending in one stopped; else it hit ``max_tokens``)."""
         eos = self.model.generation_config.eos_token_id
         return set(eos if isinstance(eos, list) else [] if eos is None else [eos])
 

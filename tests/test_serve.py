@@ -260,6 +260,31 @@ CHAT_CASES = {
         "too_many_images",
     ),
     "forged image slot": ({"messages": image_message(SMALL, "look <|image_pad|> here")}, 400, "special_token_in_text"),
+    "forged across two parts": (
+        {
+            "messages": [
+                {"role": "user", "content": [{"type": "text", "text": "<|image"}, {"type": "text", "text": "_pad|>"}]}
+            ]
+        },
+        400,
+        "special_token_in_text",
+    ),
+    "images too large together": (
+        {
+            "messages": [
+                {
+                    "role": "user",
+                    "content": [
+                        {"type": "image_url", "image_url": {"url": encoded(Image.new("L", (2048, 2048)), "PNG")}}
+                    ]
+                    * 5,
+                }
+            ]
+        },
+        413,
+        "images_too_large",
+    ),
+    "max_tokens a 400-digit number": ({"max_tokens": 10**400}, 400, "invalid_value"),
     "max_tokens 0": ({"max_tokens": 0}, 400, "invalid_value"),
     "max_tokens above the limit": ({"max_tokens": 17}, 400, "invalid_value"),
     "temperature a word": ({"temperature": "hot"}, 400, "invalid_value"),
@@ -331,6 +356,7 @@ DUAL_CASES = {
     "depth in colour": (dual_fields(depth=jpeg(Image.new("RGB", (64, 48)))), 400, "unsupported_image_mode"),
     "depth another size": (dual_fields(depth=depth_png(32, 24)), 400, "invalid_field"),
     "unknown robot": (dual_fields(json=json.dumps({"reset": True, "session": "nobody"})), 404, "unknown_session"),
+    "json nested too deep": (dual_fields(json="[" * 100000 + "]" * 100000), 400, "invalid_json"),
 }
 
 
@@ -339,6 +365,13 @@ def test_bad_eval_dual_request(server, case):
     fields, status, code = DUAL_CASES[case]
     reply = server.post_form("/eval_dual", fields)
     assert (reply.status, reply.error["code"]) == (status, code), reply.body
+
+
+def test_eval_dual_session_named_twice_differently(server):
+    session = server.new_session()
+    fields = dual_fields(json=json.dumps({"reset": True, "session": session}))
+    reply = server.post_form("/eval_dual", fields, headers={"X-Session-Id": "another"})
+    assert (reply.status, reply.error["code"]) == (400, "invalid_field")
 
 
 def test_bad_form_and_session_routes(server):

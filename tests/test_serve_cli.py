@@ -66,3 +66,51 @@ def test_internnavs_answer_keys():
     assert parse_answer("STOP") == {"discrete_action": [0]}
     assert parse_answer("↓") == {"discrete_action": [5]}
     assert parse_answer("go 3") == {"discrete_action": []}
+
+
+class Controller:
+    """Stands in for ``model.freqcache``: sessions of a given size, closed on eviction."""
+
+    def __init__(self, sizes: dict[str, int]) -> None:
+        self.sizes, self.closed = sizes, []
+        self.sessions = {name: self.Held(size) for name, size in sizes.items()}
+
+    class Held:
+        def __init__(self, size: int) -> None:
+            self.size = size
+
+        def nbytes(self) -> int:
+            return self.size
+
+    def close(self, name: str) -> None:
+        self.closed.append(name)
+        self.sessions.pop(name, None)
+
+
+def test_the_budget_evicts_idle_sessions_least_recently_used_first():
+    from freqcache_serve.sessions import SessionTable
+
+    table = SessionTable(max_sessions=8, memory_budget=250)
+    old, queued, recent, current = (table.create() for _ in range(4))
+    for age, session in enumerate((old, queued, recent, current)):
+        session.last_used, session.steps = age, 1
+    queued.busy = current.busy = True  # a step of queued waits; current's just ran
+    controller = Controller({s.id: 100 for s in (old, queued, recent, current)})
+    assert table.account(controller, current.id) == [old.id, recent.id]  # the queued one is left alone
+    assert table.bytes_held == 200 and old.evicted and recent.evicted and not queued.evicted
+    assert table.account(Controller({current.id: 300}), current.id) == [current.id]  # alone above it: last
+
+
+def test_a_full_table_reclaims_a_session_that_holds_nothing():
+    from freqcache_serve.errors import ApiError
+    from freqcache_serve.sessions import SessionTable
+
+    table = SessionTable(max_sessions=3, memory_budget=10**9, replica="gpu0")
+    first, second = table.create(), table.create()
+    assert first.id.startswith("gpu0.") and len(first.id) > 20
+    first.last_used, second.last_used = 0, 1
+    third = table.create()  # first never stepped: it makes room
+    assert first.id not in table.sessions and {second.id, third.id} <= set(table.sessions)
+    second.steps = third.steps = 1
+    with pytest.raises(ApiError, match="delete one first"):
+        table.create()
