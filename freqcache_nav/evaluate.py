@@ -104,7 +104,7 @@ def load(run: EvalRun) -> Loaded:
     loaded = Loaded(model, processor, controllers, system2, map_reader)
     if run.server is not None:
         loaded.remote, loaded.remote_arm = served_arm(
-            RemoteSystem2(run.server, system2, TOKEN_GRID, run.server_token), controllers
+            RemoteSystem2(run.server, TOKEN_GRID, run.server_token), controllers
         )
     return loaded
 
@@ -136,12 +136,13 @@ class ArmReader:
             return self.loaded.map_reader.answer(inputs)
         return self.loaded.system2.answer(generate, inputs)
 
-    def answer(self, state: Any, goal_name: str, inputs: Any) -> tuple[Any, Any]:
-        """The arm's answer for the step, and its step record (None for ``none``)."""
+    def answer(self, prompt: tuple[list[dict], list], inputs: Any) -> tuple[Any, Any]:
+        """The arm's answer for the step (``prompt``: its messages and images, ``inputs`` their
+        tensors), and its step record (None for ``none``)."""
         from freqcache_hf.session import StepRecord
 
         if self.session is not None:
-            reading, served = self.loaded.remote.answer(state.frames, goal_name, self.session)
+            reading, served = self.loaded.remote.answer(*prompt, self.session)
             return reading, StepRecord.from_dict(served)
         if self.controller is None:
             return self.read(self.loaded.model.generate, inputs), None
@@ -169,8 +170,9 @@ def run_strategy_episode(loaded: Loaded, name: str, index: int, run: EvalRun) ->
     reader = ArmReader(loaded, controller, loaded.remote.open_session() if served else None)
 
     def policy(state: Any) -> int:
-        inputs = system2.inputs(state.frames, pilot.goal_name)
-        (reading, record), ms = timed_call(lambda: reader.answer(state, pilot.goal_name, inputs), device)
+        prompt = system2.messages(state.frames, pilot.goal_name)  # once a step: it draws the step's phrase
+        inputs = system2.processor_inputs(*prompt)
+        (reading, record), ms = timed_call(lambda: reader.answer(prompt, inputs), device)
         if controller is None:
             steps.append({"ms": ms, "stock_ms": ms, "reuse": 0.0, "current_reuse": 0.0, "blended": 0.0, "agree": 1.0,
                           "fired": 0.0, "sighting": reading.sighting})  # fmt: skip

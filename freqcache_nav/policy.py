@@ -161,7 +161,11 @@ class System2:
 
     def inputs(self, frames: Sequence[np.ndarray], goal_name: str) -> Any:
         """Processor inputs (batch of one) of :meth:`messages`, on the model's device."""
-        messages, images = self.messages(frames, goal_name)
+        return self.processor_inputs(*self.messages(frames, goal_name))
+
+    def processor_inputs(self, messages: list[dict], images: list[Image.Image]) -> Any:
+        """Processor inputs (batch of one) of one step's messages and images, on the model's device
+        (each call of :meth:`messages` draws the step's phrase: build them once a step)."""
         text = self.processor.apply_chat_template(messages, add_generation_prompt=True)
         return self.processor(text=[text], images=images, return_tensors="pt").to(self.model.device)
 

@@ -16,10 +16,6 @@ import math
 import urllib.error
 import urllib.parse
 import urllib.request
-from collections.abc import Sequence
-from typing import Any
-
-import numpy as np
 
 from freqcache_hf.prompts import openai_messages
 from freqcache_nav.errors import NavError
@@ -37,10 +33,11 @@ def check_url(url: str) -> str:
 
 
 class RemoteSystem2:
-    """``system2``'s prompts, answered by the server at ``url``."""
+    """System 2's prompts (``System2.messages``) answered by the server at ``url``, for a view of
+    ``grid`` (rows, cols) tokens; ``token``: the server's bearer token, if it asks for one."""
 
-    def __init__(self, url: str, system2: Any, grid: tuple[int, int], token: str | None = None) -> None:
-        self.url, self.system2, self.grid, self.token = check_url(url), system2, grid, token
+    def __init__(self, url: str, grid: tuple[int, int], token: str | None = None) -> None:
+        self.url, self.grid, self.token = check_url(url), grid, token
         self.choices = [f"{r}{c}" for r in range(grid[0]) for c in range(grid[1])] + [NONE_WORD]
         self.top_logprobs = 0
 
@@ -75,10 +72,11 @@ class RemoteSystem2:
         """Delete the episode's session."""
         self.call("DELETE", f"/v1/sessions/{session}")
 
-    def answer(self, frames: Sequence[np.ndarray], goal_name: str, session: str) -> tuple[Answer, dict]:
-        """The answer for the step (as ``System2.answer`` gives it in-process) and the step's record."""
+    def answer(self, messages: list[dict], images: list, session: str) -> tuple[Answer, dict]:
+        """The answer for one step's messages and images (``System2.messages``), as
+        ``System2.answer`` gives it in-process, and the step's record."""
         body = {
-            "messages": openai_messages(*self.system2.messages(frames, goal_name)),
+            "messages": openai_messages(messages, images),
             "max_tokens": 2,
             "temperature": 0,
             "guided_choice": self.choices,

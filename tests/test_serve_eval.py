@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -29,19 +30,28 @@ def records(path: Path) -> list[dict]:
     return [{k: v for k, v in row.items() if k not in TIMINGS} for row in rows]
 
 
-def test_eval_through_the_server_equals_in_process(policy_model_dir, tmp_path, rendering):
-    local = CliRunner().invoke(app, ["eval", "--model", policy_model_dir, *COMMON, "--json", str(tmp_path / "local")])
+@pytest.fixture()
+def internnav_policy(policy_model_dir, tmp_path) -> str:
+    """The untrained policy, as if trained on InternNav's prompt with 2 history frames: each step
+    draws its phrase at random, so a prompt built twice a step would show."""
+    copy = tmp_path / "policy"
+    shutil.copytree(policy_model_dir, copy)
+    (copy / "training.json").write_text(json.dumps({"settings": {"prompt": "internnav", "max_history": 2}}))
+    return str(copy)
+
+
+def test_eval_through_the_server_equals_in_process(internnav_policy, tmp_path, rendering):
+    local = CliRunner().invoke(app, ["eval", "--model", internnav_policy, *COMMON, "--json", str(tmp_path / "local")])
     assert local.exit_code == 0, local.stderr
     args = ("--max-logprobs", "1000", "--set", "min_answer_margin=null")
-    with running(Path(policy_model_dir), tmp_path / "server.log", *args) as server:
-        remote = CliRunner().invoke(
-            app,
-            ["eval", "--model", policy_model_dir, *COMMON, "--json", str(tmp_path / "remote"), "--server", server.url],
-        )
+    command = ["eval", "--model", internnav_policy, *COMMON, "--json", str(tmp_path / "remote")]
+    with running(Path(internnav_policy), tmp_path / "server.log", *args) as server:
+        remote = CliRunner().invoke(app, [*command, "--server", server.url])
         assert remote.exit_code == 0, remote.stderr
         assert server.metrics()['freqcache_steps_total{route="chat"}'] > 0
     served, expected = records(tmp_path / "remote"), records(tmp_path / "local")
     assert served == expected
+    assert all(row["history"] == 2 for row in served if row["type"] == "episode")
     assert any(row.get("mean_reuse", 0) > 0 for row in served if row["strategy"] == "freqcache")
 
 
