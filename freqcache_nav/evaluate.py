@@ -103,14 +103,13 @@ def load(run: EvalRun) -> Loaded:
     system2 = System2(model, processor, run.blank, run.prompt, run.history, run.blank_current)
     loaded = Loaded(model, processor, controllers, system2, map_reader)
     if run.server is not None:
-        loaded.remote, loaded.remote_arm = served_arm(
-            RemoteSystem2(run.server, TOKEN_GRID, run.server_token), controllers
-        )
+        loaded.remote = RemoteSystem2(run.server, TOKEN_GRID, run.server_token)
+        loaded.remote_arm = served_arm(loaded.remote, controllers)
     return loaded
 
 
-def served_arm(remote: Any, controllers: dict[str, Any]) -> tuple[Any, str]:
-    """The server (a ``RemoteSystem2``) and the one arm whose settings it serves (checked, not assumed)."""
+def served_arm(remote: Any, controllers: dict[str, Any]) -> str:
+    """The one arm whose settings the server (a ``RemoteSystem2``) serves (checked, not assumed)."""
     from freqcache_nav.errors import NavError
 
     served = remote.health()["settings"]
@@ -119,7 +118,7 @@ def served_arm(remote: Any, controllers: dict[str, Any]) -> tuple[Any, str]:
         found = "no arm" if not matching else "more than one arm"
         raise NavError(f"the server at {remote.url} serves {served['cache_strategy']} with settings {served}; "
                        f"{found} of --strategies ({', '.join(controllers) or 'none alone'}) has them")  # fmt: skip
-    return remote, matching[0]
+    return matching[0]
 
 
 @dataclass
