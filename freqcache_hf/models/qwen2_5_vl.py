@@ -46,7 +46,7 @@ from freqcache_hf.step.compute import Call, compute
 from freqcache_hf.step.latents import continues_last_step, latent_pass
 from freqcache_hf.step.planner import Planner
 from freqcache_hf.step.record import step_record
-from freqcache_hf.step.request import Request, check_generation, check_streamer, why_undrafted
+from freqcache_hf.step.request import Request, check_generation, check_streamer, generation_settings, why_undrafted
 from freqcache_hf.step.verify import MarginTally, margin_verdict
 from freqcache_hf.timing import Clock
 
@@ -315,9 +315,10 @@ class FreqCacheController(CacheSettings):
             # stays for the next image step; its record says this call planned nothing.
             session.last_step = session.last_plan = None
             return adapter.stock_generate(**request.model_inputs(), **kwargs)
-        check_generation(self.model, kwargs, request.input_ids.shape[1])
+        generation = generation_settings(self.model, kwargs)
+        check_generation(self.model, generation, kwargs, request.input_ids.shape[1])
         check_streamer(kwargs, settings.checks)
-        call = Call(kwargs, Clock(request.input_ids.device), self._count_flops, self._undrafted(kwargs))
+        call = Call(kwargs, Clock(request.input_ids.device), self._count_flops, self._undrafted(generation))
         planner = Planner(adapter, settings)
         with call.clock.section("analysis"):  # everything FreqCache adds before the model runs
             plan = planner.plan(session, planner.read(request))
@@ -333,9 +334,10 @@ class FreqCacheController(CacheSettings):
         session.record(step_record(session, settings.name, computed, call.clock.total()))
         return computed.decoded.output
 
-    def _undrafted(self, kwargs: dict[str, Any]) -> str | None:
-        """Why this call decodes without drafts (None: it may draft); said once per reason."""
-        why = why_undrafted(self.model, kwargs)
+    def _undrafted(self, generation: Any) -> str | None:
+        """Why a call with effective settings ``generation`` decodes without drafts (None: it may
+        draft); said once per reason."""
+        why = why_undrafted(generation)
         if why is not None and self.config.draft_tokens and why not in self._undrafted_said:
             self._undrafted_said.add(why)
             warnings.warn(

@@ -66,13 +66,11 @@ class Request:
 SUPPORTED_MODES = ("greedy_search", "sample")  # GenerationMode values: one sequence on one cache
 
 
-def check_generation(model: Any, kwargs: dict[str, Any], prompt_length: int) -> None:
+def check_generation(model: Any, config: Any, kwargs: dict[str, Any], prompt_length: int) -> None:
     """Refuse, in one line, what the reusing ``generate`` cannot do: decoding modes that expand
     or fork the cache (beam search, several sequences, assisted, contrastive or DoLa decoding), a
     cache implementation of Transformers' own, and answers longer than the model's positions.
-    The effective settings are the stock method's: ``generation_config`` (or the model's) updated
-    by the keyword arguments."""
-    config = generation_settings(model, kwargs)
+    ``config``: the call's effective settings (:func:`generation_settings`)."""
     stock = "load the model with cache_strategy='none' or call model.freqcache.stock_generate(...)"
     if kwargs.get("assistant_model") is not None or getattr(config, "prompt_lookup_num_tokens", None):
         raise FreqCacheError(f"FreqCache does not support assisted decoding; {stock}")
@@ -103,17 +101,18 @@ def check_generation(model: Any, kwargs: dict[str, Any], prompt_length: int) -> 
 
 def generation_settings(model: Any, kwargs: dict[str, Any]) -> Any:
     """The call's effective ``GenerationConfig``, as the stock method makes it: ``generation_config``
-    (or the model's) updated by the keyword arguments."""
-    config = copy.deepcopy(kwargs.get("generation_config") or model.generation_config)
+    (or the model's) updated by the keyword arguments. A shallow copy (``update`` rebinds
+    attributes, it changes none in place): a deep one cost 0.35 ms a call, twice a step."""
+    config = copy.copy(kwargs.get("generation_config") or model.generation_config)
     config.update(**{name: value for name, value in kwargs.items() if hasattr(config, name)})
     return config
 
 
-def why_undrafted(model: Any, kwargs: dict[str, Any]) -> str | None:
-    """Why this call decodes without drafts, or None where it may draft: a draft is verified by
-    greedy agreement, and Transformers' assisted mode returns per-pass hidden states and
-    attentions, not stock's per-token ones."""
-    config = generation_settings(model, kwargs)
+def why_undrafted(config: Any) -> str | None:
+    """Why a call with effective settings ``config`` (:func:`generation_settings`) decodes
+    without drafts, or None where it may draft: a draft is verified by greedy agreement, and
+    Transformers' assisted mode returns per-pass hidden states and attentions, not stock's
+    per-token ones."""
     for name in ("do_sample", "output_hidden_states", "output_attentions"):
         if getattr(config, name, False):
             return f"{name}=True"
