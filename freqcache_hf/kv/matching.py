@@ -96,22 +96,22 @@ def exact_prefix(cached: PromptLayout, new: PromptLayout, limit: int) -> int:
     return n
 
 
-def _segments(layout: PromptLayout, markers: set[int]) -> list[object]:
+def _segments(layout: PromptLayout, markers: Container[int]) -> list[object]:
     """The sequence as text token ids and one ``("image", key)`` symbol per image, the image's
     vision start / end markers folded into it."""
     ids = layout.input_ids.tolist()
-    starts = {span.start: span for span in layout.images}
-    folded = {at for span in layout.images for at in (span.start - 1, span.end) if 0 <= at < len(ids)}
     symbols: list[object] = []
-    index = 0
-    while index < len(ids):
-        if index in starts:
-            symbols.append(("image", starts[index].key))
-            index = starts[index].end
-        else:
-            if not (index in folded and ids[index] in markers):
-                symbols.append(ids[index])
-            index += 1
+    start = 0
+    for span in [*layout.images, None]:
+        text = ids[start : len(ids) if span is None else span.start]
+        if span is not None and text and text[-1] in markers:  # the vision start before the image
+            text.pop()
+        if start > 0 and text and text[0] in markers:  # the vision end after the one before
+            text = text[1:]
+        symbols += text
+        if span is not None:
+            symbols.append(("image", span.key))
+            start = span.end
     return symbols
 
 
@@ -152,7 +152,7 @@ def text_edits_are_local(base: PromptLayout, new: PromptLayout, markers: set[int
 
 
 def _after_last_image(symbols: list[object]) -> int:
-    return max((k + 1 for k, s in enumerate(symbols) if _is_image(s)), default=0)
+    return next((k + 1 for k in range(len(symbols) - 1, -1, -1) if _is_image(symbols[k])), 0)
 
 
 @dataclass(frozen=True)

@@ -84,7 +84,8 @@ class ModelAdapter:
         spans (``keys``: each image's identity), and the rope deltas the stock decode needs.
         A ValueError where the image tokens do not fit the grids."""
         positions, rope_deltas = self.rope_index(request)
-        grids = [(h // self.merge_size, w // self.merge_size) for _, h, w in request.image_grid_thw.tolist()]
+        merge = self.merge_size
+        grids = [(h // merge, w // merge) for _, h, w in request.image_grid_thw.tolist()]
         ids = request.input_ids[0]
         images = find_images(ids, self.image_token_id, grids, keys)
         return PromptLayout(ids, positions[:, 0], images), rope_deltas
