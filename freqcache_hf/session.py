@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import NamedTuple
 
 import torch
@@ -197,10 +197,13 @@ class StepRecord:
 class Analysed(NamedTuple):
     """The strategy's own plan of the current view against the base's (before any bound), with
     what it was made from: the two pictures' identities and the strategy. A step whose pair is
-    the same (a robot standing still) takes it instead of analysing the pictures again."""
+    the same (a robot standing still) takes it instead of analysing the pictures again; the
+    next step's analysis takes ``current``, what the strategy made of the current view
+    (``ReuseStrategy.prepare``), as its previous frame instead of making it again."""
 
     key: tuple
     tokens: TokenPlan
+    current: object = None
 
 
 @dataclass(frozen=True)
@@ -236,7 +239,7 @@ class Session:
         base_length: length of the base within ``cached``: the last prompt that was not a
             follow-up turn, which the next step is planned against.
         base_frame: the base's current frame as the model saw it (the strategy's reference).
-        base_key: that frame's identity (``freqcache_hf.pixels.image_key``).
+        base_key: that frame's identity (``freqcache_hf.pixels.image_keys``).
         analysed: the strategy's latest analysis of a pair of pictures, and of which.
         base_ages: ``(h, w)`` steps each token of the base's current frame has been reused in a
             row (None: all computed), for the strategy's ``max_reuse_age``.
@@ -304,6 +307,7 @@ class Session:
         tensors += list(self.vision.entries.values())
         tensors += [self.base_frame, self.current_frame, self.base_ages, self.base_inputs, self.depth, self.origin,
                     self.sequence]  # fmt: skip
+        tensors += _tensors_of(self.analysed.current if self.analysed is not None else None)
         storages = {}
         for tensor in tensors:
             if isinstance(tensor, torch.Tensor):
@@ -323,3 +327,12 @@ class Session:
         self.answers.clear()
         self.last_step = self.last_plan = None
         self.steps = 0
+
+
+def _tensors_of(value: object) -> list[torch.Tensor]:
+    """The tensors of a tensor or of a dataclass's fields (what a strategy made of a frame)."""
+    if isinstance(value, torch.Tensor):
+        return [value]
+    if is_dataclass(value):
+        return [item for f in fields(value) if isinstance(item := getattr(value, f.name), torch.Tensor)]
+    return []

@@ -97,3 +97,41 @@ def test_a_new_strategy_analyses_a_pair_it_has_not_seen(tiny_model_dir, processo
     model.freqcache.strategy.plan = lambda prev, cur: calls.append(1) or plan(prev, cur)
     model.generate(**image_inputs(processor, frames.image(3), STILL[3][1]), max_new_tokens=1)
     assert calls == [1]
+
+
+WALK = [(0, "Walk to the door."), (3, "Walk to the doors."), (6, "Walk to the door."), (9, "Walk to the doors.")]
+
+
+def walked(model, processor, frames):
+    """Each step's record (timings aside) over ``WALK``: every step plans a new view."""
+    records = []
+    for index, text in WALK:
+        model.generate(**image_inputs(processor, frames.image(index), text), max_new_tokens=1)
+        record = model.freqcache.last_step.to_dict()
+        records.append({k: v for k, v in record.items() if k != "latency_ms"})
+    return records
+
+
+def test_a_frame_is_prepared_once_as_the_current_view_and_then_as_the_previous(tiny_model_dir, processor, frames):
+    from freqcache_hf.session import Session
+
+    model = loaded(tiny_model_dir)
+    strategy = model.freqcache.strategy
+    prepared = []
+    prepare = strategy.prepare
+    strategy.prepare = lambda frame: prepared.append(1) or prepare(frame)
+    records = walked(model, processor, frames)
+    # Step 1 prepares frames 0 and 3; steps 2 and 3 only their own view.
+    assert len(prepared) == 4 and all(r["images"][-1]["source"] == "strategy" for r in records[1:])
+    keep = Session.keep
+
+    def keep_without_memo(self, step):
+        keep(self, step)
+        self.analysed = None
+
+    Session.keep = keep_without_memo
+    try:
+        prepared.clear()
+        assert walked(loaded(tiny_model_dir), processor, frames) == records
+    finally:
+        Session.keep = keep

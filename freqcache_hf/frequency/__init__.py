@@ -1,10 +1,11 @@
 """Pure frequency-domain math of FreqCache (paper Sections 3–4, Alg. 1).
 
 Torch only, no Transformers: batched over frames, any device, float32 inside.
-The one entry point is :func:`analyze`; the building blocks are public for tests and research.
+The one entry point is :func:`analyze` (:func:`frame_spectrum`: a frame's own share of it, to
+keep and pass again); the building blocks are public for tests and research.
 """
 
-from freqcache_hf.frequency.analyze import FrequencyPlan, analyze
+from freqcache_hf.frequency.analyze import FrameSpectrum, FrequencyPlan, analyze, frame_spectrum
 from freqcache_hf.frequency.budget import k_reuse, reuse_budget, spectral_entropy
 from freqcache_hf.frequency.config import FrequencyConfig
 from freqcache_hf.frequency.edges import (
@@ -28,6 +29,7 @@ from freqcache_hf.frequency.spectra import (
 )
 
 __all__ = [
+    "FrameSpectrum",
     "FrequencyConfig",
     "FrequencyPlan",
     "analyze",
@@ -37,6 +39,7 @@ __all__ = [
     "block_pixel_similarity",
     "dct_matrix",
     "downsample",
+    "frame_spectrum",
     "high_pass_filter",
     "k_reuse",
     "phase_correlation",

@@ -93,31 +93,76 @@ class FrequencyPlan:
         return FrequencyPlan(**{k: (None if v is None else v.to(device)) for k, v in values.items()})
 
 
-def analyze(prev: torch.Tensor, cur: torch.Tensor, config: FrequencyConfig | None = None) -> FrequencyPlan:
+@dataclass(frozen=True)
+class FrameSpectrum:
+    """One frame's own share of the analysis, kept so that a frame is analysed once: as the
+    current frame at one step and as the previous one at the next (:func:`frame_spectrum`).
+
+    Attributes:
+        luminance: ``(B, H, W)`` float32 luminance.
+        pooled: the luminance pooled by ``spectrum_scale``, what Module I and the token gate read.
+        spectrum: the pooled frame's ``rfft2``, conditioned (mean removed, windowed).
+        amplitude: its magnitude.
+        batched: whether the frame came with a batch dimension.
+        settings: the settings it was made under (block size and Module I's), checked when paired.
+    """
+
+    luminance: torch.Tensor
+    pooled: torch.Tensor
+    spectrum: torch.Tensor
+    amplitude: torch.Tensor
+    batched: bool
+    settings: tuple
+
+    @property
+    def width(self) -> int:
+        """Width of the pooled frame (the ``rfft2`` keeps half of it)."""
+        return self.pooled.shape[-1]
+
+
+def frame_spectrum(frame: torch.Tensor, config: FrequencyConfig | None = None) -> FrameSpectrum:
+    """A frame's own share of :func:`analyze` (``frame`` as ``analyze`` takes it), to pass there
+    in its place: the same plan, without transforming the frame again."""
+    config = config or FrequencyConfig.default()
+    luminance, batched = to_luminance(frame)
+    height, width = luminance.shape[-2:]
+    if height % config.block_size or width % config.block_size:
+        raise ValueError(f"frame size {height}x{width} is not a multiple of the block size {config.block_size}")
+    pooled = downsample(luminance, config.spectrum_scale)
+    spec = spectrum(prepare(pooled, config.window, config.window_taper))
+    return FrameSpectrum(luminance, pooled, spec, spec.abs(), batched, _spectrum_settings(config))
+
+
+def _spectrum_settings(config: FrequencyConfig) -> tuple:
+    return config.block_size, config.spectrum_scale, config.window, config.window_taper
+
+
+def analyze(
+    prev: torch.Tensor | FrameSpectrum, cur: torch.Tensor | FrameSpectrum, config: FrequencyConfig | None = None
+) -> FrequencyPlan:
     """Plan which visual tokens of ``cur`` can reuse the K/V computed for ``prev``.
 
     Args:
         prev, cur: frames as the model sees them (after resizing): ``(H, W)`` luminance or
             ``(3, H, W)`` RGB, floats in [0, 1] or 8-bit integers, or batched ``(B, C, H, W)``
             with C = 1 or 3, pairing ``prev[b]`` with ``cur[b]``. H and W must be multiples of
-            ``config.block_size``. Any device; the work runs in float32 on that device.
+            ``config.block_size``. Any device; the work runs in float32 on that device. Either
+            may be its :func:`frame_spectrum` instead, made under the same ``config``.
         config: hyperparameters; ``FrequencyConfig.default()`` when omitted.
 
     Returns:
         A :class:`FrequencyPlan`, batched like the input.
     """
     config = config or FrequencyConfig.default()
-    prev_l, cur_l, batched = _luminance_pair(prev, cur, config.block_size)
-    batch, height, width = cur_l.shape
+    prev_s, cur_s = _spectrum_pair(prev, cur, config)
+    batch, height, width = cur_s.luminance.shape
     grid = (height // config.block_size, width // config.block_size)
 
-    # Module I: one FFT of both frames serves Sim_freq, phase correlation and the entropy. It
+    # Module I: one FFT of each frame serves Sim_freq, phase correlation and the entropy. It
     # runs on frames pooled by `spectrum_scale`, which also serve the token gate.
-    pooled = torch.cat([downsample(prev_l, config.spectrum_scale), downsample(cur_l, config.spectrum_scale)])
-    spectra = _Spectra.of(pooled, batch, config)
-    sim = sim_freq(spectra.amp_prev, spectra.amp_cur, spectra.width, config.include_dc)
-    shift_px, confidence = phase_correlation(spectra.prev, spectra.cur, spectra.width, config.subpixel,
-                                             config.pc_lowpass_sigma, (spectra.amp_prev, spectra.amp_cur))  # fmt: skip
+    sim = sim_freq(prev_s.amplitude, cur_s.amplitude, cur_s.width, config.include_dc)
+    shift_px, confidence = phase_correlation(prev_s.spectrum, cur_s.spectrum, cur_s.width, config.subpixel,
+                                             config.pc_lowpass_sigma, (prev_s.amplitude, cur_s.amplitude))  # fmt: skip
     shift_px = shift_px * config.spectrum_scale
     shift = token_shift(shift_px, config.block_size)
     if not config.migration:
@@ -125,21 +170,21 @@ def analyze(prev: torch.Tensor, cur: torch.Tensor, config: FrequencyConfig | Non
     source = source_index(shift, grid)
 
     # Module II: high-frequency block energy of the current frame.
-    energy = block_dct_energy(to_blocks(cur_l, config.block_size), config.effective_dct_cutoff)
+    energy = block_dct_energy(to_blocks(cur_s.luminance, config.block_size), config.effective_dct_cutoff)
     edges = (
         refresh_mask(energy, config.edge_lambda) if config.edge_refresh else torch.zeros_like(energy, dtype=torch.bool)
     )
 
     # Module III: the budget from the current frame's spectral entropy.
-    entropy = spectral_entropy(spectra.amp_cur, spectra.width, config.include_dc)
-    alpha = reuse_budget(entropy, spectra.n_frequencies(config.include_dc), config)
+    entropy = spectral_entropy(cur_s.amplitude, cur_s.width, config.include_dc)
+    alpha = reuse_budget(entropy, _n_frequencies(cur_s, config.include_dc), config)
     if config.fixed_alpha is not None:
         alpha = torch.full_like(alpha, config.fixed_alpha)
     budget = k_reuse(alpha, grid[0] * grid[1])
 
     # The flush, and the per-token gate the paper lacks; then Alg. 1's fusion.
     flushed = (sim < config.tau_mig) | (confidence < config.min_confidence)
-    gate = _token_gate(pooled, source, config)
+    gate = _token_gate(prev_s.pooled, cur_s.pooled, source, config)
     flushed = flushed | gate.flush
     candidates = (gate.matched & ~edges.view(batch, *grid)).flatten(1)
     reuse = select_reused(candidates, energy, budget, flushed).view(batch, *grid)
@@ -150,48 +195,32 @@ def analyze(prev: torch.Tensor, cur: torch.Tensor, config: FrequencyConfig | Non
         align_mask=source >= 0, edge_mask=edges.view(batch, *grid), reuse_mask=reuse, source_index=source,
         energy=energy.view(batch, *grid), token_change=gate.change,
     )  # fmt: skip
-    return plan if batched else plan[0]
+    return plan if cur_s.batched else plan[0]
 
 
-def _luminance_pair(prev: torch.Tensor, cur: torch.Tensor, block: int) -> tuple[torch.Tensor, torch.Tensor, bool]:
-    """Both frames as ``(B, H, W)`` luminance, whether they came batched; the same layout, size
-    and device, sides multiples of ``block``, or a ValueError saying which is not."""
-    prev_l, prev_batched = to_luminance(prev)
-    cur_l, cur_batched = to_luminance(cur)
-    if prev_batched != cur_batched or prev_l.shape != cur_l.shape:
+def _spectrum_pair(
+    prev: torch.Tensor | FrameSpectrum, cur: torch.Tensor | FrameSpectrum, config: FrequencyConfig
+) -> tuple[FrameSpectrum, FrameSpectrum]:
+    """Both frames' spectra (made here where a frame was given); the same layout, size, device
+    and settings, or a ValueError saying which is not."""
+    prev_s, cur_s = (f if isinstance(f, FrameSpectrum) else frame_spectrum(f, config) for f in (prev, cur))
+    if not prev_s.settings == cur_s.settings == _spectrum_settings(config):
+        raise ValueError("a FrameSpectrum given to analyze was made under other settings than its config")
+    if prev_s.batched != cur_s.batched or prev_s.luminance.shape != cur_s.luminance.shape:
         raise ValueError(
-            f"prev and cur must have the same layout and size, got {tuple(prev.shape)} and {tuple(cur.shape)}"
+            "prev and cur must have the same layout and size, got luminance "
+            f"{tuple(prev_s.luminance.shape)} and {tuple(cur_s.luminance.shape)}"
+            + ("" if prev_s.batched == cur_s.batched else " (one batched, one not)")
         )
-    if prev_l.device != cur_l.device:
-        raise ValueError(f"prev and cur are on different devices ({prev_l.device}, {cur_l.device})")
-    height, width = cur_l.shape[-2:]
-    if height % block or width % block:
-        raise ValueError(f"frame size {height}x{width} is not a multiple of the block size {block}")
-    return prev_l, cur_l, cur_batched
+    if prev_s.luminance.device != cur_s.luminance.device:
+        raise ValueError(f"prev and cur are on different devices ({prev_s.luminance.device}, {cur_s.luminance.device})")
+    return prev_s, cur_s
 
 
-@dataclass(frozen=True)
-class _Spectra:
-    """Module I's one FFT of the pooled pair: each frame's spectrum and amplitude, and the
-    analysed size."""
-
-    prev: torch.Tensor
-    cur: torch.Tensor
-    amp_prev: torch.Tensor
-    amp_cur: torch.Tensor
-    height: int
-    width: int
-
-    @classmethod
-    def of(cls, pooled: torch.Tensor, batch: int, config: FrequencyConfig) -> _Spectra:
-        conditioned = prepare(pooled, config.window, config.window_taper)
-        spec = spectrum(conditioned)
-        amplitude = spec.abs()
-        return cls(spec[:batch], spec[batch:], amplitude[:batch], amplitude[batch:], *conditioned.shape[-2:])
-
-    def n_frequencies(self, include_dc: bool) -> int:
-        """How many frequencies the entropy counts (Eq. 4-4's log N)."""
-        return self.height * self.width - (0 if include_dc else 1)
+def _n_frequencies(frame: FrameSpectrum, include_dc: bool) -> int:
+    """How many frequencies the entropy counts (Eq. 4-4's log N)."""
+    height, width = frame.pooled.shape[-2:]
+    return height * width - (0 if include_dc else 1)
 
 
 @dataclass(frozen=True)
@@ -206,16 +235,17 @@ class _Gate:
     flush: torch.Tensor
 
 
-def _token_gate(pooled: torch.Tensor, source: torch.Tensor, config: FrequencyConfig) -> _Gate:
-    """Each aligned token's change against its source block, on the pooled frames (``pooled``:
-    the previous frames, then the current ones)."""
+def _token_gate(
+    pooled_prev: torch.Tensor, pooled_cur: torch.Tensor, source: torch.Tensor, config: FrequencyConfig
+) -> _Gate:
+    """Each aligned token's change against its source block, on the pooled frames."""
     batch = source.shape[0]
     aligned = source >= 0
     if not config.token_gate:
         no_flush = torch.zeros(batch, dtype=torch.bool, device=source.device)
         return _Gate(aligned, torch.ones(batch, device=source.device), None, no_flush)
     gate_block = config.block_size // config.spectrum_scale
-    change = token_change(to_blocks(pooled[:batch], gate_block), to_blocks(pooled[batch:], gate_block), source)
+    change = token_change(to_blocks(pooled_prev, gate_block), to_blocks(pooled_cur, gate_block), source)
     matched = aligned & (change <= config.token_change_max)
     unchanged = aligned & (change <= config.cut_change_max)  # the scene-cut test's own threshold
     match_share = unchanged.flatten(1).sum(1) / aligned.flatten(1).sum(1).clamp_min(1)

@@ -7,7 +7,7 @@ import math
 import torch
 
 from freqcache_hf.frequency.config import FrequencyConfig
-from freqcache_hf.frequency.spectra import rfft_weights
+from freqcache_hf.frequency.spectra import frame_sum, rfft_weights
 
 
 def spectral_entropy(amplitude: torch.Tensor, width: int, include_dc: bool) -> torch.Tensor:
@@ -17,9 +17,9 @@ def spectral_entropy(amplitude: torch.Tensor, width: int, include_dc: bool) -> t
     """
     power = amplitude.square()
     weight = rfft_weights(power.shape[-2], power.shape[-1], width, power.device, include_dc)
-    total = (weight * power).sum(dim=(-2, -1), keepdim=True).clamp_min(1e-30)
+    total = frame_sum(weight * power, keepdim=True).clamp_min(1e-30)
     p = power / total
-    return -(weight * p * torch.log(p.clamp_min(1e-30))).sum(dim=(-2, -1))
+    return -frame_sum(weight * p * torch.log(p.clamp_min(1e-30)))
 
 
 def reuse_budget(entropy: torch.Tensor, n_frequencies: int, config: FrequencyConfig) -> torch.Tensor:

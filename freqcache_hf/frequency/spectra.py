@@ -102,8 +102,16 @@ def prepare(frames: torch.Tensor, window: WindowKind, taper: float = 0.5) -> tor
     Without one the image border dominates the cross-power spectrum."""
     if window == "none":
         return frames
-    centred = frames - frames.mean(dim=(-2, -1), keepdim=True)
+    height, width = frames.shape[-2:]
+    centred = frames - frame_sum(frames, keepdim=True) / (height * width)
     return centred * window_2d(window, frames.shape[-2], frames.shape[-1], taper, frames.device)
+
+
+def frame_sum(values: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
+    """Sum over the last two axes, row by row and then the rows' sums: each reduction runs whole
+    in one thread, so the analysis is the same bits at any torch thread count (one reduction
+    over a large frame is split between threads, whose partial sums round differently)."""
+    return values.sum(dim=-1, keepdim=keepdim).sum(dim=-1 if not keepdim else -2, keepdim=keepdim)
 
 
 def spectrum(frames: torch.Tensor) -> torch.Tensor:
@@ -118,9 +126,9 @@ def sim_freq(amp_prev: torch.Tensor, amp_cur: torch.Tensor, width: int, include_
     they stand in the full spectrum, so the cosine equals that of the full spectra.
     """
     weight = rfft_weights(amp_prev.shape[-2], amp_prev.shape[-1], width, amp_prev.device, include_dc)
-    dot = (weight * amp_prev * amp_cur).sum(dim=(-2, -1))
-    norm_prev = (weight * amp_prev.square()).sum(dim=(-2, -1)).sqrt()
-    norm_cur = (weight * amp_cur.square()).sum(dim=(-2, -1)).sqrt()
+    dot = frame_sum(weight * amp_prev * amp_cur)
+    norm_prev = frame_sum(weight * amp_prev.square()).sqrt()
+    norm_cur = frame_sum(weight * amp_cur.square()).sqrt()
     return dot / (norm_prev * norm_cur).clamp_min(1e-12)
 
 

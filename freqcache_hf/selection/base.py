@@ -58,7 +58,13 @@ class ReuseStrategy(ABC):
         see :func:`freqcache_hf.selection.age.bound_reuse_age`."""
         return None
 
+    def prepare(self, frame: torch.Tensor) -> object:
+        """What the strategy makes of one frame by itself, once: :meth:`plan` takes it in the
+        frame's place, as the current frame and, at the next step, as the previous one (the
+        default: the frame)."""
+        return frame
+
     @abstractmethod
     def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
         """Plan ``cur_frame`` against ``prev_frame``, both ``(3, H, W)`` in [0, 1] as the model saw
-        them (H, W multiples of 28)."""
+        them (H, W multiples of 28), or what :meth:`prepare` made of them."""

@@ -7,7 +7,7 @@ from typing import ClassVar
 
 import torch
 
-from freqcache_hf.frequency import FrequencyConfig, analyze
+from freqcache_hf.frequency import FrameSpectrum, FrequencyConfig, analyze, frame_spectrum
 from freqcache_hf.selection.base import ReuseStrategy, TokenPlan
 
 
@@ -48,7 +48,11 @@ class FreqCacheStrategy(ReuseStrategy):
     def max_reuse_age(self) -> int | None:
         return self.config.max_reuse_age
 
-    def plan(self, prev_frame: torch.Tensor, cur_frame: torch.Tensor) -> TokenPlan:
+    def prepare(self, frame: torch.Tensor) -> FrameSpectrum:
+        """The frame's own share of the analysis (its luminance and spectrum), made once a frame."""
+        return frame_spectrum(frame, self.config)
+
+    def plan(self, prev_frame: torch.Tensor | FrameSpectrum, cur_frame: torch.Tensor | FrameSpectrum) -> TokenPlan:
         analysis = analyze(prev_frame, cur_frame, self.config)
         return TokenPlan(
             reuse_mask=analysis.reuse_mask,

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from freqcache_hf.kv import engine
-from freqcache_hf.pixels import image_key, image_slices
+from freqcache_hf.pixels import image_keys
 from freqcache_hf.session import Session
 
 
@@ -25,8 +25,7 @@ def continues_last_step(
         return False
     if not torch.equal(input_ids[0].to(last.device), last) or pixel_values is None or image_grid_thw is None:
         return False
-    keys = [image_key(pixels, grid) for pixels, grid in image_slices(pixel_values, image_grid_thw)]
-    return keys == [span.key for span in session.cached.images]
+    return image_keys(pixel_values, image_grid_thw) == [span.key for span in session.cached.images]
 
 
 def latent_pass(adapter: object, session: Session, latent_queries: torch.Tensor, start_ids: list[int]) -> torch.Tensor:

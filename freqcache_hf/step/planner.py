@@ -25,7 +25,7 @@ from freqcache_hf.errors import FreqCacheError
 from freqcache_hf.kv.depth import reuse_allowed
 from freqcache_hf.kv.matching import DEPTH_BOUND, Match, MatchRules, cut_to_exact_depth_0, match_prompt
 from freqcache_hf.kv.store import StoredImage
-from freqcache_hf.pixels import image_key, image_slices
+from freqcache_hf.pixels import image_keys, image_slices
 from freqcache_hf.selection.age import bound_reuse_age
 from freqcache_hf.selection.checks import AFTER_LOW_MARGIN, LOW_MARGIN
 from freqcache_hf.session import Analysed, Session
@@ -49,7 +49,7 @@ class Planner:
         """Stage 1: the request as FreqCache reads it."""
         slices = image_slices(request.pixel_values, request.image_grid_thw)
         try:
-            layout, rope_deltas = self.adapter.layout(request, [image_key(pixels, grid) for pixels, grid in slices])
+            layout, rope_deltas = self.adapter.layout(request, image_keys(request.pixel_values, request.image_grid_thw))
         except ValueError as error:
             raise FreqCacheError(str(error)) from error
         return Prompt(request, slices, layout, rope_deltas, self.adapter.frame(*slices[-1]))
@@ -133,9 +133,13 @@ class Planner:
 
     def _analysed(self, session: Session, prompt: Prompt) -> Analysed:
         """The strategy's plan of the current view against the base's; the pair the session's
-        last analysis was of (the same two pictures, the same strategy) is not analysed again."""
-        strategy = self.settings.strategy
+        last analysis was of (the same two pictures, the same strategy) is not analysed again,
+        nor the base's picture where that analysis made it as its current view."""
+        strategy, last = self.settings.strategy, session.analysed
         key = (session.base_key, prompt.layout.images[-1].key, strategy)
-        if session.analysed is not None and session.analysed.key == key:
-            return session.analysed
-        return Analysed(key, strategy.plan(session.base_frame, prompt.frame))
+        if last is not None and last.key == key:
+            return last
+        kept = last is not None and last.key[1:] == (session.base_key, strategy)
+        base = last.current if kept else strategy.prepare(session.base_frame)
+        current = strategy.prepare(prompt.frame)
+        return Analysed(key, strategy.plan(base, current), current)

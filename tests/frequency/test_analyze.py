@@ -7,7 +7,7 @@ from dataclasses import fields
 import pytest
 import torch
 
-from freqcache_hf.frequency import FrequencyConfig, FrequencyPlan, analyze
+from freqcache_hf.frequency import FrequencyConfig, FrequencyPlan, analyze, frame_spectrum
 
 PLAN_FIELDS = [
     "flushed", "shift", "shift_px", "confidence", "sim_freq", "entropy", "alpha", "k_reuse",
@@ -84,6 +84,48 @@ def test_non_square_frames(office):
 def test_bad_input_is_a_clear_error(prev_shape, cur_shape, message):
     with pytest.raises(ValueError, match=message):
         analyze(torch.rand(prev_shape), torch.rand(cur_shape))
+
+
+@pytest.mark.parametrize("preset", ["default", "paper"])
+def test_a_frame_spectrum_in_a_frames_place_gives_the_same_plan_bit_for_bit(pairs, preset):
+    config = FrequencyConfig.preset(preset)
+    prev, cur = pairs
+    for k in range(prev.shape[0]):
+        from_frames = analyze(prev[k], cur[k], config)
+        kept = analyze(frame_spectrum(prev[k], config), frame_spectrum(cur[k], config), config)
+        for f in fields(FrequencyPlan):
+            x, y = getattr(from_frames, f.name), getattr(kept, f.name)
+            assert (x is None and y is None) or torch.equal(x, y), f.name
+    batched = analyze(frame_spectrum(prev, config), cur, config)
+    assert torch.equal(batched.reuse_mask, analyze(prev, cur, config).reuse_mask)
+
+
+@pytest.mark.parametrize("preset", ["default", "paper"])
+def test_the_plan_is_the_same_bits_at_any_thread_count(pairs, preset):
+    """A reduction over a whole frame split between threads rounds otherwise: a server at one
+    thread and a loop at two planned one step apart before the frame sums ran row by row."""
+    config, (prev, cur) = FrequencyConfig.preset(preset), pairs
+    threads = torch.get_num_threads()
+    try:
+        plans = []
+        for count in (1, 3):
+            torch.set_num_threads(count)
+            plans.append([analyze(prev[k], cur[k], config) for k in range(3)])
+    finally:
+        torch.set_num_threads(threads)
+    for one, three in zip(*plans, strict=True):
+        for f in fields(FrequencyPlan):
+            x, y = getattr(one, f.name), getattr(three, f.name)
+            assert (x is None and y is None) or torch.equal(x, y), f.name
+
+
+def test_a_frame_spectrum_made_under_other_settings_is_refused(pairs):
+    prev, cur = pairs
+    paper = frame_spectrum(prev[0], FrequencyConfig.paper())
+    with pytest.raises(ValueError, match="other settings"):
+        analyze(paper, cur[0], FrequencyConfig.default())
+    with pytest.raises(ValueError, match="one batched, one not"):
+        analyze(frame_spectrum(prev), cur[0])
 
 
 def test_bad_config_is_a_clear_error():
