@@ -151,14 +151,17 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     parser.add_argument("--max-steps", type=int, default=120)
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args(argv)
+    model_dir, threads = args.model or DEFAULT_POLICY, torch.get_num_threads()
     torch.set_num_threads(1)
-    model_dir = args.model or DEFAULT_POLICY
-    episodes, loop_records = captured_prompts(args, model_dir)
-    steps = sum(len(prompts) for prompts in episodes)
-    results = []
-    for _ in range(args.repeats):
-        spent, records = replayed(model_dir, episodes, args.history)
-        results.append({**report(spent, steps, records == loop_records), "same": float(records == loop_records)})
+    try:
+        episodes, loop_records = captured_prompts(args, model_dir)
+        steps = sum(len(prompts) for prompts in episodes)
+        results = []
+        for _ in range(args.repeats):
+            spent, records = replayed(model_dir, episodes, args.history)
+            results.append({**report(spent, steps, records == loop_records), "same": float(records == loop_records)})
+    finally:
+        torch.set_num_threads(threads)
     return results
 
 

@@ -74,25 +74,28 @@ def image_slices(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> li
 
 def image_keys(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list[tuple]:
     """Each image's identity from its processed pixels: its (t, h, w) grid and two sums of its
-    pixels' bit patterns wrapping in 32 bits, one of each patch's sum weighted by the patch's
-    place in the image, one of each value column's sum over the image's patches weighted by the
-    column, with fixed pseudo-random odd weights. Equal pixels give equal keys wherever the
-    image sits in a prompt; one changed pixel always changes its key, several change it except
-    with negligible probability. A few tensor operations for each run of same-sized images (a
-    robot's prompt: one run of up to nine): weighting every pixel, image by image, as this did
-    before, cost three times as much."""
+    pixels' bit patterns wrapping in 32 bits, with fixed pseudo-random odd weights: every value
+    weighted by its patch's weight times its column's (a bilinear form, which a swap of values
+    between patches or columns changes), and each column's sum over the patches weighted by
+    the column. Equal pixels give equal keys wherever the image sits in a prompt; one changed
+    pixel always changes the key, several change it except with negligible probability. A few
+    tensor operations per run of same-sized images (a robot's prompt: one run of up to nine):
+    image by image, with a weight per pixel, this cost twice as much."""
     grids = image_grid_thw.tolist()
+    counts = [t * h * w for t, h, w in grids]
     rows = pixel_values.reshape(pixel_values.shape[0], -1)
+    if rows.shape[0] != sum(counts):
+        raise ValueError(f"pixel_values has {rows.shape[0]} patches but image_grid_thw describes {sum(counts)}")
     bits = rows.view(torch.int32) if rows.element_size() == 4 else rows.float().view(torch.int32)
     sums: list[tuple[int, int]] = []
     start = 0
-    for count, run in itertools.groupby(t * h * w for t, h, w in grids):
+    for count, run in itertools.groupby(counts):
         images = len(list(run))
         block = bits[start : start + images * count].view(images, count, -1)
         patch_weights, column_weights = _weights(count, block.shape[2], str(bits.device))
-        by_place = (block.sum(2, dtype=torch.int32) * patch_weights).sum(1, dtype=torch.int32)
+        bilinear = ((block * column_weights).sum(2, dtype=torch.int32) * patch_weights).sum(1, dtype=torch.int32)
         by_column = (block.sum(1, dtype=torch.int32) * column_weights).sum(1, dtype=torch.int32)
-        sums += zip(by_place.tolist(), by_column.tolist(), strict=True)
+        sums += zip(bilinear.tolist(), by_column.tolist(), strict=True)
         start += images * count
     return [(*grid, *pair) for grid, pair in zip(grids, sums, strict=True)]
 

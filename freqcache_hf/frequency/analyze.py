@@ -97,20 +97,25 @@ class FrequencyPlan:
 class FrameSpectrum:
     """One frame's own share of the analysis, kept so that a frame is analysed once: as the
     current frame at one step and as the previous one at the next (:func:`frame_spectrum`).
+    It keeps no full-size image: the pooled luminance, its spectrum and each token's energy.
 
     Attributes:
-        luminance: ``(B, H, W)`` float32 luminance.
-        pooled: the luminance pooled by ``spectrum_scale``, what Module I and the token gate read.
+        size: the frame's (H, W).
+        pooled: ``(B, H / s, W / s)`` its luminance pooled by ``spectrum_scale`` (s), what
+            Module I and the token gate read.
         spectrum: the pooled frame's ``rfft2``, conditioned (mean removed, windowed).
         amplitude: its magnitude.
+        energy: ``(B, N)`` Module II's high-frequency energy of each token's block.
         batched: whether the frame came with a batch dimension.
-        settings: the settings it was made under (block size and Module I's), checked when paired.
+        settings: the settings it was made under (block size, Module I's and II's), checked
+            when paired.
     """
 
-    luminance: torch.Tensor
+    size: tuple[int, int]
     pooled: torch.Tensor
     spectrum: torch.Tensor
     amplitude: torch.Tensor
+    energy: torch.Tensor
     batched: bool
     settings: tuple
 
@@ -130,11 +135,12 @@ def frame_spectrum(frame: torch.Tensor, config: FrequencyConfig | None = None) -
         raise ValueError(f"frame size {height}x{width} is not a multiple of the block size {config.block_size}")
     pooled = downsample(luminance, config.spectrum_scale)
     spec = spectrum(prepare(pooled, config.window, config.window_taper))
-    return FrameSpectrum(luminance, pooled, spec, spec.abs(), batched, _spectrum_settings(config))
+    energy = block_dct_energy(to_blocks(luminance, config.block_size), config.effective_dct_cutoff)
+    return FrameSpectrum((height, width), pooled, spec, spec.abs(), energy, batched, _spectrum_settings(config))
 
 
 def _spectrum_settings(config: FrequencyConfig) -> tuple:
-    return config.block_size, config.spectrum_scale, config.window, config.window_taper
+    return config.block_size, config.spectrum_scale, config.window, config.window_taper, config.effective_dct_cutoff
 
 
 def analyze(
@@ -155,7 +161,7 @@ def analyze(
     """
     config = config or FrequencyConfig.default()
     prev_s, cur_s = _spectrum_pair(prev, cur, config)
-    batch, height, width = cur_s.luminance.shape
+    batch, (height, width) = cur_s.pooled.shape[0], cur_s.size
     grid = (height // config.block_size, width // config.block_size)
 
     # Module I: one FFT of each frame serves Sim_freq, phase correlation and the entropy. It
@@ -169,8 +175,8 @@ def analyze(
         shift = torch.zeros_like(shift)
     source = source_index(shift, grid)
 
-    # Module II: high-frequency block energy of the current frame.
-    energy = block_dct_energy(to_blocks(cur_s.luminance, config.block_size), config.effective_dct_cutoff)
+    # Module II: high-frequency block energy of the current frame (made with its spectrum).
+    energy = cur_s.energy
     edges = (
         refresh_mask(energy, config.edge_lambda) if config.edge_refresh else torch.zeros_like(energy, dtype=torch.bool)
     )
@@ -206,14 +212,14 @@ def _spectrum_pair(
     prev_s, cur_s = (f if isinstance(f, FrameSpectrum) else frame_spectrum(f, config) for f in (prev, cur))
     if not prev_s.settings == cur_s.settings == _spectrum_settings(config):
         raise ValueError("a FrameSpectrum given to analyze was made under other settings than its config")
-    if prev_s.batched != cur_s.batched or prev_s.luminance.shape != cur_s.luminance.shape:
+    shapes = [(s.pooled.shape[0], *s.size) for s in (prev_s, cur_s)]
+    if prev_s.batched != cur_s.batched or shapes[0] != shapes[1]:
         raise ValueError(
-            "prev and cur must have the same layout and size, got luminance "
-            f"{tuple(prev_s.luminance.shape)} and {tuple(cur_s.luminance.shape)}"
+            f"prev and cur must have the same layout and size, got (frames, H, W) {shapes[0]} and {shapes[1]}"
             + ("" if prev_s.batched == cur_s.batched else " (one batched, one not)")
         )
-    if prev_s.luminance.device != cur_s.luminance.device:
-        raise ValueError(f"prev and cur are on different devices ({prev_s.luminance.device}, {cur_s.luminance.device})")
+    if prev_s.pooled.device != cur_s.pooled.device:
+        raise ValueError(f"prev and cur are on different devices ({prev_s.pooled.device}, {cur_s.pooled.device})")
     return prev_s, cur_s
 
 

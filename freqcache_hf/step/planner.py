@@ -139,7 +139,7 @@ class Planner:
         key = (session.base_key, prompt.layout.images[-1].key, strategy)
         if last is not None and last.key == key:
             return last
-        kept = last is not None and last.key[1:] == (session.base_key, strategy)
+        kept = last is not None and last.current is not None and last.key[1:] == (session.base_key, strategy)
         base = last.current if kept else strategy.prepare(session.base_frame)
-        current = strategy.prepare(prompt.frame)
+        current = base if key[1] == session.base_key else strategy.prepare(prompt.frame)
         return Analysed(key, strategy.plan(base, current), current)
