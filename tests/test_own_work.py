@@ -3,6 +3,9 @@ and a pair of pictures analysed before is not analysed again; either way the ste
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import torch
 from transformers import Qwen2_5_VLForConditionalGeneration
 
@@ -51,11 +54,12 @@ STILL = [
 ]
 
 
-def replayed_without_the_memo(tiny_model_dir, processor, frames):
-    """The last step's reuse where every pair is analysed (each step in a fresh session)."""
+@contextlib.contextmanager
+def without_the_memo() -> Iterator[None]:
+    """Sessions that forget their last analysis after every step: every pair is analysed, every
+    frame prepared, as the steps were before either was kept."""
     from freqcache_hf.session import Session
 
-    model = loaded(tiny_model_dir)
     keep = Session.keep
 
     def keep_without_memo(self, step):
@@ -64,10 +68,17 @@ def replayed_without_the_memo(tiny_model_dir, processor, frames):
 
     Session.keep = keep_without_memo
     try:
-        for index, text in STILL:
-            model.generate(**image_inputs(processor, frames.image(index), text), max_new_tokens=1)
+        yield
     finally:
         Session.keep = keep
+
+
+def replayed_without_the_memo(tiny_model_dir, processor, frames):
+    """The last step's reuse where every pair is analysed."""
+    model = loaded(tiny_model_dir)
+    with without_the_memo():
+        for index, text in STILL:
+            model.generate(**image_inputs(processor, frames.image(index), text), max_new_tokens=1)
     return model.freqcache.last_step.n_reused
 
 
@@ -113,8 +124,6 @@ def walked(model, processor, frames):
 
 
 def test_a_frame_is_prepared_once_as_the_current_view_and_then_as_the_previous(tiny_model_dir, processor, frames):
-    from freqcache_hf.session import Session
-
     model = loaded(tiny_model_dir)
     strategy = model.freqcache.strategy
     prepared = []
@@ -123,15 +132,5 @@ def test_a_frame_is_prepared_once_as_the_current_view_and_then_as_the_previous(t
     records = walked(model, processor, frames)
     # Step 1 prepares frames 0 and 3; steps 2 and 3 only their own view.
     assert len(prepared) == 4 and all(r["images"][-1]["source"] == "strategy" for r in records[1:])
-    keep = Session.keep
-
-    def keep_without_memo(self, step):
-        keep(self, step)
-        self.analysed = None
-
-    Session.keep = keep_without_memo
-    try:
-        prepared.clear()
+    with without_the_memo():
         assert walked(loaded(tiny_model_dir), processor, frames) == records
-    finally:
-        Session.keep = keep
