@@ -105,7 +105,8 @@ class FrameSpectrum:
             Module I and the token gate read.
         spectrum: the pooled frame's ``rfft2``, conditioned (mean removed, windowed).
         amplitude: its magnitude.
-        energy: ``(B, N)`` Module II's high-frequency energy of each token's block.
+        energy: ``(B, N)`` Module II's high-frequency energy of each token's block (None when
+            made for a previous frame only, which Module II does not read).
         batched: whether the frame came with a batch dimension.
         settings: the settings it was made under (block size, Module I's and II's), checked
             when paired.
@@ -115,7 +116,7 @@ class FrameSpectrum:
     pooled: torch.Tensor
     spectrum: torch.Tensor
     amplitude: torch.Tensor
-    energy: torch.Tensor
+    energy: torch.Tensor | None
     batched: bool
     settings: tuple
 
@@ -125,9 +126,10 @@ class FrameSpectrum:
         return self.pooled.shape[-1]
 
 
-def frame_spectrum(frame: torch.Tensor, config: FrequencyConfig | None = None) -> FrameSpectrum:
+def frame_spectrum(frame: torch.Tensor, config: FrequencyConfig | None = None, energy: bool = True) -> FrameSpectrum:
     """A frame's own share of :func:`analyze` (``frame`` as ``analyze`` takes it), to pass there
-    in its place: the same plan, without transforming the frame again."""
+    in its place: the same plan, without transforming the frame again. ``energy=False`` leaves
+    out Module II's energies, which only a current frame needs."""
     config = config or FrequencyConfig.default()
     luminance, batched = to_luminance(frame)
     height, width = luminance.shape[-2:]
@@ -135,8 +137,9 @@ def frame_spectrum(frame: torch.Tensor, config: FrequencyConfig | None = None) -
         raise ValueError(f"frame size {height}x{width} is not a multiple of the block size {config.block_size}")
     pooled = downsample(luminance, config.spectrum_scale)
     spec = spectrum(prepare(pooled, config.window, config.window_taper))
-    energy = block_dct_energy(to_blocks(luminance, config.block_size), config.effective_dct_cutoff)
-    return FrameSpectrum((height, width), pooled, spec, spec.abs(), energy, batched, _spectrum_settings(config))
+    blocks = to_blocks(luminance, config.block_size) if energy else None
+    energies = None if blocks is None else block_dct_energy(blocks, config.effective_dct_cutoff)
+    return FrameSpectrum((height, width), pooled, spec, spec.abs(), energies, batched, _spectrum_settings(config))
 
 
 def _spectrum_settings(config: FrequencyConfig) -> tuple:
@@ -209,9 +212,12 @@ def _spectrum_pair(
 ) -> tuple[FrameSpectrum, FrameSpectrum]:
     """Both frames' spectra (made here where a frame was given); the same layout, size, device
     and settings, or a ValueError saying which is not."""
-    prev_s, cur_s = (f if isinstance(f, FrameSpectrum) else frame_spectrum(f, config) for f in (prev, cur))
+    prev_s = prev if isinstance(prev, FrameSpectrum) else frame_spectrum(prev, config, energy=False)
+    cur_s = cur if isinstance(cur, FrameSpectrum) else frame_spectrum(cur, config)
     if not prev_s.settings == cur_s.settings == _spectrum_settings(config):
         raise ValueError("a FrameSpectrum given to analyze was made under other settings than its config")
+    if cur_s.energy is None:
+        raise ValueError("the current frame's FrameSpectrum was made without energies (energy=False)")
     shapes = [(s.pooled.shape[0], *s.size) for s in (prev_s, cur_s)]
     if prev_s.batched != cur_s.batched or shapes[0] != shapes[1]:
         raise ValueError(

@@ -104,14 +104,15 @@ def prepare(frames: torch.Tensor, window: WindowKind, taper: float = 0.5) -> tor
         return frames
     height, width = frames.shape[-2:]
     centred = frames - frame_sum(frames, keepdim=True) / (height * width)
-    return centred * window_2d(window, frames.shape[-2], frames.shape[-1], taper, frames.device)
+    return centred * window_2d(window, height, width, taper, frames.device)
 
 
 def frame_sum(values: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
     """Sum over the last two axes, row by row and then the rows' sums: each reduction runs whole
     in one thread, so the analysis is the same bits at any torch thread count (one reduction
     over a large frame is split between threads, whose partial sums round differently)."""
-    return values.sum(dim=-1, keepdim=keepdim).sum(dim=-1 if not keepdim else -2, keepdim=keepdim)
+    row_sums = values.sum(dim=-1, keepdim=keepdim)  # (..., H, 1), or (..., H)
+    return row_sums.sum(dim=-2 if keepdim else -1, keepdim=keepdim)
 
 
 def spectrum(frames: torch.Tensor) -> torch.Tensor:

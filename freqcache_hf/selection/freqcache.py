@@ -49,7 +49,8 @@ class FreqCacheStrategy(ReuseStrategy):
         return self.config.max_reuse_age
 
     def prepare(self, frame: torch.Tensor) -> FrameSpectrum:
-        """The frame's own share of the analysis (its luminance and spectrum), made once a frame."""
+        """The frame's own share of the analysis (pooled luminance, spectrum, tokens' energies), made
+        once a frame."""
         return frame_spectrum(frame, self.config)
 
     def plan(self, prev_frame: torch.Tensor | FrameSpectrum, cur_frame: torch.Tensor | FrameSpectrum) -> TokenPlan:

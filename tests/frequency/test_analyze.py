@@ -126,6 +126,10 @@ def test_a_frame_spectrum_made_under_other_settings_is_refused(pairs):
         analyze(paper, cur[0], FrequencyConfig.default())
     with pytest.raises(ValueError, match="one batched, one not"):
         analyze(frame_spectrum(prev), cur[0])
+    with pytest.raises(ValueError, match="without energies"):
+        analyze(prev[0], frame_spectrum(cur[0], energy=False))
+    plain = analyze(frame_spectrum(prev[0], energy=False), cur[0])  # a previous frame needs none
+    assert torch.equal(plain.reuse_mask, analyze(prev[0], cur[0]).reuse_mask)
 
 
 def test_bad_config_is_a_clear_error():
