@@ -78,9 +78,8 @@ def image_keys(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list
     weighted by its patch's weight times its column's (a bilinear form, which a swap of values
     between patches or columns changes), and each column's sum over the patches weighted by
     the column. Equal pixels give equal keys wherever the image sits in a prompt; one changed
-    pixel always changes the key, several change it except with negligible probability. A few
-    tensor operations per run of same-sized images (a robot's prompt: one run of up to nine):
-    image by image, with a weight per pixel, this cost twice as much."""
+    pixel always changes the key, several change it except with negligible probability. One
+    pass over the pixels per run of same-sized images (a robot's prompt: one run of up to nine)."""
     grids = image_grid_thw.tolist()
     counts = [t * h * w for t, h, w in grids]
     rows = pixel_values.reshape(pixel_values.shape[0], -1)
@@ -93,15 +92,27 @@ def image_keys(pixel_values: torch.Tensor, image_grid_thw: torch.Tensor) -> list
         images = len(list(run))
         block = bits[start : start + images * count].view(images, count, -1)
         patch_weights, column_weights = _weights(count, block.shape[2], str(bits.device))
-        bilinear = ((block * column_weights).sum(2, dtype=torch.int32) * patch_weights).sum(1, dtype=torch.int32)
-        by_column = (block.sum(1, dtype=torch.int32) * column_weights).sum(1, dtype=torch.int32)
-        sums += zip(bilinear.tolist(), by_column.tolist(), strict=True)
+        over_patches = _over_patches(block, patch_weights, integer_matmul=bits.device.type == "cpu")
+        pair = (over_patches * column_weights).sum(2, dtype=torch.int32)
+        sums += map(tuple, pair.tolist())
         start += images * count
     return [(*grid, *pair) for grid, pair in zip(grids, sums, strict=True)]
+
+
+def _over_patches(block: torch.Tensor, patch_weights: torch.Tensor, integer_matmul: bool) -> torch.Tensor:
+    """``(images, 2, columns)``: each column's sum over the patches of ``block`` ``(images,
+    patches, columns)``, weighted by ``patch_weights`` ``(2, patches)`` (a row of weights, a
+    row of ones). Integer sums wrap, so either way gives the same bits: one integer product
+    that reads the pixels once (CPU), or a product and a sum per row (CUDA has no integer
+    matmul)."""
+    if integer_matmul:
+        return patch_weights @ block
+    return torch.stack([(block * w[:, None]).sum(1, dtype=torch.int32) for w in patch_weights], dim=1)
 
 
 @functools.lru_cache(maxsize=8)
 def _weights(patches: int, columns: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     generator = torch.Generator().manual_seed(20251213)
     odd = torch.randint(0, 2**30, (patches + columns,), generator=generator, dtype=torch.int32) * 2 + 1
-    return odd[:patches].to(device), odd[patches:].to(device)
+    patch_rows = torch.stack([odd[:patches], torch.ones(patches, dtype=torch.int32)])
+    return patch_rows.to(device), odd[patches:].to(device)

@@ -57,3 +57,19 @@ def test_bfloat16_pixels_and_a_mismatched_grid():
     assert key(a.bfloat16()) == key(a.bfloat16().clone()) != key(image(1).bfloat16())
     with pytest.raises(ValueError, match="17 patches but image_grid_thw describes 16"):
         image_keys(torch.cat([a, a[:1]]), GRID)
+
+
+def test_the_key_is_the_bilinear_form_and_both_ways_of_summing_give_its_bits():
+    from freqcache_hf.pixels import _over_patches, _weights
+
+    pixels = torch.cat([image(0), image(1)])
+    bits = pixels.view(torch.int32).view(2, 16, 1176)
+    patch_rows, columns = _weights(16, 1176, "cpu")
+    # The reference in 64-bit integers, wrapped to 32 bits at the end.
+    wide = bits.long()
+    bilinear = (wide * patch_rows[0].long()[:, None] * columns.long()).sum((1, 2))
+    by_column = (wide.sum(1) * columns.long()).sum(1)
+    wrap = [((v + 2**31) % 2**32) - 2**31 for v in torch.stack([bilinear, by_column], 1).flatten().tolist()]
+    keys = image_keys(pixels, torch.tensor([[1, 4, 4]] * 2))
+    assert [k[3:] for k in keys] == [tuple(wrap[:2]), tuple(wrap[2:])]
+    assert torch.equal(_over_patches(bits, patch_rows, True), _over_patches(bits, patch_rows, False))

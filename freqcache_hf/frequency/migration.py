@@ -46,25 +46,27 @@ def phase_correlation(
     cross = spec_cur * spec_prev.conj() * scale
     surface = torch.fft.irfft2(cross, s=(spec_prev.shape[-2], width))
     batch, height, _ = surface.shape
+    size = torch.tensor([height, width], device=surface.device)
 
-    flat_peak = surface.reshape(batch, -1).argmax(dim=1)
-    peak_y, peak_x = flat_peak // width, flat_peak % width
-    rows = torch.arange(batch, device=surface.device)
-    confidence = surface[rows, peak_y, peak_x]
+    # The peak and its four circular neighbours, read in one gather: (B, 5) as the peak, then
+    # (minus, plus) along y, then along x.
+    flat = surface.reshape(batch, -1)
+    flat_peak = flat.argmax(dim=1, keepdim=True)
+    peak = torch.cat([flat_peak // width, flat_peak % width], dim=1)  # (B, 2) as (y, x)
+    around = (peak[:, None, :] + _NEIGHBOURS.to(surface.device)) % size
+    samples = flat.gather(1, around[..., 0] * width + around[..., 1])
+    confidence = samples[:, 0]
 
-    dy = peak_y.to(torch.float32)
-    dx = peak_x.to(torch.float32)
+    shift = peak.to(torch.float32)
     if subpixel:
-        dy = dy + _parabola_offset(
-            surface[rows, (peak_y - 1) % height, peak_x], confidence, surface[rows, (peak_y + 1) % height, peak_x]
-        )
-        dx = dx + _parabola_offset(
-            surface[rows, peak_y, (peak_x - 1) % width], confidence, surface[rows, peak_y, (peak_x + 1) % width]
-        )
+        minus, plus = samples[:, 1::2], samples[:, 2::2]  # (B, 2) each
+        shift = shift + _parabola_offset(minus, confidence[:, None].expand_as(minus), plus)
     # Peaks past the half-way point are negative shifts (the surface is circular).
-    dy = torch.where(dy > height / 2, dy - height, dy)
-    dx = torch.where(dx > width / 2, dx - width, dx)
-    return torch.stack([dy, dx], dim=1), confidence
+    return torch.where(shift > size / 2, shift - size, shift), confidence
+
+
+# Offsets (dy, dx) of the peak and its neighbours: the peak, y - 1, y + 1, x - 1, x + 1.
+_NEIGHBOURS = torch.tensor([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
 
 
 @functools.lru_cache(maxsize=16)
@@ -91,11 +93,16 @@ def token_shift(shift_px: torch.Tensor, block_size: int) -> torch.Tensor:
 
 def source_index(shift: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
     """Flat row-major index ``(B, h, w)`` of each token's source in the previous grid, -1 if none."""
-    h, w = grid
-    i = torch.arange(h, device=shift.device).view(1, h, 1)
-    j = torch.arange(w, device=shift.device).view(1, 1, w)
-    src_i = i - shift[:, 0].view(-1, 1, 1)
-    src_j = j - shift[:, 1].view(-1, 1, 1)
+    grids = [_shifted_sources(di, dj, *grid, str(shift.device)) for di, dj in shift.tolist()]
+    return torch.stack(grids)
+
+
+@functools.lru_cache(maxsize=256)
+def _shifted_sources(di: int, dj: int, h: int, w: int, device: str) -> torch.Tensor:
+    """``source_index`` of one shift (a camera's few shifts recur step after step). Cached:
+    ``torch.stack`` copies it."""
+    src_i = torch.arange(h, device=device).view(h, 1) - di
+    src_j = torch.arange(w, device=device).view(1, w) - dj
     inside = (src_i >= 0) & (src_i < h) & (src_j >= 0) & (src_j < w)
     return torch.where(inside, src_i * w + src_j, torch.full_like(src_i * w + src_j, -1))
 
