@@ -61,6 +61,20 @@ def test_the_answer_margin_is_over_the_tokens_left_possible():
     assert answer_margin(torch.tensor([[float("-inf"), 2.0]])) == math.inf
 
 
+@pytest.mark.parametrize("odd", ["nan", "inf", "-inf"])
+def test_the_answer_margin_reads_the_finite_scores_whatever_ranks_above_them(odd):
+    """The margin takes the top two of all scores where both are finite, else filters: the same
+    number as filtering first, with NaN (which topk ranks first) and infinities among them."""
+    generator = torch.Generator().manual_seed(0)
+    for trial in range(50):
+        scores = torch.randn(1, 40, generator=generator)
+        holes = torch.randperm(40, generator=generator)[: trial % 5]
+        scores[0, holes] = float(odd)
+        finite = scores[0][torch.isfinite(scores[0])]
+        top = torch.topk(finite, 2).values
+        assert answer_margin(scores) == float(top[0] - top[1])
+
+
 @pytest.mark.parametrize(
     ("settings", "message"),
     [

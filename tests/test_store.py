@@ -82,6 +82,25 @@ def test_the_store_evicts_the_least_recently_used_beyond_its_budget():
     assert len(off) == 0 and off.nbytes == 0
 
 
+@pytest.mark.parametrize("mixed", [False, True])
+def test_a_stored_image_is_a_copy_of_its_span_of_every_layer(mixed):
+    """One copy for all layers where they are alike, one per tensor where not (a bf16 layer
+    among fp32 ones): the same values either way, kept apart from the cache they came from."""
+    kv = [(torch.randn(1, 2, 6, 4), torch.randn(1, 2, 6, 4)) for _ in range(3)]
+    if mixed:
+        kv[1] = (kv[1][0].bfloat16(), kv[1][1].bfloat16())
+    expected = [(k[:, :, 2:5].clone(), v[:, :, 2:5].clone()) for k, v in kv]
+    store = FrameStore(CacheConfig())
+    store.put("a", kv, slice(2, 5), torch.zeros(3, 6, dtype=torch.long), torch.zeros(6, dtype=torch.long), (1, 3))
+    for k, v in kv:
+        k.fill_(9.0)
+        v.fill_(9.0)
+    entry = store.get("a")
+    kept, wanted = [t for pair in entry.kv for t in pair], [t for pair in expected for t in pair]
+    assert all(torch.equal(a, b) and a.dtype == b.dtype for a, b in zip(kept, wanted, strict=True))
+    assert entry.nbytes == sum(t.numel() * t.element_size() for t in wanted)
+
+
 def test_a_computed_position_is_as_deep_as_the_deepest_before_it():
     depth = torch.tensor([0, 2, 0, 1, 0, 3])
     origin = torch.tensor([0, 1, 0, 0, 0, 2])

@@ -100,7 +100,7 @@ class FrameStore:
         if self.config.max_bytes == 0:
             return
         self._lru.put(key, StoredImage(
-            kv=[(self._copy(k[:, :, span]), self._copy(v[:, :, span])) for k, v in kv],
+            kv=self._copy_span(kv, span),
             positions=positions[:, span].clone(),
             origin_depth=origin_depth[span].clone(),
             grid=grid,
@@ -110,8 +110,22 @@ class FrameStore:
         """Evict least recently used entries until the store fits its budget."""
         self._lru.shrink()
 
-    def _copy(self, tensor: torch.Tensor) -> torch.Tensor:
-        if self.config.location == "device" or tensor.device.type == "cpu":
-            return tensor.clone()
+    def _copy_span(self, kv: KV, span: slice) -> KV:
+        """Every layer's K/V at ``span``, copied where the store keeps them: in one operation
+        when all have one device, dtype and shape (one buffer, each tensor a view of it; one
+        copy per tensor was most of a step's commit), else tensor by tensor."""
+        parts = [t[:, :, span] for pair in kv for t in pair]
+        if len({(t.device, t.dtype, t.shape) for t in parts}) == 1:
+            stacked = torch.stack(parts)  # a copy already
+            parts = list((stacked if self._kept_where_computed(stacked) else self._to_host(stacked)).unbind(0))
+        else:
+            parts = [t.clone() if self._kept_where_computed(t) else self._to_host(t) for t in parts]
+        return list(zip(parts[0::2], parts[1::2], strict=True))
+
+    def _kept_where_computed(self, tensor: torch.Tensor) -> bool:
+        return self.config.location == "device" or tensor.device.type == "cpu"
+
+    @staticmethod
+    def _to_host(tensor: torch.Tensor) -> torch.Tensor:
         host = torch.empty(tensor.shape, dtype=tensor.dtype, pin_memory=torch.cuda.is_available())
         return host.copy_(tensor, non_blocking=True)

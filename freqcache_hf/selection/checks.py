@@ -155,8 +155,12 @@ def deviation_check(plan: TokenPlan, deviation: torch.Tensor, share: float) -> T
 def answer_margin(scores: torch.Tensor) -> float:
     """An answer token's margin: its top score less the runner-up's, over the tokens the logits
     processors left possible (``inf`` where one token is left)."""
-    finite = scores[0].float()
-    finite = finite[torch.isfinite(finite)]
+    values = scores[0].float()
+    if values.numel() >= 2:
+        top = torch.topk(values, 2).values
+        if bool(torch.isfinite(top).all()):  # then nothing non-finite ranks above them (topk puts NaN first)
+            return float(top[0] - top[1])
+    finite = values[torch.isfinite(values)]
     if finite.numel() < 2:
         return math.inf
     top = torch.topk(finite, 2).values

@@ -44,19 +44,18 @@ def depths(session: Session, plan: ReusePlan, n_cached: int) -> tuple[torch.Tens
     token and the answer too) take the deepest before them."""
     source, n_exact = plan.source, plan.match.n_exact
     device = source.device
-    depth = torch.zeros(n_cached, dtype=torch.long, device=device)
-    origin = torch.zeros_like(depth)
+    origin = torch.zeros(n_cached, dtype=torch.long, device=device)
     computed = torch.ones(n_cached, dtype=torch.bool, device=device)
     if n_exact:
-        depth[:n_exact], origin[:n_exact] = session.depth[:n_exact], session.origin[:n_exact]
-        computed[:n_exact] = False
+        origin[:n_exact], computed[:n_exact] = session.origin[:n_exact], False
     moved = n_exact + torch.nonzero(source[n_exact:] >= 0).flatten()
     if moved.numel():
-        origin[moved] = session.origin[source[moved]]
-        depth[moved], computed[moved] = origin[moved] + 1, False
+        origin[moved], computed[moved] = session.origin[source[moved]], False
     for k, entry in plan.stored.items():
         span = plan.layout.images[k]
-        origin[span.start : span.end] = entry.origin_depth.to(device)
-        depth[span.start : span.end], computed[span.start : span.end] = origin[span.start : span.end] + 1, False
+        origin[span.start : span.end], computed[span.start : span.end] = entry.origin_depth.to(device), False
+    depth = origin + 1  # moved K/V; the exact prefix keeps its own, computed positions are filled
+    if n_exact:
+        depth[:n_exact] = session.depth[:n_exact]
     fill_computed(depth, origin, computed)
     return depth, origin

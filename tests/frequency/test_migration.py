@@ -151,3 +151,14 @@ def test_paper_sim_freq_never_reaches_tau_mig(office):
     plan = analyze(frames[:-1], frames[1:], FrequencyConfig.paper())
     assert plan.sim_freq.min().item() > 0.5
     assert not plan.flushed.any()
+
+
+def test_source_index_of_kept_shifts_is_a_fresh_tensor_each_time():
+    from freqcache_hf.frequency.migration import source_index
+
+    shift = torch.tensor([[1, -2], [0, 0], [9, 9]])
+    first = source_index(shift, (4, 5))
+    assert first[1].flatten().tolist() == list(range(20)) and bool((first[2] == -1).all())
+    assert first[0, 1, 0].item() == 0 * 5 + 2 and first[0, 0].eq(-1).all()  # row 0 has no source row
+    first.fill_(7)
+    assert torch.equal(source_index(shift, (4, 5))[1].flatten(), torch.arange(20))
