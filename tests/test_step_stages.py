@@ -15,6 +15,7 @@ import freqcache_hf  # noqa: F401
 from freqcache_hf.selection.checks import FEATURE_CHANGED, KV_DEVIATION, LOW_MARGIN
 from freqcache_hf.step import gates
 from freqcache_hf.step.compute import Call, compute
+from freqcache_hf.step.plan import sourced
 from freqcache_hf.step.planner import Planner
 from freqcache_hf.step.request import Request
 from freqcache_hf.step.verify import margin_verdict
@@ -88,9 +89,8 @@ def evidence_for(plan, cosine: float, hidden: int = 64) -> gates.Evidence:
 @pytest.mark.parametrize(("cosine", "kept"), [(1.0, True), (0.5, False)])
 def test_the_embedding_gate_narrows_a_plan_and_leaves_it_whole(loop, cosine, kept):
     model, inputs = loop
-    _, session, settings, plan = planned(model, inputs)
-    narrowed = gates.narrow(model.freqcache._adapter, session, plan, evidence_for(plan, cosine), settings.checks,
-                            blend=False)  # fmt: skip
+    _, _, settings, plan = planned(model, inputs)
+    narrowed = gates.narrow(model.freqcache._adapter, plan, evidence_for(plan, cosine), settings.checks, blend=False)
     assert narrowed is not plan and plan.tokens.n_reused > 0
     if kept:
         assert torch.equal(narrowed.source, plan.source)
@@ -101,17 +101,34 @@ def test_the_embedding_gate_narrows_a_plan_and_leaves_it_whole(loop, cosine, kep
 
 def test_the_deviation_gate_takes_its_share_of_the_reuses(loop):
     model, inputs = loop
+    _, _, settings, plan = planned(model, inputs)
+    checks = dataclasses.replace(settings.checks, min_feature_cosine=None, kv_recompute_share=0.5)
+    narrowed = gates.narrow(model.freqcache._adapter, plan, evidence_for(plan, 1.0), checks, blend=False)
+    assert narrowed.tokens.stats[KV_DEVIATION] == math.ceil(0.5 * plan.tokens.n_reused)
+
+
+@pytest.mark.parametrize("blend", [False, True])
+def test_a_narrowed_plan_is_the_plan_sourced_afresh(loop, blend):
+    """A gate's narrowing only recomputes the tokens it dropped: the sources, recomputed and
+    approximate positions are those the planner would derive from the narrower plan."""
+    model, inputs = loop
     _, session, settings, plan = planned(model, inputs)
     checks = dataclasses.replace(settings.checks, min_feature_cosine=None, kv_recompute_share=0.5)
-    narrowed = gates.narrow(model.freqcache._adapter, session, plan, evidence_for(plan, 1.0), checks, blend=False)
-    assert narrowed.tokens.stats[KV_DEVIATION] == math.ceil(0.5 * plan.tokens.n_reused)
+    narrowed = gates.narrow(model.freqcache._adapter, plan, evidence_for(plan, 1.0), checks, blend=blend)
+    assert 0 < narrowed.tokens.n_reused < plan.tokens.n_reused
+    afresh = sourced(plan.prompt, plan.match, plan.stored, narrowed.current, session, blend)
+    assert torch.equal(narrowed.source, afresh.source) and torch.equal(narrowed.recompute, afresh.recompute)
+    assert (narrowed.approximate is None) == (not blend)
+    assert not blend or torch.equal(narrowed.approximate, afresh.approximate)
+    with pytest.raises(RuntimeError, match="a gate added or moved a reuse"):
+        narrowed.with_tokens(plan.tokens, blend)
 
 
 def test_with_no_base_inputs_the_gate_keeps_nothing(loop):
     model, inputs = loop
-    _, session, settings, plan = planned(model, inputs)
+    _, _, settings, plan = planned(model, inputs)
     evidence = gates.Evidence(evidence_for(plan, 1.0).current, None)
-    narrowed = gates.narrow(model.freqcache._adapter, session, plan, evidence, settings.checks, blend=False)
+    narrowed = gates.narrow(model.freqcache._adapter, plan, evidence, settings.checks, blend=False)
     assert narrowed.tokens.n_reused == 0
 
 

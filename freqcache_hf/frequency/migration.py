@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 
+import numpy as np
 import torch
 
 from freqcache_hf.frequency.spectra import rfft_weights
@@ -46,27 +47,28 @@ def phase_correlation(
     cross = spec_cur * spec_prev.conj() * scale
     surface = torch.fft.irfft2(cross, s=(spec_prev.shape[-2], width))
     batch, height, _ = surface.shape
-    size = torch.tensor([height, width], device=surface.device)
 
-    # The peak and its four circular neighbours, read in one gather: (B, 5) as the peak, then
-    # (minus, plus) along y, then along x.
+    # The peak and its four circular neighbours, read back in one gather: a handful of numbers
+    # a pair, whose arithmetic costs less in NumPy than a tensor operation each (the same
+    # float32 operations in the same order, so the same bits).
     flat = surface.reshape(batch, -1)
-    flat_peak = flat.argmax(dim=1, keepdim=True)
-    peak = torch.cat([flat_peak // width, flat_peak % width], dim=1)  # (B, 2) as (y, x)
-    around = (peak[:, None, :] + _NEIGHBOURS.to(surface.device)) % size
-    samples = flat.gather(1, around[..., 0] * width + around[..., 1])
-    confidence = samples[:, 0]
-
-    shift = peak.to(torch.float32)
+    peak = flat.argmax(dim=1).cpu().numpy()
+    peak = np.stack([peak // width, peak % width], axis=1)  # (B, 2) as (y, x)
+    around = (peak[:, None, :] + _NEIGHBOURS) % (height, width)  # (B, 5, 2)
+    index = torch.from_numpy(around[..., 0] * width + around[..., 1]).to(surface.device)
+    samples = flat.gather(1, index).cpu().numpy()  # the peak, then (minus, plus) along y, then x
+    shift = peak.astype(np.float32)
     if subpixel:
-        minus, plus = samples[:, 1::2], samples[:, 2::2]  # (B, 2) each
-        shift = shift + _parabola_offset(minus, confidence[:, None].expand_as(minus), plus)
+        shift = shift + _parabola_offset(samples[:, 1::2], samples[:, :1], samples[:, 2::2])
     # Peaks past the half-way point are negative shifts (the surface is circular).
-    return torch.where(shift > size / 2, shift - size, shift), confidence
+    size = np.array([height, width], dtype=np.float32)
+    shift = np.where(shift > size / 2, shift - size, shift)
+    return torch.from_numpy(shift).to(surface.device), torch.from_numpy(samples[:, 0].copy()).to(surface.device)
 
 
 # Offsets (dy, dx) of the peak and its neighbours: the peak, y - 1, y + 1, x - 1, x + 1.
-_NEIGHBOURS = torch.tensor([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
+_NEIGHBOURS = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
+_TINY = np.float32(1e-12)
 
 
 @functools.lru_cache(maxsize=16)
@@ -79,11 +81,12 @@ def _gaussian_gain(height: int, width: int, sigma: float, device: str) -> torch.
     return gain / ((rfft_weights(height, gain.shape[1], width, device) * gain).sum() / (height * width))
 
 
-def _parabola_offset(left: torch.Tensor, centre: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-    """Vertex of the parabola through three samples, relative to the centre, in [-0.5, 0.5]."""
-    curvature = left - 2.0 * centre + right
-    offset = 0.5 * (left - right) / torch.where(curvature.abs() > 1e-12, curvature, torch.ones_like(curvature))
-    return torch.where(curvature < -1e-12, offset.clamp(-0.5, 0.5), torch.zeros_like(offset))
+def _parabola_offset(left: np.ndarray, centre: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Vertex of the parabola through three float32 samples, relative to the centre, in
+    [-0.5, 0.5] (0 where the samples do not curve down)."""
+    curvature = left - np.float32(2.0) * centre + right
+    offset = np.float32(0.5) * (left - right) / np.where(np.abs(curvature) > _TINY, curvature, np.float32(1.0))
+    return np.where(curvature < -_TINY, np.clip(offset, np.float32(-0.5), np.float32(0.5)), np.float32(0.0))
 
 
 def token_shift(shift_px: torch.Tensor, block_size: int) -> torch.Tensor:

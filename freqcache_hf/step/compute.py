@@ -90,7 +90,7 @@ def compute(adapter: Any, session: Session, plan: ReusePlan, settings: Settings,
     with clock.section("checks"):
         if checks is not None and checks.needs_features:
             evidence = gates.Evidence(features.current(plan), session.base_inputs)
-            plan = gates.narrow(adapter, session, plan, evidence, checks, blend_share is not None)
+            plan = gates.narrow(adapter, plan, evidence, checks, blend_share is not None)
             inputs = gates.inputs_behind_kv(plan, evidence)
     with clock.section("prefill"):
         prefilled = prefill(adapter, session, plan, features, blend_share, call.count_flops)

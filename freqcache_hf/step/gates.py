@@ -20,7 +20,6 @@ import torch
 
 from freqcache_hf.kv import engine
 from freqcache_hf.selection.checks import CheckSettings, deviation_check, feature_gate, kv_deviation, source_rows
-from freqcache_hf.session import Session
 from freqcache_hf.step.plan import ReusePlan
 
 
@@ -33,9 +32,7 @@ class Evidence:
     base: torch.Tensor | None
 
 
-def narrow(
-    adapter: object, session: Session, plan: ReusePlan, evidence: Evidence, checks: CheckSettings, blend: bool
-) -> ReusePlan:
+def narrow(adapter: object, plan: ReusePlan, evidence: Evidence, checks: CheckSettings, blend: bool) -> ReusePlan:
     """``plan`` through the embedding check, then the first-layer deviation check."""
     tokens = plan.tokens
     if tokens is None or not tokens.n_reused:
@@ -47,7 +44,7 @@ def narrow(
     if checks.kv_recompute_share > 0 and tokens.n_reused:
         deviation = first_layer_deviation(adapter, tokens, evidence)
         tokens = deviation_check(tokens, deviation, checks.kv_recompute_share)
-    return plan if tokens is plan.tokens else plan.with_tokens(tokens, session, blend)
+    return plan if tokens is plan.tokens else plan.with_tokens(tokens, blend)
 
 
 def first_layer_deviation(adapter: object, tokens: object, evidence: Evidence) -> torch.Tensor:

@@ -96,12 +96,21 @@ class ReusePlan:
         """Each current-view token's reuse age ``(h, w)``, or None."""
         return None if self.current is None else self.current.ages
 
-    def with_tokens(self, tokens: TokenPlan, session: Session, blend: bool) -> ReusePlan:
-        """This plan with another plan of the current view (a gate's narrower one): ages kept
-        where tokens stay reused, sources and recomputed positions derived again."""
+    def with_tokens(self, tokens: TokenPlan, blend: bool) -> ReusePlan:
+        """This plan with a narrower plan of the current view (a gate's: the same sources, no
+        reuse this one does not plan): ages kept where tokens stay reused, the dropped tokens
+        recomputed, every other source as :func:`sourced` made and checked it."""
+        same_sources = tokens.source_index is self.tokens.source_index or torch.equal(
+            tokens.source_index, self.tokens.source_index
+        )
+        if not same_sources or bool((tokens.reuse_mask & ~self.tokens.reuse_mask).any()):
+            raise RuntimeError("FreqCache plan invariant violated: a gate added or moved a reuse of the current view")
         ages = torch.where(tokens.reuse_mask.to(self.ages.device), self.ages, 0)
         current = CurrentPlan(tokens, ages, self.current.analysed)
-        return sourced(self.prompt, self.match, self.stored, current, session, blend)
+        dropped = torch.nonzero((self.tokens.reuse_mask & ~tokens.reuse_mask).flatten()).flatten()
+        source = self.source.clone()
+        source[self.layout.images[-1].start + dropped.to(source.device)] = -1
+        return _with_sources(self.prompt, self.match, self.stored, current, source, blend)
 
 
 def sourced(
@@ -121,6 +130,20 @@ def sourced(
     carried = dataclasses.replace(match, carried={k: v for k, v in match.carried.items() if k not in stored})
     source = build_sources(carried, layout, layout.length - 1, reused)
     check_sources(source, layout, session.cached, match.n_exact)
+    return _with_sources(prompt, match, stored, current, source, blend)
+
+
+def _with_sources(
+    prompt: Prompt,
+    match: Match,
+    stored: dict[int, StoredImage],
+    current: CurrentPlan | None,
+    source: torch.Tensor,
+    blend: bool,
+) -> ReusePlan:
+    """The plan of ``source``: the positions it recomputes (neither sourced nor stored) and, with
+    the blend, the approximate ones."""
+    layout = prompt.layout
     taken = source >= 0
     for k in stored:
         taken[layout.images[k].start : layout.images[k].end] = True
