@@ -103,15 +103,18 @@ def _over_patches(block: torch.Tensor, patch_weights: torch.Tensor, integer_matm
     """``(images, 2, columns)``: each column's sum over the patches of ``block`` ``(images,
     patches, columns)``, weighted by ``patch_weights`` ``(2, patches)`` (a row of weights, a
     row of ones). Integer sums wrap, so either way gives the same bits: one integer product
-    that reads the pixels once (CPU), or a product and a sum per row (CUDA has no integer
+    that reads the pixels once (CPU), or a weighted sum and a plain one (CUDA has no integer
     matmul)."""
     if integer_matmul:
         return patch_weights @ block
-    return torch.stack([(block * w[:, None]).sum(1, dtype=torch.int32) for w in patch_weights], dim=1)
+    weighted = (block * patch_weights[0, :, None]).sum(1, dtype=torch.int32)
+    return torch.stack([weighted, block.sum(1, dtype=torch.int32)], dim=1)
 
 
 @functools.lru_cache(maxsize=8)
 def _weights(patches: int, columns: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The keys' fixed odd weights: ``(2, patches)`` (the patches' weights, then ones) and
+    ``(columns,)``. Cached: read-only."""
     generator = torch.Generator().manual_seed(20251213)
     odd = torch.randint(0, 2**30, (patches + columns,), generator=generator, dtype=torch.int32) * 2 + 1
     patch_rows = torch.stack([odd[:patches], torch.ones(patches, dtype=torch.int32)])

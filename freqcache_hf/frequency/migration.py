@@ -15,6 +15,10 @@ import torch
 
 from freqcache_hf.frequency.spectra import rfft_weights
 
+# Offsets (dy, dx) of the peak and its neighbours: the peak, y - 1, y + 1, x - 1, x + 1.
+_NEIGHBOURS = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
+_TINY = np.float32(1e-12)
+
 
 def phase_correlation(
     spec_prev: torch.Tensor,
@@ -64,11 +68,6 @@ def phase_correlation(
     size = np.array([height, width], dtype=np.float32)
     shift = np.where(shift > size / 2, shift - size, shift)
     return torch.from_numpy(shift).to(surface.device), torch.from_numpy(samples[:, 0].copy()).to(surface.device)
-
-
-# Offsets (dy, dx) of the peak and its neighbours: the peak, y - 1, y + 1, x - 1, x + 1.
-_NEIGHBOURS = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
-_TINY = np.float32(1e-12)
 
 
 @functools.lru_cache(maxsize=16)
