@@ -34,6 +34,8 @@ TIMED = (
     ("freqcache_hf.models.adapter", "ModelAdapter", "frame", "current frame"),
     ("freqcache_hf.step.planner", "Planner", "_match", "prompt matching"),
     ("freqcache_hf.step.planner", "Planner", "_plan_current", "the strategy's plan"),
+    ("freqcache_hf.selection.freqcache", "FreqCacheStrategy", "prepare", "  of it: prepare"),
+    ("freqcache_hf.selection.freqcache", None, "analyze", "  of it: analyze"),
     ("freqcache_hf.step.planner", None, "sourced", "positions' sources"),
     ("freqcache_hf.models.qwen2_5_vl", None, "margin_verdict", "margin verdict"),
     ("freqcache_hf.models.qwen2_5_vl", None, "commit", "commit"),
